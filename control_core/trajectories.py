@@ -182,6 +182,10 @@ def _ordered(lo_name: str, lo: float, hi_name: str, hi: float) -> None:
         raise ValueError(f"{hi_name}={hi:g} must be greater than {lo_name}={lo:g} deg")
 
 
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
 def _fmt(x: float) -> str:
     return f"{x:.4g}"
 
@@ -216,19 +220,16 @@ class Block:
     _tab: _Segments
 
     def __post_init__(self) -> None:
-        # normalise numbers (int -> float for float fields) so equality and to_dict are exact
+        # normalise numbers (int -> float for float fields) so equality and to_dict are exact; anything
+        # else is left for the range checks below, which name the field and its allowed range
         for f in dataclasses.fields(self):  # type: ignore[arg-type]
             v = getattr(self, f.name)
-            if f.type == "float":
-                object.__setattr__(self, f.name, check_range(f.name, v, -math.inf, math.inf))
+            if f.type == "float" and _is_number(v):
+                object.__setattr__(self, f.name, float(v))
             elif f.type == "tuple[float, ...]":
-                if not isinstance(v, list | tuple):
+                if not isinstance(v, list | tuple) or not all(_is_number(x) for x in v):
                     raise ValueError(f"{f.name}={v!r} must be a list of numbers")
-                object.__setattr__(
-                    self,
-                    f.name,
-                    tuple(check_range(f"{f.name}[{i}]", x, -math.inf, math.inf) for i, x in enumerate(v)),
-                )
+                object.__setattr__(self, f.name, tuple(float(x) for x in v))
         object.__setattr__(
             self, "repetitions", check_int("repetitions", self.repetitions, 1, MAX_REPETITIONS)
         )
@@ -650,10 +651,6 @@ BLOCK_KINDS: dict[str, type[Block]] = {
 
 
 # ------------------------------------------------------------------------------------------------ wire format
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
 
 
 def block_from_dict(d: Any) -> Block:
