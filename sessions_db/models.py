@@ -1,0 +1,264 @@
+"""SQLAlchemy 2 typed models of the clinical records.
+
+All timestamps are UTC (stored naive-UTC, returned timezone-aware by :class:`UTCDateTime`). Strings have
+explicit lengths; nullability is explicit on every column. The schema itself is created by the Alembic
+migrations in ``sessions_db/migrations`` (never by ``create_all`` in production); a test checks that the
+migrated schema and these models agree.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    String,
+    Text,
+    TypeDecorator,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+ROLES = ("clinician", "admin")
+SIDES = ("left", "right")
+RUN_STATUSES = ("scheduled", "running", "completed", "aborted", "stopped", "stopped_by_safety", "interrupted")
+FINAL_RUN_STATUSES = ("completed", "aborted", "stopped", "stopped_by_safety", "interrupted")
+SCHEDULE_STATUSES = ("scheduled", "cancelled", "started")
+VERSION_STATUSES = ("active", "proposed", "superseded", "rejected")
+
+
+def utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+class UTCDateTime(TypeDecorator[dt.datetime]):
+    """Timezone-aware UTC in Python, naive UTC in the database (same on SQLite and PostgreSQL)."""
+
+    impl = DateTime
+    cache_ok = True
+
+    def process_bind_param(self, value: dt.datetime | None, dialect: Any) -> dt.datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError("naive datetime given to a UTC column")
+        return value.astimezone(dt.UTC).replace(tzinfo=None)
+
+    def process_result_value(self, value: dt.datetime | None, dialect: Any) -> dt.datetime | None:
+        return None if value is None else value.replace(tzinfo=dt.UTC)
+
+
+class Base(DeclarativeBase):
+    type_annotation_map = {dt.datetime: UTCDateTime(), dict[str, Any]: JSON, list[Any]: JSON}
+
+    def __repr__(self) -> str:
+        cols = ", ".join(
+            f"{c.key}={getattr(self, c.key)!r}"
+            for c in self.__table__.columns
+            if c.key in ("id", "status", "version")
+        )
+        return f"{type(self).__name__}({cols})"
+
+
+class Clinician(Base):
+    __tablename__ = "clinicians"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    username: Mapped[str] = mapped_column(String(64), unique=True, nullable=False)
+    display_name: Mapped[str] = mapped_column(String(128), nullable=False)
+    password_hash: Mapped[str] = mapped_column(String(255), nullable=False)
+    role: Mapped[str] = mapped_column(String(16), nullable=False, default="clinician")
+    active: Mapped[bool] = mapped_column(Boolean, nullable=False, default=True)
+    created_at: Mapped[dt.datetime] = mapped_column(nullable=False, default=utcnow)
+
+
+class AuthSession(Base):
+    """A revocable server-side login: a browser cookie session or an API bearer token."""
+
+    __tablename__ = "auth_sessions"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    token_sha256: Mapped[str] = mapped_column(String(64), unique=True, nullable=False)
+    csrf_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    kind: Mapped[str] = mapped_column(String(16), nullable=False)  # cookie | bearer
+    clinician_id: Mapped[int] = mapped_column(ForeignKey("clinicians.id"), nullable=False)
+    created_at: Mapped[dt.datetime] = mapped_column(nullable=False)
+    last_seen_at: Mapped[dt.datetime] = mapped_column(nullable=False)
+    revoked_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
+
+    clinician: Mapped[Clinician] = relationship(lazy="joined")
+
+
+class Patient(Base):
+    __tablename__ = "patients"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    clinician_id: Mapped[int] = mapped_column(ForeignKey("clinicians.id"), nullable=False, index=True)
+    code: Mapped[str] = mapped_column(String(32), unique=True, nullable=False)  # pseudonymous clinic code
+    display_name: Mapped[str] = mapped_column(String(128), nullable=False)  # identifying: never logged
+    affected_side: Mapped[str] = mapped_column(String(8), nullable=False)
+    notes: Mapped[str] = mapped_column(Text, nullable=False, default="")  # may identify: never logged
+    theta_min_deg: Mapped[float] = mapped_column(Float, nullable=False)
+    theta_max_deg: Mapped[float] = mapped_column(Float, nullable=False)
+    speed_limit_deg_s: Mapped[float] = mapped_column(Float, nullable=False)
+    p_max_bar: Mapped[float] = mapped_column(Float, nullable=False)
+    created_at: Mapped[dt.datetime] = mapped_column(nullable=False, default=utcnow)
+    updated_at: Mapped[dt.datetime] = mapped_column(nullable=False, default=utcnow)
+
+
+class Plan(Base):
+    __tablename__ = "plans"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    patient_id: Mapped[int] = mapped_column(ForeignKey("patients.id"), nullable=False, index=True)
+    name: Mapped[str] = mapped_column(String(128), nullable=False)
+    created_at: Mapped[dt.datetime] = mapped_column(nullable=False, default=utcnow)
+
+    versions: Mapped[list[PlanVersion]] = relationship(
+        back_populates="plan", order_by="PlanVersion.version", lazy="selectin"
+    )
+
+
+class PlanVersion(Base):
+    """An immutable version of a plan: ordered blocks and a progression rule (JSON, validated on the way in)."""
+
+    __tablename__ = "plan_versions"
+    __table_args__ = (UniqueConstraint("plan_id", "version", name="uq_plan_versions_plan_version"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    plan_id: Mapped[int] = mapped_column(ForeignKey("plans.id"), nullable=False)
+    version: Mapped[int] = mapped_column(Integer, nullable=False)
+    status: Mapped[str] = mapped_column(String(16), nullable=False)
+    blocks: Mapped[list[Any]] = mapped_column(nullable=False)
+    progression: Mapped[dict[str, Any] | None] = mapped_column(nullable=True)
+    note: Mapped[str] = mapped_column(String(500), nullable=False, default="")
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("clinicians.id"), nullable=True)
+    created_at: Mapped[dt.datetime] = mapped_column(nullable=False, default=utcnow)
+
+    plan: Mapped[Plan] = relationship(back_populates="versions")
+
+
+class ScheduledSession(Base):
+    __tablename__ = "scheduled_sessions"
+    __table_args__ = (Index("ix_scheduled_sessions_station_start", "station", "starts_at"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    patient_id: Mapped[int] = mapped_column(ForeignKey("patients.id"), nullable=False, index=True)
+    plan_version_id: Mapped[int] = mapped_column(ForeignKey("plan_versions.id"), nullable=False)
+    station: Mapped[str] = mapped_column(String(32), nullable=False)
+    starts_at: Mapped[dt.datetime] = mapped_column(nullable=False)
+    ends_at: Mapped[dt.datetime] = mapped_column(nullable=False)
+    status: Mapped[str] = mapped_column(String(16), nullable=False, default="scheduled")
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("clinicians.id"), nullable=True)
+    created_at: Mapped[dt.datetime] = mapped_column(nullable=False, default=utcnow)
+
+    @property
+    def duration_s(self) -> float:
+        return (self.ends_at - self.starts_at).total_seconds()
+
+
+class SessionRun(Base):
+    __tablename__ = "session_runs"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    scheduled_session_id: Mapped[int | None] = mapped_column(
+        ForeignKey("scheduled_sessions.id"), nullable=True, unique=True
+    )
+    patient_id: Mapped[int] = mapped_column(ForeignKey("patients.id"), nullable=False, index=True)
+    plan_version_id: Mapped[int] = mapped_column(ForeignKey("plan_versions.id"), nullable=False)
+    station: Mapped[str] = mapped_column(String(32), nullable=False)
+    status: Mapped[str] = mapped_column(String(24), nullable=False)
+    started_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
+    ended_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
+    started_by: Mapped[int | None] = mapped_column(ForeignKey("clinicians.id"), nullable=True)
+    timing_summary: Mapped[dict[str, Any] | None] = mapped_column(nullable=True)
+    fault_record: Mapped[dict[str, Any] | None] = mapped_column(nullable=True)
+    cmac_weights: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)  # npy bytes
+    # Session summary (denormalised from the block metrics so that reports stay one query).
+    samples: Mapped[int] = mapped_column(Integer, nullable=False, default=0)
+    range_min_deg: Mapped[float | None] = mapped_column(Float, nullable=True)
+    range_max_deg: Mapped[float | None] = mapped_column(Float, nullable=True)
+    rmse_deg: Mapped[float | None] = mapped_column(Float, nullable=True)
+    steady_state_error_deg: Mapped[float | None] = mapped_column(Float, nullable=True)
+    assistance_share: Mapped[float | None] = mapped_column(Float, nullable=True)
+    peak_pressure_bar: Mapped[float | None] = mapped_column(Float, nullable=True)
+
+
+class BlockMetric(Base):
+    """Metrics of one repetition of one block (``repetition`` None: the whole block)."""
+
+    __tablename__ = "block_metrics"
+    __table_args__ = (Index("ix_block_metrics_run", "run_id", "block_index", "repetition"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("session_runs.id"), nullable=False)
+    block_index: Mapped[int] = mapped_column(Integer, nullable=False)
+    repetition: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    kind: Mapped[str] = mapped_column(String(32), nullable=False)
+    samples: Mapped[int] = mapped_column(Integer, nullable=False)
+    range_min_deg: Mapped[float | None] = mapped_column(Float, nullable=True)
+    range_max_deg: Mapped[float | None] = mapped_column(Float, nullable=True)
+    rmse_deg: Mapped[float | None] = mapped_column(Float, nullable=True)
+    steady_state_error_deg: Mapped[float | None] = mapped_column(Float, nullable=True)
+    rise_time_s: Mapped[float | None] = mapped_column(Float, nullable=True)
+    overshoot_pct: Mapped[float | None] = mapped_column(Float, nullable=True)
+    peak_pressure_bar: Mapped[float | None] = mapped_column(Float, nullable=True)
+    assistance_share: Mapped[float | None] = mapped_column(Float, nullable=True)
+
+
+class TelemetryChunkRow(Base):
+    """Full-rate telemetry, one row per engine chunk (≤ 1 s), channels encoded as in docs/data.md."""
+
+    __tablename__ = "telemetry_chunks"
+    __table_args__ = (UniqueConstraint("run_id", "seq", name="uq_telemetry_chunks_run_seq"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("session_runs.id"), nullable=False)
+    seq: Mapped[int] = mapped_column(Integer, nullable=False)
+    t0_s: Mapped[float] = mapped_column(Float, nullable=False)
+    n_samples: Mapped[int] = mapped_column(Integer, nullable=False)
+    encoding: Mapped[str] = mapped_column(String(16), nullable=False)
+    data: Mapped[bytes] = mapped_column(LargeBinary, nullable=False)
+
+
+class SafetyEvent(Base):
+    """Safety events and alarms (stops, e-stops, trips) with their acknowledgement."""
+
+    __tablename__ = "safety_events"
+    __table_args__ = (Index("ix_safety_events_patient_at", "patient_id", "at"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int | None] = mapped_column(ForeignKey("session_runs.id"), nullable=True)
+    patient_id: Mapped[int | None] = mapped_column(ForeignKey("patients.id"), nullable=True)
+    station: Mapped[str] = mapped_column(String(32), nullable=False)
+    at: Mapped[dt.datetime] = mapped_column(nullable=False)
+    kind: Mapped[str] = mapped_column(String(32), nullable=False)
+    priority: Mapped[str] = mapped_column(String(8), nullable=False)  # low | medium | high
+    cause_code: Mapped[str] = mapped_column(String(64), nullable=False)
+    message: Mapped[str] = mapped_column(String(500), nullable=False, default="")
+    acknowledged_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
+    acknowledged_by: Mapped[int | None] = mapped_column(ForeignKey("clinicians.id"), nullable=True)
+
+
+class AuditLog(Base):
+    """Append-only (LOG-1): database triggers refuse UPDATE and DELETE on this table."""
+
+    __tablename__ = "audit_log"
+    __table_args__ = (Index("ix_audit_log_entity", "entity", "entity_id"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    at: Mapped[dt.datetime] = mapped_column(nullable=False)
+    actor_id: Mapped[int | None] = mapped_column(ForeignKey("clinicians.id"), nullable=True)
+    action: Mapped[str] = mapped_column(String(64), nullable=False)
+    entity: Mapped[str] = mapped_column(String(32), nullable=False)
+    entity_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    old: Mapped[dict[str, Any] | None] = mapped_column(nullable=True)
+    new: Mapped[dict[str, Any] | None] = mapped_column(nullable=True)

@@ -1,0 +1,147 @@
+"""Scheduled sessions: a time slot on a station for a patient and a plan version; overlaps are refused."""
+
+from __future__ import annotations
+
+import datetime as dt
+import zlib
+
+from sqlalchemy import or_, select, text
+from sqlalchemy.orm import Session
+
+from sessions_db import audit
+from sessions_db.errors import Conflict, Invalid, NotFound
+from sessions_db.models import Clinician, Patient, PlanVersion, ScheduledSession, utcnow
+from sessions_db.patients import visible
+
+ACTIVE = ("scheduled", "started")
+
+
+def _snapshot(s: ScheduledSession) -> dict[str, object]:
+    return {
+        "patient_id": s.patient_id,
+        "plan_version_id": s.plan_version_id,
+        "station": s.station,
+        "starts_at": s.starts_at,
+        "ends_at": s.ends_at,
+        "status": s.status,
+    }
+
+
+def get_scheduled(session: Session, actor: Clinician, scheduled_id: int) -> ScheduledSession:
+    pids = visible(actor).with_only_columns(Patient.id)
+    s = session.scalar(
+        select(ScheduledSession).where(
+            ScheduledSession.id == scheduled_id, ScheduledSession.patient_id.in_(pids)
+        )
+    )
+    if s is None:
+        raise NotFound("scheduled_session_id", f"scheduled session {scheduled_id} not found")
+    return s
+
+
+def create_scheduled(
+    session: Session,
+    actor: Clinician | None,
+    patient: Patient,
+    plan_version: PlanVersion,
+    *,
+    station: str,
+    starts_at: dt.datetime,
+    duration_s: float,
+    now: dt.datetime | None = None,
+    allow_past: bool = False,
+) -> ScheduledSession:
+    now = now or utcnow()
+    if starts_at.tzinfo is None:
+        raise Invalid("starts_at", "starts_at must carry a time zone (e.g. 2026-01-05T09:00:00Z)")
+    if not allow_past and starts_at < now - dt.timedelta(minutes=1):
+        raise Invalid("starts_at", f"starts_at={starts_at.isoformat()} is in the past")
+    if plan_version.plan.patient_id != patient.id:
+        raise Invalid("plan_version", "the plan version belongs to another patient")
+    if plan_version.status not in ("active", "superseded"):
+        raise Invalid("plan_version", f"plan version {plan_version.version} is {plan_version.status}")
+    ends_at = starts_at + dt.timedelta(seconds=duration_s)
+    if (
+        session.get_bind().dialect.name == "postgresql"
+    ):  # stations sharing one database: serialise per station
+        session.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": zlib.crc32(station.encode())})
+        session.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": -patient.id})
+    clash = session.scalar(
+        select(ScheduledSession)
+        .where(
+            ScheduledSession.status.in_(ACTIVE),
+            or_(ScheduledSession.station == station, ScheduledSession.patient_id == patient.id),
+            ScheduledSession.starts_at < ends_at,
+            ScheduledSession.ends_at > starts_at,
+        )
+        .limit(1)
+    )
+    if clash is not None:
+        what = "station" if clash.station == station else "patient_id"
+        raise Conflict(
+            what,
+            f"overlaps scheduled session {clash.id} ({clash.starts_at.isoformat()} - "
+            f"{clash.ends_at.isoformat()}) on the same {'station' if what == 'station' else 'patient'}",
+        )
+    s = ScheduledSession(
+        patient_id=patient.id,
+        plan_version_id=plan_version.id,
+        station=station,
+        starts_at=starts_at,
+        ends_at=ends_at,
+        status="scheduled",
+        created_by=actor.id if actor else None,
+    )
+    session.add(s)
+    session.flush()
+    audit.record(
+        session,
+        actor_id=actor.id if actor else None,
+        action="schedule.create",
+        entity="scheduled_session",
+        entity_id=s.id,
+        new=_snapshot(s),
+    )
+    return s
+
+
+def list_scheduled(
+    session: Session,
+    actor: Clinician,
+    *,
+    day: dt.date | None = None,
+    station: str | None = None,
+    patient_id: int | None = None,
+    include_cancelled: bool = False,
+    limit: int = 500,
+) -> list[ScheduledSession]:
+    pids = visible(actor).with_only_columns(Patient.id)
+    q = select(ScheduledSession).where(ScheduledSession.patient_id.in_(pids))
+    if day is not None:
+        start = dt.datetime.combine(day, dt.time(0), tzinfo=dt.UTC)
+        q = q.where(
+            ScheduledSession.starts_at >= start, ScheduledSession.starts_at < start + dt.timedelta(days=1)
+        )
+    if station is not None:
+        q = q.where(ScheduledSession.station == station)
+    if patient_id is not None:
+        q = q.where(ScheduledSession.patient_id == patient_id)
+    if not include_cancelled:
+        q = q.where(ScheduledSession.status != "cancelled")
+    return list(session.scalars(q.order_by(ScheduledSession.starts_at, ScheduledSession.id).limit(limit)))
+
+
+def cancel_scheduled(session: Session, actor: Clinician, s: ScheduledSession) -> ScheduledSession:
+    if s.status != "scheduled":
+        raise Conflict("status", f"scheduled session {s.id} is {s.status} and cannot be cancelled")
+    s.status = "cancelled"
+    audit.record(
+        session,
+        actor_id=actor.id,
+        action="schedule.cancel",
+        entity="scheduled_session",
+        entity_id=s.id,
+        old={"status": "scheduled"},
+        new={"status": "cancelled"},
+    )
+    return s
