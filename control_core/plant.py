@@ -1,0 +1,485 @@
+"""The simulated arm: antagonistic elbow + two PAMs + valves + sensors + patient (eqs. 4, 7, 8-9, 21-22).
+
+Physics (θ joint angle [rad], ω = θ̇)::
+
+    J_eff ω̇ = T1·l_F(θ) - T2·d3 - (m_s l_OG + m_l l_l) g sin(θ + β) - C ω + τ_patient + τ_ext - τ_fric
+    T_k     = max(0, F_active,k(x_k, P_k) - k_k x_k - Σ_h k_kh x_kh)       (tendons only pull)
+    ẋ_kh    = ẋ_k - (k_kh / c_kh) x_kh,   x_k = x_k(θ), ẋ_k = (dx_k/dθ) ω   (eq. 9, rigid coupling)
+    J_eff   = J + J_limb + m̃_1 l_F² + m̃_2 d3²                              (muscle masses reflected)
+    τ_fric  = (ζ_1 |l_F| + ζ_2 d3) sign(ω)                                  (Coulomb, implicit: sticks)
+
+The muscles are rigidly coupled to the joint, so eq. 22's two muscle equations and eq. 7 become one
+joint equation with the muscles' masses and frictions reflected through their moment arms (eq. 23 is
+the same balance solved for the muscle forces). Joint hard stops are inelastic. Integration: fixed
+substeps of semi-implicit Euler with exact exponential updates of the Maxwell states and the valve lag.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.optimize import brentq
+
+from control_core import pam as _pam
+from control_core._jit import kernel
+from control_core.elbow import (
+    E_A,
+    E_ALPHA0,
+    E_B,
+    E_BETA,
+    E_C,
+    E_D3,
+    E_G,
+    E_J,
+    E_L10,
+    E_LOG,
+    E_MS,
+    E_THMAX,
+    E_THMIN,
+    E_X10,
+    E_X20,
+    ELBOW_PACKED_LEN,
+    ElbowParams,
+    pack_elbow,
+)
+from control_core.errors import check_range
+from control_core.pam import (
+    MAX_ORDER,
+    P_K,
+    P_M,
+    P_ZETA,
+    PACKED_LEN,
+    active_force_k,
+    maxwell_force_k,
+    maxwell_update_k,
+)
+from control_core.patient import (
+    PATIENT_PACKED_LEN,
+    PT_B,
+    PT_COM,
+    PT_J,
+    PT_K,
+    PT_M,
+    PT_REST,
+    PT_VOL,
+    PT_VSCALE,
+    PT_WTH,
+    PatientParams,
+    load_patient,
+    pack_patient,
+)
+from control_core.sensors import (
+    S_LAT,
+    S_NP,
+    S_NTH,
+    S_NX,
+    S_PRATE,
+    S_RATE,
+    SENSOR_PACKED_LEN,
+    SensorParams,
+    normal_k,
+    pack_sensors,
+)
+from control_core.valves import VALVE_PACKED_LEN, ValveParams, pack_valves, valve_update_k
+
+# Offsets of the parts in the packed plant vector.
+PO_ELBOW = 0
+PO_BIC = PO_ELBOW + ELBOW_PACKED_LEN
+PO_TRI = PO_BIC + PACKED_LEN
+PO_VALVE = PO_TRI + PACKED_LEN
+PO_SENS = PO_VALVE + VALVE_PACKED_LEN
+PO_PAT = PO_SENS + SENSOR_PACKED_LEN
+PO_SUBDT = PO_PAT + PATIENT_PACKED_LEN
+PO_SEED = PO_SUBDT + 1
+PLANT_PACKED_LEN = PO_SEED + 1
+
+# State vector layout.
+S_TH, S_OM, S_P1, S_P2, S_T = 0, 1, 2, 3, 4
+S_XH1 = 5
+S_XH2 = S_XH1 + MAX_ORDER
+STATE_LEN = S_XH2 + MAX_ORDER
+
+# Sensor history (true θ, x1, x2 at the end of each step) for latency.
+HIST_LEN = 256
+H_T, H_TH, H_X1, H_X2 = range(4)
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Everything the simulated arm needs. substep_s: largest integration substep [s]; seed: noise seed."""
+
+    elbow: ElbowParams = field(default_factory=ElbowParams)
+    valves: ValveParams = field(default_factory=ValveParams)
+    sensors: SensorParams = field(default_factory=SensorParams)
+    patient: PatientParams = field(default_factory=PatientParams)
+    substep_s: float = 2.5e-4
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "substep_s", check_range("substep_s", self.substep_s, 1e-6, 2e-3, "s"))
+        if not isinstance(self.seed, int) or not 0 <= self.seed < 2**62:
+            raise ValueError(f"seed={self.seed!r} must be a whole number in [0, 2^62)")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "elbow": self.elbow.to_dict(),
+            "valves": self.valves.to_dict(),
+            "sensors": self.sensors.to_dict(),
+            "patient": self.patient.to_dict(),
+            "substep_s": self.substep_s,
+            "seed": self.seed,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PlantParams:
+        unknown = sorted(set(data) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(
+                f"unknown plant parameter(s) {unknown}; allowed: {sorted(cls.__dataclass_fields__)}"
+            )
+        kw: dict[str, Any] = {}
+        if "elbow" in data:
+            kw["elbow"] = ElbowParams.from_dict(data["elbow"])
+        if "valves" in data:
+            kw["valves"] = ValveParams(**data["valves"])
+        if "sensors" in data:
+            kw["sensors"] = SensorParams(**data["sensors"])
+        if "patient" in data:
+            p = data["patient"]
+            kw["patient"] = load_patient(p) if isinstance(p, str) else PatientParams.from_dict(p)
+        for k in ("substep_s", "seed"):
+            if k in data:
+                kw[k] = data[k]
+        return cls(**kw)
+
+
+def load_plant(path: str) -> PlantParams:
+    return PlantParams.from_dict(_pam.read_param_file(path))
+
+
+def pack_plant(p: PlantParams) -> np.ndarray:
+    v = np.zeros(PLANT_PACKED_LEN)
+    v[PO_ELBOW:PO_BIC] = pack_elbow(p.elbow)
+    v[PO_BIC:PO_TRI] = _pam.pack(p.elbow.biceps)
+    v[PO_TRI:PO_VALVE] = _pam.pack(p.elbow.triceps)
+    v[PO_VALVE:PO_SENS] = pack_valves(p.valves)
+    v[PO_SENS:PO_PAT] = pack_sensors(p.sensors)
+    v[PO_PAT:PO_SUBDT] = pack_patient(p.patient)
+    v[PO_SUBDT] = p.substep_s
+    v[PO_SEED] = p.seed
+    return v
+
+
+# --- kernels --------------------------------------------------------------------------------------------
+
+
+@kernel
+def kinematics_k(th: float, ev: np.ndarray) -> tuple[float, float, float, float]:
+    """(x1, x2, dx1/dθ, dx2/dθ) at θ [rad] from the packed elbow (eqs. 2-5, 21)."""
+    a = ev[E_A]
+    b = ev[E_B]
+    al = ev[E_ALPHA0] - th
+    l1 = math.sqrt(a * a + b * b - 2.0 * a * b * math.cos(al))
+    x1 = ev[E_X10] + ev[E_L10] - l1
+    x2 = ev[E_X20] - ev[E_D3] * th
+    return x1, x2, a * b * math.sin(al) / l1, -ev[E_D3]
+
+
+@kernel
+def tension_k(x: float, p_bar: float, xh: np.ndarray, mp: np.ndarray) -> float:
+    t = active_force_k(x, p_bar, mp) - mp[P_K] * x - maxwell_force_k(xh, mp)
+    return t if t > 0.0 else 0.0
+
+
+@kernel
+def patient_torque_k(th: float, om: float, target: float, ptv: np.ndarray) -> float:
+    """Patient torque without the limb weight (passive, spastic, voluntary) [N·m]."""
+    tau = -ptv[PT_K] * (th - ptv[PT_REST])
+    excess = abs(om) - ptv[PT_WTH]
+    if excess > 0.0:
+        tau -= ptv[PT_B] * excess * (1.0 if om > 0.0 else -1.0)
+    if not math.isnan(target):
+        tau += ptv[PT_VOL] * math.tanh((target - th) / ptv[PT_VSCALE])
+    return tau
+
+
+@kernel
+def _substep_k(
+    s: np.ndarray, p1_cmd: float, p2_cmd: float, h: float, tau_ext: float, target: float, pp: np.ndarray
+) -> None:
+    ev = pp[PO_ELBOW:PO_BIC]
+    bic = pp[PO_BIC:PO_TRI]
+    tri = pp[PO_TRI:PO_VALVE]
+    ptv = pp[PO_PAT:PO_SUBDT]
+    th = s[S_TH]
+    om = s[S_OM]
+    x1, x2, m1, m2 = kinematics_k(th, ev)
+    t1 = tension_k(x1, s[S_P1], s[S_XH1:S_XH2], bic)
+    t2 = tension_k(x2, s[S_P2], s[S_XH2:STATE_LEN], tri)
+    weight = (ev[E_MS] * ev[E_LOG] + ptv[PT_M] * ptv[PT_COM]) * ev[E_G]
+    tau = t1 * m1 + t2 * m2 - weight * math.sin(th + ev[E_BETA]) - ev[E_C] * om
+    tau += patient_torque_k(th, om, target, ptv) + tau_ext
+    j = ev[E_J] + ptv[PT_J] + bic[P_M] * m1 * m1 + tri[P_M] * m2 * m2
+    fric = bic[P_ZETA] * abs(m1) + tri[P_ZETA] * abs(m2)
+    om_free = om + h * tau / j
+    dom = h * fric / j
+    if abs(om_free) <= dom:
+        om_new = 0.0
+    elif om_free > 0.0:
+        om_new = om_free - dom
+    else:
+        om_new = om_free + dom
+    th_new = th + h * om_new
+    if th_new > ev[E_THMAX]:
+        th_new = ev[E_THMAX]
+        om_new = min(om_new, 0.0)
+    elif th_new < ev[E_THMIN]:
+        th_new = ev[E_THMIN]
+        om_new = max(om_new, 0.0)
+    maxwell_update_k(s[S_XH1:S_XH2], m1 * om_new, h, bic)
+    maxwell_update_k(s[S_XH2:STATE_LEN], m2 * om_new, h, tri)
+    vp = pp[PO_VALVE:PO_SENS]
+    s[S_P1] = valve_update_k(s[S_P1], p1_cmd, s[S_T], h, vp)
+    s[S_P2] = valve_update_k(s[S_P2], p2_cmd, s[S_T], h, vp)
+    s[S_TH] = th_new
+    s[S_OM] = om_new
+    s[S_T] += h
+
+
+@kernel
+def plant_step_kernel(
+    s: np.ndarray, p1_cmd: float, p2_cmd: float, dt: float, tau_ext: float, target: float, pp: np.ndarray
+) -> None:
+    """Advance the plant state ``s`` (layout ``S_*``) by ``dt`` [s] in place.
+
+    p1_cmd, p2_cmd: valve commands [bar] (saturated by the valves); tau_ext: external torque [N·m];
+    target: the patient's voluntary target [rad] (NaN: no voluntary effort); pp: ``pack_plant(params)``.
+    """
+    n = int(math.ceil(dt / pp[PO_SUBDT] - 1e-9))
+    if n < 1:
+        n = 1
+    h = dt / n
+    for _ in range(n):
+        _substep_k(s, p1_cmd, p2_cmd, h, tau_ext, target, pp)
+
+
+@kernel
+def record_history_k(s: np.ndarray, hist: np.ndarray, head: int, pp: np.ndarray) -> int:
+    """Store the true (t, θ, x1, x2) after a step in the ring; returns the new head index."""
+    x1, x2, _, _ = kinematics_k(s[S_TH], pp[PO_ELBOW:PO_BIC])
+    head = (head + 1) % hist.shape[0]
+    hist[head, H_T] = s[S_T]
+    hist[head, H_TH] = s[S_TH]
+    hist[head, H_X1] = x1
+    hist[head, H_X2] = x2
+    return head
+
+
+@kernel
+def measure_kernel(
+    s: np.ndarray, hist: np.ndarray, head: int, count: int, pp: np.ndarray, out: np.ndarray
+) -> None:
+    """What the sensors report now: ``out = [θ, x1, x2, p1, p2, mocap sample index]``.
+
+    The mocap sample taken at t_k = k/rate shows the true pose at t_k - latency (linear interpolation
+    in the history), plus noise drawn from (seed, k); it is held until the next sample.
+    """
+    sp = pp[PO_SENS:PO_PAT]
+    seed = int(pp[PO_SEED])
+    t = s[S_T]
+    k = math.floor(t * sp[S_RATE] + 1e-9)
+    tq = k / sp[S_RATE] - sp[S_LAT]
+    # walk back to the newest entry at or before tq
+    n = hist.shape[0]
+    i = head
+    j = 0
+    while j < count - 1 and hist[i, H_T] > tq:
+        i = (i - 1) % n
+        j += 1
+    nxt = (i + 1) % n
+    if hist[i, H_T] <= tq and j > 0 and hist[nxt, H_T] > hist[i, H_T]:
+        w = (tq - hist[i, H_T]) / (hist[nxt, H_T] - hist[i, H_T])
+    else:
+        w = 0.0
+    for c in range(3):
+        val = hist[i, 1 + c] + w * (hist[nxt, 1 + c] - hist[i, 1 + c])
+        sigma = sp[S_NTH] if c == 0 else sp[S_NX]
+        out[c] = val + sigma * normal_k(seed, 8 * k + c)
+    kp = math.floor(t * sp[S_PRATE] + 1e-9)
+    out[3] = s[S_P1] + sp[S_NP] * normal_k(seed + 1, 2 * kp)
+    out[4] = s[S_P2] + sp[S_NP] * normal_k(seed + 1, 2 * kp + 1)
+    out[5] = k
+
+
+# --- Python interface -------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """A sensor reading. theta_deg [deg], x1_m/x2_m muscle contractions [m], p1_bar/p2_bar [bar];
+    sample_index: the motion-capture sample shown (a new index means a fresh sample)."""
+
+    t_s: float
+    theta_deg: float
+    x1_m: float
+    x2_m: float
+    p1_bar: float
+    p2_bar: float
+    sample_index: int
+
+
+@dataclass(frozen=True)
+class TrueState:
+    t_s: float
+    theta_deg: float
+    omega_deg_s: float
+    x1_m: float
+    x2_m: float
+    p1_bar: float
+    p2_bar: float
+
+
+def gravity_torque_nm(theta_rad: float, p: PlantParams) -> float:
+    e, pt = p.elbow, p.patient
+    return (
+        -(e.forearm_mass_kg * e.com_distance_m + pt.limb_mass_kg * pt.limb_com_m)
+        * e.gravity_mps2
+        * math.sin(theta_rad + math.radians(e.beta_deg))
+    )
+
+
+def rest_angle_deg(p: PlantParams) -> float:
+    """Static angle with both muscles vented (muscles slack; gravity and the patient's passive torque)."""
+    ptv = pack_patient(p.patient)
+    ev = pack_elbow(p.elbow)
+    bic, tri = _pam.pack(p.elbow.biceps), _pam.pack(p.elbow.triceps)
+    zero = np.zeros(MAX_ORDER)
+
+    def torque(th: float) -> float:
+        x1, x2, m1, m2 = kinematics_k(th, ev)
+        t = tension_k(x1, 0.0, zero, bic) * m1 + tension_k(x2, 0.0, zero, tri) * m2
+        return t + gravity_torque_nm(th, p) + patient_torque_k(th, 0.0, math.nan, ptv)
+
+    lo, hi = math.radians(p.elbow.theta_min_deg), math.radians(p.elbow.theta_max_deg)
+    if torque(lo) <= 0.0:
+        return p.elbow.theta_min_deg
+    if torque(hi) >= 0.0:
+        return p.elbow.theta_max_deg
+    return math.degrees(brentq(torque, lo, hi, xtol=1e-12))
+
+
+class ArmPlant:
+    """The simulated arm, stepped by the caller (the live loop or an offline run). Not thread-safe:
+    one owner (the loop thread)."""
+
+    def __init__(self, params: PlantParams | None = None, control_dt_s: float = 1e-3) -> None:
+        self.params = params or PlantParams()
+        span = self.params.sensors.mocap_latency_s + 1.0 / self.params.sensors.mocap_rate_hz
+        if span > (HIST_LEN - 2) * control_dt_s:
+            raise ValueError(
+                f"mocap latency + sample period ({span:g} s) needs more history than "
+                f"{HIST_LEN - 2} control periods of {control_dt_s:g} s"
+            )
+        self.packed = pack_plant(self.params)
+        self.state = np.zeros(STATE_LEN)
+        self.hist = np.zeros((HIST_LEN, 4))
+        self._out = np.zeros(6)
+        self.head = 0
+        self.count = 0
+        self.reset()
+
+    def reset(self, theta0_deg: float | None = None) -> None:
+        """At rest, vented, t = 0 (the hanging rest angle unless ``theta0_deg`` is given)."""
+        th = (
+            rest_angle_deg(self.params)
+            if theta0_deg is None
+            else check_range(
+                "theta0_deg",
+                theta0_deg,
+                self.params.elbow.theta_min_deg,
+                self.params.elbow.theta_max_deg,
+                "deg",
+            )
+        )
+        self.state[:] = 0.0
+        self.state[S_TH] = math.radians(th)
+        self.hist[:] = 0.0
+        self.head = record_history_k(self.state, self.hist, HIST_LEN - 1, self.packed)
+        self.count = 1
+
+    def step(
+        self,
+        p1_cmd_bar: float,
+        p2_cmd_bar: float,
+        dt_s: float,
+        tau_ext_nm: float = 0.0,
+        target_deg: float = math.nan,
+    ) -> None:
+        plant_step_kernel(
+            self.state, p1_cmd_bar, p2_cmd_bar, dt_s, tau_ext_nm, math.radians(target_deg), self.packed
+        )
+        self.head = record_history_k(self.state, self.hist, self.head, self.packed)
+        self.count = min(self.count + 1, HIST_LEN)
+
+    def measure(self) -> Measurement:
+        measure_kernel(self.state, self.hist, self.head, self.count, self.packed, self._out)
+        o = self._out
+        return Measurement(
+            float(self.state[S_T]),
+            math.degrees(o[0]),
+            float(o[1]),
+            float(o[2]),
+            float(o[3]),
+            float(o[4]),
+            int(o[5]),
+        )
+
+    def true_state(self) -> TrueState:
+        x1, x2, _, _ = kinematics_k(self.state[S_TH], self.packed[PO_ELBOW:PO_BIC])
+        s = self.state
+        return TrueState(
+            float(s[S_T]),
+            math.degrees(s[S_TH]),
+            math.degrees(s[S_OM]),
+            x1,
+            x2,
+            float(s[S_P1]),
+            float(s[S_P2]),
+        )
+
+
+def dynamics(
+    t: float, x: np.ndarray, u: np.ndarray, params: PlantParams, omega_eps: float = 1e-3
+) -> np.ndarray:
+    """Reference right-hand side for ``scipy.integrate.solve_ivp``: ``x = [θ, ω, p1, p2, x1_h…, x2_h…]``
+    (N states per muscle), ``u = (p1_cmd, p2_cmd)`` [bar], proportional valves. Coulomb friction is
+    smoothed as tanh(ω/omega_eps) (a smooth solver cannot stick); no hard stops."""
+    e, pt = params.elbow, params.patient
+    bic, tri = e.biceps, e.triceps
+    n1, n2 = bic.order, tri.order
+    th, om, p1, p2 = x[0], x[1], x[2], x[3]
+    xh1, xh2 = x[4 : 4 + n1], x[4 + n1 : 4 + n1 + n2]
+    ev = pack_elbow(e)
+    x1, x2, m1, m2 = kinematics_k(th, ev)
+
+    def tension(xk: float, pk: float, xh: np.ndarray, mp: _pam.PamParams) -> float:
+        f = float(_pam.active_force(xk, pk, mp)) - mp.k_n_per_m * xk - float(np.dot(mp.k_h_n_per_m, xh))
+        return max(0.0, f)
+
+    tau = tension(x1, p1, xh1, bic) * m1 + tension(x2, p2, xh2, tri) * m2 + gravity_torque_nm(th, params)
+    tau += -e.damping_nms_per_rad * om + patient_torque_k(th, om, math.nan, pack_patient(pt))
+    tau -= (bic.zeta_n * abs(m1) + tri.zeta_n * abs(m2)) * math.tanh(om / omega_eps)
+    j = e.inertia_kgm2 + pt.limb_inertia_kgm2 + bic.m_eq_kg * m1**2 + tri.m_eq_kg * m2**2
+    tau_v = params.valves.tau_s
+    sup = params.valves.supply_bar
+    dx = np.empty_like(x)
+    dx[0] = om
+    dx[1] = tau / j
+    dx[2] = (min(max(u[0], 0.0), sup) - p1) / tau_v
+    dx[3] = (min(max(u[1], 0.0), sup) - p2) / tau_v
+    dx[4 : 4 + n1] = m1 * om - np.asarray(bic.k_h_n_per_m) / np.asarray(bic.c_h_ns_per_m) * xh1
+    dx[4 + n1 :] = m2 * om - np.asarray(tri.k_h_n_per_m) / np.asarray(tri.c_h_ns_per_m) * xh2
+    return dx
