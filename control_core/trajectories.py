@@ -79,8 +79,11 @@ class _Segments(NamedTuple):
 
 
 def _compile(segs: list[tuple[float, float, float, int, float]]) -> _Segments:
-    """Segments (duration_s, from_deg, to_deg, shape, gain) -> lookup table; zero-length ones dropped."""
-    segs = [s for s in segs if s[0] > 0.0]
+    """Segments (duration_s, from_deg, to_deg, shape, gain) -> lookup table."""
+    # sub-nanosecond pieces (e.g. a 1e-300 s hold) carry no motion and would underflow d**2 below
+    segs = [s for s in segs if s[0] > 1e-9]
+    if not segs:
+        raise ValueError("the block has zero duration")
     dur = np.array([s[0] for s in segs], dtype=float)
     t0 = np.concatenate(([0.0], np.cumsum(dur)[:-1]))
     return _Segments(
@@ -116,7 +119,7 @@ def _eval_segments(tab: _Segments, repetitions: int, t: Any) -> tuple[np.ndarray
     s_cvx, ds_cvx, dds_cvx = 1.0 - w**4 * (1.0 + 4.0 * u), 20.0 * u * w**3, 20.0 * w**2 * (1.0 - 4.0 * u)
     # clipped cosine: linear part of g * (-cos), flat where it saturates
     z = -g * c
-    lin = np.abs(z) < 1.0
+    lin = np.abs(z) <= 1.0
     s_clp = 0.5 * (1.0 + np.clip(z, -1.0, 1.0))
     ds_clp = np.where(lin, g * ds_cos, 0.0)
     dds_clp = np.where(lin, g * dds_cos, 0.0)
@@ -289,7 +292,8 @@ class Block:
 
     def range_deg(self) -> tuple[float, float]:
         """(min, max) angle reached [deg] (all primitive shapes are monotone between their end points)."""
-        ends = np.concatenate((self._tab.a_deg, self._tab.b_deg))
+        # the fields count too: a level equal to low_deg with hold_s = 0 leaves no segment in the table
+        ends = np.concatenate((self._tab.a_deg, self._tab.b_deg, [v for _, v in self._extremes()]))
         return float(ends.min()), float(ends.max())
 
     def to_dict(self) -> dict[str, Any]:
@@ -463,8 +467,10 @@ class SteppedSquare(Block):
         for i, v in enumerate(self.levels_deg):
             _angle(f"levels_deg[{i}]", v)
         check_range("hold_s", self.hold_s, 0.0, 3600.0, "s")
-        if self.hold_s == 0.0 and all(abs(v - self.low_deg) < _EPS_DEG for v in self.levels_deg):
-            raise ValueError("levels_deg all equal low_deg and hold_s=0: the block would have zero duration")
+        if self.hold_s < 1e-3 and all(abs(v - self.low_deg) < _EPS_DEG for v in self.levels_deg):
+            raise ValueError(
+                "levels_deg all equal low_deg and hold_s < 0.001 s: the block would have zero duration"
+            )
 
     def _segments(self):
         lo, v, h = self.low_deg, self.speed_limit_deg_s, self.hold_s
@@ -626,7 +632,7 @@ class Hold(Block):
 
     kind: ClassVar[str] = "hold"
     angle_deg: float
-    duration_s: float
+    duration_s: float = field()  # explicit: otherwise the inherited descriptor would count as a default
     repetitions: int = 1
     speed_limit_deg_s: float = 60.0
 
@@ -830,11 +836,11 @@ class Sequence:
         return SampledTrajectory(t, th, dth, ddth, b, r)
 
     def range_deg(self) -> tuple[float, float]:
-        """(min, max) angle over the whole plan including ramps [deg]."""
-        lo = min(float(it.tab.a_deg.min()) for it in self._items)
-        hi = max(float(it.tab.b_deg.max()) for it in self._items)
-        lo = min(lo, min(float(it.tab.b_deg.min()) for it in self._items))
-        hi = max(hi, max(float(it.tab.a_deg.max()) for it in self._items))
+        """(min, max) angle over the whole plan including ramps [deg] (ramps only join block ends)."""
+        ranges = [b.range_deg() for b in self.blocks]
+        lo, hi = min(r[0] for r in ranges), max(r[1] for r in ranges)
+        if self.start_deg is not None:
+            lo, hi = min(lo, self.start_deg), max(hi, self.start_deg)
         return lo, hi
 
     def peak_speed_deg_s(self) -> float:
