@@ -1,0 +1,199 @@
+"""CMAC with Gaussian receptive fields and the delta rule (eqs. 28-39).
+
+The feature map (eqs. 29-32) is kept apart from the weights and the learning rule (eqs. 33-39):
+
+- input s = [s_1, s_2] (here [x, x_d]) quantised over [s_min, s_max] with r_i intervals (eq. 29),
+  q_i = (s_max - s_min)/r_i, n_i = r_i + 1 field centres μ_ij = s_min + j q_i, widths σ_i = σ_scale·q_i;
+- G_j(s) = exp(-Σ_i (s_i - μ_ij)²/σ_i²) (eq. 31), φ = [G_1 … G_nr] with n_r = n_1 n_2 (eq. 32);
+- u_c = wᵀφ (eq. 33); w ← w + η ε f_a(x) φ (eq. 39), ε = ë + k_d ė + k_p e (eq. 34).
+
+Truly local: only the fields within ``WINDOW`` centres of the input in each dimension are evaluated
+(the rest are below 1e-6 of the peak for σ_scale ≤ 1), which is the CMAC's point and what makes a step
+cost O(window²) rather than O(n_r). ``phi_dense`` is the plain reference. Two robustness guards
+(documented in docs/model.md): a dead zone on |ε| (no learning from noise) and weight bounds ±w_max
+(projection), standard in adaptive control to rule out parameter drift.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from control_core._jit import kernel
+from control_core.errors import check_int, check_range
+
+WINDOW = 4  # centres each side of the nearest one; exp(-(4.5)^2) ~ 2e-9 at σ = q
+
+
+@dataclass(frozen=True)
+class CMACConfig:
+    """s_min, s_max: input ranges (s_1 = x, s_2 = x_d) [m]; r: quantisation resolution r_i (eq. 29);
+    sigma_scale: σ_i / q_i; eta: learning rate η; kp_eps [1/s²], kd_eps [1/s]: the filtered-error gains
+    of eq. 34; deadzone: |ε| below which no learning [m/s²]; w_max: weight bound [bar]; acc_weight: the
+    weight of ë in ε (eq. 34 has 1; the default 0 drops it because ë from motion capture is dominated by
+    noise at any useful bandwidth — docs/model.md, "CMAC filtered error")."""
+
+    s_min: tuple[float, float]
+    s_max: tuple[float, float]
+    r: tuple[int, int] = (24, 24)
+    sigma_scale: float = 1.0
+    eta: float = 2e-5
+    kp_eps: float = 400.0
+    kd_eps: float = 40.0
+    deadzone: float = 0.0
+    w_max: float = 3.0
+    acc_weight: float = 0.0
+
+    def __post_init__(self) -> None:
+        for i in range(2):
+            if not (
+                math.isfinite(self.s_min[i])
+                and math.isfinite(self.s_max[i])
+                and self.s_min[i] < self.s_max[i]
+            ):
+                raise ValueError(
+                    f"CMAC input range {i}: s_min={self.s_min[i]} must be < s_max={self.s_max[i]}"
+                )
+            check_int(f"r[{i}]", self.r[i], 1, 400)
+        object.__setattr__(self, "sigma_scale", check_range("sigma_scale", self.sigma_scale, 0.1, 1.0))
+        object.__setattr__(self, "eta", check_range("eta", self.eta, 0.0, 1.0))
+        object.__setattr__(self, "kp_eps", check_range("kp_eps", self.kp_eps, 0.0, 1e7, "1/s²"))
+        object.__setattr__(self, "kd_eps", check_range("kd_eps", self.kd_eps, 0.0, 1e5, "1/s"))
+        object.__setattr__(self, "deadzone", check_range("deadzone", self.deadzone, 0.0, 1e6, "m/s²"))
+        object.__setattr__(self, "w_max", check_range("w_max", self.w_max, 1e-6, 100.0, "bar"))
+        object.__setattr__(self, "acc_weight", check_range("acc_weight", self.acc_weight, 0.0, 1.0))
+
+    @property
+    def n(self) -> tuple[int, int]:
+        return self.r[0] + 1, self.r[1] + 1
+
+    @property
+    def n_r(self) -> int:
+        return self.n[0] * self.n[1]
+
+    def packed(self) -> np.ndarray:
+        """[s0_min, q0, n0, s1_min, q1, n1, sigma_scale, eta, kp_eps, kd_eps, deadzone, w_max, acc_weight]."""
+        q0 = (self.s_max[0] - self.s_min[0]) / self.r[0]
+        q1 = (self.s_max[1] - self.s_min[1]) / self.r[1]
+        return np.array(
+            [
+                self.s_min[0],
+                q0,
+                self.n[0],
+                self.s_min[1],
+                q1,
+                self.n[1],
+                self.sigma_scale,
+                self.eta,
+                self.kp_eps,
+                self.kd_eps,
+                self.deadzone,
+                self.w_max,
+                self.acc_weight,
+            ]
+        )
+
+
+C_S0, C_Q0, C_N0, C_S1, C_Q1, C_N1, C_SIG, C_ETA, C_KP, C_KD, C_DZ, C_WMAX, C_ACC = range(13)
+CMAC_PACKED_LEN = 13
+ACTIVE_MAX = (2 * WINDOW + 1) ** 2
+
+
+def phi_dense(s: tuple[float, float], cfg: CMACConfig) -> np.ndarray:
+    """Reference φ(s) of eqs. 30-32 over all n_r fields (index j = j1·n2 + j2)."""
+    n0, n1 = cfg.n
+    mu0 = cfg.s_min[0] + np.arange(n0) * (cfg.s_max[0] - cfg.s_min[0]) / cfg.r[0]
+    mu1 = cfg.s_min[1] + np.arange(n1) * (cfg.s_max[1] - cfg.s_min[1]) / cfg.r[1]
+    sig0 = cfg.sigma_scale * (cfg.s_max[0] - cfg.s_min[0]) / cfg.r[0]
+    sig1 = cfg.sigma_scale * (cfg.s_max[1] - cfg.s_min[1]) / cfg.r[1]
+    g0 = np.exp(-((s[0] - mu0) ** 2) / sig0**2)
+    g1 = np.exp(-((s[1] - mu1) ** 2) / sig1**2)
+    return np.outer(g0, g1).ravel()
+
+
+@kernel
+def cmac_active_k(s0: float, s1: float, cv: np.ndarray, idx: np.ndarray, g: np.ndarray) -> int:
+    """Indices and activations of the fields near s; returns how many (≤ ACTIVE_MAX)."""
+    n0 = int(cv[C_N0])
+    n1 = int(cv[C_N1])
+    u0 = (s0 - cv[C_S0]) / cv[C_Q0]
+    u1 = (s1 - cv[C_S1]) / cv[C_Q1]
+    c0 = int(math.floor(u0 + 0.5))
+    c1 = int(math.floor(u1 + 0.5))
+    sig = cv[C_SIG]
+    inv = 1.0 / (sig * sig)
+    k = 0
+    for a in range(max(0, c0 - WINDOW), min(n0, c0 + WINDOW + 1)):
+        ga = math.exp(-((u0 - a) ** 2) * inv)
+        for b in range(max(0, c1 - WINDOW), min(n1, c1 + WINDOW + 1)):
+            idx[k] = a * n1 + b
+            g[k] = ga * math.exp(-((u1 - b) ** 2) * inv)
+            k += 1
+    return k
+
+
+@kernel
+def cmac_predict_k(w: np.ndarray, idx: np.ndarray, g: np.ndarray, k: int) -> float:
+    u = 0.0
+    for i in range(k):
+        u += w[idx[i]] * g[i]
+    return u
+
+
+@kernel
+def cmac_update_k(
+    w: np.ndarray, idx: np.ndarray, g: np.ndarray, k: int, eps: float, fa: float, cv: np.ndarray
+) -> None:
+    """Delta rule of eq. 39 on the active fields, with the dead zone and the weight bound."""
+    if abs(eps) <= cv[C_DZ]:
+        return
+    step = cv[C_ETA] * eps * fa
+    wmax = cv[C_WMAX]
+    for i in range(k):
+        j = idx[i]
+        v = w[j] + step * g[i]
+        w[j] = min(max(v, -wmax), wmax)
+
+
+class CMAC:
+    """One CMAC (one muscle). ``predict(s)`` is eq. 33; ``update(s, eps, fa)`` is eq. 39.
+
+    >>> c = CMAC(CMACConfig(s_min=(0.0, 0.0), s_max=(1.0, 1.0), r=(10, 10), eta=0.1))
+    >>> c.predict((0.5, 0.5))
+    0.0
+    >>> c.update((0.5, 0.5), eps=1.0, fa=1.0)
+    >>> round(c.predict((0.5, 0.5)), 4) > 0
+    True
+    """
+
+    def __init__(self, cfg: CMACConfig, weights: np.ndarray | None = None) -> None:
+        self.cfg = cfg
+        self._cv = cfg.packed()
+        self.w = np.zeros(cfg.n_r) if weights is None else self._checked(weights)
+        self._idx = np.zeros(ACTIVE_MAX, dtype=np.int64)
+        self._g = np.zeros(ACTIVE_MAX)
+
+    def _checked(self, w: np.ndarray) -> np.ndarray:
+        w = np.asarray(w, dtype=float)
+        if w.shape != (self.cfg.n_r,):
+            raise ValueError(f"CMAC weights have shape {w.shape}, expected ({self.cfg.n_r},)")
+        if not np.all(np.isfinite(w)):
+            raise ValueError("CMAC weights contain non-finite values")
+        return w.copy()
+
+    def phi(self, s: tuple[float, float]) -> np.ndarray:
+        """Local φ scattered into a dense vector (for comparison with :func:`phi_dense`)."""
+        k = cmac_active_k(s[0], s[1], self._cv, self._idx, self._g)
+        out = np.zeros(self.cfg.n_r)
+        out[self._idx[:k]] = self._g[:k]
+        return out
+
+    def predict(self, s: tuple[float, float]) -> float:
+        k = cmac_active_k(s[0], s[1], self._cv, self._idx, self._g)
+        return float(cmac_predict_k(self.w, self._idx, self._g, k))
+
+    def update(self, s: tuple[float, float], eps: float, fa: float) -> None:
+        k = cmac_active_k(s[0], s[1], self._cv, self._idx, self._g)
+        cmac_update_k(self.w, self._idx, self._g, k, eps, fa, self._cv)

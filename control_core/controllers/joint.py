@@ -1,0 +1,433 @@
+"""The joint-level controller: desired angle → both muscles' desired contractions → CMAC + PID per
+muscle (eq. 41) → valve pressures, with a co-contraction (base) pressure and the paper's speed-limited
+cascade for clinical trajectories.
+
+Per muscle k (contraction coordinate, so more pressure → more contraction for both)::
+
+    e_k = x_kd - x_k,   u_k = w_kᵀ φ(x_k, x_kd) + PID_k(e_k),   P_k = clip(P_base,k + u_k, 0, P_max)
+
+Both muscles follow their own desired lengths (eqs. 2-3, 21 at θ_d); because x1 grows and x2 shrinks
+with θ, the two position loops act antagonistically by themselves. Modes: ``pid`` (fig. 10),
+``cmac`` (fig. 11) and ``ff-fb`` (eq. 41, fig. 12). The cascade (``speed_limit_deg_s`` > 0) is the
+speed loop the paper put around the position loop for the convex trajectories (§5.2 (3)): a reference
+governor whose rate and acceleration are limited, starting from the measured angle (bumpless).
+
+``controller_step_kernel`` holds the whole step (also for the live loop's compiled path);
+:class:`JointController` is its Python face.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from control_core import pam as _pam
+from control_core._jit import kernel
+from control_core.controllers.cmac import (
+    ACTIVE_MAX,
+    C_ACC,
+    C_KD,
+    C_KP,
+    CMAC_PACKED_LEN,
+    CMACConfig,
+    cmac_active_k,
+    cmac_predict_k,
+    cmac_update_k,
+)
+from control_core.controllers.pid import G_HI, G_LO, PIDGains, pid_step_k
+from control_core.elbow import ELBOW_PACKED_LEN, ElbowParams, contractions, moment_arm_biceps, pack_elbow
+from control_core.errors import check_range
+from control_core.pam import PACKED_LEN, fa_k
+from control_core.plant import Measurement, kinematics_k
+
+MODES = ("pid", "cmac", "ff-fb")
+
+
+@dataclass(frozen=True)
+class Command:
+    """Valve pressures [bar] and the parts that made them (for logging and the assistance split)."""
+
+    p1_bar: float
+    p2_bar: float
+    u_cmac1: float
+    u_cmac2: float
+    u_pid1: float
+    u_pid2: float
+    x1_d_m: float
+    x2_d_m: float
+    theta_r_deg: float
+
+
+CMAC_INPUTS = ("reference", "paper")
+
+
+def default_cmac(
+    elbow: ElbowParams,
+    muscle: int,
+    inputs: str = "reference",
+    r: int = 24,
+    margin: float = 0.15,
+    speed_deg_s: float = 450.0,
+    **kw: Any,
+) -> CMACConfig:
+    """A CMAC over the muscle's contraction range on the device range (± margin).
+
+    ``inputs='paper'``: s = [x, x_d] (eq. 29), both over the contraction range. ``'reference'``:
+    s = [x_d, ẋ_d], the second over the contraction rate at ``speed_deg_s`` (docs/model.md).
+    """
+    if inputs not in CMAC_INPUTS:
+        raise ValueError(f"cmac inputs={inputs!r} is not one of {list(CMAC_INPUTS)}")
+    th = np.radians(np.linspace(elbow.theta_min_deg, elbow.theta_max_deg, 201))
+    x = contractions(th, elbow)[muscle]
+    lo, hi = float(np.min(x)), float(np.max(x))
+    pad = margin * (hi - lo)
+    if inputs == "paper":
+        return CMACConfig(s_min=(lo - pad, lo - pad), s_max=(hi + pad, hi + pad), r=(r, r), **kw)
+    arm = moment_arm_biceps(th, elbow) if muscle == 0 else np.full_like(th, elbow.d3_m)
+    vmax = float(np.max(arm)) * math.radians(speed_deg_s)
+    return CMACConfig(s_min=(lo - pad, -vmax), s_max=(hi + pad, vmax), r=(r, r), **kw)
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """mode: 'pid' | 'cmac' | 'ff-fb'. pid1/pid2: gains on the contraction error [bar/m, bar/(m·s),
+    bar·s/m] (output limits are set from the base pressure). cmac1/cmac2: CMAC configs (None: the
+    muscle's range from the nominal elbow). base_bar: co-contraction pressures (P_base,1, P_base,2)
+    [bar]; p_max_bar: pressure cap [bar]; filter_hz: the measurement differentiator's bandwidth [Hz];
+    speed_limit_deg_s (0: no cascade), cascade_gain_per_s, accel_limit_deg_s2: the speed loop;
+    learn: CMAC learning on; elbow: the nominal model the controller believes in. cmac_inputs:
+    'reference' (s = [x_d, ẋ_d], default) or 'paper' (s = [x, x_d], eq. 29) — see docs/model.md."""
+
+    mode: str = "ff-fb"
+    cmac_inputs: str = "reference"
+    pid1: PIDGains = field(default_factory=lambda: PIDGains(kp=150.0, ki=1500.0, kd=12.0, d_filter_tau_s=0.0))
+    pid2: PIDGains = field(default_factory=lambda: PIDGains(kp=150.0, ki=1500.0, kd=12.0, d_filter_tau_s=0.0))
+    cmac1: CMACConfig | None = None
+    cmac2: CMACConfig | None = None
+    base_bar: tuple[float, float] = (2.0, 2.0)
+    p_max_bar: float = 6.0
+    filter_hz: float = 80.0
+    speed_limit_deg_s: float = 0.0
+    cascade_gain_per_s: float = 20.0
+    accel_limit_deg_s2: float = 2000.0
+    learn: bool = True
+    elbow: ElbowParams = field(default_factory=ElbowParams)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode={self.mode!r} is not one of {list(MODES)}")
+        object.__setattr__(self, "p_max_bar", check_range("p_max_bar", self.p_max_bar, 0.1, 8.0, "bar"))
+        for i, b in enumerate(self.base_bar):
+            check_range(f"base_bar[{i}]", b, 0.0, self.p_max_bar, "bar")
+        object.__setattr__(self, "filter_hz", check_range("filter_hz", self.filter_hz, 0.5, 500.0, "Hz"))
+        object.__setattr__(
+            self,
+            "speed_limit_deg_s",
+            check_range("speed_limit_deg_s", self.speed_limit_deg_s, 0.0, 1000.0, "deg/s"),
+        )
+        object.__setattr__(
+            self,
+            "cascade_gain_per_s",
+            check_range("cascade_gain_per_s", self.cascade_gain_per_s, 0.1, 1000.0, "1/s"),
+        )
+        object.__setattr__(
+            self,
+            "accel_limit_deg_s2",
+            check_range("accel_limit_deg_s2", self.accel_limit_deg_s2, 1.0, 1e6, "deg/s²"),
+        )
+        if self.cmac_inputs not in CMAC_INPUTS:
+            raise ValueError(f"cmac_inputs={self.cmac_inputs!r} is not one of {list(CMAC_INPUTS)}")
+        if self.cmac1 is None:
+            object.__setattr__(self, "cmac1", default_cmac(self.elbow, 0, self.cmac_inputs))
+        if self.cmac2 is None:
+            object.__setattr__(self, "cmac2", default_cmac(self.elbow, 1, self.cmac_inputs))
+
+    def with_(self, **changes: Any) -> ControllerParams:
+        return replace(self, **changes)
+
+
+# packed controller parameters
+(CP_MODE, CP_PB1, CP_PB2, CP_PMAX, CP_FW, CP_VMAX, CP_KV, CP_AMAX, CP_LEARN, CP_CIN) = range(10)
+CP_PID1 = 10
+CP_PID2 = CP_PID1 + 6
+CP_CMAC1 = CP_PID2 + 6
+CP_CMAC2 = CP_CMAC1 + CMAC_PACKED_LEN
+CP_ELBOW = CP_CMAC2 + CMAC_PACKED_LEN
+CP_BIC = CP_ELBOW + ELBOW_PACKED_LEN
+CP_TRI = CP_BIC + PACKED_LEN
+CP_LEN = CP_TRI + PACKED_LEN
+
+# controller state: reference governor, then 10 per muscle (6 PID + 4 filter)
+CS_THR, CS_OMR, CS_ALR, CS_INIT = range(4)
+CS_M1 = 4
+CS_M2 = CS_M1 + 10
+CS_LEN = CS_M2 + 10
+M_XF, M_VF, M_AF, M_FINIT = 6, 7, 8, 9
+
+# output
+(O_P1, O_P2, O_UC1, O_UC2, O_UP1, O_UP2, O_X1D, O_X2D, O_THR, O_E1, O_E2) = range(11)
+OUT_LEN = 11
+
+
+def pack_controller(c: ControllerParams) -> np.ndarray:
+    v = np.zeros(CP_LEN)
+    v[CP_MODE] = MODES.index(c.mode)
+    v[CP_PB1], v[CP_PB2], v[CP_PMAX] = c.base_bar[0], c.base_bar[1], c.p_max_bar
+    v[CP_FW] = 2 * math.pi * c.filter_hz
+    v[CP_VMAX] = math.radians(c.speed_limit_deg_s)
+    v[CP_KV] = c.cascade_gain_per_s
+    v[CP_AMAX] = math.radians(c.accel_limit_deg_s2)
+    v[CP_LEARN] = 1.0 if c.learn else 0.0
+    v[CP_CIN] = CMAC_INPUTS.index(c.cmac_inputs)
+    for off, gains, base in ((CP_PID1, c.pid1, c.base_bar[0]), (CP_PID2, c.pid2, c.base_bar[1])):
+        g = gains.packed()
+        # the PID's output (and so its integral) is bounded by what the valve can still add or remove
+        g[G_LO], g[G_HI] = -base, c.p_max_bar - base
+        v[off : off + 6] = g
+    assert c.cmac1 is not None and c.cmac2 is not None
+    v[CP_CMAC1 : CP_CMAC1 + CMAC_PACKED_LEN] = c.cmac1.packed()
+    v[CP_CMAC2 : CP_CMAC2 + CMAC_PACKED_LEN] = c.cmac2.packed()
+    v[CP_ELBOW:CP_BIC] = pack_elbow(c.elbow)
+    v[CP_BIC:CP_TRI] = _pam.pack(c.elbow.biceps)
+    v[CP_TRI:CP_LEN] = _pam.pack(c.elbow.triceps)
+    return v
+
+
+@kernel
+def muscle_step_k(
+    q: np.ndarray,
+    gp: np.ndarray,
+    cv: np.ndarray,
+    w: np.ndarray,
+    idx: np.ndarray,
+    gbuf: np.ndarray,
+    mode: int,
+    learn: bool,
+    paper_inputs: bool,
+    x: float,
+    xd: float,
+    xd_dot: float,
+    xd_ddot: float,
+    fa: float,
+    fw: float,
+    dt: float,
+    base: float,
+    pmax: float,
+) -> tuple[float, float]:
+    """One muscle's CMAC + PID step (eq. 41); returns (u_cmac, u_pid) [bar]. ``q`` holds the PID state
+    (6) and a critically damped second-order differentiator of x (x_f, ẋ_f, ẍ_f, init).
+
+    The CMAC does not learn further into a saturated valve (its anti-windup, like the PID's clamp)."""
+    if q[M_FINIT] == 0.0:
+        q[M_XF] = x
+        q[M_VF] = xd_dot
+        q[M_AF] = 0.0
+        q[M_FINIT] = 1.0
+    acc = fw * fw * (x - q[M_XF]) - 2.0 * fw * q[M_VF]
+    q[M_VF] += acc * dt
+    q[M_XF] += q[M_VF] * dt
+    q[M_AF] = acc
+    e = xd - x
+    e_dot = xd_dot - q[M_VF]
+    e_ddot = xd_ddot - q[M_AF]
+    u_pid = 0.0
+    if mode != 1:
+        u_pid = pid_step_k(q[0:6], gp, xd, x, dt, xd_dot, q[M_VF])
+    u_c = 0.0
+    if mode != 0:
+        if paper_inputs:
+            k = cmac_active_k(x, xd, cv, idx, gbuf)
+        else:
+            k = cmac_active_k(xd, xd_dot, cv, idx, gbuf)
+        u_c = cmac_predict_k(w, idx, gbuf, k)
+        if learn:
+            eps = cv[C_ACC] * e_ddot + cv[C_KD] * e_dot + cv[C_KP] * e
+            p = base + u_c + u_pid
+            if not ((p >= pmax and eps > 0.0) or (p <= 0.0 and eps < 0.0)):
+                cmac_update_k(w, idx, gbuf, k, eps, fa, cv)
+    return u_c, u_pid
+
+
+@kernel
+def controller_step_kernel(
+    cs: np.ndarray,
+    w1: np.ndarray,
+    w2: np.ndarray,
+    cp: np.ndarray,
+    meas: np.ndarray,
+    ref: np.ndarray,
+    dt: float,
+    idx: np.ndarray,
+    gbuf: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """One control period for both muscles, in place.
+
+    cs: state (``CS_*``, zeros = fresh); w1, w2: CMAC weights (n_r each); cp: ``pack_controller(params)``;
+    meas: [θ rad, x1 m, x2 m]; ref: [θ_d rad, θ̇_d rad/s, θ̈_d rad/s²]; dt [s]; idx (int64), gbuf:
+    scratch of ``ACTIVE_MAX``; out (``O_*``): pressures, CMAC and PID parts, desired contractions.
+    """
+    ev = cp[CP_ELBOW:CP_BIC]
+    th_d = ref[0]
+    om_d = ref[1]
+    al_d = ref[2]
+    vmax = cp[CP_VMAX]
+    if vmax > 0.0:
+        if cs[CS_INIT] == 0.0:
+            cs[CS_THR] = meas[0]
+            cs[CS_OMR] = 0.0
+            cs[CS_INIT] = 1.0
+        om = om_d + cp[CP_KV] * (th_d - cs[CS_THR])
+        om = min(max(om, -vmax), vmax)
+        amax = cp[CP_AMAX]
+        al = (om - cs[CS_OMR]) / dt
+        al = min(max(al, -amax), amax)
+        om = cs[CS_OMR] + al * dt
+        cs[CS_THR] += om * dt
+        cs[CS_OMR] = om
+        cs[CS_ALR] = al
+        th_r, om_r, al_r = cs[CS_THR], om, al
+    else:
+        th_r, om_r, al_r = th_d, om_d, al_d
+    x1d, x2d, m1, m2 = kinematics_k(th_r, ev)
+    h = 1e-5
+    m1p = kinematics_k(th_r + h, ev)[2]
+    m1m = kinematics_k(th_r - h, ev)[2]
+    dm1 = (m1p - m1m) / (2.0 * h)
+    x1d_dot = m1 * om_r
+    x1d_ddot = m1 * al_r + dm1 * om_r * om_r
+    x2d_dot = m2 * om_r
+    x2d_ddot = m2 * al_r
+    mode = int(cp[CP_MODE])
+    learn = cp[CP_LEARN] > 0.0
+    paper = cp[CP_CIN] == 1.0
+    fw = cp[CP_FW]
+    fa1 = fa_k(meas[1], cp[CP_BIC:CP_TRI])
+    fa2 = fa_k(meas[2], cp[CP_TRI:CP_LEN])
+    pmax = cp[CP_PMAX]
+    uc1, up1 = muscle_step_k(
+        cs[CS_M1:CS_M2],
+        cp[CP_PID1:CP_PID2],
+        cp[CP_CMAC1:CP_CMAC2],
+        w1,
+        idx,
+        gbuf,
+        mode,
+        learn,
+        paper,
+        meas[1],
+        x1d,
+        x1d_dot,
+        x1d_ddot,
+        fa1,
+        fw,
+        dt,
+        cp[CP_PB1],
+        pmax,
+    )
+    uc2, up2 = muscle_step_k(
+        cs[CS_M2:CS_LEN],
+        cp[CP_PID2:CP_CMAC1],
+        cp[CP_CMAC2:CP_ELBOW],
+        w2,
+        idx,
+        gbuf,
+        mode,
+        learn,
+        paper,
+        meas[2],
+        x2d,
+        x2d_dot,
+        x2d_ddot,
+        fa2,
+        fw,
+        dt,
+        cp[CP_PB2],
+        pmax,
+    )
+    p1 = cp[CP_PB1] + uc1 + up1
+    p2 = cp[CP_PB2] + uc2 + up2
+    # non-finite never reaches a valve: NaN compares false, so it lands on 0 (vent)
+    out[O_P1] = min(max(p1, 0.0), pmax) if p1 == p1 else 0.0
+    out[O_P2] = min(max(p2, 0.0), pmax) if p2 == p2 else 0.0
+    out[O_UC1], out[O_UC2], out[O_UP1], out[O_UP2] = uc1, uc2, up1, up2
+    out[O_X1D], out[O_X2D], out[O_THR] = x1d, x2d, th_r
+    out[O_E1] = x1d - meas[1]
+    out[O_E2] = x2d - meas[2]
+
+
+class JointController:
+    """CMAC + PID per muscle with the joint mapping and the optional speed-limited cascade.
+
+    Explicit state, explicit ``dt``, no clock. ``get_weights``/``set_weights`` carry a patient's
+    learned feedforward from one session to the next.
+    """
+
+    def __init__(self, params: ControllerParams | None = None, weights: np.ndarray | None = None) -> None:
+        self.params = params or ControllerParams()
+        self.packed = pack_controller(self.params)
+        assert self.params.cmac1 is not None and self.params.cmac2 is not None
+        self.w1 = np.zeros(self.params.cmac1.n_r)
+        self.w2 = np.zeros(self.params.cmac2.n_r)
+        self.state = np.zeros(CS_LEN)
+        self.out = np.zeros(OUT_LEN)
+        self._meas = np.zeros(3)
+        self._ref = np.zeros(3)
+        self._idx = np.zeros(ACTIVE_MAX, dtype=np.int64)
+        self._g = np.zeros(ACTIVE_MAX)
+        if weights is not None:
+            self.set_weights(weights)
+
+    def reset(self, keep_weights: bool = True) -> None:
+        self.state[:] = 0.0
+        if not keep_weights:
+            self.w1[:] = 0.0
+            self.w2[:] = 0.0
+
+    def get_weights(self) -> np.ndarray:
+        """Both muscles' weights stacked, shape (2, n_r) (a copy)."""
+        return np.stack([self.w1, self.w2]).copy()
+
+    def set_weights(self, weights: np.ndarray) -> None:
+        w = np.asarray(weights, dtype=float)
+        if w.shape != (2, self.w1.size):
+            raise ValueError(f"CMAC weights have shape {w.shape}, expected (2, {self.w1.size})")
+        if not np.all(np.isfinite(w)):
+            raise ValueError("CMAC weights contain non-finite values")
+        self.w1[:] = w[0]
+        self.w2[:] = w[1]
+
+    def step(self, meas: Measurement, ref: tuple[float, float, float], dt_s: float) -> Command:
+        self._meas[0] = math.radians(meas.theta_deg)
+        self._meas[1] = meas.x1_m
+        self._meas[2] = meas.x2_m
+        self._ref[0] = math.radians(ref[0])
+        self._ref[1] = math.radians(ref[1])
+        self._ref[2] = math.radians(ref[2])
+        controller_step_kernel(
+            self.state,
+            self.w1,
+            self.w2,
+            self.packed,
+            self._meas,
+            self._ref,
+            dt_s,
+            self._idx,
+            self._g,
+            self.out,
+        )
+        o = self.out
+        return Command(
+            float(o[O_P1]),
+            float(o[O_P2]),
+            float(o[O_UC1]),
+            float(o[O_UC2]),
+            float(o[O_UP1]),
+            float(o[O_UP2]),
+            float(o[O_X1D]),
+            float(o[O_X2D]),
+            math.degrees(o[O_THR]),
+        )

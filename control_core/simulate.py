@@ -1,0 +1,201 @@
+"""Closed-loop simulation on the fast path: the arm plant and the joint controller stepped inside one
+compiled loop (no Python per period). Same kernels as :class:`~control_core.plant.ArmPlant` and
+:class:`~control_core.controllers.JointController`, so it gives the same numbers as stepping those by
+hand (tested), only ~100× faster.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from control_core._jit import kernel
+from control_core.controllers.cmac import ACTIVE_MAX
+from control_core.controllers.joint import (
+    CS_LEN,
+    O_P1,
+    O_P2,
+    O_THR,
+    O_UC1,
+    O_UC2,
+    O_UP1,
+    O_UP2,
+    O_X1D,
+    O_X2D,
+    OUT_LEN,
+    ControllerParams,
+    JointController,
+    controller_step_kernel,
+)
+from control_core.errors import check_range
+from control_core.plant import (
+    HIST_LEN,
+    PO_BIC,
+    PO_ELBOW,
+    S_P1,
+    S_P2,
+    S_TH,
+    STATE_LEN,
+    PlantParams,
+    kinematics_k,
+    measure_kernel,
+    pack_plant,
+    plant_step_kernel,
+    record_history_k,
+    rest_angle_deg,
+)
+
+# columns of the result matrix
+CHANNELS = (
+    "t_s",
+    "theta_d_deg",
+    "theta_deg",
+    "theta_meas_deg",
+    "theta_r_deg",
+    "x1_m",
+    "x2_m",
+    "x1_d_m",
+    "x2_d_m",
+    "p1_cmd_bar",
+    "p2_cmd_bar",
+    "p1_bar",
+    "p2_bar",
+    "u_cmac1_bar",
+    "u_cmac2_bar",
+    "u_pid1_bar",
+    "u_pid2_bar",
+)
+(
+    K_T,
+    K_THD,
+    K_TH,
+    K_THM,
+    K_THR,
+    K_X1,
+    K_X2,
+    K_X1D,
+    K_X2D,
+    K_P1C,
+    K_P2C,
+    K_P1,
+    K_P2,
+    K_UC1,
+    K_UC2,
+    K_UP1,
+    K_UP2,
+) = range(len(CHANNELS))
+
+
+@kernel
+def closed_loop_k(
+    ref: np.ndarray,
+    dt: float,
+    tau_ext: np.ndarray,
+    voluntary: bool,
+    pp: np.ndarray,
+    cp: np.ndarray,
+    w1: np.ndarray,
+    w2: np.ndarray,
+    s: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """Run len(ref) control periods. ref: (n, 3) [rad, rad/s, rad/s²]; tau_ext: (n,) [N·m];
+    s: plant state (modified); w1, w2: CMAC weights (learned in place); out: (n, len(CHANNELS))."""
+    n = ref.shape[0]
+    hist = np.zeros((HIST_LEN, 4))
+    head = record_history_k(s, hist, HIST_LEN - 1, pp)
+    count = 1
+    cs = np.zeros(CS_LEN)
+    co = np.zeros(OUT_LEN)
+    meas6 = np.zeros(6)
+    meas = np.zeros(3)
+    idx = np.zeros(ACTIVE_MAX, dtype=np.int64)
+    g = np.zeros(ACTIVE_MAX)
+    ev = pp[PO_ELBOW:PO_BIC]
+    for i in range(n):
+        measure_kernel(s, hist, head, count, pp, meas6)
+        meas[0] = meas6[0]
+        meas[1] = meas6[1]
+        meas[2] = meas6[2]
+        controller_step_kernel(cs, w1, w2, cp, meas, ref[i], dt, idx, g, co)
+        x1, x2, _, _ = kinematics_k(s[S_TH], ev)
+        row = out[i]
+        row[K_T] = i * dt
+        row[K_THD] = ref[i, 0]
+        row[K_TH] = s[S_TH]
+        row[K_THM] = meas6[0]
+        row[K_THR] = co[O_THR]
+        row[K_X1] = x1
+        row[K_X2] = x2
+        row[K_X1D] = co[O_X1D]
+        row[K_X2D] = co[O_X2D]
+        row[K_P1C] = co[O_P1]
+        row[K_P2C] = co[O_P2]
+        row[K_P1] = s[S_P1]
+        row[K_P2] = s[S_P2]
+        row[K_UC1] = co[O_UC1]
+        row[K_UC2] = co[O_UC2]
+        row[K_UP1] = co[O_UP1]
+        row[K_UP2] = co[O_UP2]
+        target = ref[i, 0] if voluntary else math.nan
+        plant_step_kernel(s, co[O_P1], co[O_P2], dt, tau_ext[i], target, pp)
+        head = record_history_k(s, hist, head, pp)
+        if count < HIST_LEN:
+            count += 1
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """A closed-loop run: ``data[:, k]`` for ``CHANNELS[k]``; angles in degrees; learned ``weights``
+    (2, n_r); the plant's final state."""
+
+    data: np.ndarray
+    weights: np.ndarray
+    final_state: np.ndarray
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.data[:, CHANNELS.index(name)]
+
+    @property
+    def error_deg(self) -> np.ndarray:
+        return self["theta_d_deg"] - self["theta_deg"]
+
+
+def simulate_session(
+    ref_deg: np.ndarray,
+    plant: PlantParams | None = None,
+    controller: ControllerParams | None = None,
+    dt_s: float = 1e-3,
+    weights: np.ndarray | None = None,
+    tau_ext_nm: np.ndarray | None = None,
+    theta0_deg: float | None = None,
+    voluntary: bool = True,
+) -> SimResult:
+    """Run a sampled reference ``ref_deg`` (n × 3: θ_d [deg], θ̇_d [deg/s], θ̈_d [deg/s²] at ``dt_s``).
+
+    The arm starts vented at rest (or at ``theta0_deg``); ``weights`` seeds the CMAC (a previous
+    session's); ``tau_ext_nm`` is an external torque per period (disturbances).
+    """
+    plant = plant or PlantParams()
+    controller = controller or ControllerParams()
+    check_range("dt_s", dt_s, 1e-5, 0.05, "s")
+    ref = np.ascontiguousarray(np.radians(np.asarray(ref_deg, dtype=float)))
+    if ref.ndim != 2 or ref.shape[1] != 3 or ref.shape[0] < 1:
+        raise ValueError(f"ref_deg must have shape (n, 3), got {ref.shape}")
+    if not np.all(np.isfinite(ref)):
+        raise ValueError("ref_deg has non-finite values")
+    n = ref.shape[0]
+    tau = np.zeros(n) if tau_ext_nm is None else np.ascontiguousarray(tau_ext_nm, dtype=float)
+    if tau.shape != (n,):
+        raise ValueError(f"tau_ext_nm must have {n} samples, got {tau.shape}")
+    jc = JointController(controller, weights)
+    w1, w2 = jc.w1, jc.w2
+    s = np.zeros(STATE_LEN)
+    s[S_TH] = math.radians(rest_angle_deg(plant) if theta0_deg is None else theta0_deg)
+    out = np.zeros((n, len(CHANNELS)))
+    closed_loop_k(ref, dt_s, tau, voluntary, pack_plant(plant), jc.packed, w1, w2, s, out)
+    for k in (K_THD, K_TH, K_THM, K_THR):
+        out[:, k] = np.degrees(out[:, k])
+    return SimResult(out, np.stack([w1, w2]), s)
