@@ -19,7 +19,9 @@ def check_range(name: str, value: float, lo: float, hi: float, unit: str = "") -
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name}={value!r} is not a number (allowed range [{lo:g}, {hi:g}]{_u(unit)})") from None
+        raise ValueError(
+            f"{name}={value!r} is not a number (allowed range [{lo:g}, {hi:g}]{_u(unit)})"
+        ) from None
     if not math.isfinite(v) or v < lo or v > hi:
         raise ValueError(f"{name}={value!r} is outside the allowed range [{lo:g}, {hi:g}]{_u(unit)}")
     return v
