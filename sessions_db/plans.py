@@ -110,7 +110,8 @@ def create_plan(
     progression: dict[str, Any] | None,
     note: str = "",
 ) -> Plan:
-    validate_blocks(blocks, limits_of(patient))
+    seq = validate_blocks(blocks, limits_of(patient))
+    blocks = [b.to_dict() for b in seq.blocks]  # canonical wire form, defaults filled in
     plan = Plan(patient_id=patient.id, name=name)
     session.add(plan)
     session.flush()
@@ -140,7 +141,7 @@ def add_version(
     if validate:
         patient = session.get(Patient, plan.patient_id)
         assert patient is not None
-        validate_blocks(blocks, limits_of(patient))
+        blocks = [b.to_dict() for b in validate_blocks(blocks, limits_of(patient)).blocks]
     last = session.scalar(
         select(PlanVersion.version)
         .where(PlanVersion.plan_id == plan.id)

@@ -175,7 +175,7 @@ def next_seq(session: Session, run_id: int) -> int:
 def load_telemetry(session: Session, run_id: int) -> dict[str, Any]:
     rows = session.scalars(
         select(TelemetryChunkRow.data)
-        .where(TelemetryChunkRow.run_id == run_id)
+        .where(TelemetryChunkRow.run_id == run_id, TelemetryChunkRow.seq >= 0)
         .order_by(TelemetryChunkRow.seq)
     )
     return concat([decode_chunk(r) for r in rows])

@@ -28,13 +28,15 @@ ENCODING = "rt1"
 ZLEVEL = 6
 
 # Quantum per channel: exact names first, then the unit suffix of the name (longest suffix first).
-EXACT_QUANTA: dict[str, float] = {"t_s": 1e-6}
+# Integer-valued channels of the engine (backend/engine/layout.py CHANNELS) are stored exactly (q = 1).
+EXACT_QUANTA: dict[str, float] = {"t_s": 1e-6, "session": 1.0, "state": 1.0, "flags": 1.0}
 SUFFIX_QUANTA: tuple[tuple[str, float], ...] = (
     ("_deg_s2", 1e-2),  # deg/s^2
     ("_deg_s", 1e-3),  # deg/s
     ("_deg", 1e-3),  # deg
     ("_bar", 1e-4),  # bar (0.1 mbar)
     ("_m", 1e-6),  # m (1 um)
+    ("_us", 0.1),  # us (timing channels)
     ("_s", 1e-6),  # s
     ("_nm", 1e-4),  # N m
     ("_n", 1e-3),  # N
@@ -117,7 +119,7 @@ def decode_chunk(data: bytes) -> dict[str, np.ndarray]:
         arr = _unshuffle(raw, np.dtype(dtype), n)
         if codec == "qd":
             k = np.cumsum(arr.astype(np.int64))
-            out[name] = k if q == 1.0 else k.astype(np.float64) * q
+            out[name] = k.astype(np.float64) * q
         else:
             out[name] = arr.astype(np.float64)
     return out

@@ -1,0 +1,1 @@
+"""HTTP routers: the clinical resources (one module per resource) and the engine (engine.py)."""

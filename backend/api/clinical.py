@@ -1,0 +1,115 @@
+"""Wiring of the clinical part of the server: database, routers, telemetry writer.
+
+``backend.app.create_app`` calls, in its lifespan (docs/architecture.md, App factory)::
+
+    clinical.start_database(app, settings)      # 1. migrations, crash recovery ("interrupted" runs)
+    ... the engine starts (app.state.engine) ...
+    clinical.attach_engine(app, engine)         # 3. telemetry writer thread + session listener
+    ...
+    clinical.detach_engine(app)                 # reverse order on shutdown
+    clinical.stop_database(app)
+
+and ``clinical.install(app)`` once when it builds the app (routers and error handlers).
+:func:`create_clinical_app` is the same wiring without the engine's own routes (tests, tools).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import AsyncIterator, Callable
+from typing import Any
+
+from fastapi import FastAPI
+
+from backend.api import clinicians, errors, events, health, login, patients, plans, progress, runs, schedule
+from backend.api.deps import ClinicalState, Clock, system_clock
+from backend.auth import LoginLimiter
+from sessions_db.db import Database
+from sessions_db.outcomes import recover_interrupted
+from sessions_db.writer import TelemetryWriter
+
+log = logging.getLogger("rehab.clinical")
+ROUTERS = (login, clinicians, patients, progress, plans, schedule, runs, events, health)
+
+
+def install(app: FastAPI) -> None:
+    """Add the clinical routers and the 4xx error handlers to ``app``."""
+    errors.install(app)
+    for module in ROUTERS:
+        app.include_router(module.router)
+
+
+def start_database(app: FastAPI, settings: Any, *, clock: Clock | None = None) -> ClinicalState:
+    """Open the database, apply the migrations, mark runs a crash left running as interrupted."""
+    db = Database(settings.sqlalchemy_url())
+    db.upgrade()
+    station = getattr(settings, "station", "station-1")
+    with db.transaction() as s:
+        recovered = recover_interrupted(s, station)
+    if recovered:
+        log.warning("marked %d run(s) interrupted after a restart: %s", len(recovered), recovered)
+    state = ClinicalState(
+        db=db,
+        settings=settings,
+        station=station,
+        clock=clock or system_clock,
+        limiter=LoginLimiter(),
+        inactivity_s=float(settings.inactivity_logout_min) * 60.0,
+    )
+    state.extras["recovered_runs"] = recovered
+    app.state.clinical = state
+    return state
+
+
+def attach_engine(app: FastAPI, engine: Any) -> TelemetryWriter:
+    """Start the telemetry writer on ``engine.telemetry`` and listen for session outcomes."""
+    state: ClinicalState = app.state.clinical
+    writer = TelemetryWriter(state.db, getattr(engine, "telemetry", None), station=state.station)
+    engine.add_session_listener(writer.on_outcome)
+    writer.start()
+    state.writer = writer
+    return writer
+
+
+def detach_engine(app: FastAPI) -> None:
+    state: ClinicalState | None = getattr(app.state, "clinical", None)
+    if state is not None and state.writer is not None:
+        state.writer.stop()
+        state.writer = None
+
+
+def stop_database(app: FastAPI) -> None:
+    state: ClinicalState | None = getattr(app.state, "clinical", None)
+    if state is not None:
+        state.db.dispose()
+
+
+def create_clinical_app(
+    settings: Any,
+    *,
+    engine_factory: Callable[[], Any] | None = None,
+    clock: Clock | None = None,
+) -> FastAPI:
+    """The clinical API alone (with an optional engine): for tests and tools."""
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        start_database(app, settings, clock=clock)
+        engine = engine_factory() if engine_factory else None
+        app.state.engine = engine
+        if engine is not None:
+            if hasattr(engine, "start"):
+                engine.start()
+            attach_engine(app, engine)
+        try:
+            yield
+        finally:
+            detach_engine(app)
+            if engine is not None and hasattr(engine, "stop"):
+                engine.stop()
+            stop_database(app)
+
+    app = FastAPI(title="rehab clinical API", lifespan=lifespan)
+    install(app)
+    return app

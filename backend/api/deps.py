@@ -1,0 +1,78 @@
+"""Typed request dependencies of the clinical API: the database session, the clock, the clinical state.
+
+A request's database session is one transaction: write requests (POST/PUT/PATCH/DELETE) get a write
+session (SQLite ``BEGIN IMMEDIATE``); handlers commit explicitly before they answer, so that what the
+client sees acknowledged is on disk; anything not committed is rolled back when the request ends.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Annotated, Any
+
+from fastapi import Depends, Path, Request
+from sqlalchemy.orm import Session
+
+from sessions_db.db import Database
+
+Clock = Callable[[], dt.datetime]
+MAX_ID = 2**31 - 1  # ids are 32-bit on PostgreSQL; larger path values answer 422, never a database error
+UNSAFE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+
+
+def system_clock() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+@dataclass
+class ClinicalState:
+    """What the clinical API needs at run time (``app.state.clinical``)."""
+
+    db: Database
+    settings: Any
+    station: str
+    clock: Clock = system_clock
+    limiter: Any = None
+    writer: Any = None
+    inactivity_s: float = 900.0
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+def get_clinical(request: Request) -> ClinicalState:
+    return request.app.state.clinical
+
+
+ClinicalDep = Annotated[ClinicalState, Depends(get_clinical)]
+
+
+def get_db(request: Request, clinical: ClinicalDep) -> Iterator[Session]:
+    session = clinical.db.write_session() if request.method in UNSAFE_METHODS else clinical.db.read_session()
+    try:
+        yield session
+    finally:
+        session.rollback()
+        session.close()
+
+
+SessionDep = Annotated[Session, Depends(get_db)]
+
+
+def get_now(clinical: ClinicalDep) -> dt.datetime:
+    return clinical.clock()
+
+
+NowDep = Annotated[dt.datetime, Depends(get_now)]
+
+
+def get_engine(request: Request) -> Any:
+    """The live engine handle (``app.state.engine``), or None when no engine runs in this process."""
+    return getattr(request.app.state, "engine", None)
+
+
+EngineDep = Annotated[Any, Depends(get_engine)]
+
+
+def id_path(name: str) -> Any:
+    return Path(ge=1, le=MAX_ID, description=f"{name} (1 to 2^31-1)")

@@ -1,0 +1,52 @@
+"""``/api/health`` (no authentication) and ``/api/audit`` (admin)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query
+from sqlalchemy import select, text
+
+from backend.api.deps import ClinicalDep, EngineDep, SessionDep
+from backend.api.schemas import AuditPublic, Health
+from backend.auth import AdminUser
+from sessions_db.models import AuditLog
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/api/health", response_model=Health)
+def health(db: SessionDep, clinical: ClinicalDep, engine: EngineDep) -> Health:
+    try:
+        db.execute(text("SELECT 1"))
+        database = "ok"
+    except Exception as exc:  # noqa: BLE001 - health reports, it does not fail
+        database = f"error: {type(exc).__name__}"
+    state = None
+    if engine is not None:
+        try:
+            state = str(engine.snapshot().state)
+        except Exception:  # noqa: BLE001
+            state = "unknown"
+    return Health(
+        status="ok" if database == "ok" else "degraded",
+        database=database,
+        engine=state,
+        station=clinical.station,
+    )
+
+
+@router.get("/api/audit", response_model=list[AuditPublic], tags=["audit"])
+def audit_log(
+    admin: AdminUser,
+    db: SessionDep,
+    entity: Annotated[str | None, Query(min_length=1, max_length=32)] = None,
+    entity_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 200,
+) -> list[AuditLog]:
+    q = select(AuditLog)
+    if entity is not None:
+        q = q.where(AuditLog.entity == entity)
+    if entity_id is not None:
+        q = q.where(AuditLog.entity_id == entity_id)
+    return list(db.scalars(q.order_by(AuditLog.id.desc()).limit(limit)))

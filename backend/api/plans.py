@@ -1,0 +1,187 @@
+"""``/api/plans``: versioned plans of a patient, the preview and the progression rule."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, Query
+
+from backend.api.deps import SessionDep, id_path
+from backend.api.schemas import (
+    PlanCreate,
+    PlanPublic,
+    PlanUpdate,
+    PlanVersionCreate,
+    PlanVersionPublic,
+    PreviewRequest,
+    PreviewResponse,
+    ProgressionDecision,
+)
+from backend.auth import CurrentUser
+from sessions_db import audit
+from sessions_db import plans as data
+from sessions_db.errors import Invalid
+from sessions_db.limits import ACCEL_LIMIT_DEG_S2
+from sessions_db.models import Patient, Plan
+from sessions_db.patients import get_patient, limits_of
+from sessions_db.progression import evaluate
+
+router = APIRouter(prefix="/api/plans", tags=["plans"])
+PlanId = Annotated[int, id_path("plan id")]
+Version = Annotated[int, id_path("version number")]
+MAX_PREVIEW_POINTS = 20_000
+
+
+def _blocks(body_blocks: list[Any]) -> list[dict[str, Any]]:
+    return [b.model_dump(exclude_none=True) for b in body_blocks]
+
+
+def plan_public(plan: Plan) -> PlanPublic:
+    active = next((v.version for v in plan.versions if v.status == "active"), None)
+    return PlanPublic(
+        id=plan.id,
+        patient_id=plan.patient_id,
+        name=plan.name,
+        created_at=plan.created_at,
+        active_version=active,
+        versions=[PlanVersionPublic.model_validate(v) for v in plan.versions],
+    )
+
+
+@router.get("", response_model=list[PlanPublic])
+def list_plans(
+    user: CurrentUser, db: SessionDep, patient_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None
+) -> list[PlanPublic]:
+    return [plan_public(p) for p in data.list_plans(db, user, patient_id)]
+
+
+@router.post("", response_model=PlanPublic, status_code=201)
+def create_plan(body: PlanCreate, user: CurrentUser, db: SessionDep) -> PlanPublic:
+    patient = get_patient(db, user, body.patient_id)
+    plan = data.create_plan(
+        db,
+        user,
+        patient,
+        name=body.name,
+        blocks=_blocks(body.blocks),
+        progression=body.progression.model_dump() if body.progression else None,
+        note=body.note,
+    )
+    db.commit()
+    db.refresh(plan)
+    return plan_public(plan)
+
+
+@router.get("/{plan_id}", response_model=PlanPublic)
+def get_plan(plan_id: PlanId, user: CurrentUser, db: SessionDep) -> PlanPublic:
+    return plan_public(data.get_plan(db, user, plan_id))
+
+
+@router.patch("/{plan_id}", response_model=PlanPublic)
+def rename_plan(plan_id: PlanId, body: PlanUpdate, user: CurrentUser, db: SessionDep) -> PlanPublic:
+    plan = data.get_plan(db, user, plan_id)
+    if plan.name != body.name:
+        audit.record(
+            db,
+            actor_id=user.id,
+            action="plan.rename",
+            entity="plan",
+            entity_id=plan.id,
+            old={"name": plan.name},
+            new={"name": body.name},
+        )
+        plan.name = body.name
+    db.commit()
+    return plan_public(plan)
+
+
+@router.post("/{plan_id}/versions", response_model=PlanVersionPublic, status_code=201)
+def add_version(plan_id: PlanId, body: PlanVersionCreate, user: CurrentUser, db: SessionDep) -> Any:
+    """A new active version (the previous one is superseded); edits of a proposal go this way too."""
+    plan = data.get_plan(db, user, plan_id)
+    v = data.add_version(
+        db,
+        user,
+        plan,
+        blocks=_blocks(body.blocks),
+        progression=body.progression.model_dump() if body.progression else None,
+        note=body.note,
+    )
+    db.commit()
+    return v
+
+
+@router.get("/{plan_id}/versions/{version}", response_model=PlanVersionPublic)
+def get_version(plan_id: PlanId, version: Version, user: CurrentUser, db: SessionDep) -> Any:
+    return data.get_version(db, data.get_plan(db, user, plan_id), version)
+
+
+@router.post("/{plan_id}/versions/{version}/accept", response_model=PlanVersionPublic)
+def accept_version(plan_id: PlanId, version: Version, user: CurrentUser, db: SessionDep) -> Any:
+    v = data.decide_version(db, user, data.get_plan(db, user, plan_id), version, accept=True)
+    db.commit()
+    return v
+
+
+@router.post("/{plan_id}/versions/{version}/reject", response_model=PlanVersionPublic)
+def reject_version(plan_id: PlanId, version: Version, user: CurrentUser, db: SessionDep) -> Any:
+    v = data.decide_version(db, user, data.get_plan(db, user, plan_id), version, accept=False)
+    db.commit()
+    return v
+
+
+@router.post("/{plan_id}/progression", response_model=ProgressionDecision)
+def run_progression(plan_id: PlanId, user: CurrentUser, db: SessionDep) -> ProgressionDecision:
+    """Evaluate the active version's progression rule now (it also runs after every completed session)."""
+    decision = evaluate(db, data.get_plan(db, user, plan_id))
+    db.commit()
+    proposed = PlanVersionPublic.model_validate(decision.proposed) if decision.proposed else None
+    return ProgressionDecision(proposed=proposed, reason=decision.reason)
+
+
+@router.post("/{plan_id}/preview", response_model=PreviewResponse)
+def preview(plan_id: PlanId, body: PreviewRequest, user: CurrentUser, db: SessionDep) -> PreviewResponse:
+    """Sampled θ_d(t) and speed of a stored version (or of unsaved ``blocks``), checked against the patient's limits."""
+    plan = data.get_plan(db, user, plan_id)
+    patient = db.get(Patient, plan.patient_id)
+    assert patient is not None
+    if body.blocks is not None:
+        blocks = _blocks(body.blocks)
+    elif body.version is not None:
+        blocks = data.get_version(db, plan, body.version).blocks
+    else:
+        v = data.active_version(db, plan)
+        if v is None:
+            raise Invalid("version", "the plan has no active version: give version or blocks")
+        blocks = v.blocks
+    seq = data.build_sequence(blocks)
+    limits = limits_of(patient)
+    problem = None
+    try:
+        seq.validate(limits.theta_min_deg, limits.theta_max_deg, limits.speed_limit_deg_s, ACCEL_LIMIT_DEG_S2)
+    except ValueError as exc:
+        problem = str(exc)
+    dt_s = max(body.dt_s, seq.duration_s / (MAX_PREVIEW_POINTS - 1))
+    dt_s = math.ceil(dt_s * 1e6) / 1e6
+    s = seq.sample(dt_s)
+    lo, hi = seq.range_deg()
+    return PreviewResponse(
+        duration_s=seq.duration_s,
+        dt_s=dt_s,
+        t_s=np.round(s.t_s, 6).tolist(),
+        theta_deg=np.round(s.theta_deg, 4).tolist(),
+        dtheta_deg_s=np.round(s.dtheta_deg_s, 4).tolist(),
+        block_index=s.block_index.tolist(),
+        range_deg=(lo, hi),
+        peak_speed_deg_s=seq.peak_speed_deg_s(),
+        within_limits=problem is None,
+        problem=problem,
+        patient_limits={
+            "theta_min_deg": limits.theta_min_deg,
+            "theta_max_deg": limits.theta_max_deg,
+            "speed_limit_deg_s": limits.speed_limit_deg_s,
+            "p_max_bar": limits.p_max_bar,
+        },
+    )

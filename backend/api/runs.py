@@ -1,0 +1,191 @@
+"""``/api/runs``: start a scheduled session on this station's engine, stop it, follow it, get its data."""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Iterator
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, Query
+from fastapi.responses import StreamingResponse
+from sqlalchemy import select
+
+from backend.api.deps import ClinicalDep, EngineDep, NowDep, SessionDep, id_path
+from backend.api.schemas import BlockMetricPublic, RunCreate, RunPublic, RunStop
+from backend.auth import CurrentUser
+from sessions_db import audit
+from sessions_db import runs as data
+from sessions_db.errors import Conflict
+from sessions_db.models import BlockMetric, Patient, PlanVersion, SessionRun, TelemetryChunkRow
+from sessions_db.outcomes import weights_from_bytes
+from sessions_db.plans import build_sequence
+from sessions_db.schedule import get_scheduled
+from sessions_db.telemetry import decode_chunk
+
+router = APIRouter(prefix="/api/runs", tags=["runs"])
+RunId = Annotated[int, id_path("session run id")]
+
+
+def _live(engine: Any, run: SessionRun) -> dict[str, Any] | None:
+    if engine is None or run.status != "running":
+        return None
+    try:
+        snap = engine.snapshot()
+    except Exception:  # noqa: BLE001 - a status read must not fail because the engine is busy or gone
+        return None
+    if str(getattr(snap, "run_id", None)) != str(run.id):
+        return None
+    return {k: getattr(snap, k, None) for k in ("state", "t_s", "plan_t_s", "block_index", "repetition")}
+
+
+def run_public(run: SessionRun, engine: Any = None) -> RunPublic:
+    out = RunPublic.model_validate(run)
+    out.live = _live(engine, run)
+    return out
+
+
+@router.get("", response_model=list[RunPublic])
+def list_runs(
+    user: CurrentUser,
+    db: SessionDep,
+    patient_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 200,
+) -> list[RunPublic]:
+    return [run_public(r) for r in data.list_runs(db, user, patient_id=patient_id, limit=limit)]
+
+
+@router.post("", response_model=RunPublic, status_code=201)
+def start_run(
+    body: RunCreate, user: CurrentUser, db: SessionDep, clinical: ClinicalDep, engine: EngineDep, now: NowDep
+) -> RunPublic:
+    """Start a scheduled session on this station's engine (the engine must be idle or armed)."""
+    scheduled = get_scheduled(db, user, body.scheduled_session_id)
+    if engine is None:
+        raise Conflict("station", "no engine runs in this server")
+    if scheduled.station != clinical.station:
+        raise Conflict(
+            "station",
+            f"the session is scheduled on station {scheduled.station!r}; "
+            f"this server is station {clinical.station!r}",
+        )
+    state = getattr(engine.snapshot(), "state", "idle")
+    if state not in ("idle", "armed"):
+        raise Conflict("station", f"the engine is {state}: stop or re-arm it first")
+    version = db.get(PlanVersion, scheduled.plan_version_id)
+    patient = db.get(Patient, scheduled.patient_id)
+    assert version is not None and patient is not None
+    sequence = build_sequence(version.blocks)
+    from backend.engine import PatientLimits
+    from backend.engine.commands import LoadPlan, Start
+
+    limits = PatientLimits(
+        patient.theta_min_deg, patient.theta_max_deg, patient.speed_limit_deg_s, patient.p_max_bar
+    )
+    weights = weights_from_bytes(data.last_cmac_weights(db, patient.id))
+    run = data.start_run(db, user, scheduled, now=now)
+    db.commit()  # the run exists (status running) before the engine sees it: a crash now leaves "interrupted"
+    try:
+        engine.submit(LoadPlan(str(run.id), sequence, limits, cmac_weights=weights))
+        engine.submit(Start())
+    except Exception as exc:  # noqa: BLE001 - refused by the engine: record it, answer 409
+        data.finish_run(
+            db,
+            run,
+            status="aborted",
+            fault_record={"cause": f"engine refused the run: {exc}"},
+            actor_id=user.id,
+        )
+        db.commit()
+        raise Conflict("station", f"the engine refused the run: {exc}") from None
+    return run_public(run, engine)
+
+
+@router.get("/{run_id}", response_model=RunPublic)
+def get_run(run_id: RunId, user: CurrentUser, db: SessionDep, engine: EngineDep) -> RunPublic:
+    return run_public(data.get_run(db, user, run_id), engine)
+
+
+@router.post("/{run_id}/stop", response_model=RunPublic, status_code=202)
+def stop_run(
+    run_id: RunId, body: RunStop, user: CurrentUser, db: SessionDep, engine: EngineDep, now: NowDep
+) -> RunPublic:
+    """Ask the engine to stop this run (it vents and ends it as ``stopped``); audited (LOG-2)."""
+    run = data.get_run(db, user, run_id)
+    if run.status != "running":
+        raise Conflict("run_id", f"session run {run_id} is {run.status}, not running")
+    if engine is None or _live(engine, run) is None:
+        raise Conflict("run_id", f"session run {run_id} is not running on this station's engine")
+    from backend.engine.commands import Stop
+
+    engine.submit(Stop(body.reason))
+    audit.record(
+        db,
+        actor_id=user.id,
+        action="run.stop",
+        entity="session_run",
+        entity_id=run.id,
+        new={"reason": body.reason},
+        at=now,
+    )
+    db.commit()
+    return run_public(run, engine)
+
+
+@router.get("/{run_id}/metrics", response_model=list[BlockMetricPublic])
+def run_metrics(run_id: RunId, user: CurrentUser, db: SessionDep) -> list[BlockMetric]:
+    return data.block_metrics(db, data.get_run(db, user, run_id).id)
+
+
+@router.get("/{run_id}/telemetry.csv", response_class=StreamingResponse)
+def telemetry_csv(
+    run_id: RunId,
+    user: CurrentUser,
+    db: SessionDep,
+    clinical: ClinicalDep,
+    every: Annotated[int, Query(ge=1, le=10_000, description="keep every n-th sample")] = 1,
+) -> StreamingResponse:
+    """Full-rate telemetry as CSV (one column per channel, decoded precision as documented in docs/data.md)."""
+    run = data.get_run(db, user, run_id)
+    ids = list(
+        db.scalars(
+            select(TelemetryChunkRow.id)
+            .where(TelemetryChunkRow.run_id == run.id, TelemetryChunkRow.seq >= 0)
+            .order_by(TelemetryChunkRow.seq)
+        )
+    )
+    if not ids and run.status == "scheduled":
+        raise HTTPException(404, detail=f"session run {run_id} has no telemetry")
+
+    def rows() -> Iterator[bytes]:
+        header_done, offset = False, 0
+        for start in range(0, max(len(ids), 1), 50):
+            with clinical.db.read_session() as s:
+                blobs = list(
+                    s.scalars(
+                        select(TelemetryChunkRow.data)
+                        .where(TelemetryChunkRow.id.in_(ids[start : start + 50]))
+                        .order_by(TelemetryChunkRow.seq)
+                    )
+                )
+            for blob in blobs:
+                ch = decode_chunk(blob)
+                names = list(ch)
+                buf = io.StringIO()
+                w = csv.writer(buf, lineterminator="\n")
+                if not header_done:
+                    w.writerow(names)
+                    header_done = True
+                n = len(next(iter(ch.values()))) if ch else 0
+                keep = np.arange((-offset) % every, n, every)
+                offset += n
+                cols = [ch[k][keep] for k in names]
+                for i in range(keep.size):
+                    w.writerow([f"{c[i]:.9g}" for c in cols])
+                yield buf.getvalue().encode()
+        if not header_done:
+            yield b""
+
+    headers = {"Content-Disposition": f'attachment; filename="run-{run.id}-telemetry.csv"'}
+    return StreamingResponse(rows(), media_type="text/csv", headers=headers)

@@ -1,0 +1,100 @@
+"""``/api/schedule``: sessions booked on a station for a patient and a plan version (overlaps refused)."""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+from typing import Annotated
+
+from fastapi import APIRouter, Query
+
+from backend.api.deps import NowDep, SessionDep, id_path
+from backend.api.schemas import ScheduledCreate, ScheduledPublic
+from backend.auth import CurrentUser
+from sessions_db import plans
+from sessions_db import schedule as data
+from sessions_db.errors import Invalid
+from sessions_db.models import PlanVersion, ScheduledSession
+from sessions_db.patients import get_patient
+
+router = APIRouter(prefix="/api/schedule", tags=["schedule"])
+ScheduledId = Annotated[int, id_path("scheduled session id")]
+MAX_AHEAD = dt.timedelta(days=2 * 365)
+
+
+def scheduled_public(s: ScheduledSession, db: SessionDep) -> ScheduledPublic:
+    v = db.get(PlanVersion, s.plan_version_id)
+    assert v is not None
+    return ScheduledPublic(
+        id=s.id,
+        patient_id=s.patient_id,
+        plan_version_id=s.plan_version_id,
+        plan_id=v.plan_id,
+        version=v.version,
+        station=s.station,
+        starts_at=s.starts_at,
+        ends_at=s.ends_at,
+        status=s.status,
+        created_by=s.created_by,
+    )
+
+
+@router.get("", response_model=list[ScheduledPublic])
+def list_schedule(
+    user: CurrentUser,
+    db: SessionDep,
+    day: Annotated[dt.date | None, Query(description="UTC day, YYYY-MM-DD")] = None,
+    station: Annotated[str | None, Query(min_length=1, max_length=32)] = None,
+    patient_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
+    include_cancelled: bool = False,
+) -> list[ScheduledPublic]:
+    rows = data.list_scheduled(
+        db, user, day=day, station=station, patient_id=patient_id, include_cancelled=include_cancelled
+    )
+    return [scheduled_public(s, db) for s in rows]
+
+
+@router.post("", response_model=ScheduledPublic, status_code=201)
+def create_scheduled(
+    body: ScheduledCreate, user: CurrentUser, db: SessionDep, now: NowDep
+) -> ScheduledPublic:
+    patient = get_patient(db, user, body.patient_id, for_update=True)
+    plan = plans.get_plan(db, user, body.plan_id)
+    if plan.patient_id != patient.id:
+        raise Invalid("plan_id", f"plan {plan.id} belongs to another patient")
+    if body.starts_at > now + MAX_AHEAD:
+        raise Invalid("starts_at", "starts_at is more than two years ahead")
+    if body.version is not None:
+        version = plans.get_version(db, plan, body.version)
+    else:
+        active = plans.active_version(db, plan)
+        if active is None:
+            raise Invalid("version", f"plan {plan.id} has no active version")
+        version = active
+    duration = body.duration_s
+    if duration is None:
+        duration = min(4 * 3600.0, math.ceil(plans.build_sequence(version.blocks).duration_s) + 60.0)
+    s = data.create_scheduled(
+        db,
+        user,
+        patient,
+        version,
+        station=body.station,
+        starts_at=body.starts_at,
+        duration_s=duration,
+        now=now,
+    )
+    db.commit()
+    return scheduled_public(s, db)
+
+
+@router.get("/{scheduled_id}", response_model=ScheduledPublic)
+def get_scheduled(scheduled_id: ScheduledId, user: CurrentUser, db: SessionDep) -> ScheduledPublic:
+    return scheduled_public(data.get_scheduled(db, user, scheduled_id), db)
+
+
+@router.post("/{scheduled_id}/cancel", response_model=ScheduledPublic)
+def cancel_scheduled(scheduled_id: ScheduledId, user: CurrentUser, db: SessionDep) -> ScheduledPublic:
+    s = data.cancel_scheduled(db, user, data.get_scheduled(db, user, scheduled_id))
+    db.commit()
+    return scheduled_public(s, db)

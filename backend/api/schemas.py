@@ -1,0 +1,401 @@
+"""Wire schemas of the clinical API (families XBase / XCreate / XUpdate / XPublic, kept apart from the tables).
+
+Every numeric field has explicit bounds. Limits a clinician sets accept a *plausible* range here (so a
+value above the device's engineering cap reaches the data layer, is refused with 422 naming the field and
+is audited, LIM-4); the caps themselves are in ``sessions_db.limits``.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Any, Literal
+
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field
+
+from sessions_db.limits import PLAUSIBLE_ANGLE_DEG, PLAUSIBLE_PRESSURE_BAR, PLAUSIBLE_SPEED_DEG_S
+
+MAX_ID = 2**31 - 1
+Id = Annotated[int, Field(ge=1, le=MAX_ID)]
+Angle = Annotated[float, Field(ge=-PLAUSIBLE_ANGLE_DEG, le=PLAUSIBLE_ANGLE_DEG, description="deg")]
+Speed = Annotated[float, Field(gt=0, le=PLAUSIBLE_SPEED_DEG_S, description="deg/s")]
+Pressure = Annotated[float, Field(gt=0, le=PLAUSIBLE_PRESSURE_BAR, description="bar")]
+Station = Annotated[str, Field(min_length=1, max_length=32, pattern=r"^[A-Za-z0-9_.\-]+$")]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Public(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+# -- auth ------------------------------------------------------------------------------------------------
+
+
+class LoginRequest(Strict):
+    username: str = Field(min_length=1, max_length=64)
+    password: str = Field(min_length=1, max_length=256)
+
+
+class ClinicianPublic(Public):
+    id: int
+    username: str
+    display_name: str
+    role: str
+    active: bool
+    created_at: dt.datetime
+
+
+class LoginResponse(BaseModel):
+    user: ClinicianPublic
+    csrf_token: str = Field(description="echo in the X-CSRF-Token header on state-changing requests")
+    inactivity_logout_s: float
+
+
+class TokenResponse(BaseModel):
+    access_token: str
+    token_type: Literal["bearer"] = "bearer"
+    user: ClinicianPublic
+    inactivity_logout_s: float
+
+
+# -- clinicians ------------------------------------------------------------------------------------------
+
+Username = Annotated[str, Field(min_length=3, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
+Password = Annotated[str, Field(min_length=10, max_length=256)]
+
+
+class ClinicianBase(Strict):
+    username: Username
+    display_name: str = Field(min_length=1, max_length=128)
+    role: Literal["clinician", "admin"] = "clinician"
+
+
+class ClinicianCreate(ClinicianBase):
+    password: Password
+
+
+class ClinicianUpdate(Strict):
+    display_name: str | None = Field(None, min_length=1, max_length=128)
+    role: Literal["clinician", "admin"] | None = None
+    active: bool | None = None
+    password: Password | None = None
+
+
+# -- patients --------------------------------------------------------------------------------------------
+
+
+class PatientBase(Strict):
+    code: str = Field(
+        min_length=1,
+        max_length=32,
+        pattern=r"^[A-Za-z0-9_.\-]+$",
+        description="pseudonymous clinic code (the only patient reference in logs)",
+    )
+    display_name: str = Field(min_length=1, max_length=128)
+    affected_side: Literal["left", "right"]
+    notes: str = Field("", max_length=4000)
+    theta_min_deg: Angle
+    theta_max_deg: Angle
+    speed_limit_deg_s: Speed
+    p_max_bar: Pressure
+
+
+class PatientCreate(PatientBase):
+    clinician_id: Id | None = Field(None, description="admin only; default: the caller")
+
+
+class PatientUpdate(Strict):
+    code: str | None = Field(None, min_length=1, max_length=32, pattern=r"^[A-Za-z0-9_.\-]+$")
+    display_name: str | None = Field(None, min_length=1, max_length=128)
+    affected_side: Literal["left", "right"] | None = None
+    notes: str | None = Field(None, max_length=4000)
+    theta_min_deg: Angle | None = None
+    theta_max_deg: Angle | None = None
+    speed_limit_deg_s: Speed | None = None
+    p_max_bar: Pressure | None = None
+    clinician_id: Id | None = None
+
+
+class PatientPublic(Public):
+    id: int
+    clinician_id: int
+    code: str
+    display_name: str
+    affected_side: str
+    notes: str
+    theta_min_deg: float
+    theta_max_deg: float
+    speed_limit_deg_s: float
+    p_max_bar: float
+    created_at: dt.datetime
+    updated_at: dt.datetime
+
+
+# -- plan blocks (the wire vocabulary of control_core.trajectories) --------------------------------------
+
+Freq = Annotated[float, Field(ge=1e-3, le=10.0, description="Hz")]
+Cycles = Annotated[int, Field(ge=1, le=1000)]
+Reps = Annotated[int, Field(ge=1, le=1000)]
+BlockSpeed = Annotated[float, Field(gt=0, le=600.0, description="deg/s")]
+Duration = Annotated[float, Field(ge=1e-3, le=3600.0, description="s")]
+
+
+class _Block(Strict):
+    repetitions: Reps | None = None
+    speed_limit_deg_s: BlockSpeed | None = None
+
+
+class SinusoidBlock(_Block):
+    kind: Literal["sinusoid"]
+    center_deg: Angle
+    amplitude_deg: float = Field(ge=0, le=PLAUSIBLE_ANGLE_DEG)
+    frequency_hz: Freq
+    cycles: Cycles | None = None
+
+
+class SaturatedSinusoidBlock(_Block):
+    kind: Literal["saturated_sinusoid"]
+    low_deg: Angle
+    high_deg: Angle
+    frequency_hz: Freq
+    cycles: Cycles | None = None
+    saturation: float | None = Field(None, ge=1.0, le=100.0)
+
+
+class TrapezoidBlock(_Block):
+    kind: Literal["trapezoid"]
+    low_deg: Angle
+    high_deg: Angle
+    frequency_hz: Freq
+    cycles: Cycles | None = None
+    ramp_fraction: float | None = Field(None, ge=0.01, le=0.5)
+
+
+class SteppedSquareBlock(_Block):
+    kind: Literal["stepped_square"]
+    low_deg: Angle
+    levels_deg: list[Angle] = Field(min_length=1, max_length=100)
+    hold_s: float | None = Field(None, ge=0.0, le=3600.0)
+
+
+class ConvexBlock(_Block):
+    kind: Literal["convex"]
+    low_deg: Angle
+    high_deg: Angle
+    period_s: float = Field(ge=0.1, le=3600.0)
+    cycles: Cycles | None = None
+    hold_fraction: float | None = Field(None, ge=0.0, le=0.45)
+
+
+class RangeExtensionBlock(_Block):
+    kind: Literal["range_extension"]
+    low_deg: Angle
+    base_high_deg: Angle
+    extended_high_deg: Angle
+    period_s: float = Field(ge=0.1, le=3600.0)
+    cycles_per_step: Cycles | None = None
+
+
+class HoldBlock(_Block):
+    kind: Literal["hold"]
+    angle_deg: Angle
+    duration_s: Duration
+
+
+Block = Annotated[
+    SinusoidBlock
+    | SaturatedSinusoidBlock
+    | TrapezoidBlock
+    | SteppedSquareBlock
+    | ConvexBlock
+    | RangeExtensionBlock
+    | HoldBlock,
+    Field(discriminator="kind"),
+]
+Blocks = Annotated[list[Block], Field(min_length=1, max_length=100)]
+
+
+class ProgressionRule(Strict):
+    """After ``after_sessions`` completed sessions of the active version whose steady-state error and
+    assistance share stay under the thresholds, propose a version whose upper bound is ``extend_deg`` higher
+    (never beyond the patient's allowed range)."""
+
+    after_sessions: int = Field(3, ge=1, le=50)
+    max_steady_state_error_deg: float = Field(2.0, gt=0, le=30.0)
+    max_assistance_share: float = Field(0.6, gt=0, le=1.0)
+    extend_deg: float = Field(3.0, ge=0.1, le=20.0)
+
+
+class PlanVersionCreate(Strict):
+    blocks: Blocks
+    progression: ProgressionRule | None = None
+    note: str = Field("", max_length=500)
+
+
+class PlanCreate(PlanVersionCreate):
+    patient_id: Id
+    name: str = Field(min_length=1, max_length=128)
+
+
+class PlanUpdate(Strict):
+    name: str = Field(min_length=1, max_length=128)
+
+
+class PlanVersionPublic(Public):
+    version: int
+    status: str
+    blocks: list[dict[str, Any]]
+    progression: dict[str, Any] | None
+    note: str
+    created_by: int | None
+    created_at: dt.datetime
+
+
+class PlanPublic(Public):
+    id: int
+    patient_id: int
+    name: str
+    created_at: dt.datetime
+    active_version: int | None
+    versions: list[PlanVersionPublic]
+
+
+class PreviewRequest(Strict):
+    version: Annotated[int, Field(ge=1, le=MAX_ID)] | None = Field(
+        None, description="default: the active one"
+    )
+    blocks: Blocks | None = Field(None, description="preview these blocks instead of a stored version")
+    dt_s: float = Field(
+        0.05, ge=0.001, le=10.0, description="sample step [s] (coarsened to at most 20000 points)"
+    )
+
+
+class PreviewResponse(BaseModel):
+    duration_s: float
+    dt_s: float
+    t_s: list[float]
+    theta_deg: list[float]
+    dtheta_deg_s: list[float]
+    block_index: list[int]
+    range_deg: tuple[float, float]
+    peak_speed_deg_s: float
+    within_limits: bool
+    problem: str | None
+    patient_limits: dict[str, float]
+
+
+class ProgressionDecision(BaseModel):
+    proposed: PlanVersionPublic | None
+    reason: str
+
+
+# -- schedule --------------------------------------------------------------------------------------------
+
+
+class ScheduledBase(Strict):
+    patient_id: Id
+    plan_id: Id
+    version: Annotated[int, Field(ge=1, le=MAX_ID)] | None = Field(
+        None, description="default: the active one"
+    )
+    station: Station
+    starts_at: AwareDatetime
+    duration_s: float | None = Field(None, ge=10.0, le=4 * 3600.0, description="default: the plan's + 60 s")
+
+
+class ScheduledCreate(ScheduledBase):
+    pass
+
+
+class ScheduledPublic(Public):
+    id: int
+    patient_id: int
+    plan_version_id: int
+    plan_id: int
+    version: int
+    station: str
+    starts_at: dt.datetime
+    ends_at: dt.datetime
+    status: str
+    created_by: int | None
+
+
+# -- runs ------------------------------------------------------------------------------------------------
+
+
+class RunCreate(Strict):
+    scheduled_session_id: Id
+
+
+class RunStop(Strict):
+    reason: Literal["clinician", "api", "other"] = "clinician"
+
+
+class RunPublic(Public):
+    id: int
+    scheduled_session_id: int | None
+    patient_id: int
+    plan_version_id: int
+    station: str
+    status: str
+    started_at: dt.datetime | None
+    ended_at: dt.datetime | None
+    samples: int
+    range_min_deg: float | None
+    range_max_deg: float | None
+    rmse_deg: float | None
+    steady_state_error_deg: float | None
+    assistance_share: float | None
+    peak_pressure_bar: float | None
+    timing_summary: dict[str, Any] | None
+    fault_record: dict[str, Any] | None
+    live: dict[str, Any] | None = None
+
+
+class BlockMetricPublic(Public):
+    block_index: int
+    repetition: int | None
+    kind: str
+    samples: int
+    range_min_deg: float | None
+    range_max_deg: float | None
+    rmse_deg: float | None
+    steady_state_error_deg: float | None
+    rise_time_s: float | None
+    overshoot_pct: float | None
+    peak_pressure_bar: float | None
+    assistance_share: float | None
+
+
+class SafetyEventPublic(Public):
+    id: int
+    run_id: int | None
+    patient_id: int | None
+    station: str
+    at: dt.datetime
+    kind: str
+    priority: str
+    cause_code: str
+    message: str
+    acknowledged_at: dt.datetime | None
+    acknowledged_by: int | None
+
+
+class AuditPublic(Public):
+    id: int
+    at: dt.datetime
+    actor_id: int | None
+    action: str
+    entity: str
+    entity_id: int | None
+    old: dict[str, Any] | None
+    new: dict[str, Any] | None
+
+
+class Health(BaseModel):
+    status: Literal["ok", "degraded"]
+    database: str
+    engine: str | None
+    station: str

@@ -1,0 +1,182 @@
+"""Authentication and authorisation of the clinical API (Access, LOG-2, LOG-3 in SAFETY.md).
+
+* Passwords: Argon2id (argon2-cffi ``PasswordHasher``, RFC 9106 low-memory profile); an unknown user name
+  costs a verification against a dummy hash too, so timing does not reveal which names exist.
+* Browser: ``POST /api/auth/login`` opens a server-side session (table ``auth_sessions``, only the SHA-256
+  of the token is stored) and sets it in an ``HttpOnly; SameSite=Strict`` cookie (``Secure`` when served
+  over TLS). State-changing requests authenticated by the cookie must echo the CSRF token (returned by the
+  login and set in the readable ``rehab_csrf`` cookie) in the ``X-CSRF-Token`` header.
+* API clients: ``POST /api/auth/token`` returns a bearer token (``Authorization: Bearer ...``); no CSRF
+  check applies since browsers never attach it by themselves.
+* Sessions are revocable (log-out, password change, deactivation) and end after ``inactivity_logout_min``
+  without a request (the clock is injected, see ``ClinicalState.clock``). ``last_seen_at`` is written at
+  most every ``TOUCH_EVERY_S`` so reads stay read-only; the inactivity bound is exact to that interval.
+* Log-ins are rate-limited per user name and per client address (:class:`LoginLimiter`).
+* Nothing here logs or audits a password, a token or a patient identifier (LOG-3).
+"""
+
+from __future__ import annotations
+
+import collections
+import datetime as dt
+import hashlib
+import hmac
+import secrets
+import threading
+from dataclasses import dataclass
+from typing import Annotated
+
+from argon2 import PasswordHasher
+from argon2.exceptions import InvalidHashError, VerificationError
+from fastapi import Depends, HTTPException, Request, status
+
+from backend.api.deps import UNSAFE_METHODS, ClinicalDep, NowDep
+from sessions_db import audit
+from sessions_db.clinicians import find_auth_session, revoke_auth_session, touch_auth_session
+from sessions_db.models import Clinician
+
+SESSION_COOKIE = "rehab_session"
+CSRF_COOKIE = "rehab_csrf"
+CSRF_HEADER = "X-CSRF-Token"
+TOUCH_EVERY_S = 30.0
+
+HASHER = PasswordHasher()  # Argon2id, t=3, m=64 MiB, p=4 (argon2-cffi defaults, RFC 9106)
+_DUMMY_HASH: str | None = None
+
+
+def hash_password(password: str) -> str:
+    return HASHER.hash(password)
+
+
+def verify_password(password_hash: str | None, password: str) -> bool:
+    """Constant-work check; ``password_hash=None`` (unknown user) still runs one verification."""
+    global _DUMMY_HASH
+    if password_hash is None:
+        if _DUMMY_HASH is None:
+            _DUMMY_HASH = HASHER.hash(secrets.token_urlsafe(16))
+        password_hash, ok_if_match = _DUMMY_HASH, False
+    else:
+        ok_if_match = True
+    try:
+        HASHER.verify(password_hash, password)
+        return ok_if_match
+    except (VerificationError, InvalidHashError):
+        return False
+
+
+def new_token() -> tuple[str, str]:
+    """A fresh random token and the SHA-256 hex digest that the database stores."""
+    token = secrets.token_urlsafe(32)
+    return token, sha256(token)
+
+
+def sha256(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+class LoginLimiter:
+    """Failed log-ins per user name and per client address in a sliding window (thread-safe)."""
+
+    def __init__(self, per_user: int = 5, per_address: int = 20, window_s: float = 900.0) -> None:
+        self.per_user, self.per_address, self.window_s = per_user, per_address, window_s
+        self._fail: dict[str, collections.deque[float]] = collections.defaultdict(collections.deque)
+        self._lock = threading.Lock()
+
+    def _recent(self, key: str, now_s: float) -> collections.deque[float]:
+        q = self._fail[key]
+        while q and q[0] <= now_s - self.window_s:
+            q.popleft()
+        return q
+
+    def retry_after_s(self, username: str, address: str, now: dt.datetime) -> float:
+        """0 when a log-in may be tried now, else the seconds until it may."""
+        t = now.timestamp()
+        with self._lock:
+            waits = []
+            for key, limit in ((f"u:{username.lower()}", self.per_user), (f"a:{address}", self.per_address)):
+                q = self._recent(key, t)
+                if len(q) >= limit:
+                    waits.append(q[0] + self.window_s - t)
+            return max(waits, default=0.0)
+
+    def failed(self, username: str, address: str, now: dt.datetime) -> None:
+        t = now.timestamp()
+        with self._lock:
+            self._fail[f"u:{username.lower()}"].append(t)
+            self._fail[f"a:{address}"].append(t)
+
+    def succeeded(self, username: str) -> None:
+        with self._lock:
+            self._fail.pop(f"u:{username.lower()}", None)
+
+
+@dataclass(frozen=True)
+class AuthContext:
+    user: Clinician
+    auth_session_id: int
+    kind: str  # cookie | bearer
+
+
+_UNAUTHENTICATED = {"WWW-Authenticate": "Bearer"}
+
+
+def _unauthorised(detail: str) -> HTTPException:
+    return HTTPException(status.HTTP_401_UNAUTHORIZED, detail=detail, headers=_UNAUTHENTICATED)
+
+
+def get_auth(request: Request, clinical: ClinicalDep, now: NowDep) -> AuthContext:
+    header = request.headers.get("authorization", "")
+    if header[:7].lower() == "bearer ":
+        token, kind = header[7:].strip(), "bearer"
+    else:
+        token, kind = request.cookies.get(SESSION_COOKIE, ""), "cookie"
+    if not token or len(token) > 128:
+        raise _unauthorised("not logged in")
+    digest = sha256(token)
+    with clinical.db.read_session() as s:
+        row = find_auth_session(s, digest)
+        if row is None or row.kind != kind or not row.clinician.active:
+            raise _unauthorised("session expired or revoked: log in again")
+        user, sid, last_seen, csrf = row.clinician, row.id, row.last_seen_at, row.csrf_sha256
+        s.expunge(user)
+    idle_s = (now - last_seen).total_seconds()
+    if idle_s > clinical.inactivity_s:
+        with clinical.db.transaction() as s:
+            revoke_auth_session(s, sid, now)
+            audit.record(
+                s,
+                actor_id=user.id,
+                action="auth.logout_inactivity",
+                entity="clinician",
+                entity_id=user.id,
+                new={"idle_s": round(idle_s)},
+                at=now,
+            )
+        raise _unauthorised("logged off after inactivity: log in again")
+    if kind == "cookie" and request.method in UNSAFE_METHODS:
+        sent = request.headers.get(CSRF_HEADER, "")
+        if not csrf or not sent or not hmac.compare_digest(sha256(sent), csrf):
+            raise HTTPException(status.HTTP_403_FORBIDDEN, detail=f"missing or wrong {CSRF_HEADER} header")
+    if idle_s > TOUCH_EVERY_S:
+        with clinical.db.transaction() as s:
+            touch_auth_session(s, sid, now)
+    return AuthContext(user=user, auth_session_id=sid, kind=kind)
+
+
+AuthDep = Annotated[AuthContext, Depends(get_auth)]
+
+
+def get_current_user(auth: AuthDep) -> Clinician:
+    return auth.user
+
+
+CurrentUser = Annotated[Clinician, Depends(get_current_user)]
+
+
+def get_admin(user: CurrentUser) -> Clinician:
+    if user.role != "admin":
+        raise HTTPException(status.HTTP_403_FORBIDDEN, detail="this needs the admin role")
+    return user
+
+
+AdminUser = Annotated[Clinician, Depends(get_admin)]

@@ -1,0 +1,125 @@
+"""Helpers shared by the API tests (imported as ``apikit``: the test directories are not packages)."""
+
+from __future__ import annotations
+
+import datetime as dt
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+with warnings.catch_warnings():  # starlette 1.x deprecates its httpx-based TestClient at import
+    warnings.filterwarnings("ignore", message="Using `httpx` with")
+    from fastapi.testclient import TestClient
+
+import backend.auth
+from backend.api.clinical import create_clinical_app
+from backend.settings import Settings
+from sessions_db.clinicians import create_clinician
+
+PASSWORD = "correct horse battery"
+T0 = dt.datetime(2026, 3, 2, 8, 0, tzinfo=dt.UTC)
+
+
+@dataclass
+class FakeClock:
+    now: dt.datetime = T0
+
+    def __call__(self) -> dt.datetime:
+        return self.now
+
+    def advance(self, **kw: float) -> None:
+        self.now += dt.timedelta(**kw)
+
+
+@dataclass
+class Api:
+    client: TestClient
+    app: Any
+    clock: FakeClock
+    ids: dict[str, int] = field(default_factory=dict)
+    tokens: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def db(self) -> Any:
+        return self.app.state.clinical.db
+
+    def h(self, user: str) -> dict[str, str]:
+        if user not in self.tokens:
+            r = self.client.post("/api/auth/token", json={"username": user, "password": PASSWORD})
+            assert r.status_code == 200, r.text
+            self.tokens[user] = r.json()["access_token"]
+        return {"Authorization": f"Bearer {self.tokens[user]}"}
+
+    def as_(self, user: str, method: str, url: str, **kw: Any) -> Any:
+        return self.client.request(method, url, headers=self.h(user), **kw)
+
+
+def make_api(settings: Settings, clock: FakeClock, engine_factory: Any = None) -> Iterator[Api]:
+    app = create_clinical_app(settings, clock=clock, engine_factory=engine_factory)
+    with TestClient(app) as client:
+        api = Api(client, app, clock)
+        with api.db.transaction() as s:
+            for name, role in (("admin", "admin"), ("alice", "clinician"), ("bob", "clinician")):
+                c = create_clinician(
+                    s,
+                    username=name,
+                    display_name=name.title(),
+                    password_hash=backend.auth.hash_password(PASSWORD),
+                    role=role,
+                )
+                s.flush()
+                api.ids[name] = c.id
+        yield api
+
+
+PATIENT = {
+    "code": "P-001",
+    "display_name": "Ann Example",
+    "affected_side": "left",
+    "notes": "",
+    "theta_min_deg": 0.0,
+    "theta_max_deg": 40.0,
+    "speed_limit_deg_s": 60.0,
+    "p_max_bar": 4.0,
+}
+CONVEX = {
+    "kind": "convex",
+    "low_deg": 0.2,
+    "high_deg": 16.0,
+    "period_s": 9.0,
+    "cycles": 2,
+    "hold_fraction": 0.25,
+}
+RULE = {
+    "after_sessions": 2,
+    "max_steady_state_error_deg": 2.0,
+    "max_assistance_share": 0.8,
+    "extend_deg": 3.0,
+}
+
+
+def new_patient(api: Api, user: str = "alice", **kw: Any) -> dict[str, Any]:
+    body = {**PATIENT, "code": f"P-{len(api.ids)}-{user}-{kw.pop('suffix', '')}", **kw}
+    r = api.as_(user, "POST", "/api/patients", json=body)
+    assert r.status_code == 201, r.text
+    api.ids[f"n{len(api.ids)}"] = r.json()["id"]
+    return r.json()
+
+
+def new_plan(
+    api: Api, patient_id: int, user: str = "alice", blocks: list[Any] | None = None
+) -> dict[str, Any]:
+    r = api.as_(
+        user,
+        "POST",
+        "/api/plans",
+        json={
+            "patient_id": patient_id,
+            "name": "convex low",
+            "blocks": blocks or [CONVEX],
+            "progression": RULE,
+        },
+    )
+    assert r.status_code == 201, r.text
+    return r.json()
