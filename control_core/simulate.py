@@ -28,8 +28,10 @@ from control_core.controllers.joint import (
     ControllerParams,
     JointController,
     controller_step_kernel,
+    muscle_step_k,
 )
 from control_core.errors import check_range
+from control_core.pam import active_force_k, pam_substep_k
 from control_core.plant import (
     HIST_LEN,
     PO_BIC,
@@ -199,3 +201,65 @@ def simulate_session(
     for k in (K_THD, K_TH, K_THM, K_THR):
         out[:, k] = np.degrees(out[:, k])
     return SimResult(out, np.stack([w1, w2]), s)
+
+
+# --- single muscle (figs. 10-13) ---------------------------------------------------------------------------
+
+
+@kernel
+def pam_closed_loop_k(
+    ref: np.ndarray,
+    dt: float,
+    n_sub: int,
+    load_n: float,
+    pp: np.ndarray,
+    gp: np.ndarray,
+    cv: np.ndarray,
+    mode: int,
+    eta_on: bool,
+    fw: float,
+    p_max: float,
+    w: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """One PAM (eq. 8-9) under CMAC/PID pressure control (eq. 41) with a constant load [N] pulling it
+    back. ref: (n, 3) x_d [m], ẋ_d, ẍ_d; out: (n, 6) t, x_d, x, P, u_cmac, u_pid."""
+    s = np.zeros(2 + 10)
+    q = np.zeros(10)
+    idx = np.zeros(ACTIVE_MAX, dtype=np.int64)
+    g = np.zeros(ACTIVE_MAX)
+    p = 0.0
+    h = dt / n_sub
+    for i in range(ref.shape[0]):
+        x = s[0]
+        fa = (pp[7] * x + pp[8]) * x + pp[9]
+        uc, up = muscle_step_k(
+            q,
+            gp,
+            cv,
+            w,
+            idx,
+            g,
+            mode,
+            eta_on,
+            True,
+            x,
+            ref[i, 0],
+            ref[i, 1],
+            ref[i, 2],
+            fa,
+            fw,
+            dt,
+            0.0,
+            p_max,
+        )
+        p = min(max(uc + up, 0.0), p_max)
+        out[i, 0] = i * dt
+        out[i, 1] = ref[i, 0]
+        out[i, 2] = x
+        out[i, 3] = p
+        out[i, 4] = uc
+        out[i, 5] = up
+        for _ in range(n_sub):
+            f = active_force_k(s[0], p, pp) - load_n
+            pam_substep_k(s, f, False, h, pp)
