@@ -5,11 +5,10 @@ are present). The block and repetition of each sample come from the plan's ``Seq
 (``plan_t_s`` channel, else ``t_s``). Per group of samples:
 
 range_min_deg / range_max_deg   measured angle extremes [deg]
-rmse_deg                        sqrt(mean((theta - theta_d)^2)) [deg]
-steady_state_error_deg          mean |theta - theta_d| where the reference rests (|dtheta_d| < 1 deg/s)
-                                and has rested for 0.5 s (settled plateaus) [deg]; None without plateaus
-rise_time_s                     10 % -> 90 % of the reference's excursion in the first rise of the group [s]
-overshoot_pct                   (max theta - max theta_d) / excursion * 100, at least 0 [%]
+rmse_deg, steady_state_error_deg, rise_time_s   ``control_core.metrics.tracking_metrics`` (steady state:
+                                the worst settled plateau of the reference lasting >= 0.2 s; rise time:
+                                median 10-90 % over the steps between plateaus); None where undefined
+overshoot_pct                   tracking_metrics' overshoot / the reference's excursion in the group * 100
 peak_pressure_bar               max measured muscle pressure [bar]
 assistance_share                mean commanded pressure of both muscles / (2 p_max): the share of the
                                 assistance available under the patient's cap that the device used [0..1]
@@ -24,8 +23,7 @@ import numpy as np
 
 RUNNING_STATE = 2.0
 F_APPROACH = 8
-PLATEAU_SPEED_DEG_S = 1.0
-SETTLE_S = 0.5
+MIN_PLATEAU_S = 0.2
 LOCATE_DT_S = 0.01
 
 
@@ -47,42 +45,34 @@ def _plan_mask(tel: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def _group_metrics(tel: dict[str, np.ndarray], idx: np.ndarray, p_max_bar: float) -> dict[str, Any]:
+    from control_core.metrics import tracking_metrics
+
     th = tel["theta_deg"][idx]
     out: dict[str, Any] = {"samples": int(idx.size)}
     if idx.size == 0:
         return out
     out["range_min_deg"] = _f(th.min())
     out["range_max_deg"] = _f(th.max())
-    if "theta_d_deg" in tel:
+    if "theta_d_deg" in tel and idx.size >= 2:
         thd = tel["theta_d_deg"][idx]
-        e = th - thd
-        out["rmse_deg"] = _f(np.sqrt(np.mean(e**2)))
         t = tel["t_s"][idx]
-        if "dtheta_d_deg_s" in tel:
-            resting = np.abs(tel["dtheta_d_deg_s"][idx]) < PLATEAU_SPEED_DEG_S
-        else:
-            resting = np.abs(np.gradient(thd, t)) < PLATEAU_SPEED_DEG_S if idx.size > 1 else np.ones(1, bool)
-        # settled: resting for at least SETTLE_S since the plateau began (vectorised run lengths)
-        begins = resting & ~np.concatenate(([False], resting[:-1]))
-        seg = np.cumsum(begins)
-        t_begin = t[np.flatnonzero(begins)]
-        settled = (
-            resting & (t - t_begin[np.maximum(seg - 1, 0)] >= SETTLE_S) if t_begin.size else resting & False
-        )
-        out["steady_state_error_deg"] = _f(np.mean(np.abs(e[settled]))) if settled.any() else None
-        lo, hi = float(thd[0]), float(thd.max())
-        span = hi - lo
-        if span >= 0.5:
-            a = np.flatnonzero(th >= lo + 0.1 * span)
-            b = np.flatnonzero(th >= lo + 0.9 * span)
-            out["rise_time_s"] = _f(t[b[0]] - t[a[0]]) if a.size and b.size and b[0] >= a[0] else None
-            out["overshoot_pct"] = _f(max(0.0, (float(th.max()) - hi) / span * 100.0))
+        ok = np.isfinite(th) & np.isfinite(thd) & np.isfinite(t)
+        if ok.sum() >= 2 and np.all(np.diff(t[ok]) > 0):
+            m = tracking_metrics(
+                t[ok], thd[ok], th[ok], unit="deg", min_plateau_s=MIN_PLATEAU_S, max_lag_s=0.0
+            )
+            span = float(thd[ok].max() - thd[ok].min())
+            out["rmse_deg"] = _f(m["rmse_deg"])
+            out["steady_state_error_deg"] = _f(m["steady_state_error_deg"])
+            out["rise_time_s"] = _f(m["rise_time_s"])
+            over = m["overshoot_deg"]
+            out["overshoot_pct"] = _f(100.0 * over / span) if over is not None and span > 0.5 else None
     pressures = [tel[k][idx] for k in ("p1_bar", "p2_bar") if k in tel]
     if pressures:
-        out["peak_pressure_bar"] = _f(max(float(p.max()) for p in pressures))
+        out["peak_pressure_bar"] = _f(max(float(np.nanmax(p)) for p in pressures))
     cmds = [tel[k][idx] for k in ("p1_cmd_bar", "p2_cmd_bar") if k in tel]
     if len(cmds) == 2 and p_max_bar > 0:
-        out["assistance_share"] = _f(np.clip(np.mean(cmds[0] + cmds[1]) / (2 * p_max_bar), 0.0, 1.0))
+        out["assistance_share"] = _f(np.clip(np.nanmean(cmds[0] + cmds[1]) / (2 * p_max_bar), 0.0, 1.0))
     return out
 
 

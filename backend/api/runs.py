@@ -77,8 +77,7 @@ def start_run(
     patient = db.get(Patient, scheduled.patient_id)
     assert version is not None and patient is not None
     sequence = build_sequence(version.blocks)
-    from backend.engine import PatientLimits
-    from backend.engine.commands import LoadPlan, Start
+    from backend.engine.commands import LoadPlan, PatientLimits, Start
 
     limits = PatientLimits(
         patient.theta_min_deg, patient.theta_max_deg, patient.speed_limit_deg_s, patient.p_max_bar

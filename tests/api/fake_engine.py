@@ -1,0 +1,79 @@
+"""A stand-in for ``backend.engine.Engine`` that honours the contract's surface (submit, snapshot, telemetry,
+session listeners) and plays a loaded plan as telemetry on demand: the run API is tested without the loop."""
+
+from __future__ import annotations
+
+import queue
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from backend.engine.commands import LoadPlan, Start, Stop
+from backend.engine.types import FaultRecord, SessionOutcome, TelemetryChunk
+
+
+class FakeEngine:
+    def __init__(self, rate_hz: int = 1000) -> None:
+        self.telemetry: queue.Queue[TelemetryChunk] = queue.Queue(maxsize=4096)
+        self.commands: list[Any] = []
+        self.listeners: list[Any] = []
+        self.state, self.run_id, self.plan, self.t = "idle", None, None, 0.0
+        self.rate_hz = rate_hz
+        self.refuse_next = False
+
+    def add_session_listener(self, fn: Any) -> None:
+        self.listeners.append(fn)
+
+    def snapshot(self) -> Any:
+        return SimpleNamespace(
+            state=self.state, run_id=self.run_id, t_s=self.t, plan_t_s=self.t, block_index=0, repetition=0
+        )
+
+    def submit(self, cmd: Any) -> None:
+        if self.refuse_next:
+            self.refuse_next = False
+            raise ValueError("arm not ready")
+        self.commands.append(cmd)
+        if isinstance(cmd, LoadPlan):
+            self.run_id, self.plan, self.limits, self.state, self.t = (
+                cmd.run_id,
+                cmd.sequence,
+                cmd.limits,
+                "armed",
+                0.0,
+            )
+        elif isinstance(cmd, Start):
+            self.state = "running"
+        elif isinstance(cmd, Stop):
+            self.finish("stopped")
+
+    def play(self, seconds: float | None = None, lag_deg: float = 0.3, gain: float = 1.0) -> None:
+        """Emit telemetry for ``seconds`` of the plan (all of it by default), in 1 s chunks."""
+        end = self.plan.duration_s if seconds is None else min(self.t + seconds, self.plan.duration_s)
+        while self.t < end - 1e-9:
+            n = int(round(min(1.0, end - self.t) * self.rate_hz))
+            t = self.t + np.arange(n) / self.rate_hz
+            thd, dthd, _ = self.plan.evaluate(t)
+            th = thd * gain - lag_deg * np.sign(dthd)
+            ch = {
+                "t_s": t,
+                "state": np.full(n, 2.0),
+                "theta_d_deg": thd,
+                "theta_deg": th,
+                "dtheta_d_deg_s": dthd,
+                "p1_cmd_bar": 1.0 + 0.05 * th,
+                "p2_cmd_bar": 1.0 - 0.01 * th,
+                "p1_bar": 1.0 + 0.05 * th,
+                "p2_bar": 1.0 - 0.01 * th,
+                "flags": np.full(n, 2.0),
+                "plan_t_s": t,
+            }
+            self.telemetry.put(TelemetryChunk(self.run_id, float(t[0]), ch))
+            self.t += n / self.rate_hz
+
+    def finish(self, status: str = "completed", fault: FaultRecord | None = None) -> None:
+        run_id, self.state = self.run_id, ("fault" if status == "stopped_by_safety" else "idle")
+        out = SessionOutcome(run_id, status, {"p99_lateness_us": 12.0, "missed": 0.0}, np.arange(6.0), fault)
+        for fn in self.listeners:
+            fn(out)

@@ -1,0 +1,211 @@
+"""/api/runs against the engine contract (a stand-in engine): start, status, stop, outcome, metrics, CSV."""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from apikit import CONVEX, Api, FakeClock, make_api, new_patient, new_plan
+from fake_engine import FakeEngine
+from sqlalchemy import select
+
+from backend.engine.commands import LoadPlan, Start, Stop
+from backend.engine.types import FaultRecord
+from sessions_db.models import AuditLog, SessionRun
+
+
+@pytest.fixture
+def engine() -> FakeEngine:
+    return FakeEngine()
+
+
+@pytest.fixture
+def eapi(settings, clock: FakeClock, engine: FakeEngine) -> Iterator[Api]:
+    yield from make_api(settings, clock, engine_factory=lambda: engine)
+
+
+def _scheduled(api: Api, station: str = "st-1", user: str = "alice", **pkw) -> tuple[dict, dict, int]:
+    p = new_patient(api, user, **pkw)
+    plan = new_plan(api, p["id"], user)
+    r = api.as_(
+        user,
+        "POST",
+        "/api/schedule",
+        json={
+            "patient_id": p["id"],
+            "plan_id": plan["id"],
+            "station": station,
+            "starts_at": "2026-03-02T09:00:00Z",
+        },
+    )
+    assert r.status_code == 201, r.text
+    return p, plan, r.json()["id"]
+
+
+def _flush(api: Api) -> None:
+    assert api.app.state.clinical.writer.flush(10.0)
+
+
+def test_start_run_loads_plan_with_patient_limits_and_starts(eapi: Api, engine: FakeEngine) -> None:
+    p, plan, sid = _scheduled(eapi, speed_limit_deg_s=50.0, p_max_bar=3.5)
+    r = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid})
+    assert r.status_code == 201, r.text
+    run = r.json()
+    assert run["status"] == "running" and run["live"]["state"] == "running"
+    load, start = engine.commands
+    assert isinstance(load, LoadPlan) and isinstance(start, Start) and load.run_id == str(run["id"])
+    assert (load.limits.theta_max_deg, load.limits.speed_limit_deg_s, load.limits.p_max_bar) == (
+        40.0,
+        50.0,
+        3.5,
+    )
+    assert load.sequence.duration_s == 18.0 and load.cmac_weights is None
+    again = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid})
+    assert again.status_code == 409
+
+
+def test_completed_run_stores_telemetry_metrics_and_outcome(eapi: Api, engine: FakeEngine) -> None:
+    p, plan, sid = _scheduled(eapi)
+    run_id = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
+    engine.play()
+    engine.finish("completed")
+    _flush(eapi)
+    run = eapi.as_("alice", "GET", f"/api/runs/{run_id}").json()
+    assert run["status"] == "completed" and run["samples"] == 18_000 and run["live"] is None
+    assert run["timing_summary"] == {"p99_lateness_us": 12.0, "missed": 0.0}
+    assert 15.0 < run["range_max_deg"] < 16.5 and 0.1 < run["rmse_deg"] < 0.3  # 0.3 deg lag while moving
+    assert run["steady_state_error_deg"] is not None and run["steady_state_error_deg"] < 0.01
+    metrics = eapi.as_("alice", "GET", f"/api/runs/{run_id}/metrics").json()
+    assert [(m["block_index"], m["repetition"]) for m in metrics] == [(0, None), (0, 0)]
+    assert metrics[0]["kind"] == "convex" and metrics[0]["peak_pressure_bar"] == pytest.approx(1.8, abs=0.05)
+    assert 0 < metrics[0]["assistance_share"] < 1
+    # the learned weights are handed to the patient's next run
+    _, _, sid2 = (
+        None,
+        None,
+        eapi.as_(
+            "alice",
+            "POST",
+            "/api/schedule",
+            json={
+                "patient_id": p["id"],
+                "plan_id": plan["id"],
+                "station": "st-1",
+                "starts_at": "2026-03-03T09:00:00Z",
+            },
+        ).json()["id"],
+    )
+    eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid2})
+    assert np.array_equal(engine.commands[-2].cmac_weights, np.arange(6.0))
+
+
+def test_telemetry_csv_download(eapi: Api, engine: FakeEngine) -> None:
+    _, _, sid = _scheduled(eapi)
+    run_id = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
+    engine.play(3.0)
+    engine.finish("completed")
+    _flush(eapi)
+    r = eapi.as_("alice", "GET", f"/api/runs/{run_id}/telemetry.csv?every=10")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
+    rows = list(csv.reader(io.StringIO(r.text)))
+    assert rows[0][:4] == ["t_s", "state", "theta_d_deg", "theta_deg"] and len(rows) == 1 + 300
+    t = np.array([float(x[0]) for x in rows[1:]])
+    assert np.allclose(np.diff(t), 0.01)
+    assert eapi.as_("bob", "GET", f"/api/runs/{run_id}/telemetry.csv").status_code == 404
+
+
+def test_LOG_2_stop_is_audited_and_run_ends_stopped(eapi: Api, engine: FakeEngine) -> None:
+    _, _, sid = _scheduled(eapi)
+    run_id = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
+    engine.play(2.0)
+    assert eapi.as_("bob", "POST", f"/api/runs/{run_id}/stop", json={}).status_code == 404
+    r = eapi.as_("alice", "POST", f"/api/runs/{run_id}/stop", json={"reason": "clinician"})
+    assert r.status_code == 202 and isinstance(engine.commands[-1], Stop)
+    _flush(eapi)
+    assert eapi.as_("alice", "GET", f"/api/runs/{run_id}").json()["status"] == "stopped"
+    assert eapi.as_("alice", "POST", f"/api/runs/{run_id}/stop", json={}).status_code == 409
+    with eapi.db.read_session() as s:
+        actions = list(s.scalars(select(AuditLog.action).where(AuditLog.entity == "session_run")))
+    assert actions == ["run.start", "run.stop", "run.end"]
+
+
+def test_safety_stop_records_event_and_post_mortem(eapi: Api, engine: FakeEngine) -> None:
+    p, _, sid = _scheduled(eapi)
+    run_id = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
+    engine.play(2.0)
+    fr = FaultRecord(
+        "speed_above_limit",
+        "LIM-3",
+        75.0,
+        1.9,
+        "2026-03-02T09:00:02Z",
+        1,
+        {"t_s": np.arange(100) / 1000, "theta_deg": np.linspace(0, 5, 100)},
+    )
+    engine.finish("stopped_by_safety", fr)
+    _flush(eapi)
+    run = eapi.as_("alice", "GET", f"/api/runs/{run_id}").json()
+    assert run["status"] == "stopped_by_safety" and run["fault_record"]["safety_id"] == "LIM-3"
+    events = eapi.as_("alice", "GET", f"/api/patients/{p['id']}/events").json()
+    assert [(e["kind"], e["cause_code"], e["priority"]) for e in events] == [
+        ("stopped_by_safety", "speed_above_limit", "high")
+    ]
+    r = eapi.as_("alice", "POST", f"/api/events/{events[0]['id']}/ack")
+    assert r.status_code == 200 and r.json()["acknowledged_by"] == eapi.ids["alice"]
+    assert eapi.as_("alice", "POST", f"/api/events/{events[0]['id']}/ack").status_code == 409
+    assert eapi.as_("bob", "POST", f"/api/events/{events[0]['id']}/ack").status_code == 404
+
+
+def test_engine_refusal_aborts_the_run_with_409(eapi: Api, engine: FakeEngine) -> None:
+    _, _, sid = _scheduled(eapi)
+    engine.refuse_next = True
+    r = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid})
+    assert r.status_code == 409 and "arm not ready" in r.text
+    with eapi.db.read_session() as s:
+        assert s.scalar(select(SessionRun.status)) == "aborted"
+
+
+def test_run_on_another_station_or_busy_engine_is_409(eapi: Api, engine: FakeEngine) -> None:
+    _, _, sid = _scheduled(eapi, station="st-9")
+    r = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid})
+    assert r.status_code == 409 and "st-9" in r.text
+    engine.state = "fault"
+    _, _, sid2 = _scheduled(eapi, user="bob")
+    assert eapi.as_("bob", "POST", "/api/runs", json={"scheduled_session_id": sid2}).status_code == 409
+
+
+def test_run_without_engine_is_409(api: Api) -> None:
+    _, _, sid = _scheduled(api)
+    r = api.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid})
+    assert r.status_code == 409 and "no engine" in r.text
+
+
+def test_progression_proposes_after_k_good_sessions(eapi: Api, engine: FakeEngine) -> None:
+    p, plan, _ = _scheduled(eapi)
+    for day in (3, 4):
+        sid = eapi.as_(
+            "alice",
+            "POST",
+            "/api/schedule",
+            json={
+                "patient_id": p["id"],
+                "plan_id": plan["id"],
+                "station": "st-1",
+                "starts_at": f"2026-03-0{day}T09:00:00Z",
+            },
+        ).json()["id"]
+        eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid})
+        engine.play()
+        engine.finish("completed")
+        _flush(eapi)
+    got = eapi.as_("alice", "GET", f"/api/plans/{plan['id']}").json()
+    assert [v["status"] for v in got["versions"]] == ["active", "proposed"]
+    assert got["versions"][1]["blocks"][0]["high_deg"] == CONVEX["high_deg"] + 3.0
+    d = eapi.as_("alice", "POST", f"/api/plans/{plan['id']}/progression").json()
+    assert d["proposed"]["version"] == 2 and "awaits" in d["reason"]
+    assert (
+        eapi.as_("alice", "POST", f"/api/plans/{plan['id']}/versions/2/accept").json()["status"] == "active"
+    )
