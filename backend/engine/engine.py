@@ -1,0 +1,342 @@
+"""The live engine: a loop thread that owns the arm, a publisher thread, a notifier thread.
+
+``Engine(settings, arm_factory)`` is started and stopped by the app's lifespan (docs/architecture.md).
+
+Threads:
+
+- **loop** (``rehab-loop``): creates the arm (``arm_factory``), tries ``SCHED_FIFO``, runs
+  :class:`LoopHost` periods until shutdown, then vents and closes the arm. With the simulated arm the
+  periods run inside one ``nogil`` numba call (the GIL is only needed between runs, vented).
+- **publisher** (``rehab-telemetry``): every 20 ms copies new rows out of the ring into
+  :class:`TelemetryChunk` s (bounded queue ``engine.telemetry``) and the live hub (``engine.live``).
+- **notifier** (``rehab-notify``): calls session and alarm listeners, off the loop thread.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+from backend.engine.clock import RealClock
+from backend.engine.controllers import default_controller_factory
+from backend.engine.host import EngineBusy, LoopHost
+from backend.engine.layout import (
+    K_STATE,
+    S_DISCARDED,
+    S_ESTOPS,
+    S_LAST_CMD_NS,
+    S_LAST_VENT_NS,
+    S_REJECTED,
+    S_SESSION,
+    S_STOP_SEEN_NS,
+    S_T0_NS,
+    S_TRAJ_I,
+    STATE_NAMES,
+)
+from backend.engine.telemetry import LiveHub, Publisher, live_sample
+from backend.engine.types import Alarm, EngineSnapshot, SessionOutcome
+
+log = logging.getLogger("rehab.engine")
+
+RT_PRIORITY = 80
+
+
+def try_realtime(priority: int = RT_PRIORITY) -> dict[str, Any]:
+    """Put the calling thread on SCHED_FIFO; on refusal keep SCHED_OTHER and say why."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return {"policy": "SCHED_FIFO", "priority": priority, "realtime": True, "reason": None}
+    except (PermissionError, OSError, AttributeError) as exc:
+        return {
+            "policy": "SCHED_OTHER",
+            "priority": 0,
+            "realtime": False,
+            "reason": f"SCHED_FIFO refused ({exc.__class__.__name__}: {exc}); running at normal priority",
+        }
+
+
+class Engine:
+    def __init__(
+        self,
+        settings: Any,
+        arm_factory: Callable[[], Any],
+        *,
+        controller_factory: Callable[[Any], Any] | None = default_controller_factory,
+        heartbeat_required: bool = True,
+        telemetry_maxsize: int = 600,
+        publish_s: float = 0.02,
+    ):
+        self.settings = settings
+        self.arm_factory = arm_factory
+        self.controller_factory = controller_factory
+        self.heartbeat_required = heartbeat_required
+        self.rate_hz = int(settings.control_rate_hz)
+        self.telemetry: queue.Queue = queue.Queue(maxsize=telemetry_maxsize)
+        self.live = LiveHub()
+        self.publish_s = publish_s
+        self.host: LoopHost | None = None
+        self.publisher: Publisher | None = None
+        self.realtime: dict[str, Any] = {"policy": "not started", "realtime": False, "reason": None}
+        self._session_listeners: list[Callable[[SessionOutcome], None]] = []
+        self._alarm_listeners: list[Callable[[Alarm], None]] = []
+        self._notify: queue.Queue = queue.Queue()
+        self._threads: list[threading.Thread] = []
+        self._ready = threading.Event()
+        self._stop = threading.Event()
+        self._error: BaseException | None = None
+        self.arm_name = "?"
+        self.outcomes: list[SessionOutcome] = []
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self, timeout_s: float = 60.0) -> None:
+        """Start the loop (the arm is created on the loop thread), publisher and notifier threads."""
+        if self._threads:
+            return
+        self._stop.clear()
+        loop = threading.Thread(target=self._loop_main, name="rehab-loop", daemon=True)
+        self._threads = [loop]
+        loop.start()
+        if not self._ready.wait(timeout_s) or self._error is not None:
+            self._stop.set()
+            loop.join(5.0)
+            self._threads = []
+            raise RuntimeError(f"the engine did not start: {self._error!r}")
+        for target, name in ((self._publish_main, "rehab-telemetry"), (self._notify_main, "rehab-notify")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """Vent, stop every thread and join them; the arm's resources (sockets) are released."""
+        if not self._threads:
+            return
+        host = self.host
+        if host is not None:
+            with contextlib.suppress(Exception):
+                host.request_shutdown()
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout_s)
+        self._threads = []
+        self._notify_drain()
+
+    def __enter__(self) -> Engine:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        return bool(self._threads) and self._threads[0].is_alive()
+
+    def _loop_main(self) -> None:
+        s = self.settings
+        try:
+            arm = self.arm_factory()
+            self.arm_name = getattr(arm, "name", type(arm).__name__)
+            self.host = LoopHost(
+                arm,
+                rate_hz=self.rate_hz,
+                clock=RealClock(),
+                controller_factory=self.controller_factory,
+                heartbeat_timeout_s=float(s.heartbeat_timeout_s),
+                heartbeat_required=self.heartbeat_required,
+                missed_deadline_limit=int(s.missed_deadline_limit),
+                sensor_freshness_periods=int(s.sensor_freshness_periods),
+                on_outcome=self._on_outcome,
+                on_alarm=self._on_alarm,
+            )
+            self.publisher = Publisher(self.host, self.telemetry, self.live)
+            self.host.begin()
+            # compile (or load from cache) the period kernels before the first deadline
+            self.host.run_periods(1)
+        except BaseException as exc:  # noqa: BLE001 - reported to start()
+            self._error = exc
+            self._ready.set()
+            return
+        if getattr(s, "realtime_priority", True):
+            self.realtime = try_realtime()
+        else:
+            self.realtime = {
+                "policy": "SCHED_OTHER",
+                "priority": 0,
+                "realtime": False,
+                "reason": "disabled by REHAB_REALTIME_PRIORITY=false",
+            }
+        self.realtime["loop_mode"] = self.host.loop_mode
+        self._ready.set()
+        host = self.host
+        chunk = max(1, self.rate_hz // 10)
+        try:
+            while not host.shutdown and not self._stop.is_set():
+                host.run_periods(chunk)
+            # a last few periods so the shutdown/vent is recorded
+        except BaseException as exc:  # noqa: BLE001 - the loop must end vented whatever happened
+            self._error = exc
+            log.exception("engine loop failed")
+        finally:
+            with contextlib.suppress(Exception):
+                host.finish()
+
+    def _publish_main(self) -> None:
+        pub = self.publisher
+        assert pub is not None
+        while not self._stop.is_set():
+            pub.poll()
+            self._stop.wait(self.publish_s)
+        pub.poll()
+        pub.flush()
+
+    def _notify_main(self) -> None:
+        while not self._stop.is_set():
+            try:
+                item = self._notify.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self._dispatch(item)
+
+    def _notify_drain(self) -> None:
+        while True:
+            try:
+                self._dispatch(self._notify.get_nowait())
+            except queue.Empty:
+                return
+
+    def _dispatch(self, item: Any) -> None:
+        if isinstance(item, tuple):  # (session, outcome): the run's last chunks go out before its outcome
+            session, item = item
+            pub = self.publisher
+            deadline = time.monotonic() + 2.0
+            while (
+                session and pub is not None and pub.closed_session < session and time.monotonic() < deadline
+            ):
+                if self._stop.is_set():
+                    pub.poll()
+                    pub.flush()
+                    break
+                time.sleep(0.005)
+        listeners = self._session_listeners if isinstance(item, SessionOutcome) else self._alarm_listeners
+        for fn in list(listeners):
+            try:
+                fn(item)
+            except Exception:  # noqa: BLE001 - a listener's bug must not stop the others
+                log.exception("engine listener failed")
+
+    def _on_outcome(self, outcome: SessionOutcome) -> None:  # loop thread: no I/O, just queue it
+        self.outcomes.append(outcome)
+        del self.outcomes[:-50]
+        host = self.host
+        session = int(host.S[S_SESSION]) if host is not None else 0
+        if host is None or host.session_runs.get(session) != outcome.run_id:
+            session = 0
+        self._notify.put_nowait((session, outcome))
+
+    def _on_alarm(self, alarm: Alarm) -> None:
+        self._notify.put_nowait(alarm)
+
+    # ------------------------------------------------------------------ thread-safe API
+    def add_session_listener(self, fn: Callable[[SessionOutcome], None]) -> None:
+        self._session_listeners.append(fn)
+
+    def add_alarm_listener(self, fn: Callable[[Alarm], None]) -> None:
+        self._alarm_listeners.append(fn)
+
+    def submit(self, command: Any) -> None:
+        """Queue a command for the next period boundary (``ValueError`` naming what is wrong; ``EngineBusy``)."""
+        if self.host is None or not self.running:
+            raise EngineBusy("the engine is not running")
+        self.host.submit(command)
+
+    def snapshot(self) -> EngineSnapshot:
+        host = self.host
+        if host is None:
+            return EngineSnapshot(
+                "idle",
+                None,
+                0.0,
+                None,
+                None,
+                None,
+                {},
+                {},
+                (),
+                self.arm_name,
+                self.rate_hz,
+                dict(self.realtime, running=False),
+                None,
+                {},
+            )
+        S = host.S.copy()
+        K = host.K.copy()
+        state = STATE_NAMES[int(K[K_STATE])]
+        run = host.run
+        run_id = run.run_id if run is not None else None
+        pub = self.publisher
+        row = pub.last_row if pub is not None else None
+        last = live_sample(row, run_id) if row is not None else {}
+        plan_t = None
+        block = rep = None
+        if run is not None and state in ("running", "paused"):
+            plan_t = max(0.0, (S[S_TRAJ_I] - 1) * host.dt_s)
+            seg = getattr(run.sequence, "segment_at", None)
+            if seg is not None:
+                with contextlib.suppress(Exception):
+                    b, r = _segment(seg(plan_t))
+                    block, rep = b, r
+        timing = host.timing_summary(session=False)
+        timing["session"] = host.timing_summary(session=True) if state in ("running", "paused") else None
+        last_stop = None
+        if S[S_LAST_CMD_NS]:
+            last_stop = {
+                "submitted_ns": float(S[S_LAST_CMD_NS]),
+                "seen_ns": float(S[S_STOP_SEEN_NS]),
+                "vented_ns": float(S[S_LAST_VENT_NS]),
+                "vent_after_submit_ms": max(0.0, (S[S_LAST_VENT_NS] - S[S_LAST_CMD_NS]) * 1e-6)
+                if S[S_LAST_VENT_NS] >= S[S_LAST_CMD_NS]
+                else None,
+            }
+        counters = {
+            "rejected_commands": int(S[S_REJECTED]),
+            "discarded_by_stop": int(S[S_DISCARDED]),
+            "estops": int(S[S_ESTOPS]),
+            "telemetry_chunks": pub.chunks_out if pub else 0,
+            "telemetry_dropped_chunks": pub.chunks_dropped if pub else 0,
+            "ring_overruns": pub.overruns if pub else 0,
+            "live_subscribers": self.live.count,
+            "arm_read_errors": host.read_errors,
+            "arm_output_errors": host.output_errors,
+        }
+        counters.update({f"arm_{k}": v for k, v in getattr(host.arm, "stats", {}).items()})
+        return EngineSnapshot(
+            state=state,
+            run_id=run_id,
+            t_s=(host.clock.now_ns() - S[S_T0_NS]) * 1e-9,
+            plan_t_s=plan_t,
+            block_index=block,
+            repetition=rep,
+            last_sample=last,
+            timing=timing,
+            alarms=tuple(host.alarms),
+            arm=self.arm_name,
+            rate_hz=self.rate_hz,
+            loop=dict(self.realtime, running=self.running),
+            trip=host.trip_info(),
+            counters=counters,
+            last_stop=last_stop,
+        )
+
+
+def _segment(seg: Any) -> tuple[int | None, int | None]:
+    if isinstance(seg, tuple):
+        return int(seg[0]), int(seg[1]) if len(seg) > 1 else None
+    b = getattr(seg, "block_index", None)
+    r = getattr(seg, "repetition", None)
+    return (int(b) if b is not None else None, int(r) if r is not None else None)

@@ -1,0 +1,553 @@
+"""The loop host: owns the loop's arrays, the arm and the controller; runs periods with one of two drivers.
+
+- The **compiled driver** (simulated arm with the ``control_core`` kernels): ``rtloop.run_sim`` runs period
+  after period in one ``nogil`` numba call (clock, sleep, plant, safety, controller, telemetry), so the
+  loop never waits for the GIL while a session runs.
+- The **Python driver** (any :class:`backend.arms.Arm`: network device, scripted arm, Python simulation):
+  Python reads the arm, calls the same compiled period functions (``core.begin_period`` /
+  ``core.end_period``), runs the controller and writes the output.
+
+Both hand control back to Python (``_handle``) only when the period functions raise an action bit (load a
+plan, a run ended, a fault, shutdown); every such hand-over happens with the muscles vented.
+
+Only the thread that calls :meth:`LoopHost.run_periods` touches the arm, the controller and ``S``;
+:meth:`submit` may be called from any thread.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import threading
+import traceback
+from collections import deque
+from collections.abc import Callable
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+
+from backend.engine import core
+from backend.engine.clock import RealClock, VirtualClock
+from backend.engine.commands import (
+    EStop,
+    Heartbeat,
+    InjectFault,
+    LoadPlan,
+    Pause,
+    Rearm,
+    Resume,
+    SetGains,
+    Start,
+    Stop,
+)
+from backend.engine.layout import (
+    ACT_FAULT,
+    ACT_LOAD,
+    ACT_SESSION_END,
+    ACT_SHUTDOWN,
+    ARMED,
+    CHANNELS,
+    ESTOP_SOURCES,
+    F_VENTED,
+    HIST_BINS,
+    IDLE,
+    K_ESTOP_REQ,
+    K_MB_R,
+    K_MB_W,
+    K_STATE,
+    L_ANGLE_MARGIN,
+    L_DEV_MAX,
+    L_DEV_MIN,
+    L_HB_TIMEOUT,
+    L_MISS_LIMIT,
+    L_P_HW_CAP,
+    L_PMAX,
+    L_RAMP_S,
+    L_SPEED,
+    L_SPEED_MARGIN,
+    L_STALE_PERIODS,
+    L_STOP_HOLD_S,
+    L_STUCK_S,
+    L_THETA_MAX,
+    L_THETA_MIN,
+    L_TRACK,
+    M_AGE,
+    M_FLAGS,
+    M_P1,
+    M_P2,
+    M_T,
+    M_THETA,
+    M_X1,
+    M_X2,
+    MB_A0,
+    MB_N,
+    MB_OP,
+    MB_T,
+    MB_W,
+    NCH,
+    NK,
+    NL,
+    NM,
+    NS,
+    NU,
+    OP_ESTOP,
+    OP_GAINS,
+    OP_HEARTBEAT,
+    OP_INJECT_FAULT,
+    OP_LOAD,
+    OP_PAUSE,
+    OP_REARM,
+    OP_RESUME,
+    OP_SHUTDOWN,
+    OP_START,
+    OP_STOP,
+    OUTCOME_NAMES,
+    S_DDTHD,
+    S_DTHD,
+    S_GAINS_N,
+    S_HB_ON,
+    S_INJECT,
+    S_K,
+    S_MAX_LAT_NS,
+    S_MISSES,
+    S_OUTCOME,
+    S_P1C,
+    S_P2C,
+    S_PENDING_TOKEN,
+    S_PERIOD_NS,
+    S_SESS_MAX_LAT,
+    S_SESS_MISSES,
+    S_SESS_N,
+    S_SESSION,
+    S_STATE,
+    S_T0_NS,
+    S_THD,
+    S_TRAJ_N,
+    S_TRIP,
+    S_TRIP_K,
+    S_TRIP_NS,
+    S_TRIP_VAL,
+    S_VENT,
+    STATE_NAMES,
+    STOP_REASONS,
+    TRIP_EXCEPTION,
+    TRIP_LINK,
+    TRIP_NAMES,
+    TRIP_SAFETY_IDS,
+)
+from backend.engine.plans import PreparedPlan, sample_plan, validate_plan
+from backend.engine.types import P_HW_CAP_BAR, Alarm, FaultRecord, PatientLimits, SessionOutcome
+
+#: Default device joint range [deg] when the arm does not report one.
+DEFAULT_DEVICE_RANGE_DEG = (-20.0, 120.0)
+POSTMORTEM_S = 5.0
+#: Upper bound on PID gains accepted from the API (contraction error, bar/m and friends).
+GAIN_CAP = 1e6
+
+
+class EngineBusy(RuntimeError):
+    """The command mailbox is full (the loop is not taking commands)."""
+
+
+def utc_now() -> str:
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
+
+
+class LoopHost:
+    def __init__(
+        self,
+        arm: Any,
+        *,
+        rate_hz: int = 1000,
+        clock: RealClock | VirtualClock | None = None,
+        controller_factory: Callable[[Any], Any] | None = None,
+        heartbeat_timeout_s: float = 2.0,
+        heartbeat_required: bool = True,
+        missed_deadline_limit: int = 3,
+        sensor_freshness_periods: int = 3,
+        ring_seconds: float = 16.0,
+        on_outcome: Callable[[SessionOutcome], None] | None = None,
+        on_alarm: Callable[[Alarm], None] | None = None,
+        compiled: bool | None = None,
+        energise_ramp_s: float = 0.0,
+    ):
+        self.energise_ramp_s = energise_ramp_s
+        if not 100 <= rate_hz <= 2000:
+            raise ValueError(f"rate_hz={rate_hz!r} is outside the allowed range [100, 2000]")
+        self.arm = arm
+        self.rate_hz = int(rate_hz)
+        self.period_ns = 1_000_000_000 // self.rate_hz
+        self.dt_s = self.period_ns * 1e-9
+        self.clock = clock or RealClock()
+        self.controller_factory = controller_factory
+        self.controller: Any = None
+        self.on_outcome = on_outcome
+        self.on_alarm = on_alarm
+        self.device_range = tuple(getattr(arm, "device_range_deg", DEFAULT_DEVICE_RANGE_DEG))
+        # -- the loop's arrays (preallocated and touched now, so no page faults on the hot path) ------
+        self.S = np.zeros(NS)
+        self.K = np.zeros(NK, dtype=np.int64)
+        self.MB = np.zeros((MB_N, MB_W), dtype=np.int64)
+        self.L = np.zeros(NL)
+        self.M = np.zeros(NM)
+        self.U = np.zeros(NU)
+        self.G = np.zeros(8)
+        self.GSTAGE = np.zeros((4, 8))
+        self.H = np.zeros(HIST_BINS, dtype=np.int64)
+        self.HS = np.zeros(HIST_BINS, dtype=np.int64)
+        cap = 1 << int(np.ceil(np.log2(max(1024, ring_seconds * self.rate_hz))))
+        self.RING = np.full((cap, NCH), 0.0)
+        self.plan = np.zeros((1, 3))
+        self.ts = np.zeros(2, dtype=np.int64)
+        self.S[S_PERIOD_NS] = self.period_ns
+        self.S[S_VENT] = 1.0
+        self.S[S_HB_ON] = 1.0 if heartbeat_required else 0.0
+        self._defaults = dict(
+            hb=heartbeat_timeout_s, miss=missed_deadline_limit, stale=sensor_freshness_periods
+        )
+        self._set_limits(None)
+        # -- thread-safe command side ------------------------------------------------------------
+        self._lock = threading.Lock()
+        self._tokens = itertools.count(1)
+        self._gains_slot = itertools.count(0)
+        self._pending: dict[int, PreparedPlan] = {}
+        self.session_runs: dict[int, str] = {}
+        self.run: PreparedPlan | None = None
+        self.alarms: deque[Alarm] = deque(maxlen=200)
+        self._alarm_ids = itertools.count(1)
+        self.events: deque[tuple[str, str, str]] = deque(maxlen=500)  # (utc, what, who)
+        self.last_exception: str | None = None
+        self.read_errors = 0
+        self.output_errors = 0
+        self.shutdown = False
+        # -- driver ------------------------------------------------------------------------------
+        self._next_ns = 0
+        self._reanchor = True
+        self._gains_seen = 0
+        self._started = False
+        use_compiled = (
+            compiled if compiled is not None else bool(getattr(arm, "supports_compiled_loop", False))
+        )
+        self.compiled = use_compiled
+        self.loop_mode = "compiled-nogil" if self.compiled else "python"
+
+    # ------------------------------------------------------------------ limits
+    def _set_limits(self, limits: PatientLimits | None) -> None:
+        L = self.L
+        lo, hi = self.device_range
+        L[L_DEV_MIN], L[L_DEV_MAX] = lo, hi
+        L[L_THETA_MIN], L[L_THETA_MAX] = (limits.theta_min_deg, limits.theta_max_deg) if limits else (lo, hi)
+        L[L_SPEED] = limits.speed_limit_deg_s if limits else 60.0
+        L[L_PMAX] = limits.p_max_bar if limits else 0.0
+        L[L_TRACK] = limits.tracking_error_max_deg if limits else 10.0
+        L[L_ANGLE_MARGIN] = 3.0
+        L[L_SPEED_MARGIN] = max(20.0, 0.25 * L[L_SPEED])
+        L[L_HB_TIMEOUT] = self._defaults["hb"]
+        L[L_STALE_PERIODS] = self._defaults["stale"]
+        L[L_MISS_LIMIT] = self._defaults["miss"]
+        L[L_P_HW_CAP] = P_HW_CAP_BAR
+        L[L_STUCK_S] = 0.5
+        L[L_STOP_HOLD_S] = 0.2
+        L[L_RAMP_S] = self.energise_ramp_s
+
+    # ------------------------------------------------------------------ commands (any thread)
+    def submit(self, cmd: Any) -> None:
+        """Queue a command for the next period boundary. Raises ``ValueError`` naming what is wrong."""
+        if isinstance(cmd, EStop):
+            self._post(OP_ESTOP, ESTOP_SOURCES.index(cmd.source))
+        elif isinstance(cmd, Stop):
+            self._post(OP_STOP, STOP_REASONS.index(cmd.reason))
+        elif isinstance(cmd, Heartbeat):
+            self._post(OP_HEARTBEAT)
+        elif isinstance(cmd, Start):
+            self._post(OP_START)
+        elif isinstance(cmd, Pause):
+            self._post(OP_PAUSE)
+        elif isinstance(cmd, Resume):
+            self._post(OP_RESUME)
+        elif isinstance(cmd, Rearm):
+            self.events.append((utc_now(), "rearm", cmd.user))
+            self._post(OP_REARM)
+        elif isinstance(cmd, LoadPlan):
+            prepared = self.prepare(cmd)
+            with self._lock:
+                self._pending[prepared.token] = prepared
+            self._post(OP_LOAD, prepared.token)
+        elif isinstance(cmd, SetGains):
+            vals = [cmd.kp, cmd.ki, cmd.kd]
+            for name, v in zip(("kp", "ki", "kd"), vals, strict=True):
+                if isinstance(v, bool) or not isinstance(v, int | float) or not (0.0 <= v <= GAIN_CAP):
+                    raise ValueError(f"{name}={v!r} is outside the allowed range [0, {GAIN_CAP:g}]")
+            with self._lock:
+                slot = next(self._gains_slot) % self.GSTAGE.shape[0]
+                self.GSTAGE[slot, :3] = vals
+                self._post_locked(OP_GAINS, slot)
+        elif isinstance(cmd, InjectFault):
+            self._post(OP_INJECT_FAULT)
+        else:
+            raise ValueError(f"unknown command {type(cmd).__name__}")
+
+    def prepare(self, cmd: LoadPlan) -> PreparedPlan:
+        if not isinstance(cmd.run_id, str) or not (1 <= len(cmd.run_id) <= 64):
+            raise ValueError("run_id must be a string of 1-64 characters")
+        if not isinstance(cmd.limits, PatientLimits):
+            raise ValueError("limits must be a PatientLimits")
+        samples = sample_plan(cmd.sequence, self.dt_s)
+        validate_plan(cmd.sequence, cmd.limits, samples, self.device_range)  # type: ignore[arg-type]
+        return PreparedPlan(
+            token=next(self._tokens),
+            run_id=cmd.run_id,
+            sequence=cmd.sequence,
+            limits=cmd.limits,
+            samples=samples,
+            controller_params=cmd.controller_params,
+            cmac_weights=None if cmd.cmac_weights is None else np.array(cmd.cmac_weights, dtype=float),
+        )
+
+    def _post(self, op: int, a0: int = 0) -> None:
+        with self._lock:
+            self._post_locked(op, a0)
+
+    def _post_locked(self, op: int, a0: int = 0) -> None:
+        K = self.K
+        w = int(K[K_MB_W])
+        if w - int(K[K_MB_R]) >= MB_N:
+            if op in (OP_ESTOP, OP_STOP, OP_SHUTDOWN):
+                K[K_ESTOP_REQ] += 1  # never lost: a stop that cannot queue escalates to an e-stop
+                return
+            raise EngineBusy("the engine is not taking commands (mailbox full)")
+        row = self.MB[w % MB_N]
+        row[MB_OP] = op
+        row[MB_A0] = a0
+        row[MB_T] = self.clock.now_ns()
+        K[K_MB_W] = w + 1  # published last
+
+    # ------------------------------------------------------------------ running periods (loop thread)
+    def begin(self) -> None:
+        """Called once on the loop thread before the first period: the arm comes up vented (FLT-1)."""
+        if self._started:
+            return
+        self._started = True
+        self.arm.open()
+        self.arm.vent()
+        self.S[S_T0_NS] = self.clock.now_ns()
+
+    def finish(self) -> None:
+        """Vent and release the arm (leaving its context vents)."""
+        try:
+            self.arm.vent()
+        finally:
+            self.arm.close()
+
+    def run_periods(self, n: int) -> None:
+        """Run up to ``n`` periods (fewer if shutdown is requested)."""
+        self.begin()
+        if self.compiled:
+            done = 0
+            while done < n and not self.shutdown:
+                try:
+                    act, k = self._compiled_run(n - done)
+                except Exception as exc:  # WDG-5: an exception inside the compiled step -> safe state now
+                    self.last_exception = "".join(traceback.format_exception_only(exc)).strip()
+                    act, k = core.trip(self.S, self.K, TRIP_EXCEPTION, 0.0), 1
+                    self.S[S_VENT] = 1.0
+                    self.arm.vent()
+                done += k
+                if act:
+                    self._handle(act)
+            return
+        for _ in range(n):
+            if self.shutdown:
+                return
+            self._py_period()
+
+    def request_shutdown(self) -> None:
+        self._post(OP_SHUTDOWN)
+
+    def _compiled_run(self, n: int) -> tuple[int, int]:
+        return self.arm.run_compiled(self, n)
+
+    def _py_period(self) -> None:
+        S, M, U, clock, T = self.S, self.M, self.U, self.clock, self.period_ns
+        if self._reanchor:
+            self._next_ns = clock.now_ns() + T
+            self._reanchor = False
+        deadline = self._next_ns
+        clock.sleep_until(deadline)
+        now = clock.now_ns()
+        lat = now - deadline
+        act = 0
+        try:
+            missed = core.record_lateness(S, lat)
+            self._next_ns = deadline + (missed + 1) * T
+            try:
+                r = self.arm.read()
+                M[M_T], M[M_THETA], M[M_X1], M[M_X2] = r.t_s, r.theta_deg, r.x1_m, r.x2_m
+                M[M_P1], M[M_P2], M[M_FLAGS], M[M_AGE] = r.p1_bar, r.p2_bar, r.flags, r.age_s
+            except Exception:  # a failed read is a stale sample (WDG-3), never a crash
+                self.read_errors += 1
+                M[M_AGE] = 1e9
+            act = core.begin_period(
+                now, M, S, self.K, self.MB, self.L, self.plan, self.HS, self.G, self.GSTAGE
+            )
+            if S[S_GAINS_N] != self._gains_seen:
+                self._gains_seen = S[S_GAINS_N]
+                if self.controller is not None:
+                    g = self.G
+                    self.controller.set_gains(g[0], g[1], g[2])
+            if core.energised(S):
+                U[:] = np.nan  # a controller that fails to fill U never reaches the valves (LIM-1)
+                try:
+                    if S[S_INJECT]:
+                        S[S_INJECT] = 0.0
+                        raise RuntimeError("injected fault")
+                    self.controller.step(M, S[S_THD], S[S_DTHD], S[S_DDTHD], self.dt_s, U)
+                except Exception as exc:  # WDG-5: any exception in a control step -> safe state
+                    self.last_exception = "".join(traceback.format_exception_only(exc)).strip()
+                    act |= core.trip(S, self.K, TRIP_EXCEPTION, 0.0)
+            comp = 0 if clock.virtual else clock.now_ns() - now
+            act |= core.end_period(U, M, S, self.K, self.L, self.RING, lat, comp, self.H, self.HS)
+        except Exception as exc:  # WDG-5 for the period machinery itself
+            self.last_exception = "".join(traceback.format_exception_only(exc)).strip()
+            act |= core.trip(S, self.K, TRIP_EXCEPTION, 0.0)
+            S[S_VENT] = 1.0
+        try:
+            if S[S_VENT]:
+                self.arm.vent()
+            else:
+                self.arm.command(S[S_P1C], S[S_P2C])
+        except Exception:
+            self.output_errors += 1
+            act |= core.trip(S, self.K, TRIP_LINK, 0.0)
+            with contextlib.suppress(Exception):
+                self.arm.vent()
+        if act:
+            self._handle(act)
+
+    # ------------------------------------------------------------------ hand-overs (loop thread, vented)
+    def _handle(self, act: int) -> None:
+        if act & ACT_SESSION_END:
+            self._end_session()
+        if act & ACT_FAULT:
+            self._raise_alarm()
+        if act & ACT_LOAD:
+            self._install(int(self.S[S_PENDING_TOKEN]))
+        if act & ACT_SHUTDOWN:
+            self.shutdown = True
+        self._reanchor = True
+
+    def _install(self, token: int) -> None:
+        with self._lock:
+            prepared = self._pending.pop(token, None)
+            for t in [t for t in self._pending if t < token]:  # superseded (discarded by a stop)
+                del self._pending[t]
+        S = self.S
+        if prepared is None or S[S_STATE] not in (IDLE, ARMED):
+            return
+        if self.run is not None and S[S_STATE] == ARMED:
+            self._emit(self.run, "aborted", {}, self.run.cmac_weights, None)
+        self._set_limits(prepared.limits)
+        self.plan = prepared.samples
+        S[S_TRAJ_N] = prepared.samples.shape[0]
+        if self.controller_factory is not None:
+            self.controller = self.controller_factory(prepared.controller_params)
+            self.controller.reset(prepared.cmac_weights)
+            if hasattr(self.arm, "install_controller"):
+                self.arm.install_controller(self, self.controller)
+        self.run = prepared
+        self.session_runs[int(S[S_SESSION]) + 1] = prepared.run_id
+        S[S_STATE] = ARMED
+        self.K[K_STATE] = ARMED
+
+    def _end_session(self) -> None:
+        S = self.S
+        run, self.run = self.run, None
+        status = OUTCOME_NAMES[int(S[S_OUTCOME])]
+        S[S_TRAJ_N] = 0
+        if run is None:
+            return
+        started = self.session_runs.get(int(S[S_SESSION])) == run.run_id
+        timing = self.timing_summary(session=True) if started else {}
+        weights = None
+        if started and self.controller is not None:
+            weights = self.controller.get_weights()
+        elif run.cmac_weights is not None:
+            weights = run.cmac_weights
+        record = self.fault_record() if status == "stopped_by_safety" else None
+        self._emit(run, status, timing, weights, record)
+
+    def _emit(self, run: PreparedPlan, status: str, timing: dict, weights: Any, record: Any) -> None:
+        self.events.append((utc_now(), f"run {status}", run.run_id))
+        if self.on_outcome is not None:
+            self.on_outcome(SessionOutcome(run.run_id, status, timing, weights, record))
+
+    def _raise_alarm(self) -> None:
+        code = int(self.S[S_TRIP])
+        name = TRIP_NAMES.get(code, "unknown")
+        run_id = self.session_runs.get(int(self.S[S_SESSION])) if self.S[S_SESSION] else None
+        msg = f"{name} (value {self.S[S_TRIP_VAL]:.4g})"
+        if code == TRIP_EXCEPTION and self.last_exception:
+            msg += f": {self.last_exception}"
+        alarm = Alarm(
+            next(self._alarm_ids), "high", utc_now(), name, TRIP_SAFETY_IDS.get(code, ""), run_id, msg
+        )
+        self.alarms.append(alarm)
+        if self.on_alarm is not None:
+            self.on_alarm(alarm)
+
+    # ------------------------------------------------------------------ records
+    def timing_summary(self, session: bool) -> dict[str, float]:
+        H = self.HS if session else self.H
+        S = self.S
+        return {
+            "periods": int(S[S_SESS_N]) if session else int(S[S_K]),
+            "rate_hz": float(self.rate_hz),
+            "lateness_p50_us": core.hist_percentile_us(H, 50.0),
+            "lateness_p99_us": core.hist_percentile_us(H, 99.0),
+            "lateness_max_us": float(S[S_SESS_MAX_LAT] if session else S[S_MAX_LAT_NS]) * 1e-3,
+            "missed_periods": int(S[S_SESS_MISSES] if session else S[S_MISSES]),
+        }
+
+    def ring_tail(self, seconds: float) -> dict[str, np.ndarray]:
+        w = int(self.K[2])  # K_RING_W
+        cap = self.RING.shape[0]
+        n = int(min(w, cap, max(1, seconds * self.rate_hz)))
+        idx = np.arange(w - n, w) % cap
+        rows = self.RING[idx]
+        return {name: rows[:, i].copy() for i, name in enumerate(CHANNELS)}
+
+    def fault_record(self) -> FaultRecord:
+        S = self.S
+        tail = self.ring_tail(POSTMORTEM_S)
+        code = int(S[S_TRIP])
+        t_trip = (S[S_TRIP_NS] - S[S_T0_NS]) * 1e-9
+        vented = (tail["flags"].astype(np.int64) & F_VENTED) != 0
+        after = np.nonzero((tail["t_s"] >= t_trip - 1e-9) & vented)[0]
+        periods = int(round((tail["t_s"][after[0]] - t_trip) / self.dt_s)) if after.size else -1
+        return FaultRecord(
+            cause=TRIP_NAMES.get(code, "unknown"),
+            safety_id=TRIP_SAFETY_IDS.get(code, ""),
+            value=float(S[S_TRIP_VAL]),
+            t_s=t_trip,
+            utc=utc_now(),
+            periods_to_vent=periods,
+            channels=tail,
+        )
+
+    @property
+    def state_name(self) -> str:
+        return STATE_NAMES[int(self.K[K_STATE])]
+
+    def trip_info(self) -> dict[str, Any] | None:
+        S = self.S
+        code = int(S[S_TRIP])
+        if not code:
+            return None
+        return {
+            "cause": TRIP_NAMES.get(code, "unknown"),
+            "safety_id": TRIP_SAFETY_IDS.get(code, ""),
+            "value": float(S[S_TRIP_VAL]),
+            "t_s": (S[S_TRIP_NS] - S[S_T0_NS]) * 1e-9,
+            "period": int(S[S_TRIP_K]),
+        }
