@@ -80,14 +80,17 @@ SINGLE_LOAD_N = 20.0  # what pulls the muscle back (Table 1's spring cannot): a 
 def single_pam(x_ref: np.ndarray, mode: str, cycles_learn: int = 0) -> dict[str, np.ndarray]:
     """One paper-table1 PAM tracking x_d (n × 3 [m, m/s, m/s²]) in ``mode`` (pid / cmac / ff-fb)."""
     p = load_pam("paper-table1")
-    gains = PIDGains(kp=2.0, ki=6.0, kd=0.1, out_min=0.0, out_max=p.p_max_bar, d_filter_tau_s=0.0)
-    cfg = CMACConfig(s_min=(-0.02, -0.02), s_max=(0.1, 0.1), r=(24, 24), eta=0.02, kp_eps=100.0, kd_eps=20.0,
-                     w_max=6.0)
+    gains = PIDGains(kp=5.0, ki=20.0, kd=0.3, out_min=0.0, out_max=p.p_max_bar, d_filter_tau_s=0.0)
+    # CMAC-only has no feedback but its own (x, x_d) inputs, so it uses the paper's inputs; with PID the
+    # reference inputs [x_d, ẋ_d] (docs/model.md).
+    paper_inputs = mode == "cmac"
+    lo, hi = ((-0.1, -0.1), (0.1, 0.1)) if paper_inputs else ((-0.1, -1.0), (0.1, 1.0))
+    cfg = CMACConfig(s_min=lo, s_max=hi, r=(24, 24), eta=1e-5, kp_eps=100.0, kd_eps=20.0, w_max=6.0)
     w = np.zeros(cfg.n_r)
     out = np.zeros((x_ref.shape[0], 6))
     for _ in range(cycles_learn + 1):
         pam_closed_loop_k(np.ascontiguousarray(x_ref), DT, 10, SINGLE_LOAD_N, pack(p), gains.packed(), cfg.packed(),
-                          MODES.index(mode), mode != "pid", 2 * math.pi * 30.0, p.p_max_bar, w, out)
+                          MODES.index(mode), mode != "pid", paper_inputs, 2 * math.pi * 30.0, p.p_max_bar, w, out)
     return {"t_s": out[:, 0], "x_d_m": out[:, 1], "x_m": out[:, 2], "p_bar": out[:, 3], "u_cmac_bar": out[:, 4],
             "u_pid_bar": out[:, 5]}
 

@@ -124,12 +124,17 @@ def cmac_active_k(s0: float, s1: float, cv: np.ndarray, idx: np.ndarray, g: np.n
     c1 = int(math.floor(u1 + 0.5))
     sig = cv[C_SIG]
     inv = 1.0 / (sig * sig)
+    b0 = max(0, c1 - WINDOW)
+    b1 = min(n1, c1 + WINDOW + 1)
+    gb = np.empty(2 * WINDOW + 1)  # separable: the column factors once, not once per row
+    for b in range(b0, b1):
+        gb[b - b0] = math.exp(-((u1 - b) ** 2) * inv)
     k = 0
     for a in range(max(0, c0 - WINDOW), min(n0, c0 + WINDOW + 1)):
         ga = math.exp(-((u0 - a) ** 2) * inv)
-        for b in range(max(0, c1 - WINDOW), min(n1, c1 + WINDOW + 1)):
+        for b in range(b0, b1):
             idx[k] = a * n1 + b
-            g[k] = ga * math.exp(-((u1 - b) ** 2) * inv)
+            g[k] = ga * gb[b - b0]
             k += 1
     return k
 

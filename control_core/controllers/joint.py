@@ -238,10 +238,8 @@ def muscle_step_k(
         u_pid = pid_step_k(q[0:6], gp, xd, x, dt, xd_dot, q[M_VF])
     u_c = 0.0
     if mode != 0:
-        if paper_inputs:
-            k = cmac_active_k(x, xd, cv, idx, gbuf)
-        else:
-            k = cmac_active_k(xd, xd_dot, cv, idx, gbuf)
+        s2 = xd if paper_inputs else xd_dot
+        k = cmac_active_k(x if paper_inputs else xd, s2, cv, idx, gbuf)
         u_c = cmac_predict_k(w, idx, gbuf, k)
         if learn:
             eps = cv[C_ACC] * e_ddot + cv[C_KD] * e_dot + cv[C_KP] * e

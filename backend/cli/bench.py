@@ -1,0 +1,33 @@
+"""``rehab bench [core|loop|api]``: benchmarks that print figures (never timed unit tests)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("bench", help="speed benchmarks: core (control_core), loop (live engine), api (REST)",
+                       description="Print benchmark figures; --json writes them to a file.")
+    p.add_argument("which", nargs="?", default="core", choices=["core", "loop", "api"], help="what to measure")
+    p.add_argument("--json", dest="json_path", default=None, help="write the figures to this JSON file")
+    p.add_argument("--seconds", type=float, default=10.0, help="duration for 'loop' (default 10 s)")
+    p.add_argument("--full", action="store_true", help="core: the issue's full sizes (600 s run, 1,000 plants)")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.which == "core":
+        from backend import bench_core
+
+        bench_core.run(args.json_path, full=args.full)
+    elif args.which == "loop":
+        if not 1.0 <= args.seconds <= 3600.0:
+            raise ValueError(f"--seconds={args.seconds} is outside [1, 3600]")
+        from backend import bench_loop
+
+        bench_loop.run(args.seconds, args.json_path)
+    else:
+        from backend import bench_api
+
+        bench_api.run(args.json_path)  # type: ignore[attr-defined]
+    return 0

@@ -1,0 +1,130 @@
+"""The simulated arm: conformance, rest angle, muscles only pull, hard stops, determinism, and the
+compiled kernel against the plain-Python reference and against solve_ivp."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from control_core import plant as P
+from control_core.patient import PATIENT_PRESETS
+from control_core.plant import ArmPlant, PlantParams, dynamics, rest_angle_deg
+from control_core.sensors import SensorParams
+from control_core.valves import ValveParams
+
+
+def check_plant(params: PlantParams, steps: int = 300) -> None:
+    """Conformance: finite, within range and caps, deterministic."""
+    runs = []
+    for _ in range(2):
+        arm = ArmPlant(params)
+        trace = []
+        for i in range(steps):
+            p1 = 6.0 * (i % 100 < 50)
+            arm.step(p1, 6.0 - p1, 1e-3)
+            m = arm.measure()
+            trace.append((m.theta_deg, m.x1_m, m.x2_m, m.p1_bar, m.p2_bar))
+        tr = np.array(trace)
+        assert np.all(np.isfinite(tr))
+        ts = arm.true_state()
+        assert params.elbow.theta_min_deg <= ts.theta_deg <= params.elbow.theta_max_deg
+        assert 0.0 <= ts.p1_bar <= params.valves.supply_bar + 1e-9
+        runs.append(tr)
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+@pytest.mark.parametrize("patient", list(PATIENT_PRESETS))
+@pytest.mark.parametrize("valve", ["proportional", "onoff_pwm"])
+def test_conformance_over_presets(patient: str, valve: str) -> None:
+    check_plant(PlantParams(patient=PATIENT_PRESETS[patient], valves=ValveParams(mode=valve)))
+
+
+def test_vented_arm_rests_at_about_2_5_deg() -> None:
+    assert rest_angle_deg(PlantParams()) == pytest.approx(2.5, abs=0.05)
+    arm = ArmPlant()
+    for _ in range(500):
+        arm.step(0.0, 0.0, 1e-3)
+    assert arm.true_state().theta_deg == pytest.approx(2.5, abs=0.05)
+
+
+def test_muscles_only_pull_vented_tension_is_zero_when_slack() -> None:
+    mp = P._pam.pack(PlantParams().elbow.biceps)
+    assert P.tension_k(0.02, 0.0, np.zeros(10), mp) == 0.0
+    assert P.tension_k(0.02, 4.0, np.zeros(10), mp) > 0.0
+
+
+def test_hard_stops_hold_at_device_range() -> None:
+    arm = ArmPlant()
+    for _ in range(1500):
+        arm.step(6.0, 0.0, 1e-3)
+    assert arm.true_state().theta_deg == pytest.approx(60.0, abs=1e-9)
+    for _ in range(1500):
+        arm.step(0.0, 6.0, 1e-3)
+    assert arm.true_state().theta_deg == pytest.approx(-10.0, abs=1e-9)
+
+
+def test_coulomb_friction_sticks_without_chatter() -> None:
+    """Balanced pressures near rest: velocity stays exactly zero step after step."""
+    params = PlantParams(sensors=SensorParams.ideal())
+    arm = ArmPlant(params)
+    for _ in range(200):
+        arm.step(0.0, 0.0, 1e-3)
+    th0 = arm.true_state().theta_deg
+    for _ in range(200):
+        arm.step(0.0, 0.0, 1e-3)
+        assert arm.true_state().omega_deg_s == 0.0
+    assert arm.true_state().theta_deg == th0
+
+
+def test_compiled_kernel_equals_plain_python() -> None:
+    pp = P.pack_plant(PlantParams())
+    s1 = np.zeros(P.STATE_LEN)
+    s1[P.S_TH] = math.radians(2.5)
+    s2 = s1.copy()
+    for i in range(50):
+        P.plant_step_kernel(s1, 3.0 + (i % 7) * 0.3, 1.0, 1e-3, 0.1, 0.3, pp)
+        P.plant_step_kernel.py_func(s2, 3.0 + (i % 7) * 0.3, 1.0, 1e-3, 0.1, 0.3, pp)
+    np.testing.assert_allclose(s1, s2, rtol=1e-12, atol=1e-15)
+
+
+def test_kernel_matches_solve_ivp_reference_without_friction() -> None:
+    """With friction and stops out of the way, the substep integrator agrees with RK45 on dynamics()."""
+    e = PlantParams().elbow
+    e = replace(e, biceps=replace(e.biceps, zeta_n=0.0), triceps=replace(e.triceps, zeta_n=0.0))
+    params = PlantParams(elbow=e, substep_s=2e-5)
+    arm = ArmPlant(params)
+    arm.reset(20.0)
+    n1 = e.biceps.order
+    x = np.zeros(4 + 2 * n1)
+    x[0] = math.radians(20.0)
+    u = np.array([3.0, 2.0])
+    for _ in range(200):
+        arm.step(u[0], u[1], 1e-3)
+    sol = solve_ivp(dynamics, (0.0, 0.2), x, args=(u, params, 1e-6), rtol=1e-9, atol=1e-12, method="LSODA")
+    assert arm.true_state().theta_deg == pytest.approx(math.degrees(sol.y[0, -1]), abs=0.02)
+
+
+def test_sensor_latency_and_hold() -> None:
+    params = PlantParams(sensors=SensorParams(mocap_rate_hz=250.0, mocap_latency_s=0.004, angle_noise_deg=0.0,
+                                              length_noise_m=0.0, pressure_noise_bar=0.0))
+    arm = ArmPlant(params)
+    seen = []
+    for _ in range(40):
+        arm.step(6.0, 0.0, 1e-3)
+        seen.append(arm.measure().sample_index)
+    assert sorted(set(seen)) == list(range(11))  # 250 Hz over t = 1..40 ms: a new sample every 4 periods
+
+
+def test_bad_plant_input_names_the_field() -> None:
+    with pytest.raises(ValueError, match="substep_s"):
+        PlantParams(substep_s=-1.0)
+    with pytest.raises(ValueError, match="mocap_rate_hz"):
+        SensorParams(mocap_rate_hz=0.0)
+    with pytest.raises(ValueError, match="mode"):
+        ValveParams(mode="magic")
+    with pytest.raises(ValueError, match="theta0_deg"):
+        ArmPlant().reset(170.0)
+    with pytest.raises(ValueError, match="unknown plant parameter"):
+        PlantParams.from_dict({"elbw": {}})

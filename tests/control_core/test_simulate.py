@@ -1,0 +1,62 @@
+"""The fast closed-loop path equals stepping ArmPlant + JointController by hand; and the accuracy
+targets of issue 2 that the simulation meets (deterministic, so asserted)."""
+
+import numpy as np
+import pytest
+
+from control_core import studies as S
+from control_core.controllers import ControllerParams, JointController
+from control_core.plant import ArmPlant, PlantParams
+from control_core.simulate import simulate_session
+
+
+def test_fast_path_equals_python_stepping() -> None:
+    ref = S._sine_ref if hasattr(S, "_sine_ref") else None
+    t = np.arange(0, 0.5, 1e-3)
+    ref = np.stack([20 - 5 * np.cos(4 * t), 20 * np.sin(4 * t), 80 * np.cos(4 * t)], axis=1)
+    fast = simulate_session(ref, theta0_deg=15.0)
+    arm, jc = ArmPlant(PlantParams()), JointController(ControllerParams())
+    arm.reset(15.0)
+    theta = []
+    for i in range(len(t)):
+        theta.append(arm.true_state().theta_deg)
+        cmd = jc.step(arm.measure(), tuple(ref[i]), 1e-3)
+        arm.step(cmd.p1_bar, cmd.p2_bar, 1e-3, target_deg=ref[i, 0])
+    np.testing.assert_allclose(fast["theta_deg"], theta, atol=1e-9)
+    np.testing.assert_allclose(fast.weights, jc.get_weights(), atol=1e-12)
+
+
+def _cycles_rmse(r, f_hz: float) -> list[float]:
+    n = int(round(1 / f_hz / 1e-3))
+    e = r.error_deg
+    return [float(np.sqrt(np.mean(e[k : k + n] ** 2))) for k in range(0, len(e) - n + 1, n)]
+
+
+@pytest.mark.parametrize(("f_hz", "target"), [(0.5, 0.3), (1.0, 0.5)])
+def test_sinusoid_20deg_after_learning(f_hz: float, target: float) -> None:
+    r = S.sinusoid_study(f_hz)
+    assert r.metrics["rmse_deg"] <= target
+
+
+def test_convex_plateaus_steady_state_error() -> None:
+    low = S.STUDIES["fig17c"]().metrics["steady_state_error_deg"]
+    high = S.STUDIES["fig17d"]().metrics["steady_state_error_deg"]
+    assert low <= 0.1
+    assert high <= 0.2
+
+
+def test_pressures_and_contractions_within_limits_in_every_arm_study() -> None:
+    for name in ("fig14", "fig17a", "fig17b", "range_extension"):
+        m = S.STUDIES[name]().metrics
+        assert m["p_min_bar"] >= 0.0 and m["p_max_bar"] <= 6.0, name
+        assert m["x_max_m"] <= 0.05, name
+
+
+def test_cmac_pid_beats_pid_only_and_does_not_diverge() -> None:
+    ref = S.sampled_ref(S.T.Sequence((S.T.Sinusoid(25.0, 10.0, 0.5, cycles=200, speed_limit_deg_s=600.0),),
+                                     start_deg=2.5))
+    pid = simulate_session(ref, controller=ControllerParams(mode="pid"))
+    ff = simulate_session(ref, controller=ControllerParams(mode="ff-fb"))
+    rp, rf = _cycles_rmse(pid, 0.5), _cycles_rmse(ff, 0.5)
+    assert rf[-1] < rp[-1] / 4  # measured ratio in docs/results.md
+    assert max(rf[-50:]) < 0.3  # 400 s of learning: no drift
