@@ -14,6 +14,8 @@ from sessions_db.models import Clinician, Patient, PlanVersion, ScheduledSession
 from sessions_db.patients import visible
 
 ACTIVE = ("scheduled", "started")
+MAX_AHEAD = dt.timedelta(days=2 * 365)
+MAX_DURATION_S = 4 * 3600.0
 
 
 def _snapshot(s: ScheduledSession) -> dict[str, object]:
@@ -56,6 +58,10 @@ def create_scheduled(
         raise Invalid("starts_at", "starts_at must carry a time zone (e.g. 2026-01-05T09:00:00Z)")
     if not allow_past and starts_at < now - dt.timedelta(minutes=1):
         raise Invalid("starts_at", f"starts_at={starts_at.isoformat()} is in the past")
+    if starts_at > now + MAX_AHEAD:
+        raise Invalid("starts_at", "starts_at is more than two years ahead")
+    if not 0 < duration_s <= MAX_DURATION_S:
+        raise Invalid("duration_s", f"duration_s={duration_s:g} is outside (0, {MAX_DURATION_S:g}] s")
     if plan_version.plan.patient_id != patient.id:
         raise Invalid("plan_version", "the plan version belongs to another patient")
     if plan_version.status not in ("active", "superseded"):

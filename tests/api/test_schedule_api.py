@@ -55,10 +55,13 @@ def test_list_by_day_station_and_patient(api: Api) -> None:
     _book(api, p1["id"], plan1["id"], "2026-03-02T09:00:00Z")
     _book(api, p2["id"], plan2["id"], "2026-03-02T09:00:00Z", station="st-2")
     _book(api, p1["id"], plan1["id"], "2026-03-03T09:00:00Z")
-    get = lambda q: [
-        (s["patient_id"], s["station"], s["starts_at"][:10])  # noqa: E731
-        for s in api.as_("alice", "GET", f"/api/schedule{q}").json()
-    ]
+
+    def get(q: str) -> list[tuple]:
+        return [
+            (s["patient_id"], s["station"], s["starts_at"][:10])
+            for s in api.as_("alice", "GET", f"/api/schedule{q}").json()
+        ]
+
     assert len(get("")) == 3
     assert get("?day=2026-03-02") == [(p1["id"], "st-1", "2026-03-02"), (p2["id"], "st-2", "2026-03-02")]
     assert get("?station=st-2") == [(p2["id"], "st-2", "2026-03-02")]
