@@ -77,7 +77,9 @@ def progress(session: Session, patient: Patient, now: dt.datetime) -> dict[str, 
             }
         )
     measured = [s for s in sessions if s["status"] in MEASURED and s["range_max_deg"] is not None]
-    ranges = [s["range_max_deg"] - s["range_min_deg"] for s in measured]
+    # range progression: sessions that ran their plan to the end (a stopped run covers only part of it)
+    full = [s for s in measured if s["status"] == "completed"]
+    ranges = [s["range_max_deg"] - s["range_min_deg"] for s in full]
     scheduled_past = (
         session.scalar(
             select(func.count())
