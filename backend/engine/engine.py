@@ -18,6 +18,7 @@ import contextlib
 import logging
 import os
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -45,6 +46,7 @@ from backend.engine.types import Alarm, EngineSnapshot, SessionOutcome
 log = logging.getLogger("rehab.engine")
 
 RT_PRIORITY = 80
+PY_DRIVER_SWITCH_INTERVAL_S = 2e-4
 
 
 def try_realtime(priority: int = RT_PRIORITY) -> dict[str, Any]:
@@ -172,13 +174,18 @@ class Engine:
                 "reason": "disabled by REHAB_REALTIME_PRIORITY=false",
             }
         self.realtime["loop_mode"] = self.host.loop_mode
+        if not self.host.compiled:
+            # the Python driver needs the GIL every period: ask other threads to hand it over sooner
+            sys.setswitchinterval(min(sys.getswitchinterval(), PY_DRIVER_SWITCH_INTERVAL_S))
+        self.realtime["gil_switch_interval_s"] = sys.getswitchinterval()
         self._ready.set()
         host = self.host
-        chunk = max(1, self.rate_hz // 10)
+        # The compiled driver returns only on an action (always vented) or on shutdown (a mailbox
+        # command), so a running session never waits for the GIL; the Python driver checks every period.
+        chunk = 1 << 62 if host.compiled else max(1, self.rate_hz // 10)
         try:
             while not host.shutdown and not self._stop.is_set():
                 host.run_periods(chunk)
-            # a last few periods so the shutdown/vent is recorded
         except BaseException as exc:  # noqa: BLE001 - the loop must end vented whatever happened
             self._error = exc
             log.exception("engine loop failed")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import queue
 import threading
 from collections import deque
@@ -44,7 +45,10 @@ _LIVE_IDX = [CHANNELS.index(f) for f in LIVE_FIELDS]
 
 
 def live_sample(row: np.ndarray, run_id: str | None) -> dict[str, Any]:
-    d: dict[str, Any] = {f: float(row[i]) for f, i in zip(LIVE_FIELDS, _LIVE_IDX, strict=True)}
+    d: dict[str, Any] = {}
+    for f, i in zip(LIVE_FIELDS, _LIVE_IDX, strict=True):
+        v = float(row[i])
+        d[f] = v if math.isfinite(v) else None  # JSON has no NaN
     d["state"] = STATE_NAMES[int(d["state"])]
     d["flags"] = int(d["flags"])
     d["run_id"] = run_id

@@ -1,0 +1,326 @@
+"""Live-engine endpoints: ``GET /api/engine``, stops, re-arm, heartbeat, a demo run on the simulated arm,
+and the live stream ``WS /api/live``.
+
+Bad input answers 4xx naming the field (422), a command the engine's state does not allow answers 409,
+an engine that is not taking commands 503; never a 500.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import json
+import math
+import time
+from typing import Any
+from urllib.parse import urlsplit
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict, Field
+
+router = APIRouter(prefix="/api", tags=["engine"])
+
+MAX_RUN_ID = 64
+
+
+def _engine(request: Request) -> Any:
+    engine = getattr(request.app.state, "engine", None)
+    if engine is None:
+        raise HTTPException(
+            503, detail=[{"loc": ["engine"], "msg": "no engine runs in this server", "type": "unavailable"}]
+        )
+    return engine
+
+
+def _err(status: int, field: str, msg: str, typ: str = "value_error") -> JSONResponse:
+    return JSONResponse(
+        status_code=status, content={"detail": [{"loc": ["body", field], "msg": msg, "type": typ}]}
+    )
+
+
+def _jsonable(v: Any) -> Any:
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return {f.name: _jsonable(getattr(v, f.name)) for f in dataclasses.fields(v)}
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return [_jsonable(x) for x in v.tolist()]
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def snapshot_json(engine: Any) -> dict[str, Any]:
+    return _jsonable(engine.snapshot())
+
+
+def _submit(engine: Any, cmd: Any) -> None:
+    from backend.engine import EngineBusy
+
+    try:
+        engine.submit(cmd)
+    except EngineBusy as exc:
+        raise HTTPException(503, detail=[{"loc": ["engine"], "msg": str(exc), "type": "busy"}]) from None
+
+
+# -- schemas ---------------------------------------------------------------------------------------------
+
+
+class LimitsIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    theta_min_deg: float = Field(0.0, ge=-30.0, le=150.0)
+    theta_max_deg: float = Field(40.0, ge=-30.0, le=150.0)
+    speed_limit_deg_s: float = Field(120.0, ge=1.0, le=600.0)
+    p_max_bar: float = Field(6.0, ge=0.0, le=6.0)
+    tracking_error_max_deg: float = Field(10.0, ge=0.5, le=45.0)
+
+
+class DemoRunIn(BaseModel):
+    """A plan on the simulated arm: a paper preset by name, or a plan in the wire format (``Sequence.to_dict``)."""
+
+    model_config = ConfigDict(extra="forbid")
+    preset: str | None = Field(
+        None, max_length=64, description="a name from control_core.trajectories.paper_trajectories()"
+    )
+    plan: dict[str, Any] | None = Field(
+        None, description="a Sequence in wire form: {'blocks': [...], 'start_deg': ...}"
+    )
+    limits: LimitsIn = Field(default_factory=LimitsIn)
+    run_id: str | None = Field(None, min_length=1, max_length=MAX_RUN_ID, pattern=r"^[A-Za-z0-9_.:\-]+$")
+
+
+class EStopIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    source: str = Field("api", max_length=16)
+
+
+class StopIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    reason: str = Field("clinician", max_length=16)
+
+
+class RearmIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    user: str = Field(..., min_length=1, max_length=128)
+
+
+class Accepted(BaseModel):
+    accepted: bool = True
+    command: str
+    submitted_ns: int = Field(description="CLOCK_MONOTONIC time the command was queued [ns]")
+
+
+def _accepted(name: str, t_ns: int) -> dict[str, Any]:
+    return {"accepted": True, "command": name, "submitted_ns": t_ns}
+
+
+# -- routes ----------------------------------------------------------------------------------------------
+
+
+@router.get("/engine")
+def get_engine(request: Request) -> dict[str, Any]:
+    """State, arm, rate, loop mode (and whether real-time priority was granted), timing, trip, alarms."""
+    out = snapshot_json(_engine(request))
+    view = getattr(request.app.state, "viewer", None)
+    out["viewer"] = (
+        {"host": view.host, "port": view.port, "frames": view.frames} if view is not None else None
+    )
+    return out
+
+
+@router.post("/engine/estop", status_code=202, response_model=Accepted)
+def estop(request: Request, body: EStopIn | None = None) -> Any:
+    """Emergency stop (any state): vents within 2 periods of reaching the loop and latches a fault."""
+    from backend.engine.commands import EStop
+
+    engine = _engine(request)
+    source = body.source if body else "api"
+    try:
+        cmd = EStop(source)
+    except ValueError as exc:
+        return _err(422, "source", str(exc))
+    t = time.monotonic_ns()
+    _submit(engine, cmd)
+    return _accepted("estop", t)
+
+
+@router.post("/engine/stop", status_code=202, response_model=Accepted)
+def stop(request: Request, body: StopIn | None = None) -> Any:
+    """Stop the current run (vents; the run ends as ``stopped``)."""
+    from backend.engine.commands import Stop
+
+    engine = _engine(request)
+    try:
+        cmd = Stop(body.reason if body else "clinician")
+    except ValueError as exc:
+        return _err(422, "reason", str(exc))
+    t = time.monotonic_ns()
+    _submit(engine, cmd)
+    return _accepted("stop", t)
+
+
+@router.post("/engine/rearm", status_code=202, response_model=Accepted)
+def rearm(request: Request, body: RearmIn) -> Any:
+    """Clear a latched fault (the arm stays vented; motion needs a new plan and a new start, STOP-3)."""
+    from backend.engine.commands import Rearm
+
+    engine = _engine(request)
+    state = engine.snapshot().state
+    if state != "fault":
+        return _err(409, "state", f"the engine is {state}: only a fault is re-armed", "conflict")
+    t = time.monotonic_ns()
+    _submit(engine, Rearm(body.user))
+    return _accepted("rearm", t)
+
+
+@router.post("/engine/heartbeat", status_code=202, response_model=Accepted)
+def heartbeat(request: Request) -> Any:
+    """The supervising dashboard is alive (WDG-4: a running session stops when these stop)."""
+    from backend.engine.commands import Heartbeat
+
+    t = time.monotonic_ns()
+    _submit(_engine(request), Heartbeat())
+    return _accepted("heartbeat", t)
+
+
+@router.post("/engine/pause", status_code=202, response_model=Accepted)
+def pause(request: Request) -> Any:
+    from backend.engine.commands import Pause
+
+    engine = _engine(request)
+    if engine.snapshot().state != "running":
+        return _err(409, "state", "only a running session is paused", "conflict")
+    t = time.monotonic_ns()
+    _submit(engine, Pause())
+    return _accepted("pause", t)
+
+
+@router.post("/engine/resume", status_code=202, response_model=Accepted)
+def resume(request: Request) -> Any:
+    from backend.engine.commands import Resume
+
+    engine = _engine(request)
+    if engine.snapshot().state != "paused":
+        return _err(409, "state", "only a paused session is resumed", "conflict")
+    t = time.monotonic_ns()
+    _submit(engine, Resume())
+    return _accepted("resume", t)
+
+
+@router.get("/engine/presets")
+def presets() -> dict[str, Any]:
+    from control_core.trajectories import paper_trajectories
+
+    return {name: seq.to_dict() for name, seq in paper_trajectories().items()}
+
+
+@router.post("/engine/demo-run", status_code=202)
+def demo_run(request: Request, body: DemoRunIn) -> Any:
+    """Start a plan on the simulated arm (usable without the clinical API): a preset or a wire-form plan."""
+    from backend.engine import PatientLimits
+    from backend.engine.commands import LoadPlan, Start
+    from control_core.trajectories import paper_trajectories, sequence_from_dict
+
+    engine = _engine(request)
+    if engine.arm_name != "sim":
+        return _err(
+            409, "arm", f"demo runs use the simulated arm; this engine drives {engine.arm_name!r}", "conflict"
+        )
+    if (body.preset is None) == (body.plan is None):
+        return _err(422, "plan", "give exactly one of 'preset' and 'plan'")
+    if body.preset is not None:
+        named = paper_trajectories()
+        if body.preset not in named:
+            return _err(422, "preset", f"unknown preset {body.preset!r}; known: {', '.join(sorted(named))}")
+        seq = named[body.preset]
+    else:
+        try:
+            seq = sequence_from_dict(body.plan)
+        except (ValueError, TypeError) as exc:
+            return _err(422, "plan", str(exc))
+    try:
+        limits = PatientLimits(**body.limits.model_dump())
+    except ValueError as exc:
+        return _err(422, "limits", str(exc))
+    state = engine.snapshot().state
+    if state not in ("idle", "armed"):
+        return _err(409, "state", f"the engine is {state}: stop or re-arm it first", "conflict")
+    run_id = body.run_id or f"demo-{time.strftime('%Y%m%dT%H%M%S')}-{time.monotonic_ns() % 10_000:04d}"
+    try:
+        _submit(engine, LoadPlan(run_id, seq, limits))
+    except ValueError as exc:
+        return _err(422, "plan", str(exc))
+    _submit(engine, Start())
+    return {"accepted": True, "run_id": run_id, "duration_s": float(getattr(seq, "duration_s", 0.0))}
+
+
+# -- live stream -----------------------------------------------------------------------------------------
+
+
+def origin_allowed(origin: str | None, host_header: str | None) -> bool:
+    """Browsers send Origin: it must name this server (same host:port); non-browser clients send none."""
+    if origin is None:
+        return True
+    try:
+        o = urlsplit(origin)
+    except ValueError:
+        return False
+    if o.scheme not in ("http", "https") or not o.netloc:
+        return False
+    return host_header is not None and o.netloc.lower() == host_header.lower()
+
+
+@router.websocket("/live")
+async def live(ws: WebSocket) -> None:
+    """Live samples (JSON lists of samples, >= 50 per second). Send {"type": "heartbeat"} to supervise."""
+    engine = getattr(ws.app.state, "engine", None)
+    if not origin_allowed(ws.headers.get("origin"), ws.headers.get("host")):
+        await ws.close(code=1008, reason="origin not allowed")
+        return
+    if engine is None:
+        await ws.close(code=1013, reason="no engine")
+        return
+    await ws.accept()
+    sub = engine.live.subscribe(maxlen=16, loop=asyncio.get_running_loop())
+    receiver = asyncio.create_task(_receive(ws, engine))
+    try:
+        while not receiver.done():
+            batch = await sub.next_batch(timeout=1.0)
+            if batch:
+                await ws.send_text(json.dumps({"type": "samples", "samples": batch}, allow_nan=False))
+    except (WebSocketDisconnect, RuntimeError, ValueError):
+        pass
+    finally:
+        sub.close()
+        receiver.cancel()
+        with contextlib.suppress(BaseException):
+            await receiver
+
+
+async def _receive(ws: WebSocket, engine: Any) -> None:
+    from backend.engine.commands import EStop, Heartbeat
+
+    while True:
+        try:
+            text = await ws.receive_text()
+        except (WebSocketDisconnect, RuntimeError):
+            return
+        try:
+            msg = json.loads(text)
+            kind = msg.get("type") if isinstance(msg, dict) else None
+        except ValueError:
+            kind = None
+        try:
+            if kind == "heartbeat":
+                engine.submit(Heartbeat())
+            elif kind == "estop":
+                engine.submit(EStop("dashboard"))
+        except Exception:  # noqa: BLE001 - a client message never ends the stream
+            pass

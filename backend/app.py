@@ -1,0 +1,107 @@
+"""The FastAPI app factory. ``create_app(settings)`` builds the app; nothing is created at import time.
+
+The lifespan starts, in order, the database (clinical data layer), the engine (arm + loop thread), the
+telemetry writer and the viser view, and stops them in reverse (docs/architecture.md, App factory).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import AsyncIterator, Callable
+from typing import Any
+
+from fastapi import FastAPI
+from starlette.concurrency import run_in_threadpool
+
+from backend.settings import Settings
+
+log = logging.getLogger("rehab.app")
+
+
+def make_arm_factory(settings: Settings) -> Callable[[], Any]:
+    """``sim`` -> the simulated arm; ``udp://HOST:PORT`` -> the networked device."""
+    rate = int(settings.control_rate_hz)
+    if settings.arm == "sim":
+
+        def sim() -> Any:
+            from backend.arms.simulated import SimulatedArm
+
+            return SimulatedArm(control_dt_s=1.0 / rate)
+
+        return sim
+    host, _, port = settings.arm[len("udp://") :].rpartition(":")
+
+    def udp() -> Any:
+        from backend.arms.network import NetworkArm
+
+        return NetworkArm(host.strip("[]"), int(port), rate_hz=rate)
+
+    return udp
+
+
+def create_app(
+    settings: Settings,
+    *,
+    engine_factory: Callable[[Settings], Any] | None = None,
+    clinical: bool = True,
+    viewer: bool | None = None,
+) -> FastAPI:
+    """Build the app. ``engine_factory`` replaces the engine (tests); ``clinical=False`` leaves out the
+    database and the clinical routers; ``viewer`` overrides whether viser starts (default: viser_port > 0)."""
+    from backend.api import engine as engine_api
+
+    want_viewer = settings.viser_port > 0 if viewer is None else viewer
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        stack = contextlib.ExitStack()
+        try:
+            # ---- 1. database (clinical data layer, issue 4) -------------------------------------------
+            if clinical:
+                from backend.api import clinical as clinical_wiring
+
+                await run_in_threadpool(clinical_wiring.start_database, app, settings)
+                stack.callback(clinical_wiring.stop_database, app)
+            # ---- end clinical section ------------------------------------------------------------------
+            # ---- 2. the engine: arm + loop thread -----------------------------------------------------
+            engine = (engine_factory or _default_engine)(settings)
+            await run_in_threadpool(engine.start)
+            app.state.engine = engine
+            stack.callback(engine.stop)
+            # ---- 3. telemetry writer (clinical data layer, issue 4) -----------------------------------
+            if clinical:
+                clinical_wiring.attach_engine(app, engine)
+                stack.callback(clinical_wiring.detach_engine, app)
+            # ---- end clinical section ------------------------------------------------------------------
+            # ---- 4. the viser view -----------------------------------------------------------------
+            app.state.viewer = None
+            if want_viewer:
+                from backend.viewer import Viewer
+
+                view = Viewer(engine, host=settings.host, port=settings.viser_port)
+                await run_in_threadpool(view.start)
+                app.state.viewer = view
+                stack.callback(view.stop)
+            yield
+        finally:
+            await run_in_threadpool(stack.close)  # reverse order; joins threads, frees ports
+            app.state.engine = None
+
+    app = FastAPI(title="rehab-pam", version="0.1.0", lifespan=lifespan)
+    app.state.settings = settings
+    app.state.engine = None
+    app.include_router(engine_api.router)
+    # ---- clinical routers and error handlers (issue 4) ---------------------------------------------------
+    if clinical:
+        from backend.api import clinical as clinical_wiring
+
+        clinical_wiring.install(app)
+    # ---- end clinical section ------------------------------------------------------------------------
+    return app
+
+
+def _default_engine(settings: Settings) -> Any:
+    from backend.engine.engine import Engine
+
+    return Engine(settings, make_arm_factory(settings))

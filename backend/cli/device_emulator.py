@@ -1,0 +1,69 @@
+"""``rehab device-emulator --port P``: a simulated valve/sensor board speaking the UDP device protocol.
+
+It vents both muscles by itself when no valid command frame arrives for 50 ms (WDG-2, cannot be disabled).
+Events (bound port, watchdog vents) are printed as JSON lines on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+
+
+def _fraction(text: str) -> float:
+    v = float(text)
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text} is outside [0, 1]")
+    return v
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "device-emulator",
+        help="run a simulated device board (UDP protocol, 50 ms watchdog)",
+        description=__doc__,
+    )
+    p.add_argument("--port", type=int, required=True, help="UDP port to bind (0: any free port, printed)")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback)")
+    p.add_argument("--rate", type=float, default=1000.0, help="device rate [Hz] (default 1000)")
+    p.add_argument("--loss", type=_fraction, default=0.0, help="fraction of sent frames lost")
+    p.add_argument("--rx-loss", type=_fraction, default=0.0, help="fraction of received frames lost")
+    p.add_argument("--latency-ms", type=float, default=0.0, help="added latency of sent frames [ms]")
+    p.add_argument("--duplicate", type=_fraction, default=0.0, help="fraction of sent frames duplicated")
+    p.add_argument(
+        "--corrupt", type=_fraction, default=0.0, help="fraction of sent frames with a flipped bit"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the fault injection")
+    p.add_argument(
+        "--seconds", type=float, default=None, help="stop after this long (default: run until killed)"
+    )
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from backend.arms.emulator import DeviceEmulator, json_events
+
+    if not 0 <= args.port <= 65535:
+        raise ValueError(f"--port={args.port} is outside [0, 65535]")
+    emit = json_events()
+    dev = DeviceEmulator(
+        args.rate,
+        loss=args.loss,
+        rx_loss=args.rx_loss,
+        latency_s=args.latency_ms / 1e3,
+        duplicate=args.duplicate,
+        corrupt=args.corrupt,
+        seed=args.seed,
+        on_event=emit,
+    )
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    if args.seconds is not None:
+        threading.Timer(args.seconds, stop.set).start()
+    try:
+        dev.serve(args.port, args.host, stop, ready=lambda port: emit({"event": "listening", "port": port}))
+    except KeyboardInterrupt:
+        pass
+    emit({"event": "stopped", **dev.stats})
+    return 0

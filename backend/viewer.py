@@ -1,0 +1,251 @@
+"""The 3D view (viser): the arm, both muscles as tubes, a ghost of the desired pose, readouts.
+
+- Bound to loopback by default; viser silently moves to the next port when one is taken, so the port
+  actually bound is read back (``Viewer.port``) and reported by ``GET /api/engine`` and ``rehab serve``.
+- Updated at ~30 Hz by its own thread from the engine's live stream (a latest-wins subscription): it never
+  touches the loop thread or its arrays.
+- GUI callbacks run on viser's thread pool: they only post commands (the e-stop button) or start a preview.
+- With no session running, "Preview" plays a plan back on the simulated arm: an offline run of the same
+  engine code (``run_plan_offline``), shown in real time.
+
+Geometry (x forward, z up, elbow at the origin): the upper arm goes up, the forearm hangs down at θ = 0
+and rotates forward with θ. The biceps runs from the upper arm (d1 in front, d5 above the joint) to the
+forearm (d2 in front, d6 along it); the triceps from the back of the upper arm (d4 behind, d7 above) to
+the elbow's pulley of radius d3. Tube length is the muscle's length, its radius grows with contraction
+(the braid shortens and bulges) and its colour goes from blue (vented) to red (6 bar).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("rehab.viewer")
+
+FOREARM_M = 0.30
+UPPER_ARM_M = 0.30
+P_FULL_BAR = 6.0
+
+
+def pressure_rgb(p_bar: float | None) -> tuple[int, int, int]:
+    """Blue (0 bar) -> red (6 bar)."""
+    s = 0.0 if p_bar is None or not math.isfinite(p_bar) else min(max(p_bar / P_FULL_BAR, 0.0), 1.0)
+    return (int(40 + 215 * s), int(90 * (1 - s) + 40), int(255 * (1 - s)))
+
+
+def quat_z_to(v: np.ndarray) -> tuple[float, float, float, float]:
+    """wxyz quaternion turning +z onto the direction ``v``."""
+    v = v / (np.linalg.norm(v) + 1e-12)
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(np.dot(z, v))
+    if c < -0.999999:
+        return (0.0, 1.0, 0.0, 0.0)
+    axis = np.cross(z, v)
+    w = 1.0 + c
+    q = np.array([w, axis[0], axis[1], axis[2]])
+    q /= np.linalg.norm(q)
+    return (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+
+
+class ArmGeometry:
+    def __init__(self, elbow: Any = None):
+        if elbow is None:
+            from control_core.elbow import ElbowParams
+
+            elbow = ElbowParams()
+        self.e = elbow
+
+    def forearm_dir(self, theta_deg: float) -> np.ndarray:
+        th = math.radians(theta_deg)
+        return np.array([math.sin(th), 0.0, -math.cos(th)])
+
+    def points(self, theta_deg: float) -> dict[str, np.ndarray]:
+        e = self.e
+        f = self.forearm_dir(theta_deg)
+        n = np.array([-f[2], 0.0, f[0]])  # forearm's forward normal
+        th = math.radians(theta_deg)
+        return {
+            "n1": np.array([e.d1_m, 0.0, e.d5_m]),
+            "n2": f * e.d6_m + n * e.d2_m,
+            "n3": np.array([-e.d4_m, 0.0, e.d7_m]),
+            "n4": np.array([-e.d3_m * math.cos(th), 0.0, -e.d3_m * math.sin(th)]),
+            "hand": f * FOREARM_M,
+        }
+
+
+class Viewer:
+    def __init__(self, engine: Any, host: str = "127.0.0.1", port: int = 8080, rate_hz: float = 30.0):
+        self.engine = engine
+        self.host = host
+        self.requested_port = port
+        self.port: int | None = None
+        self.rate_hz = rate_hz
+        self.server: Any = None
+        self.geometry = ArmGeometry(getattr(getattr(engine, "plant_params", None), "elbow", None))
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._preview: list[dict[str, float]] | None = None
+        self._preview_t0 = 0.0
+        self.frames = 0
+        self.h: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        import viser
+
+        self.server = viser.ViserServer(
+            host=self.host, port=self.requested_port, label="rehab-pam", verbose=False
+        )
+        self.port = int(self.server.get_port())
+        if self.port != self.requested_port:
+            log.warning("viser port %d was taken; bound %d", self.requested_port, self.port)
+        self._build()
+        self._sub = self.engine.live.subscribe(maxlen=4)
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="rehab-viewer", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+        with contextlib.suppress(Exception):
+            self._sub.close()
+        if self.server is not None:
+            with contextlib.suppress(Exception):
+                self.server.stop()
+            self.server = None
+
+    # ------------------------------------------------------------------ scene
+    def _build(self) -> None:
+        sc = self.server.scene
+        h = self.h
+        sc.add_grid("/grid", width=1.0, height=1.0, position=(0.0, 0.0, -0.35))
+        h["upper"] = sc.add_cylinder(
+            "/arm/upper",
+            radius=1.0,
+            height=1.0,
+            color=(200, 200, 210),
+            scale=(0.012, 0.012, UPPER_ARM_M),
+            position=(0.0, 0.0, UPPER_ARM_M / 2),
+        )
+        h["joint"] = sc.add_icosphere("/arm/elbow", radius=0.018, color=(120, 120, 130))
+        h["fore"] = sc.add_cylinder("/arm/forearm", radius=1.0, height=1.0, color=(220, 220, 230))
+        h["ghost"] = sc.add_cylinder("/arm/ghost", radius=1.0, height=1.0, color=(80, 220, 120), opacity=0.35)
+        h["bic"] = sc.add_cylinder("/muscles/biceps", radius=1.0, height=1.0, color=pressure_rgb(0))
+        h["tri"] = sc.add_cylinder("/muscles/triceps", radius=1.0, height=1.0, color=pressure_rgb(0))
+        gui = self.server.gui
+        h["state"] = gui.add_markdown("**state**: -")
+        h["angle"] = gui.add_markdown("θ -, θd -")
+        h["press"] = gui.add_markdown("p1 -, p2 -")
+        h["estop"] = gui.add_button("E-STOP", color="red")
+        h["estop"].on_click(lambda _ev: self._estop())
+        try:
+            from control_core.trajectories import paper_trajectories
+
+            names = sorted(paper_trajectories())
+        except Exception:  # noqa: BLE001
+            names = []
+        if names:
+            h["preset"] = gui.add_dropdown("plan preview", options=names, initial_value=names[0])
+            h["preview"] = gui.add_button("Preview (simulated, no session)")
+            h["preview"].on_click(
+                lambda _ev: threading.Thread(target=self._make_preview, daemon=True).start()
+            )
+        self.pose(10.0, 10.0, 0.0, 0.0, 0.005, 0.02)
+
+    def _estop(self) -> None:  # a GUI callback only posts a command
+        from backend.engine.commands import EStop
+
+        with contextlib.suppress(Exception):
+            self.engine.submit(EStop("viewer"))
+
+    def _make_preview(self) -> None:
+        from backend.engine import PatientLimits, run_plan_offline
+        from control_core.trajectories import paper_trajectories
+
+        name = self.h["preset"].value
+        seq = paper_trajectories()[name]
+        lo, hi = seq.range_deg if hasattr(seq, "range_deg") else (-10.0, 60.0)
+        try:
+            limits = PatientLimits(min(lo, 0.0) - 1, max(hi, 1.0) + 1, 600.0, 6.0, 45.0)
+            run = run_plan_offline(f"preview-{name}", seq, limits)
+        except Exception as exc:  # noqa: BLE001
+            self.h["state"].content = f"**preview failed**: {exc}"
+            return
+        frames = []
+        step = max(1, int(round(1000 / self.rate_hz)))
+        for c in run.chunks:
+            ch = c.channels
+            for i in range(0, len(c), step):
+                frames.append(
+                    {
+                        k: float(ch[k][i])
+                        for k in ("t_s", "theta_deg", "theta_d_deg", "x1_m", "x2_m", "p1_bar", "p2_bar")
+                    }
+                )
+        self._preview = frames
+        self._preview_t0 = time.monotonic()
+
+    def pose(self, theta: float, theta_d: float, p1: float, p2: float, x1: float, x2: float) -> None:
+        g = self.geometry
+        h = self.h
+        f = g.forearm_dir(theta)
+        h["fore"].position = tuple(f * FOREARM_M / 2)
+        h["fore"].wxyz = quat_z_to(f)
+        h["fore"].scale = (0.011, 0.011, FOREARM_M)
+        fd = g.forearm_dir(theta_d)
+        h["ghost"].position = tuple(fd * FOREARM_M / 2)
+        h["ghost"].wxyz = quat_z_to(fd)
+        h["ghost"].scale = (0.013, 0.013, FOREARM_M)
+        pts = g.points(theta)
+        for key, a, b, x, p in (("bic", "n1", "n2", x1, p1), ("tri", "n3", "n4", x2, p2)):
+            d = pts[b] - pts[a]
+            length = float(np.linalg.norm(d))
+            r = 0.006 * (1.0 + 8.0 * max(0.0, x if math.isfinite(x) else 0.0) / 0.2)
+            h[key].position = tuple((pts[a] + pts[b]) / 2)
+            h[key].wxyz = quat_z_to(d)
+            h[key].scale = (r, r, max(length, 1e-3))
+            h[key].color = pressure_rgb(p)
+
+    # ------------------------------------------------------------------ update thread
+    def _run(self) -> None:
+        period = 1.0 / self.rate_hz
+        while not self._stop.wait(period):
+            try:
+                self._frame()
+            except Exception:  # noqa: BLE001 - the view must never die on a bad sample
+                log.exception("viewer frame failed")
+
+    def _frame(self) -> None:
+        s = self._sub.latest()
+        live = s is not None and s.get("state") in ("running", "paused", "stopping")
+        if not live and self._preview:
+            i = int((time.monotonic() - self._preview_t0) * self.rate_hz)
+            if i >= len(self._preview):
+                self._preview = None
+            else:
+                s = dict(self._preview[i], state="preview")
+        if s is None:
+            return
+        num = lambda k: s.get(k) if isinstance(s.get(k), float) else float("nan")  # noqa: E731
+        th, thd = num("theta_deg"), num("theta_d_deg")
+        if not math.isfinite(th):
+            return
+        with self.server.atomic():
+            self.pose(
+                th, thd if math.isfinite(thd) else th, num("p1_bar"), num("p2_bar"), num("x1_m"), num("x2_m")
+            )
+            self.h["state"].content = f"**state**: {s.get('state')}" + (
+                f" · run {s['run_id']}" if s.get("run_id") else ""
+            )
+            self.h["angle"].content = f"θ {th:6.2f}° · θd {thd:6.2f}°"
+            self.h["press"].content = f"p1 {num('p1_bar'):4.2f} bar · p2 {num('p2_bar'):4.2f} bar"
+        self.frames += 1
