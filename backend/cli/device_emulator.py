@@ -7,6 +7,7 @@ Events (bound port, watchdog vents) are printed as JSON lines on stdout.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import threading
 
@@ -61,9 +62,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     if args.seconds is not None:
         threading.Timer(args.seconds, stop.set).start()
-    try:
+    with contextlib.suppress(KeyboardInterrupt):
         dev.serve(args.port, args.host, stop, ready=lambda port: emit({"event": "listening", "port": port}))
-    except KeyboardInterrupt:
-        pass
     emit({"event": "stopped", **dev.stats})
     return 0
