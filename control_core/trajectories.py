@@ -664,7 +664,7 @@ def block_from_dict(d: Any) -> Block:
     if not isinstance(d, dict):
         raise ValueError(f"a block must be a JSON object, got {type(d).__name__}")
     kind = d.get("kind")
-    if kind not in BLOCK_KINDS:
+    if not isinstance(kind, str) or kind not in BLOCK_KINDS:
         raise ValueError(f"kind={kind!r} is not a block kind; allowed: {', '.join(sorted(BLOCK_KINDS))}")
     cls = BLOCK_KINDS[kind]
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
@@ -930,7 +930,7 @@ def sequence_from_dict(d: Any) -> Sequence:
 def paper_trajectories() -> dict[str, Sequence]:
     """Named plans reproducing Chi et al. 2021 §5.2 (fig. 17); each starts and ends with a 1 s rest.
 
-    fig17a_trapezoid       2.6 Hz, 3.2 -> 25 deg, 10 cycles (peak speed ~360 deg/s)
+    fig17a_trapezoid       2.6 Hz, 3.2 -> 25 deg, 26 cycles (10 s; peak speed ~360 deg/s)
     fig17b_stepped_square  from 3 deg to 8, 12, 16, 20, 24 deg, 2 s holds, 60 deg/s ramps
     fig17c_convex_low      0.2 -> 16 deg, period 9 s, 3 cycles
     fig17d_convex_high     0.2 -> 16 deg, period 3.5 s, 6 cycles
@@ -942,7 +942,7 @@ def paper_trajectories() -> dict[str, Sequence]:
         return Sequence((Hold(angle, 1.0), block, Hold(angle, 1.0)))
 
     return {
-        "fig17a_trapezoid": rested(3.2, Trapezoid(3.2, 25.0, 2.6, cycles=10, ramp_fraction=0.25)),
+        "fig17a_trapezoid": rested(3.2, Trapezoid(3.2, 25.0, 2.6, cycles=26, ramp_fraction=0.25)),
         "fig17b_stepped_square": rested(3.0, SteppedSquare(3.0, (8.0, 12.0, 16.0, 20.0, 24.0), hold_s=2.0)),
         "fig17c_convex_low": rested(0.2, Convex(0.2, 16.0, 9.0, cycles=3, hold_fraction=0.25)),
         "fig17d_convex_high": rested(0.2, Convex(0.2, 16.0, 3.5, cycles=6, hold_fraction=0.25)),

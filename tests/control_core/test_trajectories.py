@@ -401,6 +401,7 @@ def test_ints_become_floats_so_round_trips_are_exact() -> None:
         ({"kind": "stepped_square", "low_deg": 0, "levels_deg": 5}, "levels_deg=5 must be a list of numbers"),
         ({"kind": "hold", "angle_deg": 1.0, "duration_s": -1.0}, "duration_s=-1.0 is outside"),
         ([1, 2], "must be a JSON object"),
+        ({"kind": ["hold"]}, r"kind=\['hold'\] is not a block kind"),
     ],
 )
 def test_block_from_dict_is_strict(d, msg: str) -> None:
