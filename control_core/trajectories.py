@@ -879,9 +879,13 @@ class Sequence:
                         raise ValueError(f"{where}: {label}={value:g} is outside {rng}")
             peak = _peak_speed(it.tab)
             if peak > vmax * (1.0 + 1e-9):
+                hint = (
+                    "ramps run at the lower speed_limit_deg_s of the two blocks they join"
+                    if it.is_ramp
+                    else f"block speed_limit_deg_s={it.speed_limit_deg_s:g}"
+                )
                 raise ValueError(
-                    f"{where}: peak speed {_fmt(peak)} deg/s exceeds the speed limit {vmax:g} deg/s "
-                    f"(block speed_limit_deg_s={it.speed_limit_deg_s:g})"
+                    f"{where}: peak speed {_fmt(peak)} deg/s exceeds the speed limit {vmax:g} deg/s ({hint})"
                 )
             if amax is not None:
                 acc = _peak_accel(it.tab)
