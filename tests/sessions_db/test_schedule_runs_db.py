@@ -1,0 +1,173 @@
+"""sessions_db.schedule / runs / outcomes / writer on SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+import datetime as dt
+import queue
+import threading
+
+import numpy as np
+import pytest
+from dbkit import NOW, load, setup_patient
+from sqlalchemy import func, select
+
+from sessions_db import runs
+from sessions_db.db import Database
+from sessions_db.errors import Conflict, Invalid
+from sessions_db.models import BlockMetric, SafetyEvent, ScheduledSession, SessionRun
+from sessions_db.outcomes import recover_interrupted
+from sessions_db.plans import active_version, build_sequence
+from sessions_db.schedule import create_scheduled, list_scheduled
+from sessions_db.writer import TelemetryWriter
+
+
+def _book(db: Database, ids: tuple[int, int, int], at: dt.datetime, station: str = "st-1") -> int:
+    with db.transaction() as s:
+        c, p, plan = load(s, *ids)
+        return create_scheduled(
+            s, c, p, active_version(s, plan), station=station, starts_at=at, duration_s=600, now=NOW
+        ).id
+
+
+def test_overlaps_refused_on_both_databases(db: Database) -> None:
+    a = setup_patient(db, code="A")
+    b = setup_patient(db, code="B")
+    _book(db, a, NOW + dt.timedelta(hours=1))
+    with pytest.raises(Conflict) as e:
+        _book(db, b, NOW + dt.timedelta(hours=1, minutes=5))
+    assert e.value.field == "station"
+    with pytest.raises(Conflict) as e:
+        _book(db, a, NOW + dt.timedelta(hours=1, minutes=9), station="st-2")
+    assert e.value.field == "patient_id"
+    _book(db, b, NOW + dt.timedelta(hours=1, minutes=10))
+    with pytest.raises(Invalid):
+        _book(db, b, NOW - dt.timedelta(hours=1))
+    with db.read_session() as s:
+        c, _, _ = load(s, *a)
+        assert len(list_scheduled(s, c)) == 2
+        assert len(list_scheduled(s, c, patient_id=a[1])) == 1
+
+
+def test_concurrent_bookings_of_one_slot_from_two_stations_one_wins(db: Database) -> None:
+    a = setup_patient(db, code="A")
+    b = setup_patient(db, code="B")
+    at = NOW + dt.timedelta(hours=2)
+    barrier = threading.Barrier(2)
+    results: list[str] = []
+
+    def book(ids: tuple[int, int, int]) -> None:
+        barrier.wait()
+        try:
+            _book(db, ids, at, station="shared")
+            results.append("ok")
+        except Conflict:
+            results.append("conflict")
+
+    threads = [threading.Thread(target=book, args=(x,)) for x in (a, b)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert sorted(results) == ["conflict", "ok"]
+    with db.read_session() as s:
+        assert s.scalar(select(func.count()).select_from(ScheduledSession)) == 1
+
+
+class _Outcome:
+    def __init__(self, run_id: str, status: str) -> None:
+        self.run_id, self.status = run_id, status
+        self.timing_summary = {"p99_us": float("nan"), "n": 3}
+        self.cmac_weights = np.ones((2, 3))
+        self.fault_record = None
+
+
+class _Chunk:
+    def __init__(self, run_id: str, t0: float, channels: dict) -> None:
+        self.run_id, self.t0_s, self.channels = run_id, t0, channels
+
+    def __len__(self) -> int:
+        return len(self.channels["t_s"])
+
+
+def _chunks(seq, run_id: str, seconds: float) -> list[_Chunk]:  # noqa: ANN001
+    out = []
+    for k in range(int(seconds)):
+        t = k + np.arange(1000) / 1000.0
+        thd, dthd, _ = seq.evaluate(t)
+        out.append(
+            _Chunk(
+                run_id,
+                float(k),
+                {
+                    "t_s": t,
+                    "theta_d_deg": thd,
+                    "theta_deg": thd + 0.1,
+                    "dtheta_d_deg_s": dthd,
+                    "p1_cmd_bar": np.full(1000, 1.0),
+                    "p2_cmd_bar": np.full(1000, 1.0),
+                    "plan_t_s": t,
+                },
+            )
+        )
+    return out
+
+
+def test_writer_drains_telemetry_then_applies_the_outcome(db: Database) -> None:
+    ids = setup_patient(db)
+    sid = _book(db, ids, NOW + dt.timedelta(hours=1))
+    with db.transaction() as s:
+        run = runs.start_run(s, None, s.get(ScheduledSession, sid), now=NOW)
+        run_id, blocks = run.id, active_version(s, s.get(type(load(s, *ids)[2]), ids[2])).blocks
+    seq = build_sequence(blocks)
+    source: queue.Queue = queue.Queue()
+    writer = TelemetryWriter(db, source, station="st-1", poll_s=0.02)
+    writer.start()
+    try:
+        for ch in _chunks(seq, str(run_id), 18):
+            source.put(ch)
+        source.put(_Chunk("not-a-run", 0.0, {"t_s": np.zeros(3)}))
+        writer.on_outcome(_Outcome(str(run_id), "completed"))
+        assert writer.flush(20.0)
+    finally:
+        writer.stop()
+    assert writer.chunks_written == 18 and writer.chunks_dropped == 1 and writer.errors == 0
+    with db.read_session() as s:
+        run = s.get(SessionRun, run_id)
+        assert run.status == "completed" and run.samples == 18_000
+        assert run.timing_summary == {"p99_us": None, "n": 3}  # non-finite -> null, JSON-safe on PostgreSQL
+        assert run.rmse_deg == pytest.approx(0.1, abs=1e-3)
+        assert (
+            s.scalar(select(func.count()).select_from(BlockMetric).where(BlockMetric.run_id == run_id)) == 2
+        )
+        tel = runs.load_telemetry(s, run_id)
+    assert tel["t_s"].size == 18_000 and np.all(np.diff(tel["t_s"]) > 0)
+
+
+def test_recover_interrupted_computes_metrics_from_saved_telemetry(db: Database) -> None:
+    ids = setup_patient(db)
+    sid = _book(db, ids, NOW + dt.timedelta(hours=1))
+    with db.transaction() as s:
+        run = runs.start_run(s, None, s.get(ScheduledSession, sid), now=NOW)
+        run_id = run.id
+        seq = build_sequence(active_version(s, load(s, *ids)[2]).blocks)
+        for k, ch in enumerate(_chunks(seq, str(run_id), 5)):
+            runs.add_telemetry(s, run_id, k, ch.t0_s, ch.channels)
+    with db.transaction() as s:
+        assert recover_interrupted(s, "st-1") == [run_id]
+    with db.read_session() as s:
+        run = s.get(SessionRun, run_id)
+        assert run.status == "interrupted" and run.samples == 5000 and run.rmse_deg is not None
+        assert s.scalar(select(SafetyEvent.kind).where(SafetyEvent.run_id == run_id)) == "interrupted"
+    with db.transaction() as s:
+        assert recover_interrupted(s, "st-1") == []  # idempotent
+
+
+def test_station_runs_one_session_at_a_time(db: Database) -> None:
+    a = setup_patient(db, code="A")
+    b = setup_patient(db, code="B")
+    s1 = _book(db, a, NOW + dt.timedelta(hours=1))
+    s2 = _book(db, b, NOW + dt.timedelta(hours=2))
+    with db.transaction() as s:
+        runs.start_run(s, None, s.get(ScheduledSession, s1), now=NOW)
+    with pytest.raises(Conflict), db.transaction() as s:
+        runs.start_run(s, None, s.get(ScheduledSession, s2), now=NOW)
