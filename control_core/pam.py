@@ -260,6 +260,26 @@ def maxwell_update_k(xh: np.ndarray, v: float, dt: float, pp: np.ndarray) -> Non
 
 
 @kernel
+def maxwell_factors_k(dt: float, pp: np.ndarray, out: np.ndarray) -> None:
+    """out[h] = exp(-a_h dt), out[MAX_ORDER + h] = (1 - exp(-a_h dt))/a_h with a_h = k_h/c_h: the exact
+    update factors of eq. 9 over a step of dt, computed once per control period instead of per substep."""
+    n = int(pp[P_N])
+    for h in range(n):
+        a = pp[P_KH + h] / pp[P_KH + MAX_ORDER + h]
+        e = math.exp(-a * dt)
+        out[h] = e
+        out[MAX_ORDER + h] = (1.0 - e) / a
+
+
+@kernel
+def maxwell_update_f_k(xh: np.ndarray, v: float, f: np.ndarray, pp: np.ndarray) -> None:
+    """:func:`maxwell_update_k` with precomputed factors ``f`` from :func:`maxwell_factors_k`."""
+    n = int(pp[P_N])
+    for h in range(n):
+        xh[h] = xh[h] * f[h] + v * f[MAX_ORDER + h]
+
+
+@kernel
 def pam_substep_k(s: np.ndarray, force_n: float, from_pressure: bool, dt: float, pp: np.ndarray) -> None:
     """One semi-implicit step of eq. 8-9 in place. ``s = [x, ẋ, x_1 … x_N]``.
 

@@ -53,8 +53,9 @@ from control_core.pam import (
     P_ZETA,
     PACKED_LEN,
     active_force_k,
+    maxwell_factors_k,
     maxwell_force_k,
-    maxwell_update_k,
+    maxwell_update_f_k,
 )
 from control_core.patient import (
     PATIENT_PACKED_LEN,
@@ -83,7 +84,7 @@ from control_core.sensors import (
     normal_k,
     pack_sensors,
 )
-from control_core.valves import VALVE_PACKED_LEN, ValveParams, pack_valves, valve_update_k
+from control_core.valves import V_TAU, VALVE_PACKED_LEN, ValveParams, pack_valves, valve_update_k
 
 # Offsets of the parts in the packed plant vector.
 PO_ELBOW = 0
@@ -101,6 +102,11 @@ S_TH, S_OM, S_P1, S_P2, S_T = 0, 1, 2, 3, 4
 S_XH1 = 5
 S_XH2 = S_XH1 + MAX_ORDER
 STATE_LEN = S_XH2 + MAX_ORDER
+
+# Per-period factors of the exact updates (Maxwell modules of both muscles, valve lag).
+F_TRI = 2 * MAX_ORDER
+F_VALVE = 4 * MAX_ORDER
+F_LEN = F_VALVE + 1
 
 # Sensor history (true θ, x1, x2 at the end of each step) for latency.
 HIST_LEN = 256
@@ -208,7 +214,14 @@ def patient_torque_k(th: float, om: float, target: float, ptv: np.ndarray) -> fl
 
 @kernel
 def _substep_k(
-    s: np.ndarray, p1_cmd: float, p2_cmd: float, h: float, tau_ext: float, target: float, pp: np.ndarray
+    f: np.ndarray,
+    s: np.ndarray,
+    p1_cmd: float,
+    p2_cmd: float,
+    h: float,
+    tau_ext: float,
+    target: float,
+    pp: np.ndarray,
 ) -> None:
     ev = pp[PO_ELBOW:PO_BIC]
     bic = pp[PO_BIC:PO_TRI]
@@ -239,11 +252,11 @@ def _substep_k(
     elif th_new < ev[E_THMIN]:
         th_new = ev[E_THMIN]
         om_new = max(om_new, 0.0)
-    maxwell_update_k(s[S_XH1:S_XH2], m1 * om_new, h, bic)
-    maxwell_update_k(s[S_XH2:STATE_LEN], m2 * om_new, h, tri)
+    maxwell_update_f_k(s[S_XH1:S_XH2], m1 * om_new, f[0:F_TRI], bic)
+    maxwell_update_f_k(s[S_XH2:STATE_LEN], m2 * om_new, f[F_TRI:F_VALVE], tri)
     vp = pp[PO_VALVE:PO_SENS]
-    s[S_P1] = valve_update_k(s[S_P1], p1_cmd, s[S_T], h, vp)
-    s[S_P2] = valve_update_k(s[S_P2], p2_cmd, s[S_T], h, vp)
+    s[S_P1] = valve_update_k(s[S_P1], p1_cmd, s[S_T], h, vp, f[F_VALVE])
+    s[S_P2] = valve_update_k(s[S_P2], p2_cmd, s[S_T], h, vp, f[F_VALVE])
     s[S_TH] = th_new
     s[S_OM] = om_new
     s[S_T] += h
@@ -262,8 +275,13 @@ def plant_step_kernel(
     if n < 1:
         n = 1
     h = dt / n
+    # exact-update factors depend only on h: once per period, not per substep
+    f = np.empty(F_LEN)
+    maxwell_factors_k(h, pp[PO_BIC:PO_TRI], f[0:F_TRI])
+    maxwell_factors_k(h, pp[PO_TRI:PO_VALVE], f[F_TRI:F_VALVE])
+    f[F_VALVE] = math.exp(-h / pp[PO_VALVE + V_TAU])
     for _ in range(n):
-        _substep_k(s, p1_cmd, p2_cmd, h, tau_ext, target, pp)
+        _substep_k(f, s, p1_cmd, p2_cmd, h, tau_ext, target, pp)
 
 
 @kernel

@@ -68,12 +68,17 @@ def pack_valves(v: ValveParams) -> np.ndarray:
 
 
 @kernel
-def valve_update_k(p: float, p_cmd: float, t: float, dt: float, vp: np.ndarray) -> float:
-    """Pressure after ``dt`` [bar] given the present pressure and the command (already clamped)."""
+def valve_update_k(
+    p: float, p_cmd: float, t: float, dt: float, vp: np.ndarray, lag_factor: float = -1.0
+) -> float:
+    """Pressure after ``dt`` [bar] given the present pressure and the command (already clamped).
+
+    ``lag_factor``: exp(-dt/tau) precomputed by the caller (negative: compute it here)."""
     supply = vp[V_SUPPLY]
     cmd = min(max(p_cmd, 0.0), supply)
     if vp[V_MODE] == 0.0:
-        return cmd + (p - cmd) * math.exp(-dt / vp[V_TAU])
+        e = lag_factor if lag_factor >= 0.0 else math.exp(-dt / vp[V_TAU])
+        return cmd + (p - cmd) * e
     # PWM: duty from the error, sampled at the start of each PWM period (phase from t).
     period = 1.0 / vp[V_PWM_HZ]
     phase = (t % period) / period

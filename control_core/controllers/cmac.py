@@ -33,18 +33,23 @@ class CMACConfig:
     sigma_scale: σ_i / q_i; eta: learning rate η; kp_eps [1/s²], kd_eps [1/s]: the filtered-error gains
     of eq. 34; deadzone: |ε| below which no learning [m/s²]; w_max: weight bound [bar]; acc_weight: the
     weight of ë in ε (eq. 34 has 1; the default 0 drops it because ë from motion capture is dominated by
-    noise at any useful bandwidth — docs/model.md, "CMAC filtered error")."""
+    noise at any useful bandwidth — docs/model.md, "CMAC filtered error"); preview_s: with reference
+    inputs, the output is read at the reference ``preview_s`` ahead while learning uses the present one,
+    so the error is credited to the command that caused it through the loop's delay [s]; eps_filter_hz:
+    first-order low-pass on ε before learning (0: off) [Hz]."""
 
     s_min: tuple[float, float]
     s_max: tuple[float, float]
     r: tuple[int, int] = (24, 24)
     sigma_scale: float = 1.0
-    eta: float = 2e-5
+    eta: float = 3e-5
     kp_eps: float = 400.0
     kd_eps: float = 40.0
     deadzone: float = 0.0
     w_max: float = 3.0
     acc_weight: float = 0.0
+    preview_s: float = 0.015
+    eps_filter_hz: float = 0.0
 
     def __post_init__(self) -> None:
         for i in range(2):
@@ -64,6 +69,10 @@ class CMACConfig:
         object.__setattr__(self, "deadzone", check_range("deadzone", self.deadzone, 0.0, 1e6, "m/s²"))
         object.__setattr__(self, "w_max", check_range("w_max", self.w_max, 1e-6, 100.0, "bar"))
         object.__setattr__(self, "acc_weight", check_range("acc_weight", self.acc_weight, 0.0, 1.0))
+        object.__setattr__(self, "preview_s", check_range("preview_s", self.preview_s, 0.0, 0.2, "s"))
+        object.__setattr__(
+            self, "eps_filter_hz", check_range("eps_filter_hz", self.eps_filter_hz, 0.0, 500.0, "Hz")
+        )
 
     @property
     def n(self) -> tuple[int, int]:
@@ -74,7 +83,7 @@ class CMACConfig:
         return self.n[0] * self.n[1]
 
     def packed(self) -> np.ndarray:
-        """[s0_min, q0, n0, s1_min, q1, n1, sigma_scale, eta, kp_eps, kd_eps, deadzone, w_max, acc_weight]."""
+        """[s0_min, q0, n0, s1_min, q1, n1, sigma_scale, eta, kp_eps, kd_eps, deadzone, w_max, acc_weight, preview_s]."""
         q0 = (self.s_max[0] - self.s_min[0]) / self.r[0]
         q1 = (self.s_max[1] - self.s_min[1]) / self.r[1]
         return np.array(
@@ -92,13 +101,17 @@ class CMACConfig:
                 self.deadzone,
                 self.w_max,
                 self.acc_weight,
+                self.preview_s,
+                self.eps_filter_hz,
             ]
         )
 
 
-C_S0, C_Q0, C_N0, C_S1, C_Q1, C_N1, C_SIG, C_ETA, C_KP, C_KD, C_DZ, C_WMAX, C_ACC = range(13)
-CMAC_PACKED_LEN = 13
-ACTIVE_MAX = (2 * WINDOW + 1) ** 2
+C_S0, C_Q0, C_N0, C_S1, C_Q1, C_N1, C_SIG, C_ETA, C_KP, C_KD, C_DZ, C_WMAX, C_ACC, C_PREV, C_EPSF = range(15)
+CMAC_PACKED_LEN = 15
+WINDOW_CELLS = (2 * WINDOW + 1) ** 2
+# Scratch a caller allocates for one muscle step: the fields at the input and at the previewed input.
+ACTIVE_MAX = 2 * WINDOW_CELLS
 
 
 def phi_dense(s: tuple[float, float], cfg: CMACConfig) -> np.ndarray:

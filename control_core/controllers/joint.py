@@ -29,9 +29,12 @@ from control_core._jit import kernel
 from control_core.controllers.cmac import (
     ACTIVE_MAX,
     C_ACC,
+    C_EPSF,
     C_KD,
     C_KP,
+    C_PREV,
     CMAC_PACKED_LEN,
+    WINDOW_CELLS,
     CMACConfig,
     cmac_active_k,
     cmac_predict_k,
@@ -68,7 +71,7 @@ def default_cmac(
     elbow: ElbowParams,
     muscle: int,
     inputs: str = "reference",
-    r: int = 24,
+    r: int = 16,
     margin: float = 0.15,
     speed_deg_s: float = 450.0,
     **kw: Any,
@@ -160,12 +163,12 @@ CP_BIC = CP_ELBOW + ELBOW_PACKED_LEN
 CP_TRI = CP_BIC + PACKED_LEN
 CP_LEN = CP_TRI + PACKED_LEN
 
-# controller state: reference governor, then 10 per muscle (6 PID + 4 filter)
+# controller state: reference governor, then 12 per muscle (6 PID + 4 differentiator + filtered ε + spare)
 CS_THR, CS_OMR, CS_ALR, CS_INIT = range(4)
 CS_M1 = 4
-CS_M2 = CS_M1 + 10
-CS_LEN = CS_M2 + 10
-M_XF, M_VF, M_AF, M_FINIT = 6, 7, 8, 9
+CS_M2 = CS_M1 + 12
+CS_LEN = CS_M2 + 12
+M_XF, M_VF, M_AF, M_FINIT, M_EPS = 6, 7, 8, 9, 10
 
 # output
 (O_P1, O_P2, O_UC1, O_UC2, O_UP1, O_UP2, O_X1D, O_X2D, O_THR, O_E1, O_E2) = range(11)
@@ -238,11 +241,27 @@ def muscle_step_k(
         u_pid = pid_step_k(q[0:6], gp, xd, x, dt, xd_dot, q[M_VF])
     u_c = 0.0
     if mode != 0:
-        s2 = xd if paper_inputs else xd_dot
-        k = cmac_active_k(x if paper_inputs else xd, s2, cv, idx, gbuf)
-        u_c = cmac_predict_k(w, idx, gbuf, k)
+        if paper_inputs:
+            k = cmac_active_k(x, xd, cv, idx, gbuf)
+            u_c = cmac_predict_k(w, idx, gbuf, k)
+        else:
+            k = cmac_active_k(xd, xd_dot, cv, idx, gbuf)
+            d = cv[C_PREV]
+            if d > 0.0:
+                ip = idx[WINDOW_CELLS:]
+                gpv = gbuf[WINDOW_CELLS:]
+                kp = cmac_active_k(xd + d * xd_dot + 0.5 * d * d * xd_ddot, xd_dot + d * xd_ddot, cv, ip, gpv)
+                u_c = cmac_predict_k(w, ip, gpv, kp)
+            else:
+                u_c = cmac_predict_k(w, idx, gbuf, k)
         if learn:
             eps = cv[C_ACC] * e_ddot + cv[C_KD] * e_dot + cv[C_KP] * e
+            if (
+                cv[C_EPSF] > 0.0
+            ):  # low-pass ε (ILC's Q-filter): harmonics the loop cannot follow are not learnt
+                a = dt / (1.0 / (2.0 * math.pi * cv[C_EPSF]) + dt)
+                q[M_EPS] += a * (eps - q[M_EPS])
+                eps = q[M_EPS]
             p = base + u_c + u_pid
             if not ((p >= pmax and eps > 0.0) or (p <= 0.0 and eps < 0.0)):
                 cmac_update_k(w, idx, gbuf, k, eps, fa, cv)

@@ -57,8 +57,12 @@ def test_pid_bumpless_manual_to_auto() -> None:
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(st.floats(-1e6, 1e6), st.floats(-1e6, 1e6)), min_size=1, max_size=50),
-       st.floats(0.1, 100), st.floats(0, 100), st.floats(0, 10))
+@given(
+    st.lists(st.tuples(st.floats(-1e6, 1e6), st.floats(-1e6, 1e6)), min_size=1, max_size=50),
+    st.floats(0.1, 100),
+    st.floats(0, 100),
+    st.floats(0, 10),
+)
 def test_pid_output_always_within_limits(seq, kp, ki, kd) -> None:
     pid = PID(PIDGains(kp=kp, ki=ki, kd=kd, out_min=-2.0, out_max=3.0))
     for sp, m in seq:

@@ -35,7 +35,9 @@ def test_eq5_law_of_cosines_matches_eq3(e: ElbowParams) -> None:
     a, b = math.hypot(e.d1_m, e.d5_m), math.hypot(e.d2_m, e.d6_m)
     th = math.radians(45.0)
     al = math.pi - math.atan(e.d1_m / e.d5_m) - math.atan(e.d2_m / e.d6_m) - th
-    assert biceps_length(th, e) == pytest.approx(math.sqrt(a * a + b * b - 2 * a * b * math.cos(al)), rel=1e-12)
+    assert biceps_length(th, e) == pytest.approx(
+        math.sqrt(a * a + b * b - 2 * a * b * math.cos(al)), rel=1e-12
+    )
 
 
 def test_eq2_triceps_length_and_contraction_signs(e: ElbowParams) -> None:
@@ -53,8 +55,9 @@ def test_contraction_stays_within_muscle_limits_over_device_range(e: ElbowParams
         assert np.all(x >= -m.stretch_max_m)
 
 
-@pytest.mark.parametrize(("field", "value"), [("d3_m", -0.01), ("inertia_kgm2", float("nan")),
-                                              ("theta_max_deg", -20.0)])
+@pytest.mark.parametrize(
+    ("field", "value"), [("d3_m", -0.01), ("inertia_kgm2", float("nan")), ("theta_max_deg", -20.0)]
+)
 def test_bad_elbow_parameter_names_the_field(field: str, value: float) -> None:
     with pytest.raises(ValueError, match=field):
         ElbowParams(**{field: value})

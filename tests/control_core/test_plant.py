@@ -107,8 +107,15 @@ def test_kernel_matches_solve_ivp_reference_without_friction() -> None:
 
 
 def test_sensor_latency_and_hold() -> None:
-    params = PlantParams(sensors=SensorParams(mocap_rate_hz=250.0, mocap_latency_s=0.004, angle_noise_deg=0.0,
-                                              length_noise_m=0.0, pressure_noise_bar=0.0))
+    params = PlantParams(
+        sensors=SensorParams(
+            mocap_rate_hz=250.0,
+            mocap_latency_s=0.004,
+            angle_noise_deg=0.0,
+            length_noise_m=0.0,
+            pressure_noise_bar=0.0,
+        )
+    )
     arm = ArmPlant(params)
     seen = []
     for _ in range(40):
