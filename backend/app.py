@@ -98,6 +98,9 @@ def create_app(
 
         clinical_wiring.install(app)
     # ---- end clinical section ------------------------------------------------------------------------
+    from backend import web  # the dashboard (issue 5): web/ at /, mounted after every API router
+
+    web.mount(app)
     return app
 
 

@@ -1,0 +1,153 @@
+// The engine link, one per page load (it survives navigation between pages): the live WebSocket
+// (/api/live) with the dashboard heartbeat (WDG-4), a poll of GET /api/engine for block, repetition,
+// timing, alarms and the 3D view's address, a ring buffer of the newest samples for the live plots, the
+// engine-to-page clock offset (for the sample-to-screen latency) and the E-STOP.
+import { call } from './api.js';
+
+export const HEARTBEAT_MS = 250; // well inside the engine's bound (REHAB_HEARTBEAT_TIMEOUT_S, default 2 s)
+const RING = 4096; // samples kept (about 80 s at the stream's 50 samples/s)
+const CHANNELS = ['t_s', 'theta_d_deg', 'theta_deg', 'p1_bar', 'p2_bar', 'p1_cmd_bar', 'p2_cmd_bar',
+  'u_cmac1_bar', 'u_cmac2_bar', 'u_pid1_bar', 'u_pid2_bar', 'lateness_us', 'plan_t_s'];
+
+class EngineLink {
+  constructor() {
+    this.ws = null;
+    this.wsUp = false;
+    this.engine = null; // last GET /api/engine
+    this.engineAt = 0;
+    this.latest = null; // newest live sample
+    this.state = 'unknown';
+    this.ring = Object.fromEntries(CHANNELS.map((c) => [c, new Float64Array(RING)]));
+    this.arrival = new Float64Array(RING); // performance.now() when each sample arrived
+    this.n = 0; // samples received (ring write index)
+    this.listeners = new Set();
+    this.offsetMs = null; // performance.now() - engine t_s * 1000
+    this.bestRtt = Infinity;
+    this.msgTimes = [];
+    this.heartbeats = 0;
+    this.started = false;
+    this.backoff = 250;
+  }
+
+  start() {
+    if (this.started) return;
+    this.started = true;
+    this.connect();
+    try {
+      this.worker = new Worker('js/tick-worker.js');
+      this.worker.onmessage = () => this.beat();
+      this.worker.postMessage({ period_ms: HEARTBEAT_MS });
+    } catch {
+      setInterval(() => this.beat(), HEARTBEAT_MS);
+    }
+    this.poll();
+    this.pollTimer = setInterval(() => this.poll(), 1000);
+  }
+
+  connect() {
+    const proto = location.protocol === 'https:' ? 'wss' : 'ws';
+    const ws = new WebSocket(`${proto}://${location.host}/api/live`);
+    this.ws = ws;
+    ws.onopen = () => { this.wsUp = true; this.backoff = 250; this.beat(); this.emit('link'); };
+    ws.onmessage = (ev) => this.onMessage(ev.data);
+    ws.onclose = () => {
+      this.wsUp = false;
+      this.emit('link');
+      setTimeout(() => this.connect(), this.backoff);
+      this.backoff = Math.min(this.backoff * 2, 4000);
+    };
+    ws.onerror = () => {}; // onclose follows and reconnects
+  }
+
+  beat() {
+    if (this.ws && this.wsUp) {
+      try { this.ws.send('{"type":"heartbeat"}'); this.heartbeats += 1; } catch { /* reconnecting */ }
+    }
+  }
+
+  onMessage(text) {
+    const now = performance.now();
+    let msg;
+    try { msg = JSON.parse(text); } catch { return; }
+    if (!msg || msg.type !== 'samples' || !Array.isArray(msg.samples)) return;
+    this.msgTimes.push(now);
+    while (this.msgTimes.length && this.msgTimes[0] < now - 2000) this.msgTimes.shift();
+    for (const s of msg.samples) {
+      const i = this.n % RING;
+      for (const c of CHANNELS) this.ring[c][i] = s[c] === null || s[c] === undefined ? NaN : s[c];
+      this.arrival[i] = now;
+      this.n += 1;
+      this.latest = s;
+    }
+    const st = this.latest && this.latest.state;
+    if (st && st !== this.state) {
+      const prev = this.state;
+      this.state = st;
+      this.emit('state', { prev, state: st });
+      this.poll();
+    }
+    this.emit('samples');
+  }
+
+  // The newest `count` samples of `channels` in time order, copied into `out` arrays (reused between frames).
+  window(count, channels, out) {
+    const n = Math.min(count, this.n, RING);
+    const start = this.n - n;
+    for (const c of channels) {
+      let a = out[c];
+      if (!a || a.length !== n) { a = new Array(n); out[c] = a; }
+      const src = this.ring[c];
+      for (let k = 0; k < n; k++) a[k] = src[(start + k) % RING];
+    }
+    return n;
+  }
+
+  sampleRate() { // live messages per second over the last 2 s
+    const t = this.msgTimes;
+    return t.length > 1 ? ((t.length - 1) * 1000) / (t[t.length - 1] - t[0]) : 0;
+  }
+
+  async poll() {
+    const t0 = performance.now();
+    try {
+      const e = await call('GET /api/engine');
+      const t1 = performance.now();
+      const rtt = t1 - t0;
+      // engine time at the answer ~ the request's midpoint; keep the estimate from the fastest round trip
+      if (typeof e.t_s === 'number' && (rtt <= this.bestRtt * 1.5 || this.offsetMs === null)) {
+        const off = (t0 + t1) / 2 - e.t_s * 1000;
+        if (rtt < this.bestRtt || this.offsetMs === null) { this.offsetMs = off; this.bestRtt = Math.max(rtt, 0.1); }
+      }
+      this.engine = e;
+      this.engineAt = t1;
+      if (!this.latest || !this.wsUp) {
+        if (e.state && e.state !== this.state) {
+          const prev = this.state; this.state = e.state; this.emit('state', { prev, state: e.state });
+        }
+      }
+      this.emit('engine');
+    } catch (err) {
+      this.engine = null;
+      this.emit('engine');
+    }
+  }
+
+  // Engine-sample time -> page time [ms] (null until the offset is known).
+  pageTime(t_s) { return this.offsetMs === null ? null : t_s * 1000 + this.offsetMs; }
+
+  async estop(source = 'dashboard') {
+    // both paths: the WebSocket (already open, no request set-up) and the REST endpoint (acknowledged)
+    if (this.ws && this.wsUp) { try { this.ws.send('{"type":"estop"}'); } catch { /* REST below */ } }
+    try {
+      await call('POST /api/engine/estop', { body: { source } });
+    } finally {
+      this.poll();
+    }
+  }
+
+  on(fn) { this.listeners.add(fn); return () => this.listeners.delete(fn); }
+  emit(kind, data) { for (const fn of [...this.listeners]) { try { fn(kind, data); } catch (e) { console.error(e); } } }
+}
+
+export const link = new EngineLink();
+export const MOVING = new Set(['running', 'paused', 'stopping']);

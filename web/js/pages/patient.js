@@ -1,0 +1,145 @@
+import { call, component } from '../api.js';
+import { h, badge, when, fmt, pct, toast } from '../dom.js';
+import { schemaField, showErrors } from '../forms.js';
+
+const DETAIL_KEYS = ['code', 'display_name', 'affected_side', 'notes'];
+const LIMIT_KEYS = ['theta_min_deg', 'theta_max_deg', 'speed_limit_deg_s', 'p_max_bar'];
+
+function patientForm(patient, ctx) {
+  const creating = !patient;
+  const comp = 'PatientCreate';
+  const required = new Set(component(comp).required || []);
+  const fields = {};
+  for (const k of [...DETAIL_KEYS, ...LIMIT_KEYS]) {
+    fields[k] = schemaField(comp, k, patient ? patient[k] : (k === 'affected_side' ? 'right' : undefined),
+      { required: required.has(k), hint: LIMIT_KEYS.includes(k) ? 'checked against the device\'s engineering caps' : '' });
+  }
+  const formErr = h('p', { class: 'formerr', role: 'alert' });
+  const save = h('button', { type: 'submit', class: 'primary' }, creating ? 'Create patient' : 'Save changes');
+  const form = h('form', { class: 'panel', novalidate: true, 'aria-labelledby': 'pt-details' },
+    h('h2', { id: 'pt-details' }, creating ? 'New patient' : 'Details and limits'),
+    h('div', { class: 'fields' }, DETAIL_KEYS.filter((k) => k !== 'notes').map((k) => fields[k])),
+    fields.notes,
+    h('h3', {}, 'Limits'),
+    h('div', { class: 'fields' }, LIMIT_KEYS.map((k) => fields[k])),
+    formErr, h('div', { class: 'row end' }, save));
+  form.addEventListener('submit', async (ev) => {
+    ev.preventDefault();
+    formErr.textContent = '';
+    const body = {};
+    for (const [k, w] of Object.entries(fields)) {
+      const v = w.get();
+      if (v !== undefined) body[k] = v;
+      else if (k === 'notes' && !creating) body[k] = '';
+    }
+    save.disabled = true;
+    try {
+      if (creating) {
+        const p = await call('POST /api/patients', { body });
+        toast(`Patient ${p.code} created.`);
+        ctx.navigate(`#/patient/${p.id}`);
+      } else {
+        const changes = {};
+        for (const [k, v] of Object.entries(body)) if (v !== patient[k]) changes[k] = v;
+        const p = await call('PATCH /api/patients/{patient_id}', { path: { patient_id: patient.id }, body: changes });
+        Object.assign(patient, p);
+        for (const w of Object.values(fields)) w.setError('');
+        toast('Saved.');
+      }
+    } catch (e) {
+      formErr.textContent = showErrors(e, fields).join(' ');
+    } finally { save.disabled = false; }
+  });
+  return form;
+}
+
+function blocksSummary(blocks) {
+  return blocks.map((b) => b.kind.replaceAll('_', ' ')).join(' → ');
+}
+
+function plansSection(patient, plans, ctx, rerender) {
+  const sec = h('section', { class: 'panel', 'aria-labelledby': 'pt-plans' },
+    h('div', { class: 'row' }, h('h2', { id: 'pt-plans' }, 'Plans'), h('span', { class: 'spacer' }),
+      h('a', { class: 'button primary', href: `#/plan/new/${patient.id}` }, 'New plan')));
+  if (!plans.length) sec.append(h('p', { class: 'muted' }, 'No plan yet.'));
+  for (const plan of plans) {
+    const proposed = plan.versions.filter((v) => v.status === 'proposed');
+    const out = h('p', { class: 'muted', role: 'status' });
+    const evaluate = h('button', { type: 'button', onclick: async () => {
+      try {
+        const d = await call('POST /api/plans/{plan_id}/progression', { path: { plan_id: plan.id } });
+        out.textContent = d.proposed ? `Proposed version ${d.proposed.version}: ${d.reason}` : d.reason;
+        if (d.proposed) rerender();
+      } catch (e) { out.textContent = e.message; }
+    } }, 'Evaluate progression now');
+    const decide = (v, accept) => async () => {
+      try {
+        const path = { plan_id: plan.id, version: v.version };
+        if (accept) await call('POST /api/plans/{plan_id}/versions/{version}/accept', { path });
+        else await call('POST /api/plans/{plan_id}/versions/{version}/reject', { path });
+        toast(accept ? `Version ${v.version} accepted: it is the active version now.` : `Version ${v.version} rejected.`);
+        rerender();
+      } catch (e) { out.textContent = e.message; }
+    };
+    sec.append(h('article', { class: 'block', 'data-plan': plan.id },
+      h('header', {}, h('h3', {}, plan.name), h('span', { class: 'muted' }, `active version ${plan.active_version ?? '–'}`),
+        h('a', { class: 'button', href: `#/plan/${plan.id}` }, 'Edit plan')),
+      proposed.map((v) => h('div', { class: 'panel proposal', 'data-proposal': v.version },
+        h('b', {}, `Progression proposal: version ${v.version}`), ' ', h('span', {}, v.note || ''),
+        h('p', { class: 'muted' }, blocksSummary(v.blocks)),
+        h('div', { class: 'row' },
+          h('button', { type: 'button', class: 'primary', onclick: decide(v, true) }, 'Accept proposal'),
+          h('a', { class: 'button', href: `#/plan/${plan.id}/from/${v.version}` }, 'Edit proposal'),
+          h('button', { type: 'button', class: 'danger', onclick: decide(v, false) }, 'Reject')))),
+      h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, 'Version'), h('th', {}, 'Status'), h('th', {}, 'Blocks'),
+        h('th', {}, 'Created'), h('th', {}, 'Note'))),
+      h('tbody', {}, [...plan.versions].reverse().map((v) => h('tr', {},
+        h('td', { class: 'num' }, `v${v.version}`), h('td', {}, badge(v.status)), h('td', {}, blocksSummary(v.blocks)),
+        h('td', {}, when(v.created_at)), h('td', {}, v.note))))),
+      h('div', { class: 'row' }, evaluate,
+        h('a', { class: 'button', href: `#/schedule?patient=${patient.id}&plan=${plan.id}` }, 'Schedule a session')), out));
+  }
+  return sec;
+}
+
+function historySection(runs) {
+  return h('section', { class: 'panel', 'aria-labelledby': 'pt-history' }, h('h2', { id: 'pt-history' }, 'Session history'),
+    runs.length ? h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, 'Started'), h('th', {}, 'Status'),
+      h('th', { class: 'num' }, 'Range [°]'), h('th', { class: 'num' }, 'RMSE [°]'), h('th', { class: 'num' }, 'Assistance'), h('th', {}, ''))),
+    h('tbody', {}, runs.map((r) => h('tr', { 'data-run': r.id },
+      h('td', {}, when(r.started_at)), h('td', {}, badge(r.status)),
+      h('td', { class: 'num' }, r.range_max_deg === null ? '–' : `${fmt(r.range_min_deg)}–${fmt(r.range_max_deg)}`),
+      h('td', { class: 'num' }, fmt(r.rmse_deg, 2)), h('td', { class: 'num' }, pct(r.assistance_share)),
+      h('td', {}, h('a', { href: `#/run/${r.id}` }, 'Summary'))))))
+      : h('p', { class: 'muted' }, 'No sessions yet.'));
+}
+
+function eventsSection(events) {
+  return h('section', { class: 'panel', 'aria-labelledby': 'pt-events' }, h('h2', { id: 'pt-events' }, 'Safety events'),
+    events.length ? h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, 'When'), h('th', {}, 'Priority'), h('th', {}, 'Cause'), h('th', {}, 'Acknowledged'))),
+      h('tbody', {}, events.map((e) => h('tr', {}, h('td', {}, when(e.at)), h('td', {}, e.priority), h('td', {}, `${e.cause_code} · ${e.message}`),
+        h('td', {}, e.acknowledged_at ? when(e.acknowledged_at) : 'no'))))) : h('p', { class: 'muted' }, 'None.'));
+}
+
+export async function render(main, params, ctx) {
+  if (ctx.page === 'patient-new') {
+    main.append(h('div', { class: 'pagehead' }, h('h1', {}, 'New patient'), h('a', { href: '#/today' }, 'Back to Today')), patientForm(null, ctx));
+    return;
+  }
+  const id = Number(params[0]);
+  const view = h('div');
+  const load = async () => {
+    const [patient, plans, runs, events] = await Promise.all([
+      call('GET /api/patients/{patient_id}', { path: { patient_id: id } }),
+      call('GET /api/plans', { query: { patient_id: id } }),
+      call('GET /api/runs', { query: { patient_id: id, limit: 200 } }),
+      call('GET /api/patients/{patient_id}/events', { path: { patient_id: id }, query: { limit: 100 } })]);
+    view.replaceChildren(
+      h('div', { class: 'pagehead' }, h('h1', {}, `${patient.display_name}`), h('span', { class: 'muted' }, `${patient.code} · ${patient.affected_side} arm`),
+        h('span', { class: 'spacer' }), h('a', { class: 'button', href: `#/report/${id}` }, 'Progress report')),
+      h('div', { class: 'grid2' }, h('div', {}, patientForm(patient, ctx), eventsSection(events)),
+        h('div', {}, plansSection(patient, plans, ctx, load), historySection(runs))));
+  };
+  await load();
+  main.append(view);
+}

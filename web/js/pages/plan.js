@@ -1,0 +1,283 @@
+// Plan editor: blocks (add, reorder, remove) with their parameters and speed limits, the progression rule,
+// a live preview of θ_d(t) and speed from POST /api/plans/{plan_id}/preview (re-run as fields change), API
+// validation errors beside the field they name, and playback of the plan on the simulated arm (3D view).
+import { call, component, blockKinds, ApiError } from '../api.js';
+import { h, field, toast, debounce, fmt, clear } from '../dom.js';
+import { schemaField, showErrors, label } from '../forms.js';
+import { plot, axis, series, COLORS } from '../charts.js';
+import { link } from '../live.js';
+
+const KIND_NAMES = { convex: 'Convex (fig. 17c/d)', stepped_square: 'Stepped square (fig. 17b)', trapezoid: 'Trapezoid (fig. 17a)',
+  saturated_sinusoid: 'Saturated sinusoid (fig. 13/14)', sinusoid: 'Sinusoid (fig. 10-12)', range_extension: 'Range extension (§5.2)', hold: 'Hold' };
+const PARAMS = ['low_deg', 'high_deg', 'center_deg', 'amplitude_deg', 'base_high_deg', 'extended_high_deg', 'angle_deg',
+  'levels_deg', 'frequency_hz', 'period_s', 'cycles', 'cycles_per_step', 'hold_s', 'hold_fraction', 'ramp_fraction',
+  'saturation', 'duration_s', 'after_sessions', 'max_steady_state_error_deg', 'max_assistance_share', 'extend_deg',
+  'repetitions', 'speed_limit_deg_s'];
+const rank = (k) => (PARAMS.includes(k) ? PARAMS.indexOf(k) : PARAMS.length);
+const ORDER = ['convex', 'stepped_square', 'trapezoid', 'saturated_sinusoid', 'sinusoid', 'range_extension', 'hold'];
+
+export function defaultBlock(kind, patient) {
+  const lo = Math.min(Math.max(patient.theta_min_deg, 0) + 2, patient.theta_max_deg - 2);
+  const hi = Math.max(lo + 1, Math.min(lo + 12, patient.theta_max_deg - 1));
+  const r = (x) => Math.round(x * 10) / 10;
+  switch (kind) {
+    case 'convex': return { kind, low_deg: r(lo), high_deg: r(hi), period_s: 10, cycles: 2 };
+    case 'trapezoid': return { kind, low_deg: r(lo), high_deg: r(hi), frequency_hz: 0.1, cycles: 2 };
+    case 'saturated_sinusoid': return { kind, low_deg: r(lo), high_deg: r(hi), frequency_hz: 0.1, cycles: 2, saturation: 1 };
+    case 'sinusoid': return { kind, center_deg: r((lo + hi) / 2), amplitude_deg: r((hi - lo) / 2), frequency_hz: 0.1, cycles: 2 };
+    case 'stepped_square': return { kind, low_deg: r(lo), levels_deg: [r(lo + (hi - lo) / 3), r(lo + (2 * (hi - lo)) / 3), r(hi)], hold_s: 2 };
+    case 'range_extension': return { kind, low_deg: r(lo), base_high_deg: r(hi - 2), extended_high_deg: r(hi), period_s: 10, cycles_per_step: 1 };
+    default: return { kind: 'hold', angle_deg: r(lo), duration_s: 2 };
+  }
+}
+
+// Where a message of Sequence.validate / block construction points: {block, key}.
+export function locate(msg) {
+  let m = msg.match(/(?:ramp into )?block (\d+) \((\w+)\): (\w+?)(?:\[\d+\])?=/);
+  if (m) return { block: Number(m[1]), key: m[3] };
+  m = msg.match(/(ramp into )?block (\d+) \((\w+)\): peak (speed|acceleration)/);
+  if (m) return { block: Number(m[2]), key: m[4] === 'speed' ? 'speed_limit_deg_s' : null };
+  m = msg.match(/blocks\[(\d+)\]: (?:\w+: )?(\w+?)(?:\[\d+\])?=/);
+  if (m) return { block: Number(m[1]), key: m[2] };
+  m = msg.match(/blocks\[(\d+)\]/);
+  if (m) return { block: Number(m[1]), key: null };
+  return null;
+}
+
+export async function render(main, params, ctx) {
+  const creating = ctx.page === 'plan-new';
+  let plan = null;
+  let patient;
+  let fromVersion = null;
+  if (creating) {
+    patient = await call('GET /api/patients/{patient_id}', { path: { patient_id: Number(params[0]) } });
+  } else {
+    plan = await call('GET /api/plans/{plan_id}', { path: { plan_id: Number(params[0]) } });
+    patient = await call('GET /api/patients/{patient_id}', { path: { patient_id: plan.patient_id } });
+    if (params[1]) fromVersion = plan.versions.find((v) => v.version === Number(params[1])) || null;
+  }
+  const base = fromVersion || (plan && (plan.versions.find((v) => v.status === 'active') || plan.versions[plan.versions.length - 1]));
+  let blocks = base ? base.blocks.map((b) => ({ ...b })) : [defaultBlock('convex', patient)];
+  const kinds = blockKinds();
+  const disposers = [];
+
+  // -- form: name, note, progression rule ---------------------------------------------------------------
+  const nameF = schemaField('PlanCreate', 'name', plan ? plan.name : 'Range of motion', { required: true });
+  const noteF = schemaField('PlanVersionCreate', 'note', fromVersion ? `edited proposal v${fromVersion.version}` : '');
+  const rule = base && base.progression ? base.progression : null;
+  const ruleOn = h('input', { type: 'checkbox', id: 'rule-on', checked: !!rule });
+  const ruleFields = {};
+  for (const k of Object.keys(component('ProgressionRule').properties).sort((a, c) => rank(a) - rank(c))) {
+    ruleFields[k] = schemaField('ProgressionRule', k, rule ? rule[k] : component('ProgressionRule').properties[k].default);
+  }
+  const ruleBox = h('div', { class: 'fields' }, Object.values(ruleFields));
+  const syncRule = () => { ruleBox.hidden = !ruleOn.checked; };
+  ruleOn.addEventListener('change', syncRule);
+  syncRule();
+
+  // -- blocks ---------------------------------------------------------------------------------------------
+  const blocksEl = h('div', { class: 'blocks', 'aria-label': 'Blocks' });
+  let blockFields = []; // per block: {key: wrapper}
+  const collect = () => blocks.map((b, i) => {
+    const out = { kind: b.kind };
+    for (const [k, w] of Object.entries(blockFields[i] || {})) { const v = w.get(); if (v !== undefined) out[k] = v; }
+    return out;
+  });
+  const paintBlocks = (focusSel = null) => {
+    clear(blocksEl);
+    blockFields = [];
+    blocks.forEach((b, i) => {
+      const comp = kinds[b.kind];
+      const schemaB = component(comp);
+      const req = new Set(schemaB.required || []);
+      const keys = Object.keys(schemaB.properties).filter((k) => k !== 'kind').sort((a, c) => rank(a) - rank(c));
+      const fields = {};
+      for (const k of keys) fields[k] = schemaField(comp, k, b[k], { required: req.has(k) });
+      blockFields.push(fields);
+      const n = blocks.length;
+      const title = `${i + 1}. ${KIND_NAMES[b.kind] || b.kind}`;
+      blocksEl.append(h('article', { class: 'block', 'data-block': i, 'aria-label': `Block ${i + 1}: ${b.kind}` },
+        h('header', {}, h('h3', {}, title),
+          h('button', { type: 'button', 'aria-label': `Move block ${i + 1} up`, disabled: i === 0, 'data-act': 'up', onclick: () => move(i, -1) }, '↑'),
+          h('button', { type: 'button', 'aria-label': `Move block ${i + 1} down`, disabled: i === n - 1, 'data-act': 'down', onclick: () => move(i, 1) }, '↓'),
+          h('button', { type: 'button', class: 'danger', 'aria-label': `Remove block ${i + 1}`, disabled: n === 1, 'data-act': 'remove', onclick: () => remove(i) }, 'Remove')),
+        h('div', { class: 'fields' }, Object.values(fields))));
+    });
+    if (focusSel) { const el = blocksEl.querySelector(focusSel); if (el) el.focus(); }
+  };
+  const move = (i, d) => {
+    blocks = collect();
+    const j = i + d;
+    [blocks[i], blocks[j]] = [blocks[j], blocks[i]];
+    paintBlocks(`[data-block="${j}"] [data-act="${d < 0 ? 'up' : 'down'}"]:not([disabled])`);
+    schedulePreview();
+  };
+  const remove = (i) => {
+    blocks = collect();
+    blocks.splice(i, 1);
+    paintBlocks(`[data-block="${Math.max(0, i - 1)}"] input`);
+    schedulePreview();
+  };
+  const addKind = h('select', { id: 'add-kind' }, ORDER.filter((k) => kinds[k]).map((k) => h('option', { value: k }, KIND_NAMES[k] || k)));
+  const addBtn = h('button', { type: 'button', onclick: () => {
+    blocks = collect();
+    blocks.push(defaultBlock(addKind.value, patient));
+    paintBlocks(`[data-block="${blocks.length - 1}"] input`);
+    schedulePreview();
+  } }, 'Add block');
+  blocksEl.addEventListener('input', () => schedulePreview());
+  paintBlocks();
+
+  // -- preview ----------------------------------------------------------------------------------------------
+  const status = h('p', { class: 'preview-status', role: 'status', 'aria-live': 'polite', id: 'preview-status' });
+  const plotBox = h('div', { class: 'plot-box', id: 'preview-plot', role: 'img', 'aria-label': 'Preview of the desired angle and speed over time' });
+  const facts = h('dl', { class: 'kv', id: 'preview-facts' });
+  const previewCtx = plan ? plan.id : null; // the preview endpoint needs a stored plan of the patient
+  let u = null;
+  let previewSeq = 0;
+  const L = patient;
+  const clearBlockErrors = () => { for (const f of blockFields) for (const w of Object.values(f)) w.setError(''); };
+  const markProblem = (msg) => {
+    const at = locate(msg);
+    if (at && blockFields[at.block]) {
+      const w = at.key && blockFields[at.block][at.key];
+      if (w) w.setError(msg);
+      return true;
+    }
+    return false;
+  };
+  const runPreview = async () => {
+    if (!previewCtx) {
+      status.textContent = 'Save the plan once to see its preview: the preview is computed by the server for a stored plan of this patient.';
+      return;
+    }
+    const seq = ++previewSeq;
+    const body = { blocks: collect(), dt_s: 0.02 };
+    try {
+      const r = await call('POST /api/plans/{plan_id}/preview', { path: { plan_id: previewCtx }, body });
+      if (seq !== previewSeq) return;
+      clearBlockErrors();
+      const lim = r.patient_limits;
+      const n = r.t_s.length;
+      const data = [r.t_s, r.theta_deg, r.dtheta_deg_s, new Array(n).fill(lim.theta_min_deg), new Array(n).fill(lim.theta_max_deg),
+        new Array(n).fill(lim.speed_limit_deg_s), new Array(n).fill(-lim.speed_limit_deg_s)];
+      if (!u) {
+        u = plot(plotBox, {
+          height: 260,
+          scales: { x: { time: false }, deg: {}, speed: {} },
+          axes: [axis('time [s]'), axis('θd [°]', { scale: 'deg' }), axis('speed [°/s]', { scale: 'speed', side: 1, grid: { show: false } })],
+          series: [{ label: 't [s]' }, series('θd [°]', COLORS.desired, { scale: 'deg' }),
+            series('speed [°/s]', COLORS.speed, { scale: 'speed', width: 1.5 }),
+            series('range min', COLORS.limit, { scale: 'deg', dash: [6, 4], width: 1 }),
+            series('range max', COLORS.limit, { scale: 'deg', dash: [6, 4], width: 1 }),
+            series('speed cap', '#d39a4a', { scale: 'speed', dash: [2, 4], width: 1 }),
+            series('−speed cap', '#d39a4a', { scale: 'speed', dash: [2, 4], width: 1 })],
+        }, data);
+        disposers.push(() => u.rehabDispose());
+      } else u.setData(data);
+      facts.replaceChildren(
+        h('dt', {}, 'Duration'), h('dd', {}, `${fmt(r.duration_s, 1)} s`),
+        h('dt', {}, 'Range'), h('dd', {}, `${fmt(r.range_deg[0])} to ${fmt(r.range_deg[1])} ° (allowed ${L.theta_min_deg} to ${L.theta_max_deg} °)`),
+        h('dt', {}, 'Peak speed'), h('dd', {}, `${fmt(r.peak_speed_deg_s)} °/s (cap ${L.speed_limit_deg_s} °/s)`));
+      if (r.within_limits) { status.className = 'preview-status ok'; status.textContent = 'Within the patient\'s limits.'; }
+      else {
+        status.className = 'preview-status formerr';
+        status.textContent = `Outside the patient's limits: ${r.problem}`;
+        markProblem(r.problem || '');
+      }
+    } catch (e) {
+      if (seq !== previewSeq) return;
+      clearBlockErrors();
+      if (e instanceof ApiError && e.status === 422) {
+        const left = [];
+        for (const f of e.fields()) {
+          const [top, i, key] = f.path;
+          if (top === 'blocks' && typeof i === 'number' && blockFields[i] && key && blockFields[i][key]) blockFields[i][key].setError(f.msg);
+          else if (!markProblem(f.msg)) left.push(f.msg);
+          else left.push(f.msg);
+        }
+        status.className = 'preview-status formerr';
+        status.textContent = `Not a valid plan yet: ${left.length ? left.join('; ') : 'see the marked fields'}`;
+      } else { status.className = 'preview-status formerr'; status.textContent = e.message; }
+    }
+  };
+  const schedulePreview = debounce(runPreview, 250);
+
+  // -- 3D playback on the simulated arm (POST /api/engine/demo-run: the live engine's code, no session) ----
+  const viewerBox = h('div', { class: 'viewer-off', id: 'plan-viewer' }, 'The 3D arm plays the plan here (simulated arm, no session is recorded).');
+  const playBtn = h('button', { type: 'button', onclick: async () => {
+    const e = link.engine;
+    if (!e || e.arm !== 'sim') { toast('Playback needs the simulated arm: this station drives a real device.'); return; }
+    if (!['idle', 'armed'].includes(e.state)) { toast(`The engine is ${e.state}: playback needs it idle.`); return; }
+    try {
+      await call('POST /api/engine/demo-run', { body: { plan: { blocks: collect(), start_deg: null },
+        limits: { theta_min_deg: L.theta_min_deg, theta_max_deg: L.theta_max_deg, speed_limit_deg_s: L.speed_limit_deg_s, p_max_bar: Math.min(L.p_max_bar, 6) } } });
+      if (e.viewer && e.viewer.port && !viewerBox.querySelector('iframe')) {
+        const host = e.viewer.host && !['0.0.0.0', '::'].includes(e.viewer.host) ? e.viewer.host : location.hostname;
+        viewerBox.replaceWith(h('iframe', { class: 'viewer', title: '3D view of the arm (viser)', src: `http://${host}:${e.viewer.port}/` }));
+      }
+      toast('Playing the plan on the simulated arm.');
+    } catch (err) { toast(err.message); }
+  } }, 'Play on the simulated arm (3D)');
+
+  // -- save -------------------------------------------------------------------------------------------------
+  const formErr = h('p', { class: 'formerr', role: 'alert', id: 'plan-error' });
+  const saveBtn = h('button', { type: 'submit', class: 'primary' }, creating ? 'Create plan' : 'Save as new version');
+  const form = h('form', { novalidate: true, class: 'panel' },
+    h('div', { class: 'fields' }, nameF, noteF),
+    h('h2', {}, 'Blocks'), blocksEl,
+    h('div', { class: 'row gap-top' }, field('Block kind to add', addKind, { cls: 'field inline' }), addBtn),
+    h('h2', { class: 'gap-top' }, h('label', { for: 'rule-on', class: 'h2label' }, ruleOn, ' Progression rule')),
+    h('p', { class: 'hint' }, 'After the given number of completed sessions under both thresholds, a version with a wider range is proposed for you to accept.'),
+    ruleBox, formErr, h('div', { class: 'row end' }, h('a', { href: `#/patient/${patient.id}` }, 'Cancel'), saveBtn));
+  form.addEventListener('submit', async (ev) => {
+    ev.preventDefault();
+    formErr.textContent = '';
+    const body = { blocks: collect(), note: noteF.get() || '' };
+    if (ruleOn.checked) {
+      body.progression = {};
+      for (const [k, w] of Object.entries(ruleFields)) { const v = w.get(); if (v !== undefined) body.progression[k] = v; }
+    }
+    saveBtn.disabled = true;
+    try {
+      if (creating) {
+        const p = await call('POST /api/plans', { body: { ...body, patient_id: patient.id, name: nameF.get() } });
+        toast(`Plan created (version ${p.active_version}).`);
+        ctx.navigate(`#/plan/${p.id}`);
+      } else {
+        if (nameF.get() && nameF.get() !== plan.name) await call('PATCH /api/plans/{plan_id}', { path: { plan_id: plan.id }, body: { name: nameF.get() } });
+        const v = await call('POST /api/plans/{plan_id}/versions', { path: { plan_id: plan.id }, body });
+        toast(`Saved as version ${v.version} (active).`);
+        ctx.navigate(`#/plan/${plan.id}`);
+      }
+    } catch (e) {
+      clearBlockErrors();
+      const left = [];
+      for (const f of e.fields ? e.fields() : []) {
+        const [top, i, key] = f.path;
+        if (top === 'blocks' && typeof i === 'number' && blockFields[i]) {
+          const k = key || (locate(f.msg) || {}).key;
+          if (k && blockFields[i][k]) { blockFields[i][k].setError(f.msg); continue; }
+        }
+        if (top === 'progression' && ruleFields[i]) { ruleFields[i].setError(f.msg); continue; }
+        if (top === 'name') { nameF.setError(f.msg); continue; }
+        if (!markProblem(f.msg)) left.push(f.msg); else continue;
+      }
+      formErr.textContent = left.length ? left.join(' ') : (e.fields && e.fields().length ? 'Correct the marked fields.' : e.message);
+      const bad = form.querySelector('[aria-invalid="true"]');
+      if (bad) bad.focus();
+    } finally { saveBtn.disabled = false; }
+  });
+
+  main.append(
+    h('div', { class: 'pagehead' }, h('h1', {}, creating ? 'New plan' : `Plan: ${plan.name}`),
+      h('span', { class: 'muted' }, `${patient.display_name} (${patient.code}) · allowed ${patient.theta_min_deg} to ${patient.theta_max_deg} °, ≤ ${patient.speed_limit_deg_s} °/s`),
+      plan ? h('span', { class: 'muted' }, fromVersion ? `· editing proposal v${fromVersion.version}` : `· from version ${base ? base.version : '–'}`) : '',
+      h('span', { class: 'spacer' }), h('a', { href: `#/patient/${patient.id}` }, 'Back to the patient')),
+    h('div', { class: 'editor' }, form,
+      h('div', { class: 'sticky' },
+        h('section', { class: 'panel', 'aria-labelledby': 'pv-h' }, h('h2', { id: 'pv-h' }, 'Preview: θd(t) and speed'), status, plotBox, facts),
+        h('section', { class: 'panel' }, h('div', { class: 'row' }, h('h2', {}, '3D playback'), h('span', { class: 'spacer' }), playBtn), viewerBox))));
+  await runPreview();
+  return () => disposers.forEach((d) => d());
+}

@@ -1,0 +1,62 @@
+import { call } from '../api.js';
+import { h, badge, clock, dayKey, field } from '../dom.js';
+import { patientsById, scheduleOfDay, patientLabel } from './common.js';
+
+export async function render(main, _params, ctx) {
+  const today = dayKey(new Date());
+  const [{ list, byId }, sessions, runs] = await Promise.all([
+    patientsById(), scheduleOfDay(today), call('GET /api/runs', { query: { limit: 200 } })]);
+  const runBySched = new Map(runs.filter((r) => r.scheduled_session_id).map((r) => [r.scheduled_session_id, r]));
+
+  const stations = [...new Set(sessions.map((s) => s.station))].sort();
+  if (ctx.station && !stations.includes(ctx.station)) stations.unshift(ctx.station);
+  const sched = h('section', { class: 'panel', 'aria-labelledby': 'today-sessions' },
+    h('div', { class: 'row' }, h('h2', { id: 'today-sessions' }, 'Sessions today'), h('span', { class: 'spacer' }),
+      h('a', { class: 'button', href: '#/schedule' }, 'Open the schedule')));
+  if (!sessions.length) sched.append(h('p', { class: 'muted' }, 'No sessions are scheduled today.'));
+  for (const st of stations) {
+    const rows = sessions.filter((s) => s.station === st);
+    const here = st === ctx.station;
+    sched.append(h('h3', {}, `Station ${st}`, here ? h('span', { class: 'muted' }, ' · this station') : ''));
+    if (!rows.length) { sched.append(h('p', { class: 'muted' }, 'Nothing booked.')); continue; }
+    sched.append(h('table', {},
+      h('thead', {}, h('tr', {}, h('th', {}, 'Time'), h('th', {}, 'Patient'), h('th', {}, 'Plan'), h('th', {}, 'Status'), h('th', {}, ''))),
+      h('tbody', {}, rows.map((s) => {
+        const run = runBySched.get(s.id);
+        const p = byId.get(s.patient_id);
+        return h('tr', { 'data-scheduled': s.id },
+          h('td', { class: 'num' }, `${clock(s.starts_at)}–${clock(s.ends_at)}`),
+          h('td', {}, h('a', { href: `#/patient/${s.patient_id}` }, patientLabel(p))),
+          h('td', {}, `plan ${s.plan_id} v${s.version}`),
+          h('td', {}, run ? badge(run.status) : badge(s.status)),
+          h('td', {}, run ? h('a', { href: `#/run/${run.id}` }, 'Summary')
+            : (here && s.status === 'scheduled' ? h('a', { href: `#/live?scheduled=${s.id}` }, 'Run on this station') : '')));
+      }))));
+  }
+
+  const search = h('input', { type: 'search', placeholder: 'code or name', autocomplete: 'off' });
+  const tbody = h('tbody');
+  const paint = () => {
+    const q = search.value.trim().toLowerCase();
+    tbody.replaceChildren(...list.filter((p) => !q || p.code.toLowerCase().includes(q) || p.display_name.toLowerCase().includes(q))
+      .map((p) => h('tr', {},
+        h('td', {}, h('a', { href: `#/patient/${p.id}` }, p.code)),
+        h('td', {}, p.display_name),
+        h('td', {}, p.affected_side),
+        h('td', { class: 'num' }, `${p.theta_min_deg}–${p.theta_max_deg}°`),
+        h('td', {}, h('a', { href: `#/report/${p.id}` }, 'Progress')))));
+    if (!tbody.children.length) tbody.append(h('tr', {}, h('td', { colspan: 5, class: 'muted' }, q ? 'No patient matches.' : 'No patients yet.')));
+  };
+  search.addEventListener('input', paint);
+  paint();
+  const pats = h('section', { class: 'panel', 'aria-labelledby': 'today-patients' },
+    h('div', { class: 'row' }, h('h2', { id: 'today-patients' }, 'Patients'), h('span', { class: 'spacer' }),
+      h('a', { class: 'button primary', href: '#/patient/new' }, 'New patient')),
+    field('Search patients', search),
+    h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, 'Code'), h('th', {}, 'Name'), h('th', {}, 'Side'),
+      h('th', { class: 'num' }, 'Allowed range'), h('th', {}, ''))), tbody));
+
+  main.append(h('div', { class: 'pagehead' }, h('h1', {}, 'Today'),
+    h('span', { class: 'muted' }, new Date().toLocaleDateString(undefined, { weekday: 'long', year: 'numeric', month: 'long', day: 'numeric' }))),
+  h('div', { class: 'grid2' }, sched, pats));
+}
