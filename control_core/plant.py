@@ -121,7 +121,7 @@ class PlantParams:
     valves: ValveParams = field(default_factory=ValveParams)
     sensors: SensorParams = field(default_factory=SensorParams)
     patient: PatientParams = field(default_factory=PatientParams)
-    substep_s: float = 2.5e-4
+    substep_s: float = 5e-4
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -192,6 +192,16 @@ def kinematics_k(th: float, ev: np.ndarray) -> tuple[float, float, float, float]
     x1 = ev[E_X10] + ev[E_L10] - l1
     x2 = ev[E_X20] - ev[E_D3] * th
     return x1, x2, a * b * math.sin(al) / l1, -ev[E_D3]
+
+
+@kernel
+def moment_arm_rate_k(th: float, l_f: float, ev: np.ndarray) -> float:
+    """d l_F / dθ [m/rad] at θ, given l_F there: from eq. 5 with dα/dθ = -1 and dL1/dθ = -l_F."""
+    a = ev[E_A]
+    b = ev[E_B]
+    al = ev[E_ALPHA0] - th
+    l1 = math.sqrt(a * a + b * b - 2.0 * a * b * math.cos(al))
+    return a * b * (-math.cos(al) * l1 + math.sin(al) * l_f) / (l1 * l1)
 
 
 @kernel

@@ -42,16 +42,30 @@ def sampled_ref(seq: T.Sequence, dt: float = DT) -> np.ndarray:
 
 
 def _arm_series(r: SimResult) -> dict[str, np.ndarray]:
-    keys = ("t_s", "theta_d_deg", "theta_deg", "theta_r_deg", "p1_bar", "p2_bar", "u_cmac1_bar", "u_cmac2_bar",
-            "u_pid1_bar", "u_pid2_bar", "x1_m", "x2_m")
+    keys = (
+        "t_s",
+        "theta_d_deg",
+        "theta_deg",
+        "theta_r_deg",
+        "p1_bar",
+        "p2_bar",
+        "u_cmac1_bar",
+        "u_cmac2_bar",
+        "u_pid1_bar",
+        "u_pid2_bar",
+        "x1_m",
+        "x2_m",
+    )
     return {k: r[k] for k in keys}
 
 
 def _arm_metrics(r: SimResult, ref_key: str = "theta_d_deg", window: slice = slice(None)) -> dict[str, Any]:
     t = r["t_s"][window]
     m = M.tracking_metrics(t, r[ref_key][window], r["theta_deg"][window], unit="deg")
-    split = M.assistance_split(np.abs(r["u_cmac1_bar"][window]) + np.abs(r["u_cmac2_bar"][window]),
-                               np.abs(r["u_pid1_bar"][window]) + np.abs(r["u_pid2_bar"][window]))
+    split = M.assistance_split(
+        np.abs(r["u_cmac1_bar"][window]) + np.abs(r["u_cmac2_bar"][window]),
+        np.abs(r["u_pid1_bar"][window]) + np.abs(r["u_pid2_bar"][window]),
+    )
     m["cmac_share"] = split["cmac_share"]
     m["p_min_bar"] = float(min(r["p1_cmd_bar"].min(), r["p2_cmd_bar"].min()))
     m["p_max_bar"] = float(max(r["p1_cmd_bar"].max(), r["p2_cmd_bar"].max()))
@@ -59,8 +73,13 @@ def _arm_metrics(r: SimResult, ref_key: str = "theta_d_deg", window: slice = sli
     return m
 
 
-def run_arm(seq: T.Sequence, plant: PlantParams | None = None, ctrl: ControllerParams | None = None,
-            passes: int = 1, tau_ext: np.ndarray | None = None) -> SimResult:
+def run_arm(
+    seq: T.Sequence,
+    plant: PlantParams | None = None,
+    ctrl: ControllerParams | None = None,
+    passes: int = 1,
+    tau_ext: np.ndarray | None = None,
+) -> SimResult:
     """Run a plan ``passes`` times, carrying the CMAC weights over (as between a patient's sessions);
     returns the last pass."""
     ref = sampled_ref(seq)
@@ -89,17 +108,43 @@ def single_pam(x_ref: np.ndarray, mode: str, cycles_learn: int = 0) -> dict[str,
     w = np.zeros(cfg.n_r)
     out = np.zeros((x_ref.shape[0], 6))
     for _ in range(cycles_learn + 1):
-        pam_closed_loop_k(np.ascontiguousarray(x_ref), DT, 10, SINGLE_LOAD_N, pack(p), gains.packed(), cfg.packed(),
-                          MODES.index(mode), mode != "pid", paper_inputs, 2 * math.pi * 30.0, p.p_max_bar, w, out)
-    return {"t_s": out[:, 0], "x_d_m": out[:, 1], "x_m": out[:, 2], "p_bar": out[:, 3], "u_cmac_bar": out[:, 4],
-            "u_pid_bar": out[:, 5]}
+        pam_closed_loop_k(
+            np.ascontiguousarray(x_ref),
+            DT,
+            10,
+            SINGLE_LOAD_N,
+            pack(p),
+            gains.packed(),
+            cfg.packed(),
+            MODES.index(mode),
+            mode != "pid",
+            paper_inputs,
+            2 * math.pi * 30.0,
+            p.p_max_bar,
+            w,
+            out,
+        )
+    return {
+        "t_s": out[:, 0],
+        "x_d_m": out[:, 1],
+        "x_m": out[:, 2],
+        "p_bar": out[:, 3],
+        "u_cmac_bar": out[:, 4],
+        "u_pid_bar": out[:, 5],
+    }
 
 
 def _x_sinusoid(amplitude_m: float, f_hz: float, cycles: int, offset_m: float) -> np.ndarray:
     t = np.arange(0.0, cycles / f_hz, DT)
     w = 2 * math.pi * f_hz
-    return np.stack([offset_m + amplitude_m * np.sin(w * t), amplitude_m * w * np.cos(w * t),
-                     -amplitude_m * w * w * np.sin(w * t)], axis=1)
+    return np.stack(
+        [
+            offset_m + amplitude_m * np.sin(w * t),
+            amplitude_m * w * np.cos(w * t),
+            -amplitude_m * w * w * np.sin(w * t),
+        ],
+        axis=1,
+    )
 
 
 def _single_metrics(s: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -111,8 +156,14 @@ def _single_metrics(s: dict[str, np.ndarray]) -> dict[str, Any]:
 def study_fig10_12(mode: str, fig: str) -> StudyResult:
     ref = _x_sinusoid(0.08, 0.5, 10, 0.0)
     s = single_pam(ref, mode)
-    return StudyResult(f"{fig}", f"Single PAM, 0.08 m sinusoid, {mode}", fig, s, _single_metrics(s),
-                       (("x_d_m", "x_m"), ("p_bar", "u_cmac_bar", "u_pid_bar")))
+    return StudyResult(
+        f"{fig}",
+        f"Single PAM, 0.08 m sinusoid, {mode}",
+        fig,
+        s,
+        _single_metrics(s),
+        (("x_d_m", "x_m"), ("p_bar", "u_cmac_bar", "u_pid_bar")),
+    )
 
 
 def study_fig13() -> StudyResult:
@@ -120,24 +171,41 @@ def study_fig13() -> StudyResult:
     seq = T.Sequence((blk,))
     ref = sampled_ref(seq) * 1e-3  # the block's "degrees" are millimetres of contraction here
     s = single_pam(ref, "ff-fb")
-    return StudyResult("fig13", "Single PAM, saturated sinusoid 0.01 <-> 0.045 m, CMAC+PID", "fig13", s,
-                       _single_metrics(s), (("x_d_m", "x_m"), ("p_bar", "u_cmac_bar", "u_pid_bar")))
+    return StudyResult(
+        "fig13",
+        "Single PAM, saturated sinusoid 0.01 <-> 0.045 m, CMAC+PID",
+        "fig13",
+        s,
+        _single_metrics(s),
+        (("x_d_m", "x_m"), ("p_bar", "u_cmac_bar", "u_pid_bar")),
+    )
 
 
 # --- antagonistic arm: figs. 14-15 --------------------------------------------------------------------------
+
 
 def study_fig14() -> StudyResult:
     up = T.SaturatedSinusoid(2.5, 60.0, 0.25, cycles=3, saturation=1.5, speed_limit_deg_s=200.0)
     down = T.SaturatedSinusoid(-10.0, 2.5, 0.25, cycles=3, saturation=1.5, speed_limit_deg_s=200.0)
     seq = T.Sequence((T.Hold(2.5, 1.0), up, T.Hold(2.5, 1.0), down, T.Hold(2.5, 1.0)))
     r = run_arm(seq, passes=2)
-    return StudyResult("fig14", "Arm, bidirectional 2.5 -> 60 deg and 2.5 -> -10 deg", "fig14", _arm_series(r),
-                       _arm_metrics(r), (("theta_d_deg", "theta_deg"), ("p1_bar", "p2_bar")))
+    return StudyResult(
+        "fig14",
+        "Arm, bidirectional 2.5 -> 60 deg and 2.5 -> -10 deg",
+        "fig14",
+        _arm_series(r),
+        _arm_metrics(r),
+        (("theta_d_deg", "theta_deg"), ("p1_bar", "p2_bar")),
+    )
 
 
 def fig15_sequence() -> T.Sequence:
-    return T.Sequence((T.Hold(2.5, 1.0), T.SaturatedSinusoid(2.5, 30.0, 0.25, cycles=3, saturation=1.5,
-                                                              speed_limit_deg_s=200.0)))
+    return T.Sequence(
+        (
+            T.Hold(2.5, 1.0),
+            T.SaturatedSinusoid(2.5, 30.0, 0.25, cycles=3, saturation=1.5, speed_limit_deg_s=200.0),
+        )
+    )
 
 
 DISTURBANCE_NM = 0.3
@@ -154,16 +222,31 @@ def study_fig15() -> StudyResult:
     r_dist = run_arm(seq, None, ctrl, passes=1, tau_ext=tau)
     m: dict[str, Any] = {"mass_x2": _arm_metrics(r_mass), "disturbance": _arm_metrics(r_dist)}
     m["disturbance"].update(disturbance_recovery(r_dist, DISTURBANCE_AT_S))
-    series = {"t_s": r_mass["t_s"], "theta_d_deg": r_mass["theta_d_deg"], "theta_mass_x2_deg": r_mass["theta_deg"],
-              "theta_disturbed_deg": r_dist["theta_deg"], "disturbance_nm": tau}
+    series = {
+        "t_s": r_mass["t_s"],
+        "theta_d_deg": r_mass["theta_d_deg"],
+        "theta_mass_x2_deg": r_mass["theta_deg"],
+        "theta_disturbed_deg": r_dist["theta_deg"],
+        "disturbance_nm": tau,
+    }
     flat = {f"{k}_{kk}": vv for k, v in m.items() for kk, vv in v.items()}
-    flat.update({"rmse_deg": max(m["mass_x2"]["rmse_deg"], m["disturbance"]["rmse_deg"]),
-                 "max_error_deg": max(m["mass_x2"]["max_error_deg"], m["disturbance"]["max_error_deg"])})
+    flat.update(
+        {
+            "rmse_deg": max(m["mass_x2"]["rmse_deg"], m["disturbance"]["rmse_deg"]),
+            "max_error_deg": max(m["mass_x2"]["max_error_deg"], m["disturbance"]["max_error_deg"]),
+        }
+    )
     for k in ("steady_state_error_deg", "lag_ms", "overshoot_deg"):
         vals = [v[k] for v in m.values() if v[k] is not None]
         flat[k] = max(vals) if vals else None
-    return StudyResult("fig15", "Arm with 2x equivalent mass, and with an input disturbance at 5 s", "fig15",
-                       series, flat, (("theta_d_deg", "theta_mass_x2_deg", "theta_disturbed_deg"), ("disturbance_nm",)))
+    return StudyResult(
+        "fig15",
+        "Arm with 2x equivalent mass, and with an input disturbance at 5 s",
+        "fig15",
+        series,
+        flat,
+        (("theta_d_deg", "theta_mass_x2_deg", "theta_disturbed_deg"), ("disturbance_nm",)),
+    )
 
 
 def disturbance_recovery(r: SimResult, t0: float, band_deg: float = 0.2) -> dict[str, float]:
@@ -182,13 +265,20 @@ def disturbance_recovery(r: SimResult, t0: float, band_deg: float = 0.2) -> dict
 
 # --- experiments on the simulated arm: fig. 17 -------------------------------------------------------------
 
+
 def study_fig17(key: str, fig: str, speed_limit_deg_s: float = 0.0) -> StudyResult:
     seq = T.paper_trajectories()[key]
     ctrl = ControllerParams(speed_limit_deg_s=speed_limit_deg_s)
     r = run_arm(seq, None, ctrl, passes=2)
     m = _arm_metrics(r)
-    return StudyResult(fig, f"Simulated arm, {key.replace('_', ' ')}", fig, _arm_series(r), m,
-                       (("theta_d_deg", "theta_r_deg", "theta_deg"), ("p1_bar", "p2_bar")))
+    return StudyResult(
+        fig,
+        f"Simulated arm, {key.replace('_', ' ')}",
+        fig,
+        _arm_series(r),
+        m,
+        (("theta_d_deg", "theta_r_deg", "theta_deg"), ("p1_bar", "p2_bar")),
+    )
 
 
 def sinusoid_study(f_hz: float, cycles: int = 30, report_cycles: int = 5, mode: str = "ff-fb") -> StudyResult:
@@ -198,8 +288,14 @@ def sinusoid_study(f_hz: float, cycles: int = 30, report_cycles: int = 5, mode: 
     r = run_arm(seq, None, ControllerParams(mode=mode))
     n_last = int(round(report_cycles / f_hz / DT))
     m = _arm_metrics(r, window=slice(-n_last, None))
-    return StudyResult(f"sine_{f_hz:g}hz", f"Arm, 20 deg sinusoid at {f_hz:g} Hz ({mode})", "-", _arm_series(r), m,
-                       (("theta_d_deg", "theta_deg"), ("u_cmac1_bar", "u_pid1_bar")))
+    return StudyResult(
+        f"sine_{f_hz:g}hz",
+        f"Arm, 20 deg sinusoid at {f_hz:g} Hz ({mode})",
+        "-",
+        _arm_series(r),
+        m,
+        (("theta_d_deg", "theta_deg"), ("u_cmac1_bar", "u_pid1_bar")),
+    )
 
 
 STUDIES: dict[str, Callable[[], StudyResult]] = {

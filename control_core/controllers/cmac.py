@@ -24,7 +24,9 @@ import numpy as np
 from control_core._jit import kernel
 from control_core.errors import check_int, check_range
 
-WINDOW = 4  # centres each side of the nearest one; exp(-(4.5)^2) ~ 2e-9 at σ = q
+WINDOW = (
+    3  # centres each side of the nearest one: beyond, a field is below exp(-3.5²) ≈ 5e-6 of its peak at σ = q
+)
 
 
 @dataclass(frozen=True)
@@ -110,8 +112,10 @@ class CMACConfig:
 C_S0, C_Q0, C_N0, C_S1, C_Q1, C_N1, C_SIG, C_ETA, C_KP, C_KD, C_DZ, C_WMAX, C_ACC, C_PREV, C_EPSF = range(15)
 CMAC_PACKED_LEN = 15
 WINDOW_CELLS = (2 * WINDOW + 1) ** 2
-# Scratch a caller allocates for one muscle step: the fields at the input and at the previewed input.
-ACTIVE_MAX = 2 * WINDOW_CELLS
+# One lookup's scratch: the active fields, then the separable column factors.
+LOOKUP_LEN = WINDOW_CELLS + 2 * WINDOW + 1
+# Scratch a caller allocates for one muscle step: the lookups at the input and at the previewed input.
+ACTIVE_MAX = 2 * LOOKUP_LEN
 
 
 def phi_dense(s: tuple[float, float], cfg: CMACConfig) -> np.ndarray:
@@ -139,15 +143,15 @@ def cmac_active_k(s0: float, s1: float, cv: np.ndarray, idx: np.ndarray, g: np.n
     inv = 1.0 / (sig * sig)
     b0 = max(0, c1 - WINDOW)
     b1 = min(n1, c1 + WINDOW + 1)
-    gb = np.empty(2 * WINDOW + 1)  # separable: the column factors once, not once per row
+    # separable: the column factors once (kept after the cells in g), not once per row
     for b in range(b0, b1):
-        gb[b - b0] = math.exp(-((u1 - b) ** 2) * inv)
+        g[WINDOW_CELLS + b - b0] = math.exp(-((u1 - b) ** 2) * inv)
     k = 0
     for a in range(max(0, c0 - WINDOW), min(n0, c0 + WINDOW + 1)):
         ga = math.exp(-((u0 - a) ** 2) * inv)
         for b in range(b0, b1):
             idx[k] = a * n1 + b
-            g[k] = ga * gb[b - b0]
+            g[k] = ga * g[WINDOW_CELLS + b - b0]
             k += 1
     return k
 

@@ -34,7 +34,7 @@ from control_core.controllers.cmac import (
     C_KP,
     C_PREV,
     CMAC_PACKED_LEN,
-    WINDOW_CELLS,
+    LOOKUP_LEN,
     CMACConfig,
     cmac_active_k,
     cmac_predict_k,
@@ -44,7 +44,7 @@ from control_core.controllers.pid import G_HI, G_LO, PIDGains, pid_step_k
 from control_core.elbow import ELBOW_PACKED_LEN, ElbowParams, contractions, moment_arm_biceps, pack_elbow
 from control_core.errors import check_range
 from control_core.pam import PACKED_LEN, fa_k
-from control_core.plant import Measurement, kinematics_k
+from control_core.plant import Measurement, kinematics_k, moment_arm_rate_k
 
 MODES = ("pid", "cmac", "ff-fb")
 
@@ -248,8 +248,8 @@ def muscle_step_k(
             k = cmac_active_k(xd, xd_dot, cv, idx, gbuf)
             d = cv[C_PREV]
             if d > 0.0:
-                ip = idx[WINDOW_CELLS:]
-                gpv = gbuf[WINDOW_CELLS:]
+                ip = idx[LOOKUP_LEN:]
+                gpv = gbuf[LOOKUP_LEN:]
                 kp = cmac_active_k(xd + d * xd_dot + 0.5 * d * d * xd_ddot, xd_dot + d * xd_ddot, cv, ip, gpv)
                 u_c = cmac_predict_k(w, ip, gpv, kp)
             else:
@@ -310,10 +310,7 @@ def controller_step_kernel(
     else:
         th_r, om_r, al_r = th_d, om_d, al_d
     x1d, x2d, m1, m2 = kinematics_k(th_r, ev)
-    h = 1e-5
-    m1p = kinematics_k(th_r + h, ev)[2]
-    m1m = kinematics_k(th_r - h, ev)[2]
-    dm1 = (m1p - m1m) / (2.0 * h)
+    dm1 = moment_arm_rate_k(th_r, m1, ev)
     x1d_dot = m1 * om_r
     x1d_ddot = m1 * al_r + dm1 * om_r * om_r
     x2d_dot = m2 * om_r

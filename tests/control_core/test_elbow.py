@@ -61,3 +61,14 @@ def test_contraction_stays_within_muscle_limits_over_device_range(e: ElbowParams
 def test_bad_elbow_parameter_names_the_field(field: str, value: float) -> None:
     with pytest.raises(ValueError, match=field):
         ElbowParams(**{field: value})
+
+
+def test_moment_arm_rate_matches_finite_difference(e: ElbowParams) -> None:
+    from control_core.elbow import pack_elbow
+    from control_core.plant import moment_arm_rate_k
+
+    ev = pack_elbow(e)
+    for deg in (-10.0, 10.0, 45.0, 60.0):
+        th, h = math.radians(deg), 1e-6
+        numeric = (moment_arm_biceps(th + h, e) - moment_arm_biceps(th - h, e)) / (2 * h)
+        assert moment_arm_rate_k(th, moment_arm_biceps(th, e), ev) == pytest.approx(numeric, rel=1e-5)
