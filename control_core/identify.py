@@ -65,6 +65,8 @@ __all__ = [
     "read_numeric_csv",
     "synthetic_ident_data",
     "synthetic_isometric_data",
+    "load_isometric_csv",
+    "write_csv",
     "write_identified_params",
 ]
 
@@ -737,6 +739,15 @@ def identify_pam(
     rel = _relative_std_errors(sol.jac, sol.fun, order)
     order_idx = np.argsort(np.asarray(fitted.c_h_ns_per_m) / np.asarray(fitted.k_h_n_per_m), kind="stable")
     fitted = _sorted_modules(fitted)
+    base = tpl.name.removesuffix("-identified")
+    fitted = replace(
+        fitted,
+        name=f"{base}-identified",
+        description=(
+            f"Identified (N = {order}) by control_core.identify from {[d.name for d in datasets]}; "
+            f"force map, pressure limits and end stops from {tpl.name}."
+        ),
+    )
     rel["k_h_n_per_m"] = tuple(rel["k_h_n_per_m"][i] for i in order_idx)
     rel["c_h_ns_per_m"] = tuple(rel["c_h_ns_per_m"][i] for i in order_idx)
     fits = tuple(
