@@ -77,7 +77,7 @@ class LimitsIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     theta_min_deg: float = Field(0.0, ge=-30.0, le=150.0)
     theta_max_deg: float = Field(40.0, ge=-30.0, le=150.0)
-    speed_limit_deg_s: float = Field(120.0, ge=1.0, le=600.0)
+    speed_limit_deg_s: float = Field(200.0, ge=1.0, le=600.0)
     p_max_bar: float = Field(6.0, ge=0.0, le=6.0)
     tracking_error_max_deg: float = Field(10.0, ge=0.5, le=45.0)
 

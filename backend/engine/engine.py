@@ -28,6 +28,7 @@ from backend.engine.clock import RealClock
 from backend.engine.controllers import default_controller_factory
 from backend.engine.host import EngineBusy, LoopHost
 from backend.engine.layout import (
+    K_RING_W,
     K_STATE,
     S_DISCARDED,
     S_ESTOPS,
@@ -183,9 +184,19 @@ class Engine:
         # The compiled driver returns only on an action (always vented) or on shutdown (a mailbox
         # command), so a running session never waits for the GIL; the Python driver checks every period.
         chunk = 1 << 62 if host.compiled else max(1, self.rate_hz // 10)
+        failures = 0
         try:
             while not host.shutdown and not self._stop.is_set():
-                host.run_periods(chunk)
+                try:
+                    host.run_periods(chunk)
+                    failures = 0
+                except Exception as exc:  # WDG-5: vent, latch a fault, keep supervising
+                    failures += 1
+                    self._error = exc
+                    log.exception("engine loop step failed")
+                    host.force_safe_state(exc)
+                    if failures > 100:
+                        raise
         except BaseException as exc:  # noqa: BLE001 - the loop must end vented whatever happened
             self._error = exc
             log.exception("engine loop failed")
@@ -287,7 +298,8 @@ class Engine:
         run = host.run
         run_id = run.run_id if run is not None else None
         pub = self.publisher
-        row = pub.last_row if pub is not None else None
+        w = int(K[K_RING_W])
+        row = host.RING[(w - 1) % host.RING.shape[0]].copy() if w else None  # the newest complete row
         last = live_sample(row, run_id) if row is not None else {}
         plan_t = None
         block = rep = None

@@ -362,6 +362,16 @@ class LoopHost:
                 return
             self._py_period()
 
+    def force_safe_state(self, exc: BaseException) -> None:
+        """WDG-5 from outside the period code: latch a fault and vent now."""
+        self.last_exception = "".join(traceback.format_exception_only(exc)).strip()
+        act = core.trip(self.S, self.K, TRIP_EXCEPTION, 0.0)
+        self.S[S_VENT] = 1.0
+        with contextlib.suppress(Exception):
+            self.arm.vent()
+        if act:
+            self._handle(act)
+
     def request_shutdown(self) -> None:
         self._post(OP_SHUTDOWN)
 
@@ -427,12 +437,22 @@ class LoopHost:
 
     # ------------------------------------------------------------------ hand-overs (loop thread, vented)
     def _handle(self, act: int) -> None:
-        if act & ACT_SESSION_END:
-            self._end_session()
-        if act & ACT_FAULT:
-            self._raise_alarm()
-        if act & ACT_LOAD:
-            self._install(int(self.S[S_PENDING_TOKEN]))
+        try:
+            if act & ACT_SESSION_END:
+                self._end_session()
+            if act & ACT_FAULT:
+                self._raise_alarm()
+            if act & ACT_LOAD:
+                self._install(int(self.S[S_PENDING_TOKEN]))
+        except (
+            Exception
+        ) as exc:  # WDG-5: a failing hand-over (plan install, records) -> safe state, loop lives
+            self.last_exception = "".join(traceback.format_exception_only(exc)).strip()
+            self.S[S_TRAJ_N] = 0
+            self.run = None
+            if core.trip(self.S, self.K, TRIP_EXCEPTION, 0.0):
+                with contextlib.suppress(Exception):
+                    self._raise_alarm()
         if act & ACT_SHUTDOWN:
             self.shutdown = True
         self._reanchor = True
