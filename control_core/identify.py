@@ -412,7 +412,8 @@ class IdentResult:
     params: the identified model (force map and limits from the template), modules sorted by time
         constant c_h/k_h ascending. start: the knowledge-guided start. fits: metrics per identification
         record. rel_std_error: linearised standard error of each fitted parameter relative to its value
-        (from the Jacobian at the optimum; a large value means the data hardly determine it).
+        (from the Jacobian at the optimum; a large value means the data hardly determine it; NaN for a
+        parameter that ended on a bound). at_bound: such parameters, e.g. ``"k_h_n_per_m[0]"``.
     """
 
     params: PamParams
@@ -427,6 +428,7 @@ class IdentResult:
     message: str
     runtime_s: float
     pressure_in_loop: bool
+    at_bound: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -441,6 +443,7 @@ class IdentResult:
             "message": self.message,
             "runtime_s": self.runtime_s,
             "pressure_in_loop": self.pressure_in_loop,
+            "at_bound": list(self.at_bound),
             "fits": [f.to_dict() for f in self.fits],
         }
 
@@ -737,6 +740,15 @@ def identify_pam(
             pool.shutdown()
     fitted = _params_from_theta(sol.x, tpl, order)
     rel = _relative_std_errors(sol.jac, sol.fun, order)
+    flat_names = _flat_names(order)
+    at_bound = tuple(
+        n for n, v, a, b in zip(flat_names, sol.x, lo, hi, strict=True) if v - a < 1e-6 or b - v < 1e-6
+    )
+    for n in at_bound:  # on a bound the linearised error says nothing: the data want it further out
+        key, _, idx = n.partition("[")
+        vals = list(rel[key])
+        vals[int(idx.rstrip("]")) if idx else 0] = math.nan
+        rel[key] = tuple(vals)
     order_idx = np.argsort(np.asarray(fitted.c_h_ns_per_m) / np.asarray(fitted.k_h_n_per_m), kind="stable")
     fitted = _sorted_modules(fitted)
     base = tpl.name.removesuffix("-identified")
@@ -750,6 +762,13 @@ def identify_pam(
     )
     rel["k_h_n_per_m"] = tuple(rel["k_h_n_per_m"][i] for i in order_idx)
     rel["c_h_ns_per_m"] = tuple(rel["c_h_ns_per_m"][i] for i in order_idx)
+    rank = {int(old): new for new, old in enumerate(order_idx)}
+
+    def renamed(n: str) -> str:
+        key, _, idx = n.partition("[")
+        return f"{key}[{rank[int(idx.rstrip(']'))]}]" if idx else n
+
+    at_bound = tuple(renamed(n) for n in at_bound)
     fits = tuple(
         evaluate(fitted, d, "identification", dt_max_s=dt_max_s, pressure_in_loop=pressure_in_loop)
         for d in datasets
@@ -767,7 +786,18 @@ def identify_pam(
         message=str(sol.message),
         runtime_s=time.perf_counter() - t0,
         pressure_in_loop=pressure_in_loop,
+        at_bound=at_bound,
     )
+
+
+def _flat_names(order: int) -> list[str]:
+    return [
+        "m_eq_kg",
+        "zeta_n",
+        "k_n_per_m",
+        *(f"k_h_n_per_m[{h}]" for h in range(order)),
+        *(f"c_h_ns_per_m[{h}]" for h in range(order)),
+    ]
 
 
 def _relative_std_errors(j: np.ndarray, r: np.ndarray, order: int) -> dict[str, tuple[float, ...]]:
@@ -778,6 +808,8 @@ def _relative_std_errors(j: np.ndarray, r: np.ndarray, order: int) -> dict[str, 
     try:
         cov = np.linalg.pinv(j.T @ j) * s2
         se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        norms = np.linalg.norm(j, axis=0)
+        se[norms <= 1e-12 * max(float(norms.max()), 1e-300)] = math.inf  # the data do not see it at all
     except np.linalg.LinAlgError:
         se = np.full(n, math.inf)
     se = [float(v) for v in se]

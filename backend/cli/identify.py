@@ -128,6 +128,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"  m̃ = {p.m_eq_kg:.6g} kg, ζ = {p.zeta_n:.6g} N, k = {p.k_n_per_m:.6g} N/m")
     for h, (kh, ch) in enumerate(zip(p.k_h_n_per_m, p.c_h_ns_per_m, strict=True), start=1):
         print(f"  k_{h} = {kh:.6g} N/m, c_{h} = {ch:.6g} N·s/m (τ = {ch / kh:.4g} s)")
+    if result.at_bound:
+        print(f"  on a bound (widen the bounds or the excitation): {', '.join(result.at_bound)}")
     print(metrics_table([*result.fits, *vfits]))
     write_identified_params(args.out, result, vfits, extra)
     print(f"wrote {args.out}")

@@ -149,6 +149,7 @@ def test_bounds_are_respected_and_validated() -> None:
     b["k_n_per_m"] = (100.0, 250.0)  # the truth (300) is outside: the fit ends on the bound
     r = identify_pam(data, 2, bounds=b, template=DMSP2, dt_max_s=DT, max_nfev=20)
     assert 100.0 <= r.params.k_n_per_m <= 250.0 + 1e-9
+    assert "k_n_per_m" in r.at_bound and np.isnan(r.rel_std_error["k_n_per_m"][0])
     with pytest.raises(ValueError, match="bounds\\['k_n_per_m'\\]"):
         identify_pam(data, 2, bounds={**b, "k_n_per_m": (0.0, 1.0)}, template=DMSP2)
     with pytest.raises(ValueError, match="bounds\\['zeta_n'\\]"):

@@ -219,7 +219,7 @@ def test_slides_above_zeta_with_acceleration_f_minus_zeta_over_m(sign: float) ->
     assert s[0] == pytest.approx(0.5 * acc * t * t, rel=2e-2)
 
 
-def test_no_chattering_when_coming_to_rest() -> None:
+def test_coulomb_friction_sticks_without_chatter() -> None:
     """Push, release: the muscle slides back, stops where |net force| ≤ ζ and stays (creep aside)."""
     p = DMSP
     pp = pack(p)
@@ -306,7 +306,6 @@ def test_kernel_matches_solve_ivp_away_from_zero_velocity() -> None:
     assert vs.min() > 0.05
     np.testing.assert_array_less(np.abs(xs - ref[p.order]), 1e-4 * np.ptp(ref[p.order]))
     np.testing.assert_array_less(np.abs(vs - ref[p.order + 1]), 2e-3 * np.ptp(ref[p.order + 1]))
-
     assert np.all(np.abs(s[2 : 2 + p.order] - xh_ref) < 1e-4 * np.abs(ref[: p.order]).max(axis=1))
 
 
