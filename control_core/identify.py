@@ -812,13 +812,13 @@ def _relative_std_errors(j: np.ndarray, r: np.ndarray, order: int) -> dict[str, 
         se[norms <= 1e-12 * max(float(norms.max()), 1e-300)] = math.inf  # the data do not see it at all
     except np.linalg.LinAlgError:
         se = np.full(n, math.inf)
-    se = [float(v) for v in se]
+    se_list = [float(v) for v in se]
     return {
-        "m_eq_kg": (se[0],),
-        "zeta_n": (se[1],),
-        "k_n_per_m": (se[2],),
-        "k_h_n_per_m": tuple(se[3 : 3 + order]),
-        "c_h_ns_per_m": tuple(se[3 + order : 3 + 2 * order]),
+        "m_eq_kg": (se_list[0],),
+        "zeta_n": (se_list[1],),
+        "k_n_per_m": (se_list[2],),
+        "k_h_n_per_m": tuple(se_list[3 : 3 + order]),
+        "c_h_ns_per_m": tuple(se_list[3 + order : 3 + 2 * order]),
     }
 
 

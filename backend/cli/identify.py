@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "identify",
         help="identify the PAM model from rig records (Table 2's metrics; writes a --params file)",
