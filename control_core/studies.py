@@ -20,7 +20,7 @@ from control_core.controllers import ControllerParams, PIDGains
 from control_core.controllers.cmac import CMACConfig
 from control_core.controllers.joint import MODES
 from control_core.pam import load_pam, pack
-from control_core.plant import PlantParams
+from control_core.plant import PlantParams, rest_angle_deg
 from control_core.simulate import SimResult, pam_closed_loop_k, simulate_session
 
 DT = 1e-3
@@ -73,6 +73,11 @@ def _arm_metrics(r: SimResult, ref_key: str = "theta_d_deg", window: slice = sli
     return m
 
 
+# Metrics of the clinical plans leave out the run-in: the soft start and the opening 1 s rest, where the
+# arm settles from its vented rest angle onto the plan (docs/results.md).
+RUN_IN_PERIODS = int(round(1.2 / DT))
+
+
 def run_arm(
     seq: T.Sequence,
     plant: PlantParams | None = None,
@@ -82,7 +87,11 @@ def run_arm(
 ) -> SimResult:
     """Run a plan ``passes`` times, carrying the CMAC weights over (as between a patient's sessions);
     returns the last pass."""
+    if seq.start_deg is None:  # start from where the vented arm hangs, joined by a ramp (bumpless)
+        seq = T.Sequence(seq.blocks, start_deg=rest_angle_deg(plant or PlantParams()))
     ref = sampled_ref(seq)
+    if tau_ext is not None and tau_ext.shape[0] != ref.shape[0]:
+        raise ValueError("tau_ext must have one value per period of the plan")
     weights = None
     r: SimResult | None = None
     for _ in range(passes):
@@ -189,12 +198,13 @@ def study_fig14() -> StudyResult:
     down = T.SaturatedSinusoid(-10.0, 2.5, 0.25, cycles=3, saturation=1.5, speed_limit_deg_s=200.0)
     seq = T.Sequence((T.Hold(2.5, 1.0), up, T.Hold(2.5, 1.0), down, T.Hold(2.5, 1.0)))
     r = run_arm(seq, passes=2)
+    m = _arm_metrics(r, window=slice(RUN_IN_PERIODS, None))
     return StudyResult(
         "fig14",
         "Arm, bidirectional 2.5 -> 60 deg and 2.5 -> -10 deg",
         "fig14",
         _arm_series(r),
-        _arm_metrics(r),
+        m,
         (("theta_d_deg", "theta_deg"), ("p1_bar", "p2_bar")),
     )
 
@@ -213,15 +223,16 @@ DISTURBANCE_AT_S = 5.0
 
 
 def study_fig15() -> StudyResult:
-    seq = fig15_sequence()
+    seq = T.Sequence(fig15_sequence().blocks, start_deg=rest_angle_deg(PlantParams()))
     ctrl = ControllerParams()
     heavy = replace(PlantParams(), elbow=PlantParams().elbow.with_mass_scale(2.0))
     r_mass = run_arm(seq, heavy, ctrl, passes=2)
     n = sampled_ref(seq).shape[0]
     tau = np.where(np.arange(n) * DT >= DISTURBANCE_AT_S, DISTURBANCE_NM, 0.0)
     r_dist = run_arm(seq, None, ctrl, passes=1, tau_ext=tau)
+    r_nominal = run_arm(seq, None, ctrl, passes=1)
     m: dict[str, Any] = {"mass_x2": _arm_metrics(r_mass), "disturbance": _arm_metrics(r_dist)}
-    m["disturbance"].update(disturbance_recovery(r_dist, DISTURBANCE_AT_S))
+    m["disturbance"].update(disturbance_recovery(r_dist, r_nominal, DISTURBANCE_AT_S))
     series = {
         "t_s": r_mass["t_s"],
         "theta_d_deg": r_mass["theta_d_deg"],
@@ -249,17 +260,17 @@ def study_fig15() -> StudyResult:
     )
 
 
-def disturbance_recovery(r: SimResult, t0: float, band_deg: float = 0.2) -> dict[str, float]:
-    """Peak |error| after the disturbance and the time until it stays within ``band_deg`` (1 s window)."""
+def disturbance_recovery(
+    r: SimResult, nominal: SimResult, t0: float, band_deg: float = 0.2
+) -> dict[str, float]:
+    """Disturbance rejection: the disturbed run against the same run without the disturbance. Peak
+    deviation |θ - θ_nominal| after ``t0`` and the time from ``t0`` until it stays within ``band_deg``."""
     t = r["t_s"]
-    e = np.abs(r.error_deg)
-    after = (t >= t0) & (t < t0 + 1.5)
-    base = (t >= t0 - 1.0) & (t < t0)
-    peak = float(e[after].max())
-    inside = e[after] <= max(band_deg, float(e[base].max()))
-    tt = t[after]
-    outside = np.nonzero(~inside)[0]
-    rec = float(tt[outside[-1]] - t0 + DT) if outside.size else 0.0
+    dev = np.abs(r["theta_deg"] - nominal["theta_deg"])
+    after = t >= t0
+    peak = float(dev[after].max())
+    outside = np.nonzero(dev[after] > band_deg)[0]
+    rec = float(t[after][outside[-1]] - t0 + DT) if outside.size else 0.0
     return {"disturbance_peak_error_deg": peak, "recovery_s": rec}
 
 
@@ -270,7 +281,7 @@ def study_fig17(key: str, fig: str, speed_limit_deg_s: float = 0.0) -> StudyResu
     seq = T.paper_trajectories()[key]
     ctrl = ControllerParams(speed_limit_deg_s=speed_limit_deg_s)
     r = run_arm(seq, None, ctrl, passes=2)
-    m = _arm_metrics(r)
+    m = _arm_metrics(r, window=slice(RUN_IN_PERIODS, None))
     return StudyResult(
         fig,
         f"Simulated arm, {key.replace('_', ' ')}",

@@ -102,7 +102,8 @@ class ControllerParams:
     [bar]; p_max_bar: pressure cap [bar]; filter_hz: the measurement differentiator's bandwidth [Hz];
     speed_limit_deg_s (0: no cascade), cascade_gain_per_s, accel_limit_deg_s2: the speed loop;
     learn: CMAC learning on; elbow: the nominal model the controller believes in. cmac_inputs:
-    'reference' (s = [x_d, ẋ_d], default) or 'paper' (s = [x, x_d], eq. 29) — see docs/model.md."""
+    'reference' (s = [x_d, ẋ_d], default) or 'paper' (s = [x, x_d], eq. 29) — see docs/model.md.
+    soft_start_s: the co-contraction pressure ramps up over this time after a reset (no jolt) [s]."""
 
     mode: str = "ff-fb"
     cmac_inputs: str = "reference"
@@ -116,6 +117,7 @@ class ControllerParams:
     speed_limit_deg_s: float = 0.0
     cascade_gain_per_s: float = 20.0
     accel_limit_deg_s2: float = 2000.0
+    soft_start_s: float = 0.5
     learn: bool = True
     elbow: ElbowParams = field(default_factory=ElbowParams)
 
@@ -153,8 +155,8 @@ class ControllerParams:
 
 
 # packed controller parameters
-(CP_MODE, CP_PB1, CP_PB2, CP_PMAX, CP_FW, CP_VMAX, CP_KV, CP_AMAX, CP_LEARN, CP_CIN) = range(10)
-CP_PID1 = 10
+(CP_MODE, CP_PB1, CP_PB2, CP_PMAX, CP_FW, CP_VMAX, CP_KV, CP_AMAX, CP_LEARN, CP_CIN, CP_SOFT) = range(11)
+CP_PID1 = 11
 CP_PID2 = CP_PID1 + 6
 CP_CMAC1 = CP_PID2 + 6
 CP_CMAC2 = CP_CMAC1 + CMAC_PACKED_LEN
@@ -164,8 +166,8 @@ CP_TRI = CP_BIC + PACKED_LEN
 CP_LEN = CP_TRI + PACKED_LEN
 
 # controller state: reference governor, then 12 per muscle (6 PID + 4 differentiator + filtered ε + spare)
-CS_THR, CS_OMR, CS_ALR, CS_INIT = range(4)
-CS_M1 = 4
+CS_THR, CS_OMR, CS_ALR, CS_INIT, CS_T = range(5)
+CS_M1 = 5
 CS_M2 = CS_M1 + 12
 CS_LEN = CS_M2 + 12
 M_XF, M_VF, M_AF, M_FINIT, M_EPS = 6, 7, 8, 9, 10
@@ -185,6 +187,7 @@ def pack_controller(c: ControllerParams) -> np.ndarray:
     v[CP_AMAX] = math.radians(c.accel_limit_deg_s2)
     v[CP_LEARN] = 1.0 if c.learn else 0.0
     v[CP_CIN] = CMAC_INPUTS.index(c.cmac_inputs)
+    v[CP_SOFT] = c.soft_start_s
     for off, gains, base in ((CP_PID1, c.pid1, c.base_bar[0]), (CP_PID2, c.pid2, c.base_bar[1])):
         g = gains.packed()
         # the PID's output (and so its integral) is bounded by what the valve can still add or remove
@@ -322,6 +325,13 @@ def controller_step_kernel(
     fa1 = fa_k(meas[1], cp[CP_BIC:CP_TRI])
     fa2 = fa_k(meas[2], cp[CP_TRI:CP_LEN])
     pmax = cp[CP_PMAX]
+    # soft start: the base (co-contraction) pressure ramps in after a reset
+    ramp = 1.0
+    if cp[CP_SOFT] > 0.0:
+        cs[CS_T] += dt
+        ramp = min(1.0, cs[CS_T] / cp[CP_SOFT])
+    pb1 = cp[CP_PB1] * ramp
+    pb2 = cp[CP_PB2] * ramp
     uc1, up1 = muscle_step_k(
         cs[CS_M1:CS_M2],
         cp[CP_PID1:CP_PID2],
@@ -339,7 +349,7 @@ def controller_step_kernel(
         fa1,
         fw,
         dt,
-        cp[CP_PB1],
+        pb1,
         pmax,
     )
     uc2, up2 = muscle_step_k(
@@ -359,11 +369,11 @@ def controller_step_kernel(
         fa2,
         fw,
         dt,
-        cp[CP_PB2],
+        pb2,
         pmax,
     )
-    p1 = cp[CP_PB1] + uc1 + up1
-    p2 = cp[CP_PB2] + uc2 + up2
+    p1 = pb1 + uc1 + up1
+    p2 = pb2 + uc2 + up2
     # non-finite never reaches a valve: NaN compares false, so it lands on 0 (vent)
     out[O_P1] = min(max(p1, 0.0), pmax) if p1 == p1 else 0.0
     out[O_P2] = min(max(p2, 0.0), pmax) if p2 == p2 else 0.0
