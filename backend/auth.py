@@ -32,7 +32,7 @@ from fastapi import Depends, HTTPException, Request, status
 
 from backend.api.deps import UNSAFE_METHODS, ClinicalDep, NowDep
 from sessions_db import audit
-from sessions_db.clinicians import find_auth_session, revoke_auth_session, touch_auth_session
+from sessions_db.clinicians import lookup_login, revoke_auth_session, touch_auth_session
 from sessions_db.models import Clinician
 
 SESSION_COOKIE = "rehab_session"
@@ -132,13 +132,11 @@ def get_auth(request: Request, clinical: ClinicalDep, now: NowDep) -> AuthContex
         token, kind = request.cookies.get(SESSION_COOKIE, ""), "cookie"
     if not token or len(token) > 128:
         raise _unauthorised("not logged in")
-    digest = sha256(token)
-    with clinical.db.read_session() as s:
-        row = find_auth_session(s, digest)
-        if row is None or row.kind != kind or not row.clinician.active:
-            raise _unauthorised("session expired or revoked: log in again")
-        user, sid, last_seen, csrf = row.clinician, row.id, row.last_seen_at, row.csrf_sha256
-        s.expunge(user)
+    with clinical.db.engine.connect() as conn:
+        found = lookup_login(conn, sha256(token))
+    if found is None or found[2] != kind or not found[0].active:
+        raise _unauthorised("session expired or revoked: log in again")
+    user, sid, _, last_seen, csrf = found
     idle_s = (now - last_seen).total_seconds()
     if idle_s > clinical.inactivity_s:
         with clinical.db.transaction() as s:
@@ -166,14 +164,14 @@ def get_auth(request: Request, clinical: ClinicalDep, now: NowDep) -> AuthContex
 AuthDep = Annotated[AuthContext, Depends(get_auth)]
 
 
-def get_current_user(auth: AuthDep) -> Clinician:
+async def get_current_user(auth: AuthDep) -> Clinician:
     return auth.user
 
 
 CurrentUser = Annotated[Clinician, Depends(get_current_user)]
 
 
-def get_admin(user: CurrentUser) -> Clinician:
+async def get_admin(user: CurrentUser) -> Clinician:
     if user.role != "admin":
         raise HTTPException(status.HTTP_403_FORBIDDEN, detail="this needs the admin role")
     return user

@@ -137,3 +137,40 @@ def revoke_all(session: Session, clinician_id: int, now: dt.datetime | None = No
         .where(AuthSession.clinician_id == clinician_id, AuthSession.revoked_at.is_(None))
         .values(revoked_at=now or utcnow())
     )
+
+
+def lookup_login(conn: Any, token_sha256: str) -> tuple[Clinician, int, str, dt.datetime, str | None] | None:
+    """The clinician of a live (not revoked) login and (session id, kind, last seen, CSRF digest).
+
+    One Core query on ``conn`` (a Connection or a Session): this runs on every authenticated request, so
+    it avoids the ORM identity map; the returned ``Clinician`` is a detached copy for reading.
+    """
+    row = conn.execute(
+        select(
+            AuthSession.id,
+            AuthSession.kind,
+            AuthSession.last_seen_at,
+            AuthSession.csrf_sha256,
+            Clinician.id,
+            Clinician.username,
+            Clinician.display_name,
+            Clinician.role,
+            Clinician.active,
+            Clinician.created_at,
+        )
+        .join(Clinician, AuthSession.clinician_id == Clinician.id)
+        .where(AuthSession.token_sha256 == token_sha256, AuthSession.revoked_at.is_(None))
+    ).first()
+    if row is None:
+        return None
+    sid, kind, last_seen, csrf, cid, username, display_name, role, active, created_at = row
+    user = Clinician(
+        id=cid,
+        username=username,
+        display_name=display_name,
+        role=role,
+        active=active,
+        created_at=created_at,
+        password_hash="",
+    )
+    return user, sid, kind, last_seen, csrf

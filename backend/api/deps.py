@@ -8,7 +8,7 @@ client sees acknowledged is on disk; anything not committed is rolled back when 
 from __future__ import annotations
 
 import datetime as dt
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
@@ -18,6 +18,8 @@ from sqlalchemy.orm import Session
 from sessions_db.db import Database
 
 Clock = Callable[[], dt.datetime]
+# Dependencies that do no I/O are ``async def`` so FastAPI does not hop to the threadpool for each of them
+# (several hops per request cost more than the request's own queries).
 MAX_ID = 2**31 - 1  # ids are 32-bit on PostgreSQL; larger path values answer 422, never a database error
 UNSAFE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 
@@ -40,14 +42,16 @@ class ClinicalState:
     extras: dict[str, Any] = field(default_factory=dict)
 
 
-def get_clinical(request: Request) -> ClinicalState:
+async def get_clinical(request: Request) -> ClinicalState:
     return request.app.state.clinical
 
 
 ClinicalDep = Annotated[ClinicalState, Depends(get_clinical)]
 
 
-def get_db(request: Request, clinical: ClinicalDep) -> Iterator[Session]:
+async def get_db(request: Request, clinical: ClinicalDep) -> AsyncIterator[Session]:
+    # async: creating and closing a Session does no blocking I/O worth a threadpool hop (the queries
+    # themselves run in the sync handlers, in the threadpool)
     session = clinical.db.write_session() if request.method in UNSAFE_METHODS else clinical.db.read_session()
     try:
         yield session
@@ -59,14 +63,14 @@ def get_db(request: Request, clinical: ClinicalDep) -> Iterator[Session]:
 SessionDep = Annotated[Session, Depends(get_db)]
 
 
-def get_now(clinical: ClinicalDep) -> dt.datetime:
+async def get_now(clinical: ClinicalDep) -> dt.datetime:
     return clinical.clock()
 
 
 NowDep = Annotated[dt.datetime, Depends(get_now)]
 
 
-def get_engine(request: Request) -> Any:
+async def get_engine(request: Request) -> Any:
     """The live engine handle (``app.state.engine``), or None when no engine runs in this process."""
     return getattr(request.app.state, "engine", None)
 

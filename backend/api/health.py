@@ -28,11 +28,23 @@ def health(db: SessionDep, clinical: ClinicalDep, engine: EngineDep) -> Health:
             state = str(engine.snapshot().state)
         except Exception:  # noqa: BLE001
             state = "unknown"
+    w = clinical.writer
+    telemetry = None
+    if w is not None:  # the writer's own counters (bench: CPU share of the telemetry path)
+        telemetry = {
+            "chunks": w.chunks_written,
+            "samples": w.samples_written,
+            "bytes": w.bytes_written,
+            "cpu_s": round(w.cpu_s, 6),
+            "dropped": w.chunks_dropped,
+            "errors": w.errors,
+        }
     return Health(
         status="ok" if database == "ok" else "degraded",
         database=database,
         engine=state,
         station=clinical.station,
+        telemetry=telemetry,
     )
 
 

@@ -399,3 +399,4 @@ class Health(BaseModel):
     database: str
     engine: str | None
     station: str
+    telemetry: dict[str, float] | None = None

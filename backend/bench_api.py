@@ -1,0 +1,284 @@
+"""``rehab bench api``: REST read latency under load while a session runs, report time, telemetry cost.
+
+Starts a real server process (``backend.app.create_app`` with the live engine on the simulated arm, its own
+temporary data directory), seeds a patient with 200 finished sessions and starts a live session for
+another patient, then, while that session runs at full rate:
+
+read_p99_ms        p99 latency of authenticated reads (patient, run status, schedule of the day, plans)
+                   sent open-loop at a fixed 500 requests/s for LOAD_S seconds over keep-alive connections
+rps                the request rate actually achieved
+report_ms          median time of the 200-session progress report (JSON) seen by the client
+telemetry_cpu_pct  CPU time of the telemetry writer thread (encode + commit) per wall second, % of one core
+db_mb_per_30min    database file growth per second of session telemetry (checkpointed WAL) x 1800, MB
+
+Targets (issue 4): p99 <= 20 ms at 500 req/s, report <= 200 ms, telemetry <= 5 %, <= 40 MB per 30 min.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import datetime as dt
+import json
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+RATE = 500.0
+LOAD_S = 10.0
+REPORT_SESSIONS = 200
+PASSWORD = "bench password 123"
+SERVER = (
+    "import sys, uvicorn\n"
+    "from backend.settings import Settings\n"
+    "from backend.app import create_app\n"
+    "s = Settings(data_dir=sys.argv[1], port=int(sys.argv[2]), viser_port=0, station='bench', "
+    "missed_deadline_limit=20)\n"
+    "uvicorn.run(create_app(s), host='127.0.0.1', port=s.port, log_level='warning', access_log=False)\n"
+)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _seed(data_dir: Path) -> dict[str, int]:
+    from sqlalchemy import select
+
+    from backend.auth import hash_password
+    from sessions_db.clinicians import create_clinician
+    from sessions_db.db import Database
+    from sessions_db.models import PlanVersion, ScheduledSession, SessionRun
+    from sessions_db.patients import create_patient
+    from sessions_db.plans import create_plan
+    from sessions_db.schedule import create_scheduled
+
+    db = Database(f"sqlite:///{(data_dir / 'rehab.sqlite3').resolve()}")
+    db.upgrade()
+    now = dt.datetime.now(dt.UTC)
+    limits = {
+        "affected_side": "left",
+        "theta_min_deg": -5.0,
+        "theta_max_deg": 40.0,
+        "speed_limit_deg_s": 120.0,
+        "p_max_bar": 5.0,
+    }
+    with db.transaction() as s:
+        c = create_clinician(s, username="bench", display_name="Bench", password_hash=hash_password(PASSWORD))
+        hist = create_patient(s, c, {"code": "HIST", "display_name": "History", **limits})
+        live = create_patient(s, c, {"code": "LIVE", "display_name": "Live", **limits})
+        blocks = [
+            {"kind": "hold", "angle_deg": 0.2, "duration_s": 1.0},
+            {"kind": "convex", "low_deg": 0.2, "high_deg": 16.0, "period_s": 9.0, "cycles": 40},
+        ]
+        hplan = create_plan(s, c, hist, name="history", blocks=blocks, progression=None)
+        lplan = create_plan(s, c, live, name="live", blocks=blocks, progression=None)
+        s.flush()
+        v = s.scalar(select(PlanVersion).where(PlanVersion.plan_id == hplan.id))
+        t0 = now - dt.timedelta(days=REPORT_SESSIONS)
+        for i in range(REPORT_SESSIONS):
+            at = t0 + dt.timedelta(days=i)
+            sch = ScheduledSession(
+                patient_id=hist.id,
+                plan_version_id=v.id,
+                station="bench",
+                starts_at=at,
+                ends_at=at + dt.timedelta(minutes=30),
+                status="started",
+            )
+            s.add(sch)
+            s.flush()
+            s.add(
+                SessionRun(
+                    scheduled_session_id=sch.id,
+                    patient_id=hist.id,
+                    plan_version_id=v.id,
+                    station="bench",
+                    status="completed",
+                    started_at=at,
+                    ended_at=at + dt.timedelta(minutes=30),
+                    samples=1_800_000,
+                    range_min_deg=0.2,
+                    range_max_deg=10 + 0.05 * i,
+                    rmse_deg=1 - 0.002 * i,
+                    steady_state_error_deg=0.5,
+                    assistance_share=0.5,
+                    peak_pressure_bar=3.0,
+                )
+            )
+        sched = create_scheduled(
+            s, c, live, lplan.versions[0], station="bench", starts_at=now, duration_s=3600, now=now
+        )
+        ids = {"hist": hist.id, "live": live.id, "plan": lplan.id, "scheduled": sched.id}
+    db.dispose()
+    return ids
+
+
+def _db_bytes(db_file: Path) -> int:
+    import sqlite3
+
+    con = sqlite3.connect(db_file)
+    try:
+        con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        return int(
+            con.execute("PRAGMA page_count").fetchone()[0] * con.execute("PRAGMA page_size").fetchone()[0]
+        )
+    finally:
+        con.close()
+
+
+async def _load(
+    base: str, headers: dict[str, str], urls: list[str], rate: float, seconds: float
+) -> tuple[list[float], int, float]:
+    import httpx
+
+    lat: list[float] = []
+    errors = 0
+    limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
+    async with httpx.AsyncClient(base_url=base, headers=headers, limits=limits, timeout=5.0) as client:
+
+        async def one(url: str) -> None:
+            nonlocal errors
+            t0 = time.perf_counter()
+            try:
+                r = await client.get(url)
+                if r.status_code != 200:
+                    errors += 1
+            except httpx.HTTPError:
+                errors += 1
+            lat.append((time.perf_counter() - t0) * 1000.0)
+
+        for u in urls:  # warm the connections
+            await one(u)
+        lat.clear()
+        n = int(rate * seconds)
+        tasks = []
+        start = time.perf_counter()
+        for i in range(n):
+            delay = start + i / rate - time.perf_counter()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            tasks.append(asyncio.create_task(one(urls[i % len(urls)])))
+        await asyncio.gather(*tasks)
+        elapsed = time.perf_counter() - start
+    return lat, errors, elapsed
+
+
+def measure() -> dict[str, Any]:
+    import httpx
+
+    with tempfile.TemporaryDirectory(prefix="rehab-bench-api-") as tmp:
+        data_dir = Path(tmp)
+        ids = _seed(data_dir)
+        port = _free_port()
+        base = f"http://127.0.0.1:{port}"
+        env = {k: v for k, v in os.environ.items() if k != "REHAB_DATABASE_URL"}
+        proc = subprocess.Popen(
+            [sys.executable, "-c", SERVER, str(data_dir), str(port)],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        try:
+            with httpx.Client(base_url=base, timeout=10.0) as c:
+                deadline = time.monotonic() + 120
+                while True:
+                    try:
+                        if c.get("/api/health").status_code == 200:
+                            break
+                    except httpx.HTTPError:
+                        pass
+                    if time.monotonic() > deadline or proc.poll() is not None:
+                        raise RuntimeError("the bench server did not start")
+                    time.sleep(0.1)
+                tok = c.post("/api/auth/token", json={"username": "bench", "password": PASSWORD}).json()
+                headers = {"Authorization": f"Bearer {tok['access_token']}"}
+                c.headers.update(headers)
+                c.post("/api/engine/heartbeat")
+                r = c.post("/api/runs", json={"scheduled_session_id": ids["scheduled"]})
+                if r.status_code != 201:
+                    raise RuntimeError(f"could not start the bench session: {r.text}")
+                run_id = r.json()["id"]
+                bytes0 = _db_bytes(data_dir / "rehab.sqlite3")
+                h0 = c.get("/api/health").json()["telemetry"]
+                wall0 = time.perf_counter()
+                day = dt.datetime.now(dt.UTC).date().isoformat()
+                urls = [
+                    f"/api/patients/{ids['live']}",
+                    f"/api/runs/{run_id}",
+                    f"/api/schedule?day={day}",
+                    f"/api/plans/{ids['plan']}",
+                    "/api/health",
+                ]
+
+                async def with_heartbeat() -> tuple[list[float], int, float]:
+                    async def beat() -> None:
+                        async with httpx.AsyncClient(base_url=base, headers=headers) as hb:
+                            while True:
+                                await hb.post("/api/engine/heartbeat")
+                                await asyncio.sleep(0.25)
+
+                    t = asyncio.create_task(beat())
+                    try:
+                        return await _load(base, headers, urls, RATE, LOAD_S)
+                    finally:
+                        t.cancel()
+
+                lat, errors, elapsed = asyncio.run(with_heartbeat())
+                c.post("/api/engine/heartbeat")
+                report = []
+                for _ in range(10):
+                    t0 = time.perf_counter()
+                    rr = c.get(f"/api/patients/{ids['hist']}/progress")
+                    report.append((time.perf_counter() - t0) * 1000.0)
+                    assert rr.status_code == 200 and len(rr.json()["sessions"]) == REPORT_SESSIONS
+                h1 = c.get("/api/health").json()["telemetry"]
+                wall1 = time.perf_counter()
+                run = c.get(f"/api/runs/{run_id}").json()
+                c.post(f"/api/runs/{run_id}/stop", json={})
+            bytes1 = _db_bytes(data_dir / "rehab.sqlite3")
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    lat.sort()
+    samples = max(1, h1["samples"] - h0["samples"])
+    seconds_of_telemetry = samples / 1000.0
+    return {
+        "read_p99_ms": round(lat[int(0.99 * (len(lat) - 1))], 2),
+        "read_p50_ms": round(statistics.median(lat), 2),
+        "rps": round(len(lat) / elapsed, 1),
+        "read_errors": errors,
+        "report_ms": round(statistics.median(report), 2),
+        "telemetry_cpu_pct": round(100.0 * (h1["cpu_s"] - h0["cpu_s"]) / (wall1 - wall0), 3),
+        "db_mb_per_30min": round((bytes1 - bytes0) / seconds_of_telemetry * 1800 / 1e6, 2),
+        "telemetry_seconds": round(seconds_of_telemetry, 1),
+        "run_status_during_load": run["status"],
+        "telemetry_dropped": h1["dropped"],
+        "targets": {
+            "read_p99_ms": 20.0,
+            "rps": RATE,
+            "report_ms": 200.0,
+            "telemetry_cpu_pct": 5.0,
+            "db_mb_per_30min": 40.0,
+        },
+    }
+
+
+def run(json_path: str | None = None) -> dict[str, Any]:
+    figures = measure()
+    for k, v in figures.items():
+        if k != "targets":
+            print(f"{k:24s} {v}")
+    if json_path:
+        Path(json_path).write_text(json.dumps(figures, indent=2))
+    return figures
