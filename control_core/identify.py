@@ -489,15 +489,10 @@ def _template_for(datasets: Sequence[IdentDataset], template: PamParams | None) 
 
 
 def _simulate(d: IdentDataset, p: PamParams, dt_max_s: float, pressure_in_loop: bool) -> np.ndarray:
+    """x of model ``p`` on record ``d``: pressure through ``p``'s own force map (in the loop), or the
+    record's force (``force_n``, or pressure converted with the measured x through the record's map)."""
     if d.pressure_bar is not None and pressure_in_loop:
-        fm = d.force_map
-        assert fm is not None
-        q = (
-            p
-            if p.fa_coef == fm.fa_coef and p.fb_coef == fm.fb_coef
-            else replace(p, fa_coef=fm.fa_coef, fb_coef=fm.fb_coef)
-        )
-        return simulate_pam(d.t_s, q, pressure_bar=d.pressure_bar, dt_max_s=dt_max_s).x_m
+        return simulate_pam(d.t_s, p, pressure_bar=d.pressure_bar, dt_max_s=dt_max_s).x_m
     return simulate_pam(d.t_s, p, force_n=d.force_from_measured_x(), dt_max_s=dt_max_s).x_m
 
 
@@ -680,6 +675,10 @@ def identify_pam(
     check_int("max_nfev", max_nfev, 1, 100000)
     check_range("diff_step", diff_step, 1e-10, 0.1)
     tpl = _template_for(datasets, template)
+    # one force map for everything: pressure records are read through the template's map
+    datasets = [
+        d if d.pressure_bar is None or d.force_map is tpl else replace(d, force_map=tpl) for d in datasets
+    ]
     t0 = time.perf_counter()
     if start is None:
         start = knowledge_guided_start(datasets, order, tpl)
