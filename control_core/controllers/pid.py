@@ -81,7 +81,7 @@ class PID:
     >>> pid = PID(PIDGains(kp=2.0, ki=1.0, out_min=-1.0, out_max=1.0))
     >>> pid.step(setpoint=0.1, measurement=0.0, dt=0.01)
     0.201
-    >>> [round(x, 3) for x in pid.components]
+    >>> [round(x, 3) + 0.0 for x in pid.components]
     [0.2, 0.001, 0.0]
     """
 
