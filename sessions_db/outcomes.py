@@ -150,3 +150,32 @@ def recover_interrupted(session: Session, station: str | None) -> list[int]:
             patient_id=run.patient_id,
         )
     return ids
+
+
+def store_alarm(session: Session, alarm: Any, *, station: str) -> None:
+    """An engine ``Alarm`` (priority, UTC time, cause code, run) as a safety event (ALM-1)."""
+    import datetime as dt
+
+    run_id = patient_id = None
+    try:
+        run = session.get(SessionRun, int(alarm.run_id)) if alarm.run_id is not None else None
+    except (TypeError, ValueError):
+        run = None
+    if run is not None:
+        run_id, patient_id = run.id, run.patient_id
+    try:
+        at = dt.datetime.fromisoformat(str(alarm.utc).replace("Z", "+00:00"))
+        at = at if at.tzinfo else at.replace(tzinfo=dt.UTC)
+    except ValueError:
+        at = utcnow()
+    runs.add_safety_event(
+        session,
+        station=station,
+        kind="alarm",
+        priority=str(alarm.priority)[:8],
+        cause_code=str(alarm.code),
+        message=f"{alarm.safety_id} {alarm.message}".strip(),
+        run_id=run_id,
+        patient_id=patient_id,
+        at=at,
+    )

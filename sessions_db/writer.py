@@ -21,7 +21,7 @@ from sqlalchemy import select
 from sessions_db import runs
 from sessions_db.db import Database
 from sessions_db.models import SessionRun
-from sessions_db.outcomes import apply_outcome
+from sessions_db.outcomes import apply_outcome, store_alarm
 
 log = logging.getLogger("rehab.telemetry_writer")
 
@@ -71,6 +71,10 @@ class TelemetryWriter:
     def on_outcome(self, outcome: Any) -> None:
         """Session listener (called off the loop thread): apply after the run's telemetry."""
         self._outcomes.put(outcome)
+
+    def on_alarm(self, alarm: Any) -> None:
+        """Alarm listener (ALM-1): stored as a safety event, in order with the telemetry and outcomes."""
+        self._outcomes.put(alarm)
 
     def flush(self, timeout_s: float = 10.0) -> bool:
         """Wait until the queues are empty and written (tests, shutdown, benchmarks)."""
@@ -175,6 +179,10 @@ class TelemetryWriter:
         self.cpu_s += time.thread_time() - t0
 
     def _apply(self, outcome: Any) -> None:
+        if not hasattr(outcome, "status"):  # an engine Alarm
+            with self.db.transaction() as s:
+                store_alarm(s, outcome, station=self.station)
+            return
         with self.db.transaction() as s:
             run = apply_outcome(s, outcome, station=self.station)
         if run is not None:

@@ -67,6 +67,8 @@ def attach_engine(app: FastAPI, engine: Any) -> TelemetryWriter:
     state: ClinicalState = app.state.clinical
     writer = TelemetryWriter(state.db, getattr(engine, "telemetry", None), station=state.station)
     engine.add_session_listener(writer.on_outcome)
+    if hasattr(engine, "add_alarm_listener"):
+        engine.add_alarm_listener(writer.on_alarm)
     writer.start()
     state.writer = writer
     return writer

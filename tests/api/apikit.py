@@ -55,10 +55,15 @@ class Api:
         return self.client.request(method, url, headers=self.h(user), **kw)
 
 
-def make_api(settings: Settings, clock: FakeClock, engine_factory: Any = None) -> Iterator[Api]:
+def make_api(
+    settings: Settings, clock: FakeClock, engine_factory: Any = None, seed_users: bool = True
+) -> Iterator[Api]:
     app = create_clinical_app(settings, clock=clock, engine_factory=engine_factory)
     with TestClient(app) as client:
         api = Api(client, app, clock)
+        if not seed_users:
+            yield api
+            return
         with api.db.transaction() as s:
             for name, role in (("admin", "admin"), ("alice", "clinician"), ("bob", "clinician")):
                 c = create_clinician(

@@ -209,3 +209,23 @@ def test_progression_proposes_after_k_good_sessions(eapi: Api, engine: FakeEngin
     assert (
         eapi.as_("alice", "POST", f"/api/plans/{plan['id']}/versions/2/accept").json()["status"] == "active"
     )
+
+
+def test_ALM_1_engine_alarms_stored_as_safety_events(eapi: Api, engine: FakeEngine) -> None:
+    from backend.engine.types import Alarm
+
+    p, _, sid = _scheduled(eapi)
+    run_id = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
+    writer = eapi.app.state.clinical.writer
+    writer.on_alarm(
+        Alarm(1, "high", "2026-03-02T09:00:01.5+00:00", "sensor_stale", "WDG-3", str(run_id), "no sample")
+    )
+    _flush(eapi)
+    (ev,) = eapi.as_("alice", "GET", f"/api/patients/{p['id']}/events").json()
+    assert (ev["kind"], ev["priority"], ev["cause_code"], ev["run_id"]) == (
+        "alarm",
+        "high",
+        "sensor_stale",
+        run_id,
+    )
+    assert ev["at"].startswith("2026-03-02T09:00:01.5") and "WDG-3" in ev["message"]
