@@ -835,5 +835,16 @@ def write_identified_params(
     ident["validation"] = [f.to_dict() for f in validation]
     if extra:
         ident.update(extra)
-    doc = {"pam": result.params.to_dict(), "identification": ident}
-    Path(path).write_text(json.dumps(doc, indent=2, allow_nan=True) + "\n")
+    doc = {"pam": result.params.to_dict(), "identification": _finite_or_null(ident)}
+    Path(path).write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+
+
+def _finite_or_null(v: Any) -> Any:
+    """Strict JSON: NaN/inf (an undefined MAPE, the error of a parameter on a bound) become null."""
+    if isinstance(v, dict):
+        return {k: _finite_or_null(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_finite_or_null(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v

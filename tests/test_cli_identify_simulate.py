@@ -122,6 +122,10 @@ def test_identify_force_records_default_template(tmp_path: Path, capsys: pytest.
     out = tmp_path / "f.json"
     assert _run(["identify", "--ident", path, "--order", "1", "--out", out, "--dt-max-s", DT]) == 0
     assert "paper-table1" in capsys.readouterr().out  # the note on where the force map came from
+    shifted = tmp_path / "shifted.csv"
+    write_csv(shifted, {"t": rec.t_s, "force_n": rec.force_n, "x_m": rec.x_m + 0.01})
+    assert _run(["identify", "--ident", shifted, "--order", "1", "--out", out, "--max-nfev", "5"]) == 0
+    assert "shifted.csv starts at x_m = 0.01 m" in capsys.readouterr().out
     assert load_pam(out).fa_coef == load_pam("paper-table1").fa_coef
 
 

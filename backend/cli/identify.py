@@ -77,6 +77,8 @@ def metrics_table(fits: Any) -> str:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
+    import numpy as np
+
     from control_core.identify import (
         evaluate,
         fit_force_map,
@@ -109,6 +111,9 @@ def run(args: argparse.Namespace) -> int:
         return 0
     ident = [load_ident_csv(p, template) for p in args.ident]
     valid = [load_ident_csv(p, template) for p in args.validate]
+    for d in ident + valid:
+        if abs(d.x_m[0]) > 0.05 * float(np.ptp(d.x_m)):
+            print(f"note: {d.name} starts at x_m = {d.x_m[0]:.4g} m; the model starts at rest at x = 0")
     if args.params is None and args.force_map is None:
         print("note: no --params/--force-map given; the force map and limits are paper-table1's")
     in_loop = not args.pressure_converted

@@ -143,13 +143,18 @@ def test_force_input_start_for_paper_model() -> None:
     assert all(np.isfinite(_vec(s))) and np.all(_vec(s) > 0)
 
 
-def test_bounds_are_respected_and_validated() -> None:
+def test_bounds_are_respected_and_validated(tmp_path) -> None:
     data = _ident(DMSP2, 3.0)
     b = default_bounds(knowledge_guided_start(data, 2, DMSP2), 300.0)
     b["k_n_per_m"] = (100.0, 250.0)  # the truth (300) is outside: the fit ends on the bound
     r = identify_pam(data, 2, bounds=b, template=DMSP2, dt_max_s=DT, max_nfev=20)
     assert 100.0 <= r.params.k_n_per_m <= 250.0 + 1e-9
     assert "k_n_per_m" in r.at_bound and np.isnan(r.rel_std_error["k_n_per_m"][0])
+    out = tmp_path / "bounded.json"
+    write_identified_params(out, r)  # strict JSON: the undefined error is null, not NaN
+    doc = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    assert doc["identification"]["rel_std_error"]["k_n_per_m"] == [None]
+    assert doc["identification"]["at_bound"] == ["k_n_per_m"]
     with pytest.raises(ValueError, match="bounds\\['k_n_per_m'\\]"):
         identify_pam(data, 2, bounds={**b, "k_n_per_m": (0.0, 1.0)}, template=DMSP2)
     with pytest.raises(ValueError, match="bounds\\['zeta_n'\\]"):
