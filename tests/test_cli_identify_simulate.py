@@ -167,6 +167,16 @@ def test_simulate_arm(tmp_path: Path) -> None:
     again = tmp_path / "again.csv"
     assert _run(["simulate", "arm", "--input", inp, "--output", again, "--params", "dmsp-10-200n"]) == 0
     assert again.read_text() == out.read_text()  # deterministic, and the preset is the default muscle
+    plant = tmp_path / "plant.json"
+    plant.write_text(json.dumps({"valves": {"tau_s": 0.05}, "seed": 3}))
+    slow = tmp_path / "slow.csv"
+    assert _run(["simulate", "arm", "--input", inp, "--output", slow, "--params", plant]) == 0
+    p_slow = read_numeric_csv(slow, ("p1_bar",))["p1_bar"]
+    assert p_slow[50] < cols["p1_bar"][50]  # a slower valve lags more behind the 2 bar step at t = 0
+    muscle = tmp_path / "muscle.json"
+    muscle.write_text(json.dumps({**DMSP.to_dict(), "zeta_n": 6.0}))
+    assert _run(["simulate", "arm", "--input", inp, "--output", slow, "--params", muscle]) == 0
+    assert not np.array_equal(read_numeric_csv(slow, ("theta_deg",))["theta_deg"], cols["theta_deg"])
     meas = tmp_path / "meas.csv"
     assert _run(["simulate", "arm", "--input", inp, "--output", meas, "--measured"]) == 0
     m = read_numeric_csv(meas, ("theta_deg",))["theta_deg"]
