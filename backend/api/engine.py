@@ -57,8 +57,18 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
+_CACHE_S = 0.001  # GET /api/engine under load: one snapshot per millisecond (one loop period) at most
+
+
 def snapshot_json(engine: Any) -> dict[str, Any]:
-    return _jsonable(engine.snapshot())
+    now = time.monotonic()
+    cached = getattr(engine, "_api_snapshot", None)
+    if cached is not None and now - cached[0] < _CACHE_S:
+        return cached[1]
+    out = _jsonable(engine.snapshot())
+    with contextlib.suppress(AttributeError):
+        engine._api_snapshot = (now, out)
+    return out
 
 
 def _submit(engine: Any, cmd: Any) -> None:
@@ -125,9 +135,9 @@ def _accepted(name: str, t_ns: int) -> dict[str, Any]:
 
 
 @router.get("/engine")
-def get_engine(request: Request) -> dict[str, Any]:
+async def get_engine(request: Request) -> dict[str, Any]:
     """State, arm, rate, loop mode (and whether real-time priority was granted), timing, trip, alarms."""
-    out = snapshot_json(_engine(request))
+    out = dict(snapshot_json(_engine(request)))
     view = getattr(request.app.state, "viewer", None)
     out["viewer"] = (
         {"host": view.host, "port": view.port, "frames": view.frames} if view is not None else None
@@ -136,7 +146,7 @@ def get_engine(request: Request) -> dict[str, Any]:
 
 
 @router.post("/engine/estop", status_code=202, response_model=Accepted)
-def estop(request: Request, body: EStopIn | None = None) -> Any:
+async def estop(request: Request, body: EStopIn | None = None) -> Any:
     """Emergency stop (any state): vents within 2 periods of reaching the loop and latches a fault."""
     from backend.engine.commands import EStop
 
@@ -152,7 +162,7 @@ def estop(request: Request, body: EStopIn | None = None) -> Any:
 
 
 @router.post("/engine/stop", status_code=202, response_model=Accepted)
-def stop(request: Request, body: StopIn | None = None) -> Any:
+async def stop(request: Request, body: StopIn | None = None) -> Any:
     """Stop the current run (vents; the run ends as ``stopped``)."""
     from backend.engine.commands import Stop
 
@@ -167,7 +177,7 @@ def stop(request: Request, body: StopIn | None = None) -> Any:
 
 
 @router.post("/engine/rearm", status_code=202, response_model=Accepted)
-def rearm(request: Request, body: RearmIn) -> Any:
+async def rearm(request: Request, body: RearmIn) -> Any:
     """Clear a latched fault (the arm stays vented; motion needs a new plan and a new start, STOP-3)."""
     from backend.engine.commands import Rearm
 
@@ -181,7 +191,7 @@ def rearm(request: Request, body: RearmIn) -> Any:
 
 
 @router.post("/engine/heartbeat", status_code=202, response_model=Accepted)
-def heartbeat(request: Request) -> Any:
+async def heartbeat(request: Request) -> Any:
     """The supervising dashboard is alive (WDG-4: a running session stops when these stop)."""
     from backend.engine.commands import Heartbeat
 
@@ -191,7 +201,7 @@ def heartbeat(request: Request) -> Any:
 
 
 @router.post("/engine/pause", status_code=202, response_model=Accepted)
-def pause(request: Request) -> Any:
+async def pause(request: Request) -> Any:
     from backend.engine.commands import Pause
 
     engine = _engine(request)
@@ -203,7 +213,7 @@ def pause(request: Request) -> Any:
 
 
 @router.post("/engine/resume", status_code=202, response_model=Accepted)
-def resume(request: Request) -> Any:
+async def resume(request: Request) -> Any:
     from backend.engine.commands import Resume
 
     engine = _engine(request)

@@ -73,7 +73,7 @@ class Engine:
         controller_factory: Callable[[Any], Any] | None = default_controller_factory,
         heartbeat_required: bool = True,
         telemetry_maxsize: int = 600,
-        publish_s: float = 0.02,
+        publish_s: float = 0.015,
     ):
         self.settings = settings
         self.arm_factory = arm_factory
@@ -343,7 +343,7 @@ class Engine:
             repetition=rep,
             last_sample=last,
             timing=timing,
-            alarms=tuple(host.alarms),
+            alarms=tuple(list(host.alarms)[-20:]),  # the newest; the data layer keeps them all
             arm=self.arm_name,
             rate_hz=self.rate_hz,
             loop=dict(self.realtime, running=self.running),

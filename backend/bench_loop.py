@@ -1,0 +1,307 @@
+"""``rehab bench loop [--seconds S] [--json FILE]``: the live loop's timing beside a busy server.
+
+It starts ``rehab serve`` (simulated arm, 1 kHz, the 3D view on) as a child process, then, from this
+process:
+
+1. a session (a plan long enough for ``S`` seconds) runs while a load generator keeps the API busy
+   (``--rps`` target, default 600 requests/s over keep-alive connections), 5 WebSocket clients read
+   ``/api/live`` (and send the dashboard heartbeat) and one client holds the viser view open;
+2. then ``--trials`` e-stops under the same load: start a plan, wait until it runs, ``POST
+   /api/engine/estop``, read back when the loop vented (``last_stop``: CLOCK_MONOTONIC, the same clock
+   in both processes), re-arm.
+
+Figures (JSON keys): ``rate_hz``, ``lateness_p50_us``, ``lateness_p99_us``, ``lateness_max_us``,
+``missed_periods`` (the session's own timing summary from the engine), ``safety_trips`` during the
+session, ``stop_to_vent_ms_p99`` (HTTP request sent -> vented), ``stop_periods_max`` (loop saw the
+command -> vented, in periods), ``api_rps`` (achieved), plus the loop mode and real-time policy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+
+REHAB = "import sys; from backend.cli import main; sys.exit(main(sys.argv[1:]))"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seconds", type=float, default=10.0, help="session length under load (default 10 s)")
+    p.add_argument("--json", dest="json_path", default=None, help="write the figures to this JSON file")
+    p.add_argument(
+        "--trials", type=int, default=None, help="e-stop trials (default 1000 for >= 600 s, else 100)"
+    )
+    p.add_argument("--rps", type=float, default=600.0, help="API load target [requests/s]")
+
+
+def main(args: argparse.Namespace) -> int:
+    run(args.seconds, args.json_path, trials=getattr(args, "trials", None), rps=getattr(args, "rps", 600.0))
+    return 0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def run(seconds: float, json_path: str | None, *, trials: int | None = None, rps: float = 600.0) -> dict:
+    if not 1.0 <= seconds <= 3600.0:
+        raise ValueError(f"--seconds={seconds} is outside [1, 3600]")
+    n_trials = trials if trials is not None else (1000 if seconds >= 600 else 100)
+    if not 0 <= n_trials <= 100_000:
+        raise ValueError(f"--trials={n_trials} is outside [0, 100000]")
+    port, vport = _free_port(), _free_port()
+    tmp = tempfile.mkdtemp(prefix="rehab-bench-")
+    env = dict(os.environ, REHAB_DATA_DIR=tmp, REHAB_HEARTBEAT_TIMEOUT_S="2.0")
+    log = open(os.path.join(tmp, "server.log"), "w")  # noqa: SIM115 - closed below
+    server = subprocess.Popen(
+        [sys.executable, "-c", REHAB, "serve", "--port", str(port), "--viser-port", str(vport)],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=env,
+    )
+    try:
+        figures = asyncio.run(_bench(port, vport, seconds, n_trials, rps))
+    finally:
+        server.terminate()
+        try:
+            server.wait(15)
+        except subprocess.TimeoutExpired:
+            server.kill()
+        log.close()
+    figures["server_log"] = os.path.join(tmp, "server.log")
+    _print(figures)
+    if json_path:
+        with open(json_path, "w") as f:
+            json.dump(figures, f, indent=2)
+    return figures
+
+
+def _print(fig: dict) -> None:
+    keys = (
+        "rate_hz",
+        "lateness_p50_us",
+        "lateness_p99_us",
+        "lateness_max_us",
+        "missed_periods",
+        "safety_trips",
+        "stop_to_vent_ms_p50",
+        "stop_to_vent_ms_p99",
+        "stop_periods_max",
+        "api_rps",
+        "ws_clients",
+        "ws_samples_per_s",
+        "loop_mode",
+        "realtime_policy",
+        "session_s",
+        "trials",
+    )
+    for k in keys:
+        print(f"{k:22s} {fig.get(k)}")
+
+
+async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: float) -> dict:
+    import httpx
+    import websockets
+
+    base = f"http://127.0.0.1:{port}"
+    async with httpx.AsyncClient(base_url=base, timeout=10.0, limits=httpx.Limits(max_connections=16)) as c:
+        deadline = time.monotonic() + 180.0
+        while True:
+            try:
+                if (await c.get("/api/engine")).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError("the server did not come up (see its log)")
+            await asyncio.sleep(0.2)
+        snap = (await c.get("/api/engine")).json()
+        stop = asyncio.Event()
+        counts = {"requests": 0, "errors": 0, "ws_samples": 0}
+
+        async def load(worker_rate: float) -> None:
+            period = 1.0 / worker_rate
+            nxt = time.monotonic()
+            while not stop.is_set():
+                try:
+                    r = await c.get("/api/engine")
+                    counts["requests"] += 1
+                    if r.status_code != 200:
+                        counts["errors"] += 1
+                except httpx.HTTPError:
+                    counts["errors"] += 1
+                nxt += period
+                delay = nxt - time.monotonic()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                else:
+                    nxt = time.monotonic()
+
+        async def ws_client() -> None:
+            async with websockets.connect(f"ws://127.0.0.1:{port}/api/live") as ws:
+                last_hb = 0.0
+                while not stop.is_set():
+                    with contextlib.suppress(TimeoutError):
+                        msg = await asyncio.wait_for(ws.recv(), 0.5)
+                        counts["ws_samples"] += len(json.loads(msg)["samples"])
+                    if time.monotonic() - last_hb > 0.2:
+                        await ws.send(json.dumps({"type": "heartbeat"}))
+                        last_hb = time.monotonic()
+
+        async def viser_client() -> None:
+            with contextlib.suppress(Exception):
+                async with websockets.connect(f"ws://127.0.0.1:{vport}", max_size=None) as ws:
+                    while not stop.is_set():
+                        with contextlib.suppress(TimeoutError):
+                            await asyncio.wait_for(ws.recv(), 0.5)
+
+        workers = 12
+        tasks = [asyncio.create_task(load(rps / workers)) for _ in range(workers)]
+        tasks += [asyncio.create_task(ws_client()) for _ in range(5)]
+        tasks.append(asyncio.create_task(viser_client()))
+        await asyncio.sleep(1.0)
+
+        # -- 1. a session under load ---------------------------------------------------------------------
+        cycles = int(math.ceil(seconds * 0.5)) + 1
+        plan = {
+            "blocks": [
+                {
+                    "kind": "sinusoid",
+                    "center_deg": 20.0,
+                    "amplitude_deg": 15.0,
+                    "frequency_hz": 0.5,
+                    "cycles": cycles,
+                    "repetitions": 1,
+                    "speed_limit_deg_s": 120.0,
+                }
+            ],
+            "start_deg": None,
+        }
+        r = await c.post("/api/engine/demo-run", json={"plan": plan, "run_id": "bench-session"})
+        if r.status_code != 202:
+            raise RuntimeError(f"demo-run refused: {r.text}")
+        req0, t0 = counts["requests"], time.monotonic()
+        ws0 = counts["ws_samples"]
+        await _wait_state(c, "running", 10.0)
+        await asyncio.sleep(seconds)
+        snap = (await c.get("/api/engine")).json()
+        t1 = time.monotonic()
+        api_rps = (counts["requests"] - req0) / (t1 - t0)
+        ws_rate = (counts["ws_samples"] - ws0) / (t1 - t0) / 5
+        sess = (snap["timing"] or {}).get("session") or {}
+        trips = 0 if snap["state"] == "running" else 1
+        trip = snap.get("trip")
+        await c.post("/api/engine/stop")
+        await _wait_state(c, "idle", 5.0, also=("fault",))
+        if (await c.get("/api/engine")).json()["state"] == "fault":
+            await c.post("/api/engine/rearm", json={"user": "bench"})
+            await _wait_state(c, "idle", 5.0)
+
+        # -- 2. e-stop trials under load -------------------------------------------------------------------
+        lat_ms: list[float] = []
+        periods: list[float] = []
+        short = {
+            "blocks": [
+                {
+                    "kind": "hold",
+                    "angle_deg": 3.0,
+                    "duration_s": 5.0,
+                    "repetitions": 1,
+                    "speed_limit_deg_s": 60.0,
+                }
+            ],
+            "start_deg": None,
+        }
+        for i in range(n_trials):
+            r = await c.post("/api/engine/demo-run", json={"plan": short, "run_id": f"bench-estop-{i}"})
+            if r.status_code != 202:
+                await _recover(c)
+                continue
+            if not await _wait_state(c, "running", 5.0, raise_=False):
+                await _recover(c)
+                continue
+            t_send = time.monotonic_ns()
+            await c.post("/api/engine/estop", json={"source": "test"})
+            s = None
+            for _ in range(500):
+                s = (await c.get("/api/engine")).json()
+                ls = s.get("last_stop") or {}
+                if (
+                    s["state"] == "fault"
+                    and ls.get("submitted_ns", 0) >= t_send - 1
+                    and ls.get("vented_ns", 0)
+                ):
+                    break
+                await asyncio.sleep(0.002)
+            ls = (s or {}).get("last_stop") or {}
+            if ls.get("vented_ns"):
+                lat_ms.append((ls["vented_ns"] - t_send) / 1e6)
+                periods.append((ls["vented_ns"] - ls["seen_ns"]) / 1e6)  # T = 1 ms
+            await c.post("/api/engine/rearm", json={"user": "bench"})
+            await _wait_state(c, "idle", 5.0, raise_=False)
+        stop.set()
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        final = (await c.get("/api/engine")).json()
+    loop = final.get("loop", {})
+    return {
+        "rate_hz": round(sess.get("periods", 0) / max(seconds, 1e-9), 1) if sess else 0.0,
+        "lateness_p50_us": sess.get("lateness_p50_us"),
+        "lateness_p99_us": sess.get("lateness_p99_us"),
+        "lateness_max_us": sess.get("lateness_max_us"),
+        "missed_periods": sess.get("missed_periods"),
+        "safety_trips": trips,
+        "session_trip": trip,
+        "stop_to_vent_ms_p50": float(np.percentile(lat_ms, 50)) if lat_ms else None,
+        "stop_to_vent_ms_p99": float(np.percentile(lat_ms, 99)) if lat_ms else None,
+        "stop_to_vent_ms_max": float(np.max(lat_ms)) if lat_ms else None,
+        "stop_periods_max": float(np.max(periods)) if periods else None,
+        "trials": len(lat_ms),
+        "api_rps": round(api_rps, 1),
+        "api_errors": counts["errors"],
+        "ws_clients": 5,
+        "ws_samples_per_s": round(ws_rate, 1),
+        "viewer_port": vport,
+        "loop_mode": loop.get("loop_mode"),
+        "realtime_policy": loop.get("policy"),
+        "realtime_reason": loop.get("reason"),
+        "session_s": seconds,
+        "engine_timing_all": final.get("timing"),
+    }
+
+
+async def _wait_state(
+    c: Any, state: str, timeout: float, also: tuple[str, ...] = (), raise_: bool = True
+) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        s = (await c.get("/api/engine")).json()["state"]
+        if s == state or s in also:
+            return True
+        await asyncio.sleep(0.005)
+    if raise_:
+        raise RuntimeError(f"the engine did not reach {state!r} within {timeout} s")
+    return False
+
+
+async def _recover(c: Any) -> None:
+    s = (await c.get("/api/engine")).json()["state"]
+    if s == "fault":
+        await c.post("/api/engine/rearm", json={"user": "bench"})
+    elif s in ("running", "paused", "armed"):
+        await c.post("/api/engine/stop")
+    await _wait_state(c, "idle", 5.0, raise_=False)
