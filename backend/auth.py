@@ -23,12 +23,14 @@ import hashlib
 import hmac
 import secrets
 import threading
+import time
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any
 
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 from fastapi import Depends, HTTPException, Request, status
+from starlette.concurrency import run_in_threadpool
 
 from backend.api.deps import UNSAFE_METHODS, ClinicalDep, NowDep
 from sessions_db import audit
@@ -115,6 +117,7 @@ class AuthContext:
     user: Clinician
     auth_session_id: int
     kind: str  # cookie | bearer
+    token_sha256: str = ""
 
 
 _UNAUTHENTICATED = {"WWW-Authenticate": "Bearer"}
@@ -124,41 +127,103 @@ def _unauthorised(detail: str) -> HTTPException:
     return HTTPException(status.HTTP_401_UNAUTHORIZED, detail=detail, headers=_UNAUTHENTICATED)
 
 
-def get_auth(request: Request, clinical: ClinicalDep, now: NowDep) -> AuthContext:
+class LoginCache:
+    """Recently verified logins (token digest -> clinician and session), kept ``ttl_s`` seconds.
+
+    Saves the session lookup on most requests. Revocations made by this server (log-out, inactivity,
+    deactivation, password change) take effect at once (the entries are dropped); one made by *another*
+    station sharing the database takes effect within ``ttl_s``.
+    """
+
+    def __init__(self, ttl_s: float = 1.0, max_entries: int = 10_000) -> None:
+        self.ttl_s, self.max_entries = ttl_s, max_entries
+        self._d: dict[str, list[Any]] = {}
+        self._lock = threading.Lock()
+
+    def get(self, digest: str) -> list[Any] | None:
+        with self._lock:
+            e = self._d.get(digest)
+            if e is None or time.monotonic() - e[-1] > self.ttl_s:
+                return None
+            return e
+
+    def put(self, digest: str, entry: list[Any]) -> None:
+        with self._lock:
+            if len(self._d) >= self.max_entries:
+                self._d.clear()
+            self._d[digest] = [*entry, time.monotonic()]
+
+    def drop(self, digest: str) -> None:
+        with self._lock:
+            self._d.pop(digest, None)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._d.clear()
+
+
+def _lookup(clinical: Any, digest: str) -> Any:
+    with clinical.db.engine.connect() as conn:
+        return lookup_login(conn, digest)
+
+
+def _log_off_inactive(clinical: Any, user: Clinician, sid: int, idle_s: float, now: dt.datetime) -> None:
+    with clinical.db.transaction() as s:
+        revoke_auth_session(s, sid, now)
+        audit.record(
+            s,
+            actor_id=user.id,
+            action="auth.logout_inactivity",
+            entity="clinician",
+            entity_id=user.id,
+            new={"idle_s": round(idle_s)},
+            at=now,
+        )
+
+
+def _touch(clinical: Any, sid: int, now: dt.datetime) -> None:
+    with clinical.db.transaction() as s:
+        touch_auth_session(s, sid, now)
+
+
+def request_token(request: Request) -> tuple[str, str]:
     header = request.headers.get("authorization", "")
     if header[:7].lower() == "bearer ":
-        token, kind = header[7:].strip(), "bearer"
-    else:
-        token, kind = request.cookies.get(SESSION_COOKIE, ""), "cookie"
+        return header[7:].strip(), "bearer"
+    return request.cookies.get(SESSION_COOKIE, ""), "cookie"
+
+
+async def get_auth(request: Request, clinical: ClinicalDep, now: NowDep) -> AuthContext:
+    """Authenticate the request (bearer token or session cookie); async so that a cached login costs
+    no threadpool hop, database work runs in the threadpool."""
+    token, kind = request_token(request)
     if not token or len(token) > 128:
         raise _unauthorised("not logged in")
-    with clinical.db.engine.connect() as conn:
-        found = lookup_login(conn, sha256(token))
-    if found is None or found[2] != kind or not found[0].active:
+    digest = sha256(token)
+    cache: LoginCache = clinical.login_cache
+    entry = cache.get(digest)
+    if entry is None:
+        found = await run_in_threadpool(_lookup, clinical, digest)
+        if found is None:
+            raise _unauthorised("session expired or revoked: log in again")
+        cache.put(digest, list(found))
+        entry = cache.get(digest) or [*found, 0.0]
+    user, sid, row_kind, last_seen, csrf = entry[:5]
+    if row_kind != kind or not user.active:
         raise _unauthorised("session expired or revoked: log in again")
-    user, sid, _, last_seen, csrf = found
     idle_s = (now - last_seen).total_seconds()
     if idle_s > clinical.inactivity_s:
-        with clinical.db.transaction() as s:
-            revoke_auth_session(s, sid, now)
-            audit.record(
-                s,
-                actor_id=user.id,
-                action="auth.logout_inactivity",
-                entity="clinician",
-                entity_id=user.id,
-                new={"idle_s": round(idle_s)},
-                at=now,
-            )
+        cache.drop(digest)
+        await run_in_threadpool(_log_off_inactive, clinical, user, sid, idle_s, now)
         raise _unauthorised("logged off after inactivity: log in again")
     if kind == "cookie" and request.method in UNSAFE_METHODS:
         sent = request.headers.get(CSRF_HEADER, "")
         if not csrf or not sent or not hmac.compare_digest(sha256(sent), csrf):
             raise HTTPException(status.HTTP_403_FORBIDDEN, detail=f"missing or wrong {CSRF_HEADER} header")
     if idle_s > TOUCH_EVERY_S:
-        with clinical.db.transaction() as s:
-            touch_auth_session(s, sid, now)
-    return AuthContext(user=user, auth_session_id=sid, kind=kind)
+        await run_in_threadpool(_touch, clinical, sid, now)
+        entry[3] = now
+    return AuthContext(user=user, auth_session_id=sid, kind=kind, token_sha256=digest)
 
 
 AuthDep = Annotated[AuthContext, Depends(get_auth)]

@@ -24,7 +24,7 @@ from fastapi import FastAPI
 
 from backend.api import clinicians, errors, events, health, login, patients, plans, progress, runs, schedule
 from backend.api.deps import ClinicalState, Clock, system_clock
-from backend.auth import LoginLimiter
+from backend.auth import LoginCache, LoginLimiter
 from sessions_db.db import Database
 from sessions_db.outcomes import recover_interrupted
 from sessions_db.writer import TelemetryWriter
@@ -55,6 +55,7 @@ def start_database(app: FastAPI, settings: Any, *, clock: Clock | None = None) -
         station=station,
         clock=clock or system_clock,
         limiter=LoginLimiter(),
+        login_cache=LoginCache(),
         inactivity_s=float(settings.inactivity_logout_min) * 60.0,
     )
     state.extras["recovered_runs"] = recovered

@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter
 
-from backend.api.deps import SessionDep, id_path
+from backend.api.deps import ClinicalDep, SessionDep, id_path
 from backend.api.schemas import ClinicianCreate, ClinicianPublic, ClinicianUpdate
 from backend.auth import AdminUser, hash_password
 from sessions_db import clinicians as data
@@ -42,7 +42,7 @@ def get_clinician(clinician_id: ClinicianId, admin: AdminUser, db: SessionDep) -
 
 @router.patch("/{clinician_id}", response_model=ClinicianPublic)
 def update_clinician(
-    clinician_id: ClinicianId, body: ClinicianUpdate, admin: AdminUser, db: SessionDep
+    clinician_id: ClinicianId, body: ClinicianUpdate, admin: AdminUser, db: SessionDep, clinical: ClinicalDep
 ) -> Clinician:
     c = data.get_clinician(db, clinician_id)
     changes = body.model_dump(exclude_unset=True, exclude_none=True)
@@ -50,4 +50,5 @@ def update_clinician(
         changes["password_hash"] = hash_password(changes.pop("password"))
     data.update_clinician(db, c, changes, actor_id=admin.id)
     db.commit()
+    clinical.login_cache.clear()  # a role change, deactivation or new password applies at once
     return c

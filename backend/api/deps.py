@@ -37,6 +37,7 @@ class ClinicalState:
     station: str
     clock: Clock = system_clock
     limiter: Any = None
+    login_cache: Any = None
     writer: Any = None
     inactivity_s: float = 900.0
     extras: dict[str, Any] = field(default_factory=dict)

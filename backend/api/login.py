@@ -116,9 +116,10 @@ def token(
 
 
 @router.post("/logout", status_code=204)
-def logout(response: Response, auth: AuthDep, db: SessionDep, now: NowDep) -> Response:
+def logout(response: Response, auth: AuthDep, db: SessionDep, clinical: ClinicalDep, now: NowDep) -> Response:
     """Revoke the current session (cookie or bearer token)."""
     revoke_auth_session(db, auth.auth_session_id, now)
+    clinical.login_cache.drop(auth.token_sha256)
     audit.record(
         db,
         actor_id=auth.user.id,
