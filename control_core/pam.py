@@ -15,6 +15,7 @@ muscle sticks while |net force| ≤ ζ and never chatters (docs/model.md, "Frict
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import tomllib
@@ -151,7 +152,7 @@ def load_pam(name_or_path: str | Path) -> PamParams:
         return PamParams.from_dict(json.loads(text))
     p = Path(name_or_path)
     if not p.exists():
-        raise ValueError(f"--params {name_or_path!s}: neither a preset {list(PRESETS)} nor an existing file")
+        raise ValueError(f"PAM parameters {name_or_path!s}: neither a preset {list(PRESETS)} nor an existing file")
     data = read_param_file(p)
     data = data.get("pam", data)  # identification output nests the PAM under "pam"
     return PamParams.from_dict(data)
@@ -178,6 +179,7 @@ def active_force(x_m: np.ndarray | float, p_bar: np.ndarray | float, p: PamParam
 # --- state space (eqs. 10-17) -------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=64)
 def state_space(p: PamParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A, B, C of eqs. 15-17 for order N; state ``[x_1 … x_N, x, ẋ]``, input u = (F_active + f̃)/m̃."""
     n = p.order
@@ -193,6 +195,8 @@ def state_space(p: PamParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     b[n + 1, 0] = 1.0
     c = np.zeros((1, n + 2))
     c[0, n] = 1.0
+    for m in (a, b, c):  # cached: shared, so read-only
+        m.setflags(write=False)
     return a, b, c
 
 
@@ -322,9 +326,10 @@ def simulate_pam_k(
     out_x: np.ndarray,
     out_v: np.ndarray,
 ) -> None:
-    """Zero-order-hold input ``u`` at samples ``t``; writes x, ẋ at each sample (state starts at rest)."""
+    """Zero-order-hold input ``u`` at samples ``t``; writes x, ẋ at each sample. The state starts at rest
+    at the contraction found in ``out_x[0]`` on entry (Maxwell modules relaxed)."""
     s = np.zeros(2 + MAX_ORDER)
-    out_x[0] = 0.0
+    s[0] = out_x[0]
     out_v[0] = 0.0
     for i in range(1, t.shape[0]):
         span = t[i] - t[i - 1]
@@ -353,7 +358,7 @@ def check_time(t: np.ndarray, name: str = "t") -> np.ndarray:
         raise ValueError(f"column {name!r} has non-finite values")
     if np.any(np.diff(t) <= 0):
         i = int(np.argmax(np.diff(t) <= 0))
-        raise ValueError(f"column {name!r} must be strictly increasing (row {i + 1}: {t[i]} -> {t[i + 1]})")
+        raise ValueError(f"column {name!r} must be strictly increasing: sample {i + 1} (0-based) has {t[i + 1]} after {t[i]}")
     return t
 
 
@@ -364,6 +369,7 @@ def simulate_pam(
     force_n: np.ndarray | None = None,
     pressure_bar: np.ndarray | None = None,
     dt_max_s: float = 1e-4,
+    x0_m: float = 0.0,
 ) -> PamResponse:
     """Replay a force or pressure history through eq. 8-9 (zero-order hold, state starts at rest).
 
@@ -383,6 +389,7 @@ def simulate_pam(
         raise ValueError(f"column 'pressure_bar' must be within [0, {p.p_cap_bar:g}] bar (the cap)")
     check_range("dt_max_s", dt_max_s, 1e-7, 1e-2, "s")
     x = np.empty_like(t)
+    x[0] = check_range("x0_m", x0_m, -p.nominal_length_m, p.nominal_length_m, "m")
     v = np.empty_like(t)
     simulate_pam_k(t, u, pressure_bar is not None, dt_max_s, pack(p), x, v)
     return PamResponse(t, x, v)

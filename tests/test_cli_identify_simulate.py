@@ -236,7 +236,7 @@ def test_simulate_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
         capsys,
         "bad.csv",
         "strictly increasing",
-        "row 2",
+        "sample 2 (0-based)",
     )
     _fails([*pam, _w(tmp_path, "t,force_n\n0,1\n0.1,NaN\n")], capsys, "row 3", "'force_n'", "finite")
     _fails([*pam, _w(tmp_path, "t,pressure_bar\n0,1\n0.1,9\n")], capsys, "pressure_bar", "[0, 8] bar")
