@@ -83,6 +83,14 @@ def create_app(
                 await run_in_threadpool(view.start)
                 app.state.viewer = view
                 stack.callback(view.stop)
+            loop = getattr(engine, "realtime", {}) or {}
+            view = app.state.viewer
+            print(  # one start-up line for the operator (not on any hot path)
+                f"rehab: engine {loop.get('loop_mode', '?')} at {settings.control_rate_hz} Hz, "
+                f"{loop.get('policy', '?')}{' (' + loop['reason'] + ')' if loop.get('reason') else ''}; "
+                f"3D view {'http://%s:%d' % (view.host, view.port) if view else 'off'}",
+                flush=True,
+            )
             yield
         finally:
             await run_in_threadpool(stack.close)  # reverse order; joins threads, frees ports

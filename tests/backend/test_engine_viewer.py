@@ -1,0 +1,99 @@
+"""The viser view: loopback binding, the port actually bound, updates from the live stream, GUI posts only."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from backend.engine.telemetry import LiveHub
+from backend.viewer import ArmGeometry, Viewer, pressure_rgb, quat_z_to
+
+
+def test_pressure_colour_and_tube_orientation():
+    assert (
+        pressure_rgb(0.0)[2] == 255
+        and pressure_rgb(6.0)[0] == 255
+        and pressure_rgb(None) == pressure_rgb(0.0)
+    )
+    for v in (np.array([1.0, 0, 0]), np.array([0, 0, -1.0]), np.array([0.3, 0.0, 0.8])):
+        w, x, y, z = quat_z_to(v)
+        # rotate +z by the quaternion and compare with v
+        q = np.array([w, x, y, z])
+        rz = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+        assert np.allclose(rz, v / np.linalg.norm(v), atol=1e-9) and np.isclose(np.linalg.norm(q), 1.0)
+
+
+def test_geometry_forearm_hangs_at_zero_and_rotates_forward():
+    g = ArmGeometry()
+    assert np.allclose(g.forearm_dir(0.0), [0, 0, -1]) and g.forearm_dir(90.0)[0] > 0.99
+    p0, p30 = g.points(0.0), g.points(30.0)
+    # flexing shortens the biceps path (it contracts) and the triceps wraps more
+    assert np.linalg.norm(p30["n2"] - p30["n1"]) < np.linalg.norm(p0["n2"] - p0["n1"])
+
+
+class FakeEngine:
+    def __init__(self):
+        self.live = LiveHub()
+        self.submitted = []
+
+    def submit(self, cmd):
+        self.submitted.append(cmd)
+
+
+def test_viewer_binds_loopback_reports_the_bound_port_and_follows_the_live_stream():
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    port = taken.getsockname()[1]
+    taken.listen()
+    eng = FakeEngine()
+    v = Viewer(eng, port=port)  # the requested port is taken: viser moves on, the viewer says where
+    v.start()
+    try:
+        assert v.port is not None and v.port != port
+        with socket.create_connection(("127.0.0.1", v.port), timeout=2):
+            pass
+        sample = {
+            "state": "running",
+            "theta_deg": 20.0,
+            "theta_d_deg": 21.0,
+            "p1_bar": 3.0,
+            "p2_bar": 1.0,
+            "x1_m": 0.01,
+            "x2_m": 0.02,
+            "run_id": "r",
+        }
+        deadline = time.monotonic() + 5
+        while v.frames < 3 and time.monotonic() < deadline:
+            eng.live.publish(sample)
+            time.sleep(0.02)
+        assert v.frames >= 3
+        assert v.h["bic"].color == pressure_rgb(3.0)
+        v._estop()  # the GUI button only posts a command
+        assert type(eng.submitted[-1]).__name__ == "EStop" and eng.submitted[-1].source == "viewer"
+    finally:
+        v.stop()
+        taken.close()
+    assert eng.live.count == 0
+
+
+def test_invalid_setting_stops_startup_with_one_line_naming_it():
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import sys; from backend.cli import main; sys.exit(main(sys.argv[1:]))",
+            "serve",
+            "--rate",
+            "5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "REHAB_CONTROL_RATE_HZ" in lines[0]
