@@ -85,10 +85,11 @@ def create_app(
                 stack.callback(view.stop)
             loop = getattr(engine, "realtime", {}) or {}
             view = app.state.viewer
+            why = f" ({loop['reason']})" if loop.get("reason") else ""
+            url = f"http://{view.host}:{view.port}" if view else "off"
             print(  # one start-up line for the operator (not on any hot path)
                 f"rehab: engine {loop.get('loop_mode', '?')} at {settings.control_rate_hz} Hz, "
-                f"{loop.get('policy', '?')}{' (' + loop['reason'] + ')' if loop.get('reason') else ''}; "
-                f"3D view {'http://%s:%d' % (view.host, view.port) if view else 'off'}",
+                f"{loop.get('policy', '?')}{why}; 3D view {url}",
                 flush=True,
             )
             yield
