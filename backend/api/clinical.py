@@ -88,6 +88,31 @@ def stop_database(app: FastAPI) -> None:
         state.db.dispose()
 
 
+def audit_engine_command(
+    app: FastAPI, action: str, *, actor_id: int | None = None, detail: dict[str, Any] | None = None
+) -> None:
+    """LOG-2 for the engine's routes: record ``engine.<action>`` (stop, estop, rearm, ...) in the audit log.
+
+    A no-op when the clinical layer is not running (``clinical=False``). ``detail`` must hold no secrets
+    and no patient identifiers (LOG-3).
+    """
+    from sessions_db import audit
+
+    state: ClinicalState | None = getattr(app.state, "clinical", None)
+    if state is None:
+        return
+    with state.db.transaction() as s:
+        audit.record(
+            s,
+            actor_id=actor_id,
+            action=f"engine.{action}",
+            entity="engine",
+            entity_id=None,
+            new=detail or {},
+            at=state.clock(),
+        )
+
+
 def create_clinical_app(
     settings: Any,
     *,

@@ -152,3 +152,12 @@ def test_admin_only_routes_forbid_clinicians(api: Api) -> None:
         json={"username": "carol", "display_name": "C", "password": "long enough pw"},
     )
     assert r.status_code == 409 and r.json()["detail"][0]["loc"][-1] == "username"
+
+
+def test_LOG_2_engine_commands_can_be_audited(api: Api) -> None:
+    from backend.api.clinical import audit_engine_command
+
+    audit_engine_command(api.app, "rearm", actor_id=api.ids["alice"], detail={"source": "dashboard"})
+    with api.db.read_session() as s:
+        row = s.scalar(select(AuditLog).where(AuditLog.action == "engine.rearm"))
+    assert row is not None and row.actor_id == api.ids["alice"] and row.new == {"source": "dashboard"}
