@@ -81,7 +81,7 @@ def _seed(data_dir: Path) -> dict[str, int]:
         hplan = create_plan(s, c, hist, name="history", blocks=blocks, progression=None)
         lplan = create_plan(s, c, live, name="live", blocks=blocks, progression=None)
         s.flush()
-        v = s.scalar(select(PlanVersion).where(PlanVersion.plan_id == hplan.id))
+        v = s.scalars(select(PlanVersion).where(PlanVersion.plan_id == hplan.id)).one()
         t0 = now - dt.timedelta(days=REPORT_SESSIONS)
         for i in range(REPORT_SESSIONS):
             at = t0 + dt.timedelta(days=i)

@@ -195,9 +195,10 @@ def seed(
             )
             with db.transaction() as s:
                 actor = s.get(Clinician, clinician_id)
-                patient = s.scalar(select(Patient).where(Patient.code == dp.code))
-                plan = s.scalar(select(Plan).where(Plan.patient_id == patient.id))
+                patient = s.scalars(select(Patient).where(Patient.code == dp.code)).one()
+                plan = s.scalars(select(Plan).where(Plan.patient_id == patient.id)).one()
                 version = active_version(s, plan)
+                assert version is not None
                 sched = create_scheduled(
                     s,
                     actor,
@@ -209,8 +210,8 @@ def seed(
                     now=at,
                     allow_past=True,
                 )
-                run = start_run(s, actor, sched, now=at)
-                run_id, blocks = run.id, version.blocks
+                started = start_run(s, actor, sched, now=at)
+                run_id, blocks = started.id, version.blocks
                 lo, hi, v, p = dp.limits
                 limits = PatientLimits(lo, hi, v, p)
                 weights = weights_from_bytes(last_cmac_weights(s, patient.id))
@@ -227,14 +228,17 @@ def seed(
                 for seq, chunk in enumerate(result.chunks):
                     add_telemetry(s, run_id, seq, float(chunk.t0_s), chunk.channels)
             with db.transaction() as s:
-                run = apply_outcome(s, result.outcome, station=station)
-                assert run is not None
-                run.ended_at = at + dt.timedelta(seconds=float(sum(len(c) for c in result.chunks)) / 1000.0)
-                plan = s.scalar(select(Plan).join(Patient).where(Patient.code == dp.code))
+                finished = apply_outcome(s, result.outcome, station=station)
+                assert finished is not None
+                finished.ended_at = at + dt.timedelta(
+                    seconds=float(sum(len(c) for c in result.chunks)) / 1000.0
+                )
+                plan = s.scalars(select(Plan).join(Patient).where(Patient.code == dp.code)).one()
                 proposed = [pv for pv in plan.versions if pv.status == "proposed"]
                 if proposed:
-                    actor = s.get(Clinician, clinician_id)
-                    decide_version(s, actor, plan, proposed[-1].version, accept=True)
+                    decider = s.get(Clinician, clinician_id)
+                    assert decider is not None
+                    decide_version(s, decider, plan, proposed[-1].version, accept=True)
                     audit.record(
                         s,
                         actor_id=clinician_id,
@@ -245,7 +249,7 @@ def seed(
                     )
             info.runs += 1
         with db.read_session() as s:
-            plan = s.scalar(select(Plan).join(Patient).where(Patient.code == dp.code))
+            plan = s.scalars(select(Plan).join(Patient).where(Patient.code == dp.code)).one()
             info.versions[dp.code] = max(pv.version for pv in plan.versions)
     return info
 

@@ -57,7 +57,7 @@ def progress(session: Session, patient: Patient, now: dt.datetime) -> dict[str, 
         .where(SessionRun.patient_id == patient.id)
         .order_by(SessionRun.started_at, SessionRun.id)
     )
-    sessions = []
+    sessions: list[dict[str, Any]] = []
     for run, plan_id, version in session.execute(q):
         dur = (run.ended_at - run.started_at).total_seconds() if run.ended_at and run.started_at else None
         sessions.append(

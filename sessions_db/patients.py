@@ -38,7 +38,7 @@ def limits_of(p: Patient) -> Limits:
     return Limits(p.theta_min_deg, p.theta_max_deg, p.speed_limit_deg_s, p.p_max_bar)
 
 
-def visible(actor: Clinician) -> Select[tuple[Patient]]:
+def visible(actor: Clinician) -> Select[Any]:
     q = select(Patient)
     return q if actor.role == "admin" else q.where(Patient.clinician_id == actor.id)
 

@@ -33,7 +33,7 @@ def build_sequence(blocks: list[dict[str, Any]]) -> Any:
     if not built:
         raise Invalid("blocks", "a plan needs at least one block")
     try:
-        return Sequence(built)
+        return Sequence(tuple(built))
     except (ValueError, TypeError) as exc:
         raise Invalid("blocks", f"blocks: {exc}") from None
 

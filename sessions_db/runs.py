@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import func, select, update
+from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 
 from sessions_db import audit
@@ -198,7 +198,7 @@ def telemetry_bytes(session: Session, run_id: int) -> int:
 def store_metrics(
     session: Session, run: SessionRun, blocks: list[dict[str, Any]], summary: dict[str, Any]
 ) -> None:
-    session.execute(BlockMetric.__table__.delete().where(BlockMetric.run_id == run.id))
+    session.execute(delete(BlockMetric).where(BlockMetric.run_id == run.id))
     for m in blocks:
         session.add(BlockMetric(run_id=run.id, **m))
     for k in SUMMARY_FIELDS:
