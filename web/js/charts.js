@@ -7,8 +7,10 @@ export const COLORS = { desired: '#1f9d55', actual: '#1f5fa8', p1: '#c0392b', p2
 
 // A uPlot in `box` (which has a fixed height in CSS, so nothing around it moves when data changes).
 export function plot(box, opts, data) {
-  const width = Math.max(200, box.clientWidth || box.parentElement.clientWidth || 600);
+  const width = Math.max(200, box.clientWidth || (box.parentElement && box.parentElement.clientWidth) || 600);
   const height = opts.height || box.clientHeight || 240;
+  const legend = !(opts.legend && opts.legend.show === false);
+  box.style.height = `${height + (legend ? 34 : 0)}px`; // fixed: nothing below moves when data changes
   const u = new uPlot({ ...opts, width, height }, data, box);
   const ro = new ResizeObserver(() => {
     const w = Math.max(200, box.clientWidth);

@@ -41,7 +41,8 @@ class EngineLink {
       setInterval(() => this.beat(), HEARTBEAT_MS);
     }
     this.poll();
-    this.pollTimer = setInterval(() => this.poll(), 1000);
+    let tick = 0; // every 0.5 s while the arm may move (block, repetition), every 2 s otherwise
+    this.pollTimer = setInterval(() => { tick += 1; if (MOVING.has(this.state) || tick % 4 === 0) this.poll(); }, 500);
   }
 
   connect() {

@@ -4,7 +4,6 @@ import { call, loadSchema, setCsrf, onAuthLost, ApiError, csrfFromCookie } from 
 import { h, clear, toast } from './dom.js';
 import { link, MOVING } from './live.js';
 
-const T0 = performance.now();
 const main = document.getElementById('main');
 export const ctx = { user: null, station: null, inactivityS: 900, lastInput: Date.now(), firstPaint: null };
 window.__rehab = { ctx, link, marks: {} };
@@ -39,6 +38,7 @@ export function query() {
 
 async function route() {
   const seq = ++renderSeq;
+  const routeStart = performance.now();
   const full = location.hash || '#/';
   const hash = full.split('?')[0];
   let name = 'today';
@@ -78,7 +78,10 @@ async function route() {
   if (seq !== renderSeq) return;
   const h1 = main.querySelector('h1');
   if (h1) { h1.setAttribute('tabindex', '-1'); h1.focus({ preventScroll: true }); }
-  window.__rehab.marks[name] = performance.now() - T0;
+  // performance.now() is measured from the navigation start: marks[name] is when the page was complete,
+  // routeMs[name] how long its route took (fetches + render)
+  window.__rehab.marks[name] = performance.now();
+  window.__rehab.routeMs = { ...(window.__rehab.routeMs || {}), [name]: performance.now() - routeStart };
   main.dataset.page = name;
   main.dataset.ready = String(seq);
 }
@@ -99,9 +102,15 @@ export function loggedIn(resp) {
 export async function logout(message = 'You are logged out.') {
   try { await call('POST /api/auth/logout', { quiet401: true }); } catch { /* already gone */ }
   authLost(message);
+  returnTo = null; // a deliberate log-out (or an idle one) starts the next log-in on Today
 }
 
+let returnTo = null;
+export function takeReturnTo() { const r = returnTo; returnTo = null; return r; }
+
 function authLost(message) {
+  const here = (location.hash || '').split('?')[0];
+  returnTo = here && !['#/login', '#/', ''].includes(here) ? location.hash : null;
   ctx.user = null;
   setCsrf(null);
   loginMessage = message;
@@ -144,7 +153,7 @@ window.addEventListener('keydown', (ev) => {
   // Esc is the E-STOP on the live page, and anywhere while the arm may move.
   if (ev.key === 'Escape' && ctx.user && (main.dataset.page === 'live' || MOVING.has(link.state))) {
     ev.preventDefault();
-    estopNow('keyboard');
+    estopNow('dashboard');
   }
 });
 document.getElementById('logout').addEventListener('click', () => logout());
@@ -225,6 +234,6 @@ async function boot() {
   try { ctx.station = (await call('GET /api/health')).station; } catch { ctx.station = null; }
   window.addEventListener('hashchange', route);
   await route();
-  ctx.firstPaint = performance.now() - T0;
+  ctx.firstPaint = performance.now();
 }
 boot();

@@ -1,6 +1,6 @@
 import { call, ApiError } from '../api.js';
 import { h, field } from '../dom.js';
-import { loggedIn } from '../main.js';
+import { loggedIn, takeReturnTo } from '../main.js';
 
 export async function render(main, _params, ctx) {
   const user = h('input', { name: 'username', autocomplete: 'username', required: true, maxlength: 64 });
@@ -20,7 +20,8 @@ export async function render(main, _params, ctx) {
     try {
       const resp = await call('POST /api/auth/login', { body: { username: user.value, password: pass.value } });
       loggedIn(resp);
-      ctx.navigate(location.hash && location.hash !== '#/login' ? location.hash : '#/today');
+      const back = takeReturnTo() || (location.hash && location.hash !== '#/login' ? location.hash : null);
+      ctx.navigate(back || '#/today');
     } catch (e) {
       pass.value = '';
       if (e instanceof ApiError && e.status === 401) msg.textContent = 'Wrong user name or password.';

@@ -1,0 +1,372 @@
+"""The clinician dashboard in a real browser (Debian's Chromium through Playwright) against the live server.
+
+Scenarios of issue 5: log in (wrong credentials, expiry, log-out); create a patient (a limit above the
+engineering cap refused beside its field, LIM-4); build a plan with its live preview (API validation beside
+the field); schedule, move and run a short session on the simulated arm to completion, with its summary and
+telemetry CSV; E-STOP during a session (vented, latched, the alarm shown until acknowledged, ALM-1), then
+re-arm (STOP-3); the progress report with its charts and CSV; a clinician cannot open another clinician's
+patient (Access: 404). A screenshot of each page goes to ``artifacts/screenshots/``; any console error fails.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import re
+import time
+
+import httpx
+import pytest
+import webkit
+from playwright.sync_api import expect
+
+pytestmark = pytest.mark.browser
+
+
+def field_error(page, label: str, scope=None):  # noqa: ANN001, ANN201
+    """The error slot beside the input labelled ``label`` (its aria-describedby)."""
+    root = scope if scope is not None else page
+    el = root.get_by_label(label, exact=True)
+    err_id = el.get_attribute("aria-describedby").split()[-1]
+    return page.locator(f"#{err_id}")
+
+
+def book(api: httpx.Client, patient_id: int, plan_id: int, minutes_ahead: float) -> dict:
+    at = dt.datetime.now(dt.UTC) + dt.timedelta(minutes=minutes_ahead)
+    r = api.post(
+        "/api/schedule",
+        json={"patient_id": patient_id, "plan_id": plan_id, "station": webkit.STATION, "starts_at": at.isoformat()},
+    )
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def new_patient(api: httpx.Client, code: str, **kw: float) -> dict:
+    body = {"code": code, "display_name": f"Patient {code}", "affected_side": "right", "theta_min_deg": 0.0,
+            "theta_max_deg": 40.0, "speed_limit_deg_s": 90.0, "p_max_bar": 5.0, **kw}
+    r = api.post("/api/patients", json=body)
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def new_plan(api: httpx.Client, patient_id: int, blocks: list[dict], name: str = "plan") -> dict:
+    r = api.post("/api/plans", json={"patient_id": patient_id, "name": name, "blocks": blocks})
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def wait_engine(srv: webkit.LiveServer, states: tuple[str, ...], timeout_s: float = 20.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        e = httpx.get(f"{srv.url}/api/engine", timeout=5).json()
+        if e["state"] in states or time.monotonic() > deadline:
+            return e
+        time.sleep(0.1)
+
+
+@pytest.fixture(autouse=True)
+def engine_idle(live_server: webkit.LiveServer) -> None:
+    """Each test starts with the engine idle (an earlier failure may have left it latched)."""
+    e = httpx.get(f"{live_server.url}/api/engine", timeout=5).json()
+    if e["state"] in ("running", "paused"):
+        httpx.post(f"{live_server.url}/api/engine/stop", json={"reason": "api"}, timeout=5)
+        e = wait_engine(live_server, ("idle", "fault", "armed"))
+    if e["state"] == "fault":
+        httpx.post(f"{live_server.url}/api/engine/rearm", json={"user": "test-setup"}, timeout=5)
+        wait_engine(live_server, ("idle", "armed"))
+
+
+def test_log_in_wrong_credentials_expiry_and_log_out(browser, live_server) -> None:
+    b, page = browser, browser.page
+    b.allow(r"status of 401")
+    b.goto("#/", "login")
+    expect(page.get_by_label("User name")).to_be_focused()
+    # keyboard: user name -> password -> the button
+    page.keyboard.press("Tab")
+    expect(page.get_by_label("Password")).to_be_focused()
+    page.keyboard.press("Tab")
+    expect(page.get_by_role("button", name="Log in")).to_be_focused()
+    b.shot("login")
+    b.login("alice", "not the password")
+    expect(page.locator("#login-msg")).to_have_text("Wrong user name or password.")
+    expect(page.get_by_label("Password")).to_have_value("")
+    b.shot("login-wrong")
+
+    b.login()
+    b.wait_page("today")
+    expect(page.locator("#who-name")).to_have_text("Dr Alice Ames")
+    # the session is revoked on the server (as when it expires): the next request answers 401
+    cookies = {c["name"]: c["value"] for c in b.context.cookies()}
+    r = httpx.post(
+        f"{live_server.url}/api/auth/logout",
+        cookies={"rehab_session": cookies["rehab_session"]},
+        headers={"X-CSRF-Token": cookies["rehab_csrf"]},
+    )
+    assert r.status_code == 204
+    page.locator("#nav").get_by_role("link", name="Schedule").click()
+    b.wait_page("login")
+    expect(page.locator("#login-msg")).to_have_text("Your session expired: log in again.")
+    b.shot("login-expired")
+
+    b.login()
+    b.wait_page("schedule")  # back where the clinician was
+    page.get_by_role("button", name="Log out").click()
+    b.wait_page("login")
+    expect(page.locator("#login-msg")).to_have_text("You are logged out.")
+    expect(page.locator("#nav")).to_be_hidden()
+
+
+def test_create_patient_and_build_plan_with_live_preview(browser) -> None:
+    b, page = browser, browser.page
+    b.allow(r"status of 422")
+    b.login()
+    b.wait_page("today")
+    b.shot("today")
+    page.get_by_role("link", name="New patient").click()
+    b.wait_page("patient-new")
+    page.get_by_label("Patient code (pseudonymous)").fill("WEB-01")
+    page.get_by_label("Name", exact=True).fill("Web Test Patient")
+    page.get_by_label("Affected side").select_option("left")
+    page.get_by_label("Allowed range from [°]").fill("0")
+    page.get_by_label("Allowed range to [°]").fill("40")
+    page.get_by_label("Speed cap [°/s]").fill("60")
+    page.get_by_label("Pressure cap [bar]").fill("8")  # above the 6 bar engineering cap (LIM-4)
+    page.get_by_role("button", name="Create patient").click()
+    expect(field_error(page, "Pressure cap [bar]")).to_contain_text("p_max_bar")
+    expect(page.get_by_label("Pressure cap [bar]")).to_have_attribute("aria-invalid", "true")
+    b.shot("patient-new-refused")
+    page.get_by_label("Pressure cap [bar]").fill("4")
+    page.get_by_role("button", name="Create patient").click()
+    b.wait_page("patient")
+    expect(page.get_by_role("heading", level=1)).to_have_text("Web Test Patient")
+
+    page.get_by_role("link", name="New plan").click()
+    b.wait_page("plan-new")
+    expect(page.locator("#preview-status")).to_contain_text("Save the plan once")
+    blk0 = page.locator("[data-block='0']")
+    blk0.get_by_label("Period [s]").fill("4")
+    blk0.get_by_label("Cycles").fill("1")
+    page.get_by_label("Block kind to add").select_option("hold")
+    page.get_by_role("button", name="Add block").click()
+    page.get_by_label("Block kind to add").select_option("trapezoid")
+    page.get_by_role("button", name="Add block").click()
+    expect(page.locator("[data-block]")).to_have_count(3)
+    page.get_by_role("button", name="Remove block 3").click()
+    page.get_by_role("button", name="Move block 2 up").click()
+    expect(page.locator("[data-block='0'] h3")).to_contain_text("Hold")
+    expect(page.locator("[data-block='1'] h3")).to_contain_text("Convex")
+    page.get_by_label("Plan name").fill("Short convex")
+    page.get_by_role("button", name="Create plan").click()
+    b.wait_page("plan")
+    expect(page.locator("#preview-status")).to_have_text("Within the patient's limits.")
+    expect(page.locator("#preview-plot canvas")).to_have_count(1)
+    expect(page.locator("#preview-facts")).to_contain_text("Peak speed")
+
+    convex = page.locator("[data-block='1']")
+    convex.get_by_label("High [°]").fill("35")
+    convex.get_by_label("Period [s]").fill("3")  # too short for a 33 deg move at 60 deg/s: said beside it
+    expect(field_error(page, "Period [s]", convex)).to_contain_text("period_s=3 is too short")
+    convex.get_by_label("Period [s]").fill("20")
+    convex.get_by_label("High [°]").fill("55")  # outside the patient's 0..40 deg: the preview says where
+    expect(page.locator("#preview-status")).to_contain_text("Outside the patient's limits")
+    expect(field_error(page, "High [°]", convex)).to_contain_text("outside")
+    convex.get_by_label("High [°]").fill("12")
+    convex.get_by_label("Period [s]").fill("0.01")  # below the schema's minimum: pydantic's 422, beside it
+    expect(field_error(page, "Period [s]", convex)).to_contain_text("greater than or equal to 0.1")
+    b.shot("plan-invalid")
+    convex.get_by_label("Period [s]").fill("5")
+    expect(page.locator("#preview-status")).to_have_text("Within the patient's limits.")
+    expect(field_error(page, "Period [s]", convex)).to_have_text("")
+    page.get_by_role("button", name="Save as new version").click()
+    expect(page.locator(".pagehead")).to_contain_text("from version 2")
+    b.shot("plan-editor")
+
+
+def test_schedule_move_and_run_a_short_session_to_completion(browser, live_server) -> None:
+    b, page = browser, browser.page
+    api = live_server.api("alice")
+    p = new_patient(api, "RUN-01")
+    plan = new_plan(api, p["id"], webkit.SHORT_PLAN, name="short session")
+    b.login()
+    b.wait_page("today")
+    page.locator("#nav").get_by_role("link", name="Schedule").click()
+    b.wait_page("schedule")
+    form = page.locator("#new-session")
+    form.get_by_label("Patient").select_option(str(p["id"]))
+    expect(form.get_by_label("Plan")).to_have_value(str(plan["id"]))
+    start = dt.datetime.now(dt.UTC) + dt.timedelta(minutes=30)
+    form.get_by_label("Day").fill(start.strftime("%Y-%m-%d"))
+    form.get_by_label("Time").fill(start.strftime("%H:%M"))
+    form.get_by_label("Station").fill(webkit.STATION)
+    form.get_by_role("button", name="Book session").click()
+    booked = page.locator("#slot-details")
+    expect(booked).to_contain_text(p["code"])
+    # move it 1 h later (the API has cancel + book; the dashboard does both)
+    later = start + dt.timedelta(hours=1)
+    if later.date() != start.date():  # keep the test on one calendar day
+        later = start - dt.timedelta(hours=1)
+    booked.get_by_label("New time").fill(later.strftime("%H:%M"))
+    booked.get_by_role("button", name="Move session").click()
+    expect(booked).to_contain_text(later.strftime("%H:%M"))
+    b.shot("schedule-day")
+    page.get_by_label("View", exact=True).select_option("week")
+    expect(page.locator("#calendar .cal")).to_have_attribute("aria-label", re.compile("^Week of"))
+    b.shot("schedule-week")
+    rows = api.get("/api/schedule", params={"patient_id": p["id"], "include_cancelled": True}).json()
+    assert sorted(r["status"] for r in rows) == ["cancelled", "scheduled"]
+    sched = next(r for r in rows if r["status"] == "scheduled")
+    assert sched["starts_at"].startswith(later.strftime("%Y-%m-%dT%H:%M"))
+
+    # run it; a run the loop stops because this shared machine missed its deadlines (WDG-1) is re-booked
+    for attempt in range(3):
+        b.goto(f"#/live?scheduled={sched['id']}", "live")
+        expect(page.locator("#live-scheduled")).to_have_value(str(sched["id"]))
+        expect(page.locator("#live-state")).to_have_attribute("data-state", re.compile("idle|armed"))
+        expect(page.locator("#viewer-box")).to_contain_text("3D view hidden")  # the clinician's choice, kept
+        page.get_by_role("button", name="Start").click()
+        expect(page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=10000)
+        if attempt == 0:
+            expect(page.locator("#ro-block")).not_to_have_text("–", timeout=5000)
+            # no layout jumps while the data streams: the boxes stay where they are
+            boxes = ["#live-angle", "#live-pressure", "#btn-estop", ".readouts", "#loop-health"]
+            before = [page.locator(s).first.bounding_box() for s in boxes]
+            webkit.wait_js(page, "() => window.__rehab.liveStats.drawn > 60")
+            after = [page.locator(s).first.bounding_box() for s in boxes]
+            assert before == after
+            b.shot("live-running", full_page=False)
+        expect(page.locator("#live-summary-link")).to_be_visible(timeout=40000)
+        run = api.get("/api/runs", params={"patient_id": p["id"]}).json()[0]
+        if run["status"] == "completed":
+            break
+        cause = (run["fault_record"] or {}).get("safety_id")
+        assert run["status"] == "stopped_by_safety" and cause == "WDG-1", run
+        print(f"attempt {attempt}: the loop missed its deadlines (WDG-1) on this machine; booking again")
+        httpx.post(f"{live_server.url}/api/engine/rearm", json={"user": "test"})
+        wait_engine(live_server, ("idle", "armed"))
+        sched = book(api, p["id"], plan["id"], minutes_ahead=300 + 20 * attempt)
+    expect(page.locator("#live-ended")).to_contain_text("completed")
+    b.shot("live-ended")
+    page.locator("#live-summary-link").click()
+    b.wait_page("run")
+    expect(page.locator("#run-angle canvas")).to_have_count(1, timeout=10000)
+    expect(page.locator(".pagehead")).to_contain_text("completed")
+    b.shot("session-summary")
+    with page.expect_download() as dl:
+        page.locator("#run-csv").click()
+    text = open(dl.value.path()).read()
+    head = text.split("\n", 1)[0].split(",")
+    assert {"t_s", "theta_deg", "theta_d_deg", "p1_bar", "p2_bar"} <= set(head)
+    assert text.count("\n") > 5000  # ~7 s at 1 kHz
+
+
+def test_estop_during_a_session_latches_vented_shows_the_alarm_then_rearm(browser, live_server) -> None:
+    b, page = browser, browser.page
+    api = live_server.api("alice")
+    p = new_patient(api, "ESTOP-01")
+    plan = new_plan(api, p["id"], [{"kind": "convex", "low_deg": 2.5, "high_deg": 14.0, "period_s": 8.0, "cycles": 4}])
+    sched = book(api, p["id"], plan["id"], minutes_ahead=200)
+    b.login()
+    b.wait_page("today")
+    b.goto(f"#/live?scheduled={sched['id']}", "live")
+    page.get_by_role("button", name="Start").click()
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=10000)
+    webkit.wait_js(page, "() => window.__rehab.liveStats.drawn > 30")
+    page.keyboard.press("Escape")  # the E-STOP shortcut
+    state = page.locator("#live-state")
+    expect(state).to_have_attribute("data-state", "fault", timeout=5000)
+    expect(state).to_contain_text("latched")
+    expect(state).to_contain_text("vented")
+    e = httpx.get(f"{live_server.url}/api/engine").json()
+    assert e["state"] == "fault" and e["trip"] is not None
+    assert e["last_sample"]["p1_cmd_bar"] == 0.0 and e["last_sample"]["p2_cmd_bar"] == 0.0
+    expect(page.locator("#alarms [data-kind='engine']")).to_contain_text("vented")
+    expect(page.get_by_role("button", name="Start")).to_be_disabled()
+    # the stored alarm (safety event of the run) is shown until acknowledged (ALM-1)
+    alarm = page.locator("#alarms [data-event]")
+    expect(alarm.first).to_be_visible(timeout=15000)
+    b.shot("live-estop")
+    run = api.get("/api/runs", params={"patient_id": p["id"]}).json()[0]
+    assert run["status"] == "stopped_by_safety"
+    n = alarm.count()
+    alarm.first.get_by_role("button", name="Acknowledge").click()
+    expect(alarm).to_have_count(n - 1)
+    ev = api.get(f"/api/patients/{p['id']}/events").json()
+    assert ev and ev[0]["acknowledged_at"] is not None
+    # re-arm: still vented, nothing moves until a new session is started (STOP-3)
+    page.get_by_role("button", name="Re-arm").click()
+    expect(state).to_have_attribute("data-state", re.compile("idle|armed"), timeout=5000)
+    expect(page.locator("#alarms [data-kind='engine']")).to_have_count(0)
+    assert httpx.get(f"{live_server.url}/api/engine").json()["state"] in ("idle", "armed")
+    b.shot("live-rearmed")
+
+
+def test_progress_report_charts_csv_and_print(browser, ids) -> None:
+    b, page = browser, browser.page
+    b.login()
+    b.wait_page("today")
+    b.goto(f"#/report/{ids['hist']}", "report")
+    for chart in ("#chart-range", "#chart-error", "#chart-assistance"):
+        expect(page.locator(f"{chart} canvas")).to_have_count(1)
+    expect(page.locator("#r-sessions")).to_have_text("200")
+    expect(page.locator("#report-sessions tbody tr")).to_have_count(200)
+    expect(page.locator(".flags li")).to_have_count(5)  # seeded: sessions 7, 47, ... missed periods
+    b.shot("report")
+    with page.expect_download() as dl:
+        page.locator("#report-csv").click()
+    lines = open(dl.value.path()).read().strip().split("\n")
+    assert lines[0].startswith("run_id,started_at,status") and len(lines) == 201
+    page.emulate_media(media="print")
+    expect(page.locator("header.top")).to_be_hidden()
+    expect(page.locator("#report-csv")).to_be_hidden()
+    b.shot("report-print")
+    page.emulate_media(media="screen")
+    # the patient page with its plans, history and proposal controls
+    b.goto(f"#/patient/{ids['hist']}", "patient")
+    expect(page.locator("[data-plan]")).to_have_count(1)
+    expect(page.locator("[data-run]")).to_have_count(200)
+    b.shot("patient")
+
+
+def test_a_clinician_cannot_open_another_clinicians_patient(browser, ids, live_server) -> None:
+    b, page = browser, browser.page
+    b.allow(r"status of 404")
+    b.login("alice")
+    b.wait_page("today")
+    expect(page.locator("main")).not_to_contain_text("BOB-01")
+    for hash_ in (f"#/patient/{ids['other']}", f"#/report/{ids['other']}"):
+        b.goto(hash_)
+        expect(page.get_by_role("heading", level=1)).to_have_text("Not found")
+        expect(page.locator("main")).not_to_contain_text("Bob's Patient")
+    b.shot("not-found")
+    api = live_server.api("alice")
+    assert api.get(f"/api/patients/{ids['other']}").status_code == 404
+    assert live_server.api("bob").get(f"/api/patients/{ids['other']}").status_code == 200
+
+
+@pytest.mark.parametrize("browser", [{"width": 820, "height": 1180}], indirect=True)
+def test_tablet_width_keeps_pages_usable_and_the_estop_on_screen(browser, ids) -> None:
+    b, page = browser, browser.page
+    b.login()
+    b.wait_page("today")
+    for name, hash_ in (("today", "#/today"), ("live", "#/live"), ("report", f"#/report/{ids['hist']}"),
+                        ("schedule", "#/schedule")):
+        b.goto(hash_, name)
+        overflow = page.evaluate("document.documentElement.scrollWidth - window.innerWidth")
+        assert overflow <= 0, f"{name} scrolls sideways by {overflow}px at tablet width"
+        b.shot(f"tablet-{name}")
+    b.goto("#/live", "live")
+    page.mouse.wheel(0, 2000)
+    box = page.locator("#btn-estop").bounding_box()
+    assert box and 0 <= box["y"] and box["y"] + box["height"] <= 1180 and box["height"] >= 60
+
+
+def test_live_page_embeds_the_3d_view_from_the_reported_port(browser, live_server) -> None:
+    b, page = browser, browser.page
+    b.show_3d(True)
+    b.login()
+    b.wait_page("today")
+    b.goto("#/live", "live")
+    frame = page.locator("iframe#viewer")
+    expect(frame).to_have_attribute("src", f"http://127.0.0.1:{live_server.viser_port}/")
+    expect(frame).to_have_attribute("title", re.compile("3D view"))
+    expect(page.frame_locator("iframe#viewer").locator("canvas").first).to_be_attached(timeout=20000)
+    b.shot("live-3d", full_page=False)

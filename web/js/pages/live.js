@@ -1,0 +1,277 @@
+// Live session: start / pause / resume / stop a scheduled session on this station, the E-STOP (button and
+// Esc), the live plot of desired and actual angle and both pressures (uPlot, redrawn on every animation
+// frame that has new samples), block and repetition, error and assistance readouts, loop health, the
+// engine's alarms and re-arm, and the viser 3D view of the arm.
+import { call } from '../api.js';
+import { h, field, fmt, pct, toast, badge, clock, dayKey } from '../dom.js';
+import { plot, axis, series, COLORS } from '../charts.js';
+import { link, MOVING } from '../live.js';
+import { patientsById, scheduleOfDay, patientLabel } from './common.js';
+import { refreshAlarms } from '../main.js';
+
+const WINDOW_S = 10;
+const STATE_TEXT = {
+  idle: 'Idle: vented, no session', armed: 'Armed: vented, ready for a session', running: 'Running', paused: 'Paused: holding',
+  stopping: 'Stopping: venting', fault: 'FAULT: latched, both muscles vented', unknown: 'Connecting to the engine…',
+};
+
+export async function render(main, _params, ctx) {
+  const q = ctx.query();
+  const { byId } = await patientsById();
+  let run = null; // the clinical run shown (RunPublic)
+  let patient = null;
+  const disposers = [];
+
+  // -- start: today's sessions booked on this station ---------------------------------------------------------
+  const schedSel = h('select', { id: 'live-scheduled' });
+  const loadScheduled = async () => {
+    const list = (await scheduleOfDay(dayKey(new Date()), { station: ctx.station })).filter((s) => s.status === 'scheduled');
+    schedSel.replaceChildren(list.length ? null : h('option', { value: '' }, 'no session booked on this station today'),
+      ...list.map((s) => h('option', { value: s.id }, `${clock(s.starts_at)} · ${patientLabel(byId.get(s.patient_id))} · plan ${s.plan_id} v${s.version}`)));
+    const want = q.get('scheduled');
+    if (want && list.some((s) => String(s.id) === want)) schedSel.value = want;
+  };
+  await loadScheduled();
+
+  const stateBar = h('div', { class: 'statebar', id: 'live-state', role: 'status', 'aria-live': 'polite' });
+  const runInfo = h('div', { class: 'muted', id: 'live-run' });
+  const startBtn = h('button', { type: 'button', class: 'primary', id: 'btn-start' }, 'Start');
+  const pauseBtn = h('button', { type: 'button', id: 'btn-pause' }, 'Pause');
+  const resumeBtn = h('button', { type: 'button', id: 'btn-resume' }, 'Resume');
+  const stopBtn = h('button', { type: 'button', id: 'btn-stop' }, 'Stop');
+  const rearmBtn = h('button', { type: 'button', id: 'btn-rearm' }, 'Re-arm');
+  const estopBtn = h('button', { type: 'button', class: 'estop', id: 'btn-estop', 'aria-keyshortcuts': 'Escape',
+    title: 'Emergency stop: vents both muscles and latches (Esc)' }, 'E-STOP');
+  const msg = h('p', { class: 'formerr', role: 'alert', id: 'live-msg' });
+  const act = async (fn, ok) => { msg.textContent = ''; try { await fn(); if (ok) toast(ok); } catch (e) { msg.textContent = e.message; } link.poll(); };
+
+  startBtn.addEventListener('click', () => act(async () => {
+    if (!schedSel.value) throw new Error('Choose a session booked on this station.');
+    run = await call('POST /api/runs', { body: { scheduled_session_id: Number(schedSel.value) } });
+    sessionStorage.setItem('rehab.run', String(run.id));
+    patient = byId.get(run.patient_id) || null;
+    ended.replaceChildren();
+    await loadScheduled();
+    paintState();
+  }, 'Session started.'));
+  pauseBtn.addEventListener('click', () => act(() => call('POST /api/engine/pause'), 'Paused.'));
+  resumeBtn.addEventListener('click', () => act(() => call('POST /api/engine/resume'), 'Resumed.'));
+  stopBtn.addEventListener('click', () => act(() => (run && run.status === 'running'
+    ? call('POST /api/runs/{run_id}/stop', { path: { run_id: run.id }, body: { reason: 'clinician' } })
+    : call('POST /api/engine/stop', { body: { reason: 'clinician' } })), 'Stopping: both muscles vent.'));
+  rearmBtn.addEventListener('click', () => act(() => call('POST /api/engine/rearm', { body: { user: ctx.user.username } }), 'Re-armed: still vented; start a new session to move.'));
+  estopBtn.addEventListener('click', () => act(() => link.estop('dashboard'), 'E-STOP sent: both muscles vent.'));
+
+  // -- plots ----------------------------------------------------------------------------------------------
+  const angleBox = h('div', { class: 'plot-box', id: 'live-angle', role: 'img', 'aria-label': 'Live plot of the desired and actual elbow angle' });
+  const pressBox = h('div', { class: 'plot-box', id: 'live-pressure', role: 'img', 'aria-label': 'Live plot of the biceps and triceps pressures' });
+  const yRange = () => {
+    const p = patient;
+    return p ? [Math.floor(p.theta_min_deg - 5), Math.ceil(p.theta_max_deg + 5)] : [-10, 60];
+  };
+  const empty = [[], [], []];
+  const uA = plot(angleBox, { height: 250, scales: { x: { time: false }, y: { auto: false, range: () => yRange() } },
+    axes: [axis('engine time [s]'), axis('angle [°]')],
+    series: [{ label: 't [s]' }, series('θd desired', COLORS.desired), series('θ actual', COLORS.actual)], legend: { show: false } }, empty);
+  const uP = plot(pressBox, { height: 170, scales: { x: { time: false }, y: { auto: false, range: [0, 6] } },
+    axes: [axis('engine time [s]'), axis('pressure [bar]')],
+    series: [{ label: 't [s]' }, series('p1 biceps', COLORS.p1), series('p2 triceps', COLORS.p2)], legend: { show: false } }, empty);
+  disposers.push(() => uA.rehabDispose(), () => uP.rehabDispose());
+
+  // -- readouts ---------------------------------------------------------------------------------------------
+  const ro = {};
+  const readout = (key, labelText, cls = 'readout') => { ro[key] = h('b', { id: `ro-${key}` }, '–'); return h('div', { class: cls, 'data-key': key }, h('span', {}, labelText), ro[key]); };
+  const readouts = h('div', { class: 'readouts', 'aria-label': 'Readouts' },
+    readout('theta', 'θ actual [°]'), readout('theta_d', 'θd desired [°]'), readout('err', 'error θd − θ [°]'), readout('rms', 'RMS error, last 2 s [°]'),
+    readout('block', 'block · repetition'), readout('plan_t', 'plan time [s]'), readout('assist', 'assistance (of p_max)'), readout('cmac', 'CMAC share of command'));
+  const health = h('div', { class: 'readout health', id: 'loop-health', 'data-level': 'ok' }, h('span', {}, 'loop health'), h('b', {}, '–'));
+  const healthRo = h('div', { class: 'readouts' }, health, readout('late', 'lateness p99 [µs]'), readout('missed', 'missed periods (session)'),
+    readout('rate', 'stream [msg/s]'), readout('fps', 'plot [frames/s]'), readout('lag', 'sample → screen [ms]'), readout('hb', 'heartbeat'), readout('p', 'p1 · p2 [bar]'));
+  const alarmsTbl = h('tbody');
+  const ended = h('div', { id: 'live-ended', role: 'status' });
+
+  // -- 3D view ----------------------------------------------------------------------------------------------
+  const viewBox = h('div', { class: 'viewer-off', id: 'viewer-box' }, 'Waiting for the 3D view…');
+  let viewerShown = false;
+  const viewerOn = h('input', { type: 'checkbox', id: 'viewer-on', checked: localStorage.getItem('rehab.viewer') !== 'off' });
+  viewerOn.addEventListener('change', () => {
+    localStorage.setItem('rehab.viewer', viewerOn.checked ? 'on' : 'off');
+    const frameEl = document.getElementById('viewer');
+    if (!viewerOn.checked && frameEl) { frameEl.replaceWith(viewBox); viewBox.textContent = '3D view hidden (it renders in this browser: hide it on a slow computer).'; viewerShown = false; }
+    else showViewer();
+  });
+  const showViewer = () => {
+    const e = link.engine;
+    if (viewerShown || !e) return;
+    if (!viewerOn.checked) { viewBox.textContent = '3D view hidden (it renders in this browser: hide it on a slow computer).'; return; }
+    viewerShown = true;
+    if (!e.viewer || !e.viewer.port) { viewBox.textContent = 'The 3D view is off on this server (REHAB_VISER_PORT=0).'; return; }
+    const host = e.viewer.host && !['0.0.0.0', '::'].includes(e.viewer.host) ? e.viewer.host : location.hostname;
+    viewBox.replaceWith(h('iframe', { class: 'viewer', id: 'viewer', title: '3D view of the arm and both muscles (viser)', src: `http://${host}:${e.viewer.port}/` }));
+  };
+
+  // -- state, buttons ---------------------------------------------------------------------------------------
+  let lastState = null;
+  const paintState = () => {
+    const st = link.wsUp ? link.state : 'unknown';
+    stateBar.dataset.state = st;
+    const s = link.latest;
+    const vent = s && st === 'fault' ? ` (p1 ${fmt(s.p1_bar, 2)}, p2 ${fmt(s.p2_bar, 2)} bar)` : '';
+    stateBar.textContent = (STATE_TEXT[st] || st) + vent;
+    const e = link.engine;
+    if (st === 'fault' && e && e.trip) stateBar.textContent += ` · cause ${e.trip.cause}${e.trip.safety_id ? ` (${e.trip.safety_id})` : ''}`;
+    startBtn.disabled = !['idle', 'armed'].includes(st) || !schedSel.value;
+    pauseBtn.disabled = st !== 'running';
+    resumeBtn.disabled = st !== 'paused';
+    stopBtn.disabled = !['running', 'paused'].includes(st);
+    rearmBtn.disabled = st !== 'fault';
+    rearmBtn.hidden = st !== 'fault';
+    runInfo.textContent = run ? `Session run ${run.id} · ${patientLabel(patient)}` : (e && e.run_id ? `Engine run ${e.run_id}` : 'No session on the engine.');
+  };
+  schedSel.addEventListener('change', paintState);
+
+  const onEnded = async () => {
+    if (!run) return;
+    for (let i = 0; i < 40; i++) { // the writer applies the outcome just after the engine ends the run
+      const r = await call('GET /api/runs/{run_id}', { path: { run_id: run.id } });
+      if (r.status !== 'running') { run = r; break; }
+      await new Promise((res) => setTimeout(res, 150));
+    }
+    ended.replaceChildren(h('p', {}, 'Session ended: ', badge(run.status), ' ', h('a', { href: `#/run/${run.id}`, id: 'live-summary-link' }, 'Open the session summary')));
+    refreshAlarms();
+  };
+
+  const adopt = async () => { // a run already on the engine (page reload, another tab): show it
+    const e = link.engine;
+    const id = e && e.run_id && /^\d+$/.test(e.run_id) ? Number(e.run_id) : Number(sessionStorage.getItem('rehab.run') || 0);
+    if (!id || (run && run.id === id)) return;
+    try { run = await call('GET /api/runs/{run_id}', { path: { run_id: id } }); patient = byId.get(run.patient_id) || null; } catch { run = null; }
+    paintState();
+  };
+
+  const off = link.on((kind, d) => {
+    if (kind === 'state') {
+      paintState();
+      if (d && MOVING.has(d.prev) && !MOVING.has(d.state)) onEnded();
+      if (d && d.state === 'running' && !run) adopt();
+    }
+    if (kind === 'engine') { showViewer(); paintState(); paintAlarms(); if (!run) adopt(); }
+    if (kind === 'link') paintState();
+  });
+  disposers.push(off);
+
+  const paintAlarms = () => {
+    const e = link.engine;
+    const list = e && e.alarms ? [...e.alarms].reverse().slice(0, 6) : [];
+    alarmsTbl.replaceChildren(...(list.length ? list.map((a) => h('tr', {}, h('td', {}, a.priority), h('td', {}, new Date(a.utc).toLocaleTimeString()),
+      h('td', {}, a.code), h('td', {}, a.safety_id || ''), h('td', {}, a.run_id || '–'))) : [h('tr', {}, h('td', { colspan: 5, class: 'muted' }, 'No engine alarm since the server started.'))]));
+  };
+
+  // -- the frame loop: new samples -> plots; readouts at 10 Hz ------------------------------------------------
+  const buf = {};
+  const stats = { frames: [], lags: [], drawn: 0 };
+  window.__rehab.liveStats = stats;
+  let drawnN = 0;
+  let pending = null; // {t_s of newest sample drawn}
+  let lastReadout = 0;
+  let raf = 0;
+  const frame = (now) => {
+    raf = requestAnimationFrame(frame);
+    if (pending !== null) { // the previous frame's data is on screen now
+      const at = link.pageTime(pending);
+      if (at !== null) { stats.lags.push(performance.now() - at); if (stats.lags.length > 300) stats.lags.shift(); }
+      pending = null;
+    }
+    if (link.n !== drawnN) {
+      drawnN = link.n;
+      const n = link.window(Math.round(WINDOW_S * 50 * 1.2), ['t_s', 'theta_d_deg', 'theta_deg', 'p1_bar', 'p2_bar'], buf);
+      const t = buf.t_s;
+      let k = 0;
+      const tEnd = t[n - 1];
+      while (k < n - 1 && t[k] < tEnd - WINDOW_S) k++;
+      const sl = (a) => (k ? a.slice(k) : a);
+      uA.setData([sl(t), sl(buf.theta_d_deg), sl(buf.theta_deg)]);
+      uP.setData([sl(t), sl(buf.p1_bar), sl(buf.p2_bar)]);
+      pending = tEnd;
+      stats.frames.push(now);
+      stats.drawn += 1;
+      while (stats.frames.length && stats.frames[0] < now - 2000) stats.frames.shift();
+    }
+    if (now - lastReadout > 100) { lastReadout = now; paintReadouts(); }
+  };
+  raf = requestAnimationFrame(frame);
+  disposers.push(() => cancelAnimationFrame(raf));
+
+  const rmsBuf = {};
+  const paintReadouts = () => {
+    const s = link.latest;
+    const e = link.engine;
+    if (s) {
+      ro.theta.textContent = fmt(s.theta_deg, 2);
+      ro.theta_d.textContent = fmt(s.theta_d_deg, 2);
+      ro.err.textContent = s.theta_d_deg === null || s.theta_deg === null ? '–' : fmt(s.theta_d_deg - s.theta_deg, 2);
+      const n = link.window(100, ['theta_d_deg', 'theta_deg'], rmsBuf);
+      let acc = 0; let m = 0;
+      for (let i = 0; i < n; i++) { const d = rmsBuf.theta_d_deg[i] - rmsBuf.theta_deg[i]; if (Number.isFinite(d)) { acc += d * d; m++; } }
+      ro.rms.textContent = m && MOVING.has(link.state) ? fmt(Math.sqrt(acc / m), 2) : '–';
+      const pmax = patient ? patient.p_max_bar : 6;
+      const cmd = ((s.p1_cmd_bar || 0) + (s.p2_cmd_bar || 0)) / 2;
+      ro.assist.textContent = MOVING.has(link.state) ? pct(cmd / pmax) : '–';
+      const uc = Math.abs(s.u_cmac1_bar || 0) + Math.abs(s.u_cmac2_bar || 0);
+      const up = Math.abs(s.u_pid1_bar || 0) + Math.abs(s.u_pid2_bar || 0);
+      ro.cmac.textContent = uc + up > 1e-6 ? pct(uc / (uc + up)) : '–';
+      ro.p.textContent = `${fmt(s.p1_bar, 2)} · ${fmt(s.p2_bar, 2)}`;
+      ro.plan_t.textContent = s.plan_t_s !== null && s.plan_t_s >= 0 ? fmt(s.plan_t_s, 1) : '–';
+    }
+    ro.block.textContent = e && e.block_index !== null && e.block_index !== undefined ? `${e.block_index + 1} · ${(e.repetition ?? 0) + 1}` : '–';
+    const moving = MOVING.has(link.state);
+    const sess = e && e.timing && e.timing.session; // this session's deadlines (null when no session runs)
+    const tim = sess || (e && e.timing) || null;
+    ro.late.textContent = tim ? fmt(tim.lateness_p99_us, 0) : '–';
+    ro.missed.textContent = sess ? String(sess.missed_periods ?? '–') : (tim ? `${tim.missed_periods ?? '–'} since start` : '–');
+    const rate = link.sampleRate();
+    ro.rate.textContent = fmt(rate, 0);
+    const fps = stats.frames.length > 1 ? ((stats.frames.length - 1) * 1000) / (stats.frames[stats.frames.length - 1] - stats.frames[0]) : 0;
+    ro.fps.textContent = fmt(fps, 0);
+    const lags = stats.lags.slice(-50).sort((a, b) => a - b);
+    const lag95 = lags.length ? lags[Math.floor(lags.length * 0.95)] : null;
+    ro.lag.textContent = lag95 === null ? '–' : fmt(lag95, 0);
+    ro.hb.textContent = link.wsUp ? `${link.heartbeats} sent` : 'link down';
+    // loop health: the engine's deadlines, the stream and the display
+    let level = 'ok'; const why = [];
+    if (!link.wsUp) { level = 'bad'; why.push('engine link down'); }
+    if (sess && sess.missed_periods > 0) { level = level === 'bad' ? 'bad' : 'warn'; why.push(`${sess.missed_periods} missed`); }
+    if (sess && sess.lateness_p99_us > 200) { level = level === 'bad' ? 'bad' : 'warn'; why.push('late periods'); }
+    if (moving && rate < 30) { level = 'bad'; why.push('stream slow'); }
+    if (moving && lag95 !== null && lag95 > 100) { level = level === 'bad' ? 'bad' : 'warn'; why.push('display lag'); }
+    health.dataset.level = level;
+    health.querySelector('b').textContent = level === 'ok' ? 'OK' : why.join(', ');
+    health.title = e && e.loop ? `${e.loop.loop_mode || ''} · ${e.loop.policy || ''}` : '';
+  };
+
+  main.append(
+    h('div', { class: 'pagehead' }, h('h1', {}, 'Live session'), h('span', { class: 'muted' }, `station ${ctx.station || '–'}`), runInfo),
+    h('div', { class: 'live' },
+      h('div', {},
+        stateBar,
+        h('section', { class: 'panel', 'aria-label': 'Session controls' },
+          h('div', { class: 'controls' }, field('Session to start', schedSel, { cls: 'field inline' }), startBtn, pauseBtn, resumeBtn, stopBtn, rearmBtn),
+          msg, ended),
+        h('section', { class: 'panel', 'aria-label': 'Live plots' },
+          h('div', { class: 'row' }, h('h2', {}, 'Angle'), h('span', { class: 'legend-note' }, `last ${WINDOW_S} s · green desired, blue actual`)), angleBox,
+          h('div', { class: 'row' }, h('h2', {}, 'Pressures'), h('span', { class: 'legend-note' }, 'red biceps p1, purple triceps p2')), pressBox),
+        h('section', { class: 'panel' }, readouts)),
+      h('div', {},
+        h('div', { class: 'panel estop-box' }, estopBtn, h('p', { class: 'hint' }, 'Esc also stops. The E-STOP vents both muscles and latches until re-armed.')),
+        h('section', { class: 'panel', 'aria-label': 'Loop health' }, h('h2', {}, 'Loop health'), healthRo),
+        h('section', { class: 'panel', 'aria-label': '3D view' }, h('div', { class: 'row' }, h('h2', {}, '3D arm'), h('span', { class: 'spacer' }),
+          h('label', { for: 'viewer-on', class: 'h2label' }, viewerOn, ' show')), viewBox),
+        h('section', { class: 'panel', 'aria-label': 'Engine alarms' }, h('h2', {}, 'Engine alarms'),
+          h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, 'Priority'), h('th', {}, 'Time'), h('th', {}, 'Cause'), h('th', {}, 'Req.'), h('th', {}, 'Run'))), alarmsTbl),
+          h('p', { class: 'hint' }, 'Stored alarms stay in the red banner until acknowledged.')))));
+  paintState();
+  paintAlarms();
+  link.poll();
+  showViewer();
+  return () => disposers.forEach((d) => d());
+}

@@ -1,0 +1,101 @@
+// Progress report of one patient: range over sessions, error and assistance trends, safety events,
+// adherence, loop-health flags; CSV export; print-friendly (the browser's print-to-PDF gives the report).
+import { call } from '../api.js';
+import { h, fmt, pct, when, badge } from '../dom.js';
+import { plot, axis, series, COLORS } from '../charts.js';
+
+const LATE_US = 200; // p99 lateness above this (a fifth of the 1 ms period) flags a session
+
+export function loopFlags(run) {
+  const t = run.timing_summary || {};
+  const out = [];
+  if (run.status === 'interrupted') out.push('interrupted (server restart during the session)');
+  if ((t.missed_periods || 0) > 0) out.push(`${t.missed_periods} missed control period(s)`);
+  if ((t.lateness_p99_us || 0) > LATE_US) out.push(`p99 lateness ${fmt(t.lateness_p99_us, 0)} µs`);
+  return out;
+}
+
+export async function render(main, params) {
+  const id = Number(params[0]);
+  const t0 = performance.now();
+  const [rep, runs, events, patient] = await Promise.all([
+    call('GET /api/patients/{patient_id}/progress', { path: { patient_id: id } }),
+    call('GET /api/runs', { query: { patient_id: id, limit: 1000 } }),
+    call('GET /api/patients/{patient_id}/events', { path: { patient_id: id }, query: { limit: 1000 } }),
+    call('GET /api/patients/{patient_id}', { path: { patient_id: id } })]);
+  const disposers = [];
+  const measured = rep.sessions.filter((s) => s.range_max_deg !== null);
+  const xs = measured.map((s) => new Date(s.started_at).getTime() / 1000);
+  const lim = rep.patient.limits;
+  const flagged = runs.map((r) => ({ r, flags: loopFlags(r) })).filter((x) => x.flags.length).sort((a, b) => a.r.id - b.r.id);
+  const { range, error, assistance, adherence } = rep;
+  const ev = rep.safety_events;
+  const trend = (x, unit, digits = 3) => (x === null || x === undefined ? '–' : `${x > 0 ? '+' : ''}${x.toFixed(digits)} ${unit}`);
+
+  const chartBox = (idName, labelText) => h('div', { class: 'chart', id: idName, role: 'img', 'aria-label': labelText });
+  const rangeBox = chartBox('chart-range', 'Range achieved per session');
+  const errBox = chartBox('chart-error', 'Tracking error per session');
+  const asstBox = chartBox('chart-assistance', 'Assistance share per session');
+
+  main.append(
+    h('div', { class: 'pagehead' }, h('h1', {}, `Progress report: ${patient.display_name}`), h('span', { class: 'muted' }, `${rep.patient.code} · ${rep.patient.affected_side} arm`),
+      h('span', { class: 'spacer' }),
+      h('a', { class: 'button noprint', id: 'report-csv', href: `/api/patients/${id}/progress.csv`, download: `progress-${rep.patient.code}.csv` }, 'Export CSV'),
+      h('button', { type: 'button', class: 'noprint', onclick: () => window.print() }, 'Print / PDF'),
+      h('a', { class: 'noprint', href: `#/patient/${id}` }, 'Patient')),
+    h('p', { class: 'muted' }, `Allowed range ${lim.theta_min_deg} to ${lim.theta_max_deg} °, speed ≤ ${lim.speed_limit_deg_s} °/s, pressure ≤ ${lim.p_max_bar} bar. Generated ${when(rep.generated_at)}.`),
+    h('div', { class: 'grid3' },
+      h('section', { class: 'panel', 'aria-labelledby': 'r-range' }, h('h2', { id: 'r-range' }, 'Range'), h('dl', { class: 'kv' },
+        h('dt', {}, 'Upper bound first / last / best'), h('dd', {}, `${fmt(range.first_max_deg)} / ${fmt(range.last_max_deg)} / ${fmt(range.best_max_deg)} °`),
+        h('dt', {}, 'Gain'), h('dd', { id: 'r-gain' }, range.gain_deg === null ? '–' : `${fmt(range.gain_deg)} °`),
+        h('dt', {}, 'Span trend'), h('dd', {}, trend(range.span_trend_deg_per_session, '°/session')))),
+      h('section', { class: 'panel', 'aria-labelledby': 'r-err' }, h('h2', { id: 'r-err' }, 'Error and assistance'), h('dl', { class: 'kv' },
+        h('dt', {}, 'RMSE last'), h('dd', {}, `${fmt(error.last_rmse_deg, 2)} °`),
+        h('dt', {}, 'RMSE trend'), h('dd', {}, trend(error.rmse_trend_deg_per_session, '°/session', 4)),
+        h('dt', {}, 'Steady-state trend'), h('dd', {}, trend(error.steady_state_trend_deg_per_session, '°/session', 4)),
+        h('dt', {}, 'Assistance first / last'), h('dd', {}, `${pct(assistance.first)} / ${pct(assistance.last)}`),
+        h('dt', {}, 'Assistance trend'), h('dd', {}, assistance.trend_per_session === null ? '–' : `${(assistance.trend_per_session * 100).toFixed(2)} %/session`))),
+      h('section', { class: 'panel', 'aria-labelledby': 'r-adh' }, h('h2', { id: 'r-adh' }, 'Adherence and safety'), h('dl', { class: 'kv' },
+        h('dt', {}, 'Sessions recorded'), h('dd', { id: 'r-sessions' }, String(rep.sessions.length)),
+        h('dt', {}, 'Completed / scheduled to date'), h('dd', {}, `${adherence.completed} / ${adherence.scheduled_to_date} (${pct(adherence.rate)})`),
+        h('dt', {}, 'Safety events'), h('dd', {}, `${ev.total} (${ev.unacknowledged} unacknowledged)`),
+        h('dt', {}, 'Loop-health flags'), h('dd', {}, String(flagged.length))))),
+    h('section', { class: 'panel' }, h('h2', {}, 'Range achieved per session [°]'), rangeBox),
+    h('div', { class: 'grid2' },
+      h('section', { class: 'panel' }, h('h2', {}, 'Tracking error per session [°]'), errBox),
+      h('section', { class: 'panel' }, h('h2', {}, 'Assistance share per session'), asstBox)),
+    h('div', { class: 'grid2' },
+      h('section', { class: 'panel', 'aria-labelledby': 'r-ev' }, h('h2', { id: 'r-ev' }, 'Safety events'),
+        events.length ? h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, 'When'), h('th', {}, 'Kind'), h('th', {}, 'Cause'), h('th', {}, 'Acknowledged'))),
+          h('tbody', {}, events.slice(0, 100).map((e) => h('tr', {}, h('td', {}, when(e.at)), h('td', {}, e.kind.replaceAll('_', ' ')), h('td', {}, e.cause_code), h('td', {}, e.acknowledged_at ? when(e.acknowledged_at) : 'no')))))
+          : h('p', { class: 'muted' }, 'None.'),
+        Object.keys(ev.by_kind).length ? h('p', { class: 'muted' }, Object.entries(ev.by_kind).map(([k, n]) => `${k.replaceAll('_', ' ')}: ${n}`).join(' · ')) : ''),
+      h('section', { class: 'panel', 'aria-labelledby': 'r-loop' }, h('h2', { id: 'r-loop' }, 'Loop-health flags'),
+        flagged.length ? h('ul', { class: 'flags' }, flagged.slice(0, 100).map(({ r, flags }) => h('li', {}, h('a', { href: `#/run/${r.id}` }, `run ${r.id}`), ` (${when(r.started_at)}): ${flags.join('; ')}`)))
+          : h('p', { class: 'muted' }, `No session missed a control period or ran late (p99 > ${LATE_US} µs).`))),
+    h('section', { class: 'panel', 'aria-labelledby': 'r-sess' }, h('h2', { id: 'r-sess' }, 'Sessions'),
+      h('table', { id: 'report-sessions' }, h('thead', {}, h('tr', {}, ['Started', 'Status', 'Plan', 'Range [°]', 'RMSE [°]', 'Steady-state [°]', 'Assistance', 'Peak p [bar]'].map((c, i) => h('th', { class: i > 2 ? 'num' : '' }, c)))),
+        h('tbody', {}, [...rep.sessions].reverse().map((s) => h('tr', {}, h('td', {}, h('a', { href: `#/run/${s.run_id}` }, when(s.started_at))), h('td', {}, badge(s.status)),
+          h('td', {}, `${s.plan_id} v${s.version}`), h('td', { class: 'num' }, s.range_max_deg === null ? '–' : `${fmt(s.range_min_deg)}–${fmt(s.range_max_deg)}`),
+          h('td', { class: 'num' }, fmt(s.rmse_deg, 2)), h('td', { class: 'num' }, fmt(s.steady_state_error_deg, 2)), h('td', { class: 'num' }, pct(s.assistance_share)),
+          h('td', { class: 'num' }, fmt(s.peak_pressure_bar, 2))))))));
+
+  const time = { x: { time: true } };
+  const xAxis = axis('', { space: 70 });
+  if (measured.length) {
+    const allowed = measured.map(() => lim.theta_max_deg);
+    disposers.push(plot(rangeBox, { height: 240, scales: time, axes: [xAxis, axis('angle [°]')],
+      series: [{}, series('upper bound', COLORS.actual, { points: { show: true, size: 4 } }), series('lower bound', '#7aa6d6', { points: { show: true, size: 3 } }),
+        series('allowed max', COLORS.limit, { dash: [6, 4], width: 1 })],
+      bands: [{ series: [1, 2], fill: COLORS.band }] }, [xs, measured.map((s) => s.range_max_deg), measured.map((s) => s.range_min_deg), allowed]).rehabDispose);
+    disposers.push(plot(errBox, { height: 220, scales: time, axes: [xAxis, axis('error [°]')],
+      series: [{}, series('RMSE', COLORS.second, { points: { show: true, size: 4 } }), series('steady-state', '#e08a2c', { points: { show: true, size: 3 } })] },
+    [xs, measured.map((s) => s.rmse_deg), measured.map((s) => s.steady_state_error_deg)]).rehabDispose);
+    disposers.push(plot(asstBox, { height: 220, scales: { ...time, y: { range: [0, 1] } }, axes: [xAxis, axis('share of p_max', { values: (u, v) => v.map((x) => `${Math.round(x * 100)}%`) })],
+      series: [{}, series('assistance', COLORS.third, { points: { show: true, size: 4 } })] }, [xs, measured.map((s) => s.assistance_share)]).rehabDispose);
+  } else {
+    for (const b of [rangeBox, errBox, asstBox]) b.append(h('p', { class: 'muted' }, 'No measured session yet.'));
+  }
+  window.__rehab.marks.reportBuiltMs = performance.now() - t0;
+  return () => disposers.forEach((d) => d());
+}

@@ -1,0 +1,70 @@
+// Session summary: outcome, per-block metrics, loop timing, fault record, the recorded angle and pressures
+// (telemetry CSV decimated to 50 Hz), CSV export of the full-rate telemetry.
+import { call } from '../api.js';
+import { h, badge, when, fmt, pct } from '../dom.js';
+import { plot, axis, series, COLORS } from '../charts.js';
+
+export function parseCsv(text) {
+  const lines = text.trim().split('\n');
+  const names = lines.shift().split(',');
+  const cols = Object.fromEntries(names.map((n) => [n, new Array(lines.length)]));
+  lines.forEach((line, i) => { const v = line.split(','); names.forEach((n, j) => { cols[n][i] = Number(v[j]); }); });
+  return cols;
+}
+
+export async function render(main, params) {
+  const id = Number(params[0]);
+  const [run, metrics] = await Promise.all([call('GET /api/runs/{run_id}', { path: { run_id: id } }),
+    call('GET /api/runs/{run_id}/metrics', { path: { run_id: id } })]);
+  const patient = await call('GET /api/patients/{patient_id}', { path: { patient_id: run.patient_id } });
+  const disposers = [];
+  const csvUrl = `/api/runs/${id}/telemetry.csv`;
+  const dur = run.started_at && run.ended_at ? (new Date(run.ended_at) - new Date(run.started_at)) / 1000 : null;
+  const t = run.timing_summary || {};
+  const blocks = metrics.filter((m) => m.repetition === null);
+  const reps = metrics.filter((m) => m.repetition !== null);
+  const angleBox = h('div', { class: 'plot-box', id: 'run-angle', role: 'img', 'aria-label': 'Recorded desired and actual angle' });
+  const pressBox = h('div', { class: 'plot-box', id: 'run-pressure', role: 'img', 'aria-label': 'Recorded pressures' });
+  const plotNote = h('p', { class: 'muted', role: 'status' });
+  main.append(
+    h('div', { class: 'pagehead' }, h('h1', {}, `Session summary: run ${run.id}`), badge(run.status),
+      h('span', { class: 'muted' }, `${patient.display_name} (${patient.code}) · ${when(run.started_at)}`),
+      h('span', { class: 'spacer' }), h('a', { class: 'button noprint', href: csvUrl, download: `run-${id}-telemetry.csv`, id: 'run-csv' }, 'Export telemetry CSV'),
+      h('a', { class: 'button noprint', href: `#/report/${patient.id}` }, 'Progress report'), h('a', { class: 'noprint', href: `#/patient/${patient.id}` }, 'Patient')),
+    h('div', { class: 'grid3' },
+      h('section', { class: 'panel' }, h('h2', {}, 'Outcome'), h('dl', { class: 'kv' },
+        h('dt', {}, 'Status'), h('dd', {}, run.status.replaceAll('_', ' ')), h('dt', {}, 'Duration'), h('dd', {}, dur === null ? '–' : `${fmt(dur, 1)} s`),
+        h('dt', {}, 'Samples'), h('dd', {}, String(run.samples)), h('dt', {}, 'Range'), h('dd', {}, run.range_max_deg === null ? '–' : `${fmt(run.range_min_deg)} to ${fmt(run.range_max_deg)} °`),
+        h('dt', {}, 'RMSE'), h('dd', {}, `${fmt(run.rmse_deg, 2)} °`), h('dt', {}, 'Steady-state error'), h('dd', {}, `${fmt(run.steady_state_error_deg, 2)} °`),
+        h('dt', {}, 'Assistance'), h('dd', {}, pct(run.assistance_share)), h('dt', {}, 'Peak pressure'), h('dd', {}, `${fmt(run.peak_pressure_bar, 2)} bar`))),
+      h('section', { class: 'panel' }, h('h2', {}, 'Loop health'), h('dl', { class: 'kv' },
+        h('dt', {}, 'Periods'), h('dd', {}, String(t.periods ?? '–')), h('dt', {}, 'Rate'), h('dd', {}, `${fmt(t.rate_hz, 0)} Hz`),
+        h('dt', {}, 'Lateness p50 / p99 / max'), h('dd', {}, `${fmt(t.lateness_p50_us, 0)} / ${fmt(t.lateness_p99_us, 0)} / ${fmt(t.lateness_max_us, 0)} µs`),
+        h('dt', {}, 'Missed periods'), h('dd', {}, String(t.missed_periods ?? '–')))),
+      h('section', { class: 'panel' }, h('h2', {}, 'Safety'), run.fault_record
+        ? h('dl', { class: 'kv' }, Object.entries(run.fault_record).filter(([, v]) => typeof v !== 'object').map(([k, v]) => [h('dt', {}, k), h('dd', {}, String(v))]))
+        : h('p', { class: 'muted' }, 'No fault in this session.'))),
+    h('section', { class: 'panel' }, h('h2', {}, 'Recorded angle'), plotNote, angleBox, h('h2', {}, 'Recorded pressures'), pressBox),
+    h('section', { class: 'panel' }, h('h2', {}, 'Per block'),
+      blocks.length ? h('table', {}, h('thead', {}, h('tr', {}, ['Block', 'Kind', 'Reps', 'Range [°]', 'RMSE [°]', 'Steady-state [°]', 'Rise [s]', 'Overshoot', 'Peak p [bar]', 'Assistance'].map((c, i) => h('th', { class: i > 1 ? 'num' : '' }, c)))),
+        h('tbody', {}, blocks.map((m) => h('tr', {}, h('td', {}, String(m.block_index + 1)), h('td', {}, m.kind.replaceAll('_', ' ')),
+          h('td', { class: 'num' }, String(reps.filter((r) => r.block_index === m.block_index).length)),
+          h('td', { class: 'num' }, m.range_max_deg === null ? '–' : `${fmt(m.range_min_deg)}–${fmt(m.range_max_deg)}`),
+          h('td', { class: 'num' }, fmt(m.rmse_deg, 2)), h('td', { class: 'num' }, fmt(m.steady_state_error_deg, 2)), h('td', { class: 'num' }, fmt(m.rise_time_s, 2)),
+          h('td', { class: 'num' }, m.overshoot_pct === null ? '–' : `${fmt(m.overshoot_pct, 1)} %`), h('td', { class: 'num' }, fmt(m.peak_pressure_bar, 2)),
+          h('td', { class: 'num' }, pct(m.assistance_share))))))
+        : h('p', { class: 'muted' }, 'No metrics (the session recorded no plan samples).')));
+  try {
+    const r = await call('GET /api/runs/{run_id}/telemetry.csv', { path: { run_id: id }, query: { every: 20 }, raw: true });
+    const cols = parseCsv(await r.text());
+    if (cols.t_s && cols.t_s.length > 1) {
+      const uA = plot(angleBox, { height: 240, scales: { x: { time: false } }, axes: [axis('time [s]'), axis('angle [°]')],
+        series: [{ label: 't [s]' }, series('θd desired', COLORS.desired), series('θ actual', COLORS.actual)] }, [cols.t_s, cols.theta_d_deg, cols.theta_deg]);
+      const uP = plot(pressBox, { height: 200, scales: { x: { time: false }, y: { range: [0, 6] } }, axes: [axis('time [s]'), axis('pressure [bar]')],
+        series: [{ label: 't [s]' }, series('p1 biceps', COLORS.p1), series('p2 triceps', COLORS.p2)] }, [cols.t_s, cols.p1_bar, cols.p2_bar]);
+      disposers.push(() => uA.rehabDispose(), () => uP.rehabDispose());
+      plotNote.textContent = `${cols.t_s.length} points (every 20th sample of the 1 kHz recording).`;
+    } else plotNote.textContent = 'No telemetry was recorded.';
+  } catch (e) { plotNote.textContent = `Telemetry: ${e.message}`; }
+  return () => disposers.forEach((d) => d());
+}

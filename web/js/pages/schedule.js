@@ -1,0 +1,202 @@
+// Schedule: day view (stations side by side) and week view (one station), create a session, move one
+// (the API has no move: the dashboard cancels the booking and books the same plan version at the new time,
+// re-booking the old slot if the new one is refused), cancel one.
+import { call, ApiError } from '../api.js';
+import { h, field, clock, dayKey, toast, badge, clear } from '../dom.js';
+import { patientsById, scheduleOfDay, patientLabel } from './common.js';
+import { showErrors } from '../forms.js';
+
+const PX_PER_H = 44;
+
+function addDays(day, n) { const d = new Date(`${day}T12:00:00`); d.setDate(d.getDate() + n); return dayKey(d); }
+function monday(day) { const d = new Date(`${day}T12:00:00`); const wd = (d.getDay() + 6) % 7; return addDays(day, -wd); }
+function localIso(day, time) { return new Date(`${day}T${time}`).toISOString(); }
+function hm(d) { return `${String(d.getHours()).padStart(2, '0')}:${String(d.getMinutes()).padStart(2, '0')}`; }
+
+export async function render(main, _params, ctx) {
+  const q = ctx.query();
+  const state = { view: q.get('view') || 'day', day: q.get('day') || dayKey(new Date()), station: q.get('station') || ctx.station || 'station-1', selected: null };
+  const { list: patients, byId } = await patientsById();
+  const plansCache = new Map();
+  const plansOf = async (pid) => {
+    if (!plansCache.has(pid)) plansCache.set(pid, await call('GET /api/plans', { query: { patient_id: pid } }));
+    return plansCache.get(pid);
+  };
+
+  // -- controls -------------------------------------------------------------------------------------------
+  const viewSel = h('select', { id: 'sched-view' }, h('option', { value: 'day' }, 'Day (all stations)'), h('option', { value: 'week' }, 'Week (one station)'));
+  viewSel.value = state.view;
+  const dayIn = h('input', { type: 'date', id: 'sched-day', value: state.day });
+  const stationIn = h('input', { id: 'sched-station', value: state.station, list: 'stations', maxlength: 32 });
+  const stationsList = h('datalist', { id: 'stations' });
+  const prev = h('button', { type: 'button', 'aria-label': 'Previous' }, '‹');
+  const next = h('button', { type: 'button', 'aria-label': 'Next' }, '›');
+  const todayBtn = h('button', { type: 'button' }, 'Today');
+  const cal = h('div', { id: 'calendar', 'aria-live': 'polite' });
+  const details = h('section', { class: 'panel', 'aria-labelledby': 'sel-h', id: 'slot-details' });
+
+  // -- create form ------------------------------------------------------------------------------------------
+  const pSel = h('select', { name: 'patient_id', required: true }, h('option', { value: '' }, 'choose a patient'),
+    patients.map((p) => h('option', { value: p.id }, patientLabel(p))));
+  const planSel = h('select', { name: 'plan_id', required: true }, h('option', { value: '' }, 'choose a patient first'));
+  const verSel = h('select', { name: 'version' });
+  const cStation = h('input', { name: 'station', value: state.station, list: 'stations', required: true, maxlength: 32 });
+  const cDay = h('input', { name: 'day', type: 'date', value: state.day, required: true });
+  const nowRounded = new Date(Math.ceil(Date.now() / 300000) * 300000 + 60000);
+  const cTime = h('input', { name: 'time', type: 'time', value: hm(nowRounded), required: true, step: 60 });
+  const cDur = h('input', { name: 'duration_s', type: 'number', min: 10, max: 14400, step: 'any', placeholder: 'plan + 60 s' });
+  const F = { patient_id: field('Patient', pSel), plan_id: field('Plan', planSel), version: field('Version', verSel),
+    station: field('Station', cStation), day: field('Day', cDay), starts_at: field('Time', cTime),
+    duration_s: field('Duration [s]', cDur, { hint: 'empty: the plan\'s duration + 60 s' }) };
+  const cErr = h('p', { class: 'formerr', role: 'alert' });
+  const fillPlans = async (planId = null) => {
+    clear(planSel); clear(verSel);
+    if (!pSel.value) { planSel.append(h('option', { value: '' }, 'choose a patient first')); return; }
+    const plans = await plansOf(Number(pSel.value));
+    if (!plans.length) planSel.append(h('option', { value: '' }, 'this patient has no plan'));
+    for (const p of plans) planSel.append(h('option', { value: p.id }, `${p.name} (active v${p.active_version ?? '–'})`));
+    if (planId) planSel.value = String(planId);
+    fillVersions();
+  };
+  const fillVersions = async () => {
+    clear(verSel);
+    const plans = pSel.value ? await plansOf(Number(pSel.value)) : [];
+    const plan = plans.find((p) => String(p.id) === planSel.value);
+    verSel.append(h('option', { value: '' }, 'the active version'));
+    if (plan) for (const v of plan.versions) if (['active', 'proposed', 'superseded'].includes(v.status)) verSel.append(h('option', { value: v.version }, `v${v.version} (${v.status})`));
+  };
+  pSel.addEventListener('change', () => fillPlans());
+  planSel.addEventListener('change', fillVersions);
+  const createForm = h('form', { class: 'panel', novalidate: true, 'aria-labelledby': 'new-h', id: 'new-session' },
+    h('h2', { id: 'new-h' }, 'New session'), h('div', { class: 'fields' }, Object.values(F)), cErr,
+    h('div', { class: 'row end' }, h('button', { type: 'submit', class: 'primary' }, 'Book session')));
+  createForm.addEventListener('submit', async (ev) => {
+    ev.preventDefault();
+    cErr.textContent = '';
+    for (const w of Object.values(F)) w.setError('');
+    if (!pSel.value) { F.patient_id.setError('Choose a patient.'); pSel.focus(); return; }
+    if (!planSel.value) { F.plan_id.setError('Choose a plan.'); planSel.focus(); return; }
+    const body = { patient_id: Number(pSel.value), plan_id: Number(planSel.value), station: cStation.value.trim(),
+      starts_at: localIso(cDay.value, cTime.value) };
+    if (verSel.value) body.version = Number(verSel.value);
+    if (cDur.value) body.duration_s = Number(cDur.value);
+    try {
+      const s = await call('POST /api/schedule', { body });
+      toast(`Booked ${clock(s.starts_at)}–${clock(s.ends_at)} on ${s.station}.`);
+      state.day = cDay.value; dayIn.value = state.day; state.selected = s.id;
+      await paint();
+    } catch (e) { cErr.textContent = showErrors(e, F).join(' '); }
+  });
+  if (q.get('patient')) { pSel.value = q.get('patient'); await fillPlans(q.get('plan')); }
+
+  // -- calendar ---------------------------------------------------------------------------------------------
+  let sessions = [];
+  const paint = async () => {
+    state.view = viewSel.value; state.day = dayIn.value || dayKey(new Date()); state.station = stationIn.value.trim() || state.station;
+    const days = state.view === 'week' ? [...Array(7)].map((_, i) => addDays(monday(state.day), i)) : [state.day];
+    const per = await Promise.all(days.map((d) => scheduleOfDay(d, state.view === 'week' ? { station: state.station } : {})));
+    sessions = per.flat();
+    const stations = [...new Set([ctx.station, state.station, ...sessions.map((s) => s.station)].filter(Boolean))].sort();
+    stationsList.replaceChildren(...stations.map((s) => h('option', { value: s })));
+    const cols = state.view === 'week' ? days.map((d) => ({ key: d, title: new Date(`${d}T12:00:00`).toLocaleDateString(undefined, { weekday: 'short', day: 'numeric', month: 'short' }), items: sessions.filter((s) => dayKey(new Date(s.starts_at)) === d) }))
+      : stations.map((st) => ({ key: st, title: `${st}${st === ctx.station ? ' (this station)' : ''}`, items: sessions.filter((s) => s.station === st) }));
+    let h0 = 7; let h1 = 19;
+    for (const s of sessions) { const a = new Date(s.starts_at); const b = new Date(s.ends_at); h0 = Math.min(h0, a.getHours()); h1 = Math.max(h1, b.getHours() + 1); }
+    h1 = Math.min(24, h1);
+    const height = (h1 - h0) * PX_PER_H;
+    const grid = h('div', { class: 'cal', role: 'grid', 'aria-label': state.view === 'week' ? `Week of ${days[0]} on ${state.station}` : `${state.day}, all stations` });
+    grid.style.gridTemplateColumns = `56px repeat(${cols.length}, minmax(0, 1fr))`;
+    grid.append(h('div', { class: 'colhead' }, ''), cols.map((c) => h('div', { class: 'colhead', role: 'columnheader' }, c.title)));
+    const hours = h('div', { class: 'hours' });
+    hours.style.height = `${height}px`;
+    for (let hr = h0; hr < h1; hr++) { const e = h('div', { class: 'hour' }, `${String(hr).padStart(2, '0')}:00`); e.style.top = `${(hr - h0) * PX_PER_H}px`; hours.append(e); }
+    grid.append(hours);
+    for (const c of cols) {
+      const col = h('div', { class: 'col', role: 'gridcell' });
+      col.style.height = `${height}px`;
+      for (let hr = h0; hr < h1; hr++) { const e = h('div', { class: 'hour' }); e.style.top = `${(hr - h0) * PX_PER_H}px`; col.append(e); }
+      for (const s of c.items) {
+        const a = new Date(s.starts_at); const b = new Date(s.ends_at);
+        const top = (a.getHours() + a.getMinutes() / 60 - h0) * PX_PER_H;
+        const ht = Math.max(18, ((b - a) / 3600e3) * PX_PER_H);
+        const p = byId.get(s.patient_id);
+        const slot = h('button', { type: 'button', class: `slot ${s.status}`, 'data-slot': s.id, 'aria-pressed': String(state.selected === s.id),
+          'aria-label': `${clock(s.starts_at)} to ${clock(s.ends_at)}, ${patientLabel(p)}, ${s.station}, ${s.status}`,
+          onclick: () => { state.selected = s.id; paint(); } }, `${clock(s.starts_at)} ${p ? p.code : s.patient_id}`);
+        slot.style.top = `${top}px`; slot.style.height = `${ht}px`;
+        col.append(slot);
+      }
+      grid.append(col);
+    }
+    cal.replaceChildren(grid);
+    paintDetails();
+    history.replaceState(null, '', `#/schedule?view=${state.view}&day=${state.day}&station=${encodeURIComponent(state.station)}`);
+  };
+
+  const paintDetails = () => {
+    clear(details);
+    const s = sessions.find((x) => x.id === state.selected);
+    details.append(h('h2', { id: 'sel-h' }, 'Selected session'));
+    if (!s) { details.append(h('p', { class: 'muted' }, 'Choose a session in the calendar to move or cancel it.')); return; }
+    const p = byId.get(s.patient_id);
+    const st = new Date(s.starts_at);
+    const mDay = h('input', { type: 'date', value: dayKey(st) });
+    const mTime = h('input', { type: 'time', value: hm(st), step: 60 });
+    const mStation = h('input', { value: s.station, list: 'stations', maxlength: 32 });
+    const err = h('p', { class: 'formerr', role: 'alert' });
+    const canChange = s.status === 'scheduled';
+    details.append(
+      h('dl', { class: 'kv' }, h('dt', {}, 'Patient'), h('dd', {}, h('a', { href: `#/patient/${s.patient_id}` }, patientLabel(p))),
+        h('dt', {}, 'When'), h('dd', {}, `${st.toLocaleDateString()} ${clock(s.starts_at)}–${clock(s.ends_at)}`),
+        h('dt', {}, 'Station'), h('dd', {}, s.station), h('dt', {}, 'Plan'), h('dd', {}, `plan ${s.plan_id}, version ${s.version}`),
+        h('dt', {}, 'Status'), h('dd', {}, badge(s.status))),
+      canChange ? h('form', { novalidate: true, onsubmit: (ev) => { ev.preventDefault(); moveTo(s, mDay.value, mTime.value, mStation.value.trim(), err); } },
+        h('h3', {}, 'Move'), h('div', { class: 'fields' }, field('New day', mDay), field('New time', mTime), field('Station', mStation)), err,
+        h('div', { class: 'row' }, h('button', { type: 'submit', class: 'primary' }, 'Move session'),
+          h('button', { type: 'button', class: 'danger', onclick: () => cancel(s, err) }, 'Cancel session'),
+          s.station === ctx.station ? h('a', { class: 'button', href: `#/live?scheduled=${s.id}` }, 'Run on this station') : ''))
+        : h('p', { class: 'muted' }, 'A started or cancelled session cannot be moved.'));
+  };
+
+  const moveTo = async (s, day, time, station, err) => {
+    err.textContent = '';
+    const body = { patient_id: s.patient_id, plan_id: s.plan_id, version: s.version, station,
+      starts_at: localIso(day, time), duration_s: (new Date(s.ends_at) - new Date(s.starts_at)) / 1000 };
+    try {
+      await call('POST /api/schedule/{scheduled_id}/cancel', { path: { scheduled_id: s.id } });
+      let moved;
+      try { moved = await call('POST /api/schedule', { body }); }
+      catch (e) {
+        // give the old slot back
+        try { const back = await call('POST /api/schedule', { body: { ...body, station: s.station, starts_at: s.starts_at } }); state.selected = back.id; } catch { /* reported below */ }
+        throw e;
+      }
+      state.selected = moved.id;
+      state.day = day; dayIn.value = day;
+      toast(`Moved to ${new Date(moved.starts_at).toLocaleString()} on ${moved.station}.`);
+    } catch (e) {
+      err.textContent = `Not moved: ${e instanceof ApiError ? e.message : e}`;
+      await paint();
+      const again = document.querySelector('#slot-details .formerr');
+      if (again) again.textContent = `Not moved: ${e.message}`;
+      return;
+    }
+    await paint();
+  };
+  const cancel = async (s, err) => {
+    try { await call('POST /api/schedule/{scheduled_id}/cancel', { path: { scheduled_id: s.id } }); toast('Session cancelled.'); state.selected = null; await paint(); }
+    catch (e) { err.textContent = e.message; }
+  };
+
+  const shift = (n) => { dayIn.value = addDays(dayIn.value || state.day, state.view === 'week' ? 7 * n : n); paint(); };
+  prev.addEventListener('click', () => shift(-1));
+  next.addEventListener('click', () => shift(1));
+  todayBtn.addEventListener('click', () => { dayIn.value = dayKey(new Date()); paint(); });
+  for (const el of [viewSel, dayIn, stationIn]) el.addEventListener('change', paint);
+
+  main.append(h('div', { class: 'pagehead' }, h('h1', {}, 'Schedule')), stationsList,
+    h('div', { class: 'panel row' }, field('View', viewSel, { cls: 'field inline' }), field('Day', dayIn, { cls: 'field inline' }),
+      field('Station (week view)', stationIn, { cls: 'field inline' }), prev, todayBtn, next),
+    h('div', { class: 'split' }, h('div', {}, cal), h('div', {}, details, createForm)));
+  await paint();
+}
