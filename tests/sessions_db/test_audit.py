@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dbkit  # noqa: E402
 import pytest
 from sqlalchemy import delete, func, select, text, update
 from sqlalchemy.exc import DBAPIError
@@ -11,6 +12,9 @@ from sessions_db.clinicians import create_clinician
 from sessions_db.db import Database
 from sessions_db.models import AuditLog, Patient
 from sessions_db.patients import create_patient, update_patient
+
+# the db / sqlite_db fixtures (see dbkit for why they are not in a conftest.py)
+db, sqlite_db = dbkit.db, dbkit.sqlite_db
 
 PATIENT = dict(
     code="P-1",

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import dbkit  # noqa: E402
 import pytest
 from sqlalchemy import inspect, text
 
 from sessions_db.db import Database, current_revision, downgrade, head_revision, normalise_url, upgrade
 from sessions_db.models import Base
+
+# the db / sqlite_db fixtures (see dbkit for why they are not in a conftest.py)
+db, sqlite_db = dbkit.db, dbkit.sqlite_db
 
 
 def test_Data_sqlite_pragmas_wal_full_foreign_keys_busy_timeout(sqlite_db: Database) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dbkit  # noqa: E402
 import pytest
 from dbkit import patient_values, setup_patient
 
@@ -11,6 +12,9 @@ from sessions_db.errors import NotFound
 from sessions_db.limits import LimitRefused, Limits, check_limits
 from sessions_db.models import Clinician
 from sessions_db.patients import create_patient, get_patient, list_patients
+
+# the db / sqlite_db fixtures (see dbkit for why they are not in a conftest.py)
+db, sqlite_db = dbkit.db, dbkit.sqlite_db
 
 
 @pytest.mark.parametrize(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 
+import dbkit  # noqa: E402
 from dbkit import CONVEX, NOW, load, setup_patient
 from sqlalchemy import select
 
@@ -11,6 +12,9 @@ from sessions_db.db import Database
 from sessions_db.models import PlanVersion, SessionRun
 from sessions_db.plans import active_version
 from sessions_db.progression import evaluate, extend_blocks
+
+# the db / sqlite_db fixtures (see dbkit for why they are not in a conftest.py)
+db, sqlite_db = dbkit.db, dbkit.sqlite_db
 
 
 def test_extend_blocks_raises_each_kinds_upper_bound_within_the_maximum() -> None:
@@ -42,6 +46,7 @@ def test_extend_blocks_raises_each_kinds_upper_bound_within_the_maximum() -> Non
 def _completed_run(
     db: Database, patient_id: int, version_id: int, sse: float, assist: float, day: int
 ) -> None:
+
     with db.transaction() as s:
         at = NOW + dt.timedelta(days=day)
         s.add(

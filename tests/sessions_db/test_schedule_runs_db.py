@@ -6,6 +6,7 @@ import datetime as dt
 import queue
 import threading
 
+import dbkit  # noqa: E402
 import numpy as np
 import pytest
 from dbkit import NOW, load, setup_patient
@@ -19,6 +20,9 @@ from sessions_db.outcomes import recover_interrupted
 from sessions_db.plans import active_version, build_sequence
 from sessions_db.schedule import create_scheduled, list_scheduled
 from sessions_db.writer import TelemetryWriter
+
+# the db / sqlite_db fixtures (see dbkit for why they are not in a conftest.py)
+db, sqlite_db = dbkit.db, dbkit.sqlite_db
 
 
 def _book(db: Database, ids: tuple[int, int, int], at: dt.datetime, station: str = "st-1") -> int:
