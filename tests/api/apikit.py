@@ -1,4 +1,9 @@
-"""Helpers shared by the API tests (imported as ``apikit``: the test directories are not packages)."""
+"""Fixtures and helpers of the API tests (imported as ``apikit``: the test directories are not packages).
+
+The fixtures live here, not in a conftest.py: with ``--doctest-modules`` every bare conftest.py is imported
+as the module ``conftest`` and two of them (tests/web has one) clash. Test modules bind them with
+``FIXTURES``-style assignments (``api, clock, settings, fast_argon2 = apikit.FIXTURES``).
+"""
 
 from __future__ import annotations
 
@@ -7,6 +12,9 @@ import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
+
+import pytest
+from argon2 import PasswordHasher
 
 with warnings.catch_warnings():  # starlette 1.x deprecates its httpx-based TestClient at import
     warnings.filterwarnings("ignore", message="Using `httpx` with")
@@ -128,3 +136,28 @@ def new_plan(
     )
     assert r.status_code == 201, r.text
     return r.json()
+
+
+@pytest.fixture(autouse=True)
+def fast_argon2(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Still Argon2id; cheap parameters keep the suite fast (production uses the RFC 9106 defaults).
+    monkeypatch.setattr(backend.auth, "HASHER", PasswordHasher(time_cost=1, memory_cost=1024, parallelism=1))
+    monkeypatch.setattr(backend.auth, "_DUMMY_HASH", None)
+
+
+@pytest.fixture
+def clock() -> FakeClock:
+    return FakeClock()
+
+
+@pytest.fixture
+def settings(tmp_path) -> Settings:
+    return Settings(data_dir=tmp_path, station="st-1")
+
+
+@pytest.fixture
+def api(settings: Settings, clock: FakeClock) -> Iterator[Api]:
+    yield from make_api(settings, clock)
+
+
+FIXTURES = (api, clock, settings, fast_argon2)

@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import logging
 
+import apikit  # noqa: E402
 from apikit import PASSWORD, Api, new_patient
 from sqlalchemy import select
 
 from sessions_db.models import AuditLog, AuthSession, Clinician
+
+# pytest fixtures (see apikit for why they are not in a conftest.py)
+api, clock, settings, fast_argon2 = apikit.FIXTURES
 
 
 def _cookie_login(api: Api, user: str = "alice") -> str:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import warnings
 
+import apikit  # noqa: E402
 import pytest
 import schemathesis
 from apikit import CONVEX, FakeClock, make_api, new_patient, new_plan
@@ -16,6 +17,10 @@ from fake_engine import FakeEngine
 from hypothesis import HealthCheck, given, settings
 
 from backend.settings import Settings
+
+# pytest fixtures (see apikit for why they are not in a conftest.py)
+fast_argon2 = apikit.fast_argon2
+
 
 CASES_PER_OPERATION = 25
 SKIP = {("POST", "/api/auth/logout"), ("PATCH", "/api/clinicians/{clinician_id}")}

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import apikit  # noqa: E402
 import pytest
 from apikit import PATIENT, Api, new_patient, new_plan
 from sqlalchemy import select
 
 from sessions_db.models import AuditLog
+
+# pytest fixtures (see apikit for why they are not in a conftest.py)
+api, clock, settings, fast_argon2 = apikit.FIXTURES
 
 
 def test_Access_clinician_reaches_only_own_patients_else_404(api: Api) -> None:

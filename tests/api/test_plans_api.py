@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import apikit  # noqa: E402
 from apikit import CONVEX, Api, new_patient, new_plan
 from sqlalchemy import select
 
 from sessions_db.models import AuditLog
+
+# pytest fixtures (see apikit for why they are not in a conftest.py)
+api, clock, settings, fast_argon2 = apikit.FIXTURES
 
 
 def test_plan_create_stores_canonical_blocks_and_version_1(api: Api) -> None:

@@ -6,12 +6,17 @@ import os
 import uuid
 from collections.abc import Iterator
 
+import apikit  # noqa: E402
 import pytest
 from apikit import PATIENT, FakeClock, make_api
 from sqlalchemy import create_engine, text
 
 from backend.settings import Settings
 from sessions_db.db import normalise_url
+
+# pytest fixtures (see apikit for why they are not in a conftest.py)
+api, clock, settings, fast_argon2 = apikit.FIXTURES
+
 
 PG_URL = os.environ.get("REHAB_TEST_POSTGRES_URL")
 pytestmark = [

@@ -5,9 +5,13 @@ from __future__ import annotations
 import datetime as dt
 import time
 
+import apikit  # noqa: E402
 from apikit import Api, new_patient, new_plan
 
 from sessions_db.models import PlanVersion, SafetyEvent, ScheduledSession, SessionRun
+
+# pytest fixtures (see apikit for why they are not in a conftest.py)
+api, clock, settings, fast_argon2 = apikit.FIXTURES
 
 
 def _history(api: Api, patient_id: int, plan_id: int, n: int) -> None:

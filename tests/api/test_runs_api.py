@@ -6,6 +6,7 @@ import csv
 import io
 from collections.abc import Iterator
 
+import apikit  # noqa: E402
 import numpy as np
 import pytest
 from apikit import CONVEX, Api, FakeClock, make_api, new_patient, new_plan
@@ -15,6 +16,9 @@ from sqlalchemy import select
 from backend.engine.commands import LoadPlan, Start, Stop
 from backend.engine.types import FaultRecord
 from sessions_db.models import AuditLog, SessionRun
+
+# pytest fixtures (see apikit for why they are not in a conftest.py)
+api, clock, settings, fast_argon2 = apikit.FIXTURES
 
 
 @pytest.fixture

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import apikit  # noqa: E402
 from apikit import Api, new_patient, new_plan
+
+# pytest fixtures (see apikit for why they are not in a conftest.py)
+api, clock, settings, fast_argon2 = apikit.FIXTURES
 
 
 def _book(
