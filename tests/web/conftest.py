@@ -21,14 +21,14 @@ import webkit
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     here = Path(__file__).parent
     for item in items:
-        if Path(str(item.fspath)).parent == here and "browser" in item.keywords:
-            if not webkit.CHROMIUM.exists() and not os.environ.get("CI"):
-                item.add_marker(
-                    pytest.mark.skip(
-                        reason=f"browser tests need Debian's Chromium at {webkit.CHROMIUM} "
-                        "(apt-get install chromium; or set REHAB_CHROMIUM); in CI they run and fail instead"
-                    )
+        in_here = Path(str(item.fspath)).parent == here and "browser" in item.keywords
+        if in_here and not webkit.CHROMIUM.exists() and not os.environ.get("CI"):
+            item.add_marker(
+                pytest.mark.skip(
+                    reason=f"browser tests need Debian's Chromium at {webkit.CHROMIUM} "
+                    "(apt-get install chromium; or set REHAB_CHROMIUM); in CI they run and fail instead"
                 )
+            )
 
 
 @pytest.fixture(scope="session")
@@ -48,7 +48,9 @@ def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[webkit.Liv
         yield srv
     finally:
         srv.stop()
-        assert webkit.port_free(srv.port) and webkit.port_free(srv.viser_port), "the server did not free its ports"
+        assert webkit.port_free(srv.port) and webkit.port_free(srv.viser_port), (
+            "the server did not free its ports"
+        )
 
 
 @pytest.fixture(scope="session")
@@ -99,7 +101,10 @@ class Browser:
         """The live page's 3D view (viser, in an iframe) on or off for the next page loads. It is off by
         default in these tests: headless Chromium renders its WebGL on the CPU (SwiftShader) in the same
         process, which would slow every other check; one test turns it on."""
-        self.context.add_init_script(f"localStorage.setItem('rehab.viewer', '{'on' if on else 'off'}')")
+        script = f"localStorage.setItem('rehab.viewer', '{'on' if on else 'off'}')"
+        self.context.add_init_script(script)
+        if self.page.url.startswith(self.base):
+            self.page.evaluate(f"() => {script}")
 
     def allow(self, pattern: str) -> None:
         """An expected console error (e.g. the browser's own log line for a 4xx the test provokes)."""

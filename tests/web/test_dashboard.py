@@ -13,6 +13,7 @@ from __future__ import annotations
 import datetime as dt
 import re
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -34,15 +35,28 @@ def book(api: httpx.Client, patient_id: int, plan_id: int, minutes_ahead: float)
     at = dt.datetime.now(dt.UTC) + dt.timedelta(minutes=minutes_ahead)
     r = api.post(
         "/api/schedule",
-        json={"patient_id": patient_id, "plan_id": plan_id, "station": webkit.STATION, "starts_at": at.isoformat()},
+        json={
+            "patient_id": patient_id,
+            "plan_id": plan_id,
+            "station": webkit.STATION,
+            "starts_at": at.isoformat(),
+        },
     )
     assert r.status_code == 201, r.text
     return r.json()
 
 
 def new_patient(api: httpx.Client, code: str, **kw: float) -> dict:
-    body = {"code": code, "display_name": f"Patient {code}", "affected_side": "right", "theta_min_deg": 0.0,
-            "theta_max_deg": 40.0, "speed_limit_deg_s": 90.0, "p_max_bar": 5.0, **kw}
+    body = {
+        "code": code,
+        "display_name": f"Patient {code}",
+        "affected_side": "right",
+        "theta_min_deg": 0.0,
+        "theta_max_deg": 40.0,
+        "speed_limit_deg_s": 90.0,
+        "p_max_bar": 5.0,
+        **kw,
+    }
     r = api.post("/api/patients", json=body)
     assert r.status_code == 201, r.text
     return r.json()
@@ -252,7 +266,7 @@ def test_schedule_move_and_run_a_short_session_to_completion(browser, live_serve
     b.shot("session-summary")
     with page.expect_download() as dl:
         page.locator("#run-csv").click()
-    text = open(dl.value.path()).read()
+    text = Path(dl.value.path()).read_text()
     head = text.split("\n", 1)[0].split(",")
     assert {"t_s", "theta_deg", "theta_d_deg", "p1_bar", "p2_bar"} <= set(head)
     assert text.count("\n") > 5000  # ~7 s at 1 kHz
@@ -262,7 +276,9 @@ def test_estop_during_a_session_latches_vented_shows_the_alarm_then_rearm(browse
     b, page = browser, browser.page
     api = live_server.api("alice")
     p = new_patient(api, "ESTOP-01")
-    plan = new_plan(api, p["id"], [{"kind": "convex", "low_deg": 2.5, "high_deg": 14.0, "period_s": 8.0, "cycles": 4}])
+    plan = new_plan(
+        api, p["id"], [{"kind": "convex", "low_deg": 2.5, "high_deg": 14.0, "period_s": 8.0, "cycles": 4}]
+    )
     sched = book(api, p["id"], plan["id"], minutes_ahead=200)
     b.login()
     b.wait_page("today")
@@ -312,7 +328,7 @@ def test_progress_report_charts_csv_and_print(browser, ids) -> None:
     b.shot("report")
     with page.expect_download() as dl:
         page.locator("#report-csv").click()
-    lines = open(dl.value.path()).read().strip().split("\n")
+    lines = Path(dl.value.path()).read_text().strip().split("\n")
     assert lines[0].startswith("run_id,started_at,status") and len(lines) == 201
     page.emulate_media(media="print")
     expect(page.locator("header.top")).to_be_hidden()
@@ -347,8 +363,12 @@ def test_tablet_width_keeps_pages_usable_and_the_estop_on_screen(browser, ids) -
     b, page = browser, browser.page
     b.login()
     b.wait_page("today")
-    for name, hash_ in (("today", "#/today"), ("live", "#/live"), ("report", f"#/report/{ids['hist']}"),
-                        ("schedule", "#/schedule")):
+    for name, hash_ in (
+        ("today", "#/today"),
+        ("live", "#/live"),
+        ("report", f"#/report/{ids['hist']}"),
+        ("schedule", "#/schedule"),
+    ):
         b.goto(hash_, name)
         overflow = page.evaluate("document.documentElement.scrollWidth - window.innerWidth")
         assert overflow <= 0, f"{name} scrolls sideways by {overflow}px at tablet width"
@@ -356,7 +376,7 @@ def test_tablet_width_keeps_pages_usable_and_the_estop_on_screen(browser, ids) -
     b.goto("#/live", "live")
     page.mouse.wheel(0, 2000)
     box = page.locator("#btn-estop").bounding_box()
-    assert box and 0 <= box["y"] and box["y"] + box["height"] <= 1180 and box["height"] >= 60
+    assert box and box["y"] >= 0 and box["y"] + box["height"] <= 1180 and box["height"] >= 60
 
 
 def test_live_page_embeds_the_3d_view_from_the_reported_port(browser, live_server) -> None:

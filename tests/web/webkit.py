@@ -87,16 +87,33 @@ def seed(database_url: str, *, history: int = 200) -> Seeded:
             pw = hash_password(PASSWORD)
             alice = create_clinician(s, username="alice", display_name="Dr Alice Ames", password_hash=pw)
             bob = create_clinician(s, username="bob", display_name="Dr Bob Berg", password_hash=pw)
-            limits = {"theta_min_deg": 0.0, "theta_max_deg": 40.0, "speed_limit_deg_s": 90.0, "p_max_bar": 5.0}
+            limits = {
+                "theta_min_deg": 0.0,
+                "theta_max_deg": 40.0,
+                "speed_limit_deg_s": 90.0,
+                "p_max_bar": 5.0,
+            }
             hist = create_patient(
                 s,
                 alice,
-                {"code": "HIST-200", "display_name": "History Patient", "affected_side": "right", "notes": "", **limits},
+                {
+                    "code": "HIST-200",
+                    "display_name": "History Patient",
+                    "affected_side": "right",
+                    "notes": "",
+                    **limits,
+                },
             )
             other = create_patient(
                 s,
                 bob,
-                {"code": "BOB-01", "display_name": "Bob's Patient", "affected_side": "left", "notes": "", **limits},
+                {
+                    "code": "BOB-01",
+                    "display_name": "Bob's Patient",
+                    "affected_side": "left",
+                    "notes": "",
+                    **limits,
+                },
             )
             plan = create_plan(
                 s,
@@ -188,6 +205,7 @@ class LiveServer:
         self.log_path = log_path
         self.proc: subprocess.Popen[bytes] | None = None
         self.startup_s = 0.0
+        self.clients: list[httpx.Client] = []
 
     def start(self, timeout_s: float = 240.0) -> None:
         env = dict(os.environ)
@@ -232,6 +250,9 @@ class LiveServer:
             return ""
 
     def stop(self) -> None:
+        for c in self.clients:
+            c.close()
+        self.clients.clear()
         proc = self.proc
         if proc is None:
             return
@@ -250,6 +271,7 @@ class LiveServer:
     def api(self, user: str = "alice") -> httpx.Client:
         """An API client logged in with a bearer token (no CSRF needed)."""
         c = httpx.Client(base_url=self.url, timeout=10.0)
+        self.clients.append(c)
         r = c.post("/api/auth/token", json={"username": user, "password": PASSWORD})
         r.raise_for_status()
         c.headers["Authorization"] = f"Bearer {r.json()['access_token']}"

@@ -12,13 +12,13 @@ const LABELS = {
   levels_deg: 'Levels [°] (comma-separated)', hold_s: 'Hold per level [s]', period_s: 'Period [s]',
   hold_fraction: 'Hold fraction', base_high_deg: 'Base high [°]', extended_high_deg: 'Extended high [°]',
   cycles_per_step: 'Cycles per step', angle_deg: 'Angle [°]', duration_s: 'Duration [s]',
-  repetitions: 'Repetitions', speed_limit_deg_s_block: 'Speed limit [°/s]',
+  repetitions: 'Repetitions', blockSpeed: 'Speed limit [°/s]',
   after_sessions: 'After sessions', max_steady_state_error_deg: 'Max steady-state error [°]',
   max_assistance_share: 'Max assistance share', extend_deg: 'Extend by [°]',
   station: 'Station', starts_at: 'Starts at', duration: 'Duration [s]', name: 'Plan name', note: 'Note',
 };
 export function label(key, component) {
-  if (key === 'speed_limit_deg_s' && component && component.endsWith('Block')) return LABELS.speed_limit_deg_s_block;
+  if (key === 'speed_limit_deg_s' && component && component.endsWith('Block')) return LABELS.blockSpeed;
   return LABELS[key] || key.replaceAll('_', ' ');
 }
 

@@ -36,7 +36,7 @@ class EngineLink {
     try {
       this.worker = new Worker('js/tick-worker.js');
       this.worker.onmessage = () => this.beat();
-      this.worker.postMessage({ period_ms: HEARTBEAT_MS });
+      this.worker.postMessage({ periodMs: HEARTBEAT_MS });
     } catch {
       setInterval(() => this.beat(), HEARTBEAT_MS);
     }

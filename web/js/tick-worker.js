@@ -3,5 +3,5 @@
 let timer = 0;
 self.onmessage = (e) => {
   clearInterval(timer);
-  if (e.data && e.data.period_ms) timer = setInterval(() => self.postMessage(performance.now()), e.data.period_ms);
+  if (e.data && e.data.periodMs) timer = setInterval(() => self.postMessage(performance.now()), e.data.periodMs);
 };

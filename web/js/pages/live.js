@@ -5,7 +5,7 @@
 import { call } from '../api.js';
 import { h, field, fmt, pct, toast, badge, clock, dayKey } from '../dom.js';
 import { plot, axis, series, COLORS } from '../charts.js';
-import { link, MOVING } from '../live.js';
+import { link, MOVING, HEARTBEAT_MS } from '../live.js';
 import { patientsById, scheduleOfDay, patientLabel } from './common.js';
 import { refreshAlarms } from '../main.js';
 
@@ -70,7 +70,7 @@ export async function render(main, _params, ctx) {
     return p ? [Math.floor(p.theta_min_deg - 5), Math.ceil(p.theta_max_deg + 5)] : [-10, 60];
   };
   const empty = [[], [], []];
-  const uA = plot(angleBox, { height: 250, scales: { x: { time: false }, y: { auto: false, range: () => yRange() } },
+  const uA = plot(angleBox, { height: 250, scales: { x: { time: false }, y: { auto: false, range: (_u, lo, hi) => (yFor ? [lo, hi] : yRange()) } },
     axes: [axis('engine time [s]'), axis('angle [°]')],
     series: [{ label: 't [s]' }, series('θd desired', COLORS.desired), series('θ actual', COLORS.actual)], legend: { show: false } }, empty);
   const uP = plot(pressBox, { height: 170, scales: { x: { time: false }, y: { auto: false, range: [0, 6] } },
@@ -82,11 +82,11 @@ export async function render(main, _params, ctx) {
   const ro = {};
   const readout = (key, labelText, cls = 'readout') => { ro[key] = h('b', { id: `ro-${key}` }, '–'); return h('div', { class: cls, 'data-key': key }, h('span', {}, labelText), ro[key]); };
   const readouts = h('div', { class: 'readouts', 'aria-label': 'Readouts' },
-    readout('theta', 'θ actual [°]'), readout('theta_d', 'θd desired [°]'), readout('err', 'error θd − θ [°]'), readout('rms', 'RMS error, last 2 s [°]'),
-    readout('block', 'block · repetition'), readout('plan_t', 'plan time [s]'), readout('assist', 'assistance (of p_max)'), readout('cmac', 'CMAC share of command'));
+    readout('theta', 'θ actual [°]'), readout('thetaD', 'θd desired [°]'), readout('err', 'error θd − θ [°]'), readout('rms', 'RMS error, last 2 s [°]'),
+    readout('block', 'block · repetition'), readout('planT', 'plan time [s]'), readout('assist', 'assistance (of p_max)'), readout('cmac', 'CMAC share of command'));
   const health = h('div', { class: 'readout health', id: 'loop-health', 'data-level': 'ok' }, h('span', {}, 'loop health'), h('b', {}, '–'));
-  const healthRo = h('div', { class: 'readouts' }, health, readout('late', 'lateness p99 [µs]'), readout('missed', 'missed periods (session)'),
-    readout('rate', 'stream [msg/s]'), readout('fps', 'plot [frames/s]'), readout('lag', 'sample → screen [ms]'), readout('hb', 'heartbeat'), readout('p', 'p1 · p2 [bar]'));
+  const healthRo = h('div', { class: 'readouts' }, health, readout('late', 'late p99 µs'), readout('missed', 'missed'),
+    readout('rate', 'stream /s'), readout('fps', 'plot fps'), readout('lag', 'lag p95 ms'), readout('hb', 'heartbeat'), readout('p', 'p1·p2 bar'));
   const alarmsTbl = h('tbody');
   const ended = h('div', { id: 'live-ended', role: 'status' });
 
@@ -100,10 +100,37 @@ export async function render(main, _params, ctx) {
     if (!viewerOn.checked && frameEl) { frameEl.replaceWith(viewBox); viewBox.textContent = '3D view hidden (it renders in this browser: hide it on a slow computer).'; viewerShown = false; }
     else showViewer();
   });
+  // Starvation guard: the 3D view renders in this browser (same process as this page). Where it draws
+  // too slowly (no GPU acceleration), it starves this page: the live plot stalls and, worse, the engine
+  // heartbeat (WDG-4) is late and the session stops protectively. While the arm moves, a page whose frames
+  // come late hides the 3D view (the clinician can show it again).
+  const hideViewer = (why) => {
+    const frameEl = document.getElementById('viewer');
+    if (frameEl) frameEl.replaceWith(viewBox);
+    viewerShown = false;
+    viewerOn.checked = false;
+    viewBox.textContent = why;
+  };
+  const guard = { late: 0, fired: 0 };
+  const checkStarvation = (gapMs) => {
+    if (!viewerShown || !MOVING.has(link.state)) { guard.late = 0; return; }
+    guard.late = gapMs > 150 ? guard.late + 1 : Math.max(0, guard.late - 1);
+    if (gapMs > 600 || guard.late >= 4) {
+      guard.fired += 1;
+      guard.firedAt = performance.now();
+      guard.lastGapMs = gapMs;
+      hideViewer('3D view paused: this computer draws it too slowly to keep the live plot and the dashboard heartbeat on time (no GPU acceleration?). Tick "show" to try again.');
+      toast('3D view paused to keep the live session supervised.');
+    }
+  };
   const showViewer = () => {
     const e = link.engine;
     if (viewerShown || !e) return;
     if (!viewerOn.checked) { viewBox.textContent = '3D view hidden (it renders in this browser: hide it on a slow computer).'; return; }
+    if (MOVING.has(link.state)) { // loading it holds this page (same browser process) for a moment
+      viewBox.textContent = 'The 3D view loads when the arm is at rest: loading it now could delay the dashboard heartbeat.';
+      return;
+    }
     viewerShown = true;
     if (!e.viewer || !e.viewer.port) { viewBox.textContent = 'The 3D view is off on this server (REHAB_VISER_PORT=0).'; return; }
     const host = e.viewer.host && !['0.0.0.0', '::'].includes(e.viewer.host) ? e.viewer.host : location.hostname;
@@ -112,7 +139,15 @@ export async function render(main, _params, ctx) {
 
   // -- state, buttons ---------------------------------------------------------------------------------------
   let lastState = null;
+  let yFor = null;
+  const fitY = () => {
+    const [lo, hi] = yRange();
+    if (yFor === `${lo},${hi}`) return;
+    yFor = `${lo},${hi}`;
+    uA.setScale('y', { min: lo, max: hi });
+  };
   const paintState = () => {
+    fitY();
     const st = link.wsUp ? link.state : 'unknown';
     stateBar.dataset.state = st;
     const s = link.latest;
@@ -152,7 +187,7 @@ export async function render(main, _params, ctx) {
   const off = link.on((kind, d) => {
     if (kind === 'state') {
       paintState();
-      if (d && MOVING.has(d.prev) && !MOVING.has(d.state)) onEnded();
+      if (d && MOVING.has(d.prev) && !MOVING.has(d.state)) { onEnded(); showViewer(); }
       if (d && d.state === 'running' && !run) adopt();
     }
     if (kind === 'engine') { showViewer(); paintState(); paintAlarms(); if (!run) adopt(); }
@@ -171,12 +206,16 @@ export async function render(main, _params, ctx) {
   const buf = {};
   const stats = { frames: [], lags: [], drawn: 0 };
   window.__rehab.liveStats = stats;
+  stats.guard = guard;
   let drawnN = 0;
   let pending = null; // {t_s of newest sample drawn}
   let lastReadout = 0;
   let raf = 0;
+  let lastFrame = 0;
   const frame = (now) => {
     raf = requestAnimationFrame(frame);
+    if (lastFrame) checkStarvation(now - lastFrame);
+    lastFrame = now;
     if (pending !== null) { // the previous frame's data is on screen now
       const at = link.pageTime(pending);
       if (at !== null) { stats.lags.push(performance.now() - at); if (stats.lags.length > 300) stats.lags.shift(); }
@@ -208,7 +247,7 @@ export async function render(main, _params, ctx) {
     const e = link.engine;
     if (s) {
       ro.theta.textContent = fmt(s.theta_deg, 2);
-      ro.theta_d.textContent = fmt(s.theta_d_deg, 2);
+      ro.thetaD.textContent = fmt(s.theta_d_deg, 2);
       ro.err.textContent = s.theta_d_deg === null || s.theta_deg === null ? '–' : fmt(s.theta_d_deg - s.theta_deg, 2);
       const n = link.window(100, ['theta_d_deg', 'theta_deg'], rmsBuf);
       let acc = 0; let m = 0;
@@ -220,15 +259,16 @@ export async function render(main, _params, ctx) {
       const uc = Math.abs(s.u_cmac1_bar || 0) + Math.abs(s.u_cmac2_bar || 0);
       const up = Math.abs(s.u_pid1_bar || 0) + Math.abs(s.u_pid2_bar || 0);
       ro.cmac.textContent = uc + up > 1e-6 ? pct(uc / (uc + up)) : '–';
-      ro.p.textContent = `${fmt(s.p1_bar, 2)} · ${fmt(s.p2_bar, 2)}`;
-      ro.plan_t.textContent = s.plan_t_s !== null && s.plan_t_s >= 0 ? fmt(s.plan_t_s, 1) : '–';
+      ro.p.textContent = `${fmt(Math.max(0, s.p1_bar), 1)}·${fmt(Math.max(0, s.p2_bar), 1)}`;
+      ro.planT.textContent = s.plan_t_s !== null && s.plan_t_s >= 0 ? fmt(s.plan_t_s, 1) : '–';
     }
     ro.block.textContent = e && e.block_index !== null && e.block_index !== undefined ? `${e.block_index + 1} · ${(e.repetition ?? 0) + 1}` : '–';
     const moving = MOVING.has(link.state);
     const sess = e && e.timing && e.timing.session; // this session's deadlines (null when no session runs)
     const tim = sess || (e && e.timing) || null;
     ro.late.textContent = tim ? fmt(tim.lateness_p99_us, 0) : '–';
-    ro.missed.textContent = sess ? String(sess.missed_periods ?? '–') : (tim ? `${tim.missed_periods ?? '–'} since start` : '–');
+    ro.missed.textContent = sess ? String(sess.missed_periods ?? '–') : '–';
+    ro.missed.title = tim ? `${tim.missed_periods ?? '–'} missed periods since the server started` : '';
     const rate = link.sampleRate();
     ro.rate.textContent = fmt(rate, 0);
     const fps = stats.frames.length > 1 ? ((stats.frames.length - 1) * 1000) / (stats.frames[stats.frames.length - 1] - stats.frames[0]) : 0;
@@ -236,7 +276,8 @@ export async function render(main, _params, ctx) {
     const lags = stats.lags.slice(-50).sort((a, b) => a - b);
     const lag95 = lags.length ? lags[Math.floor(lags.length * 0.95)] : null;
     ro.lag.textContent = lag95 === null ? '–' : fmt(lag95, 0);
-    ro.hb.textContent = link.wsUp ? `${link.heartbeats} sent` : 'link down';
+    ro.hb.textContent = link.wsUp ? `${Math.round(1000 / HEARTBEAT_MS)}/s` : 'link down';
+    ro.hb.title = `${link.heartbeats} heartbeats sent (WDG-4)`;
     // loop health: the engine's deadlines, the stream and the display
     let level = 'ok'; const why = [];
     if (!link.wsUp) { level = 'bad'; why.push('engine link down'); }
@@ -255,7 +296,8 @@ export async function render(main, _params, ctx) {
       h('div', {},
         stateBar,
         h('section', { class: 'panel', 'aria-label': 'Session controls' },
-          h('div', { class: 'controls' }, field('Session to start', schedSel, { cls: 'field inline' }), startBtn, pauseBtn, resumeBtn, stopBtn, rearmBtn),
+          h('div', { class: 'controls' }, field('Session to start', schedSel, { cls: 'field inline' }), startBtn),
+          h('div', { class: 'controls' }, pauseBtn, resumeBtn, stopBtn, rearmBtn),
           msg, ended),
         h('section', { class: 'panel', 'aria-label': 'Live plots' },
           h('div', { class: 'row' }, h('h2', {}, 'Angle'), h('span', { class: 'legend-note' }, `last ${WINDOW_S} s · green desired, blue actual`)), angleBox,

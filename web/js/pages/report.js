@@ -81,18 +81,19 @@ export async function render(main, params) {
           h('td', { class: 'num' }, fmt(s.peak_pressure_bar, 2))))))));
 
   const time = { x: { time: true } };
+  const legend = { live: false };
   const xAxis = axis('', { space: 70 });
   if (measured.length) {
     const allowed = measured.map(() => lim.theta_max_deg);
     disposers.push(plot(rangeBox, { height: 240, scales: time, axes: [xAxis, axis('angle [°]')],
       series: [{}, series('upper bound', COLORS.actual, { points: { show: true, size: 4 } }), series('lower bound', '#7aa6d6', { points: { show: true, size: 3 } }),
         series('allowed max', COLORS.limit, { dash: [6, 4], width: 1 })],
-      bands: [{ series: [1, 2], fill: COLORS.band }] }, [xs, measured.map((s) => s.range_max_deg), measured.map((s) => s.range_min_deg), allowed]).rehabDispose);
+      bands: [{ series: [1, 2], fill: COLORS.band }], legend }, [xs, measured.map((s) => s.range_max_deg), measured.map((s) => s.range_min_deg), allowed]).rehabDispose);
     disposers.push(plot(errBox, { height: 220, scales: time, axes: [xAxis, axis('error [°]')],
-      series: [{}, series('RMSE', COLORS.second, { points: { show: true, size: 4 } }), series('steady-state', '#e08a2c', { points: { show: true, size: 3 } })] },
+      series: [{}, series('RMSE', COLORS.second, { points: { show: true, size: 4 } }), series('steady-state', '#e08a2c', { points: { show: true, size: 3 } })], legend },
     [xs, measured.map((s) => s.rmse_deg), measured.map((s) => s.steady_state_error_deg)]).rehabDispose);
     disposers.push(plot(asstBox, { height: 220, scales: { ...time, y: { range: [0, 1] } }, axes: [xAxis, axis('share of p_max', { values: (u, v) => v.map((x) => `${Math.round(x * 100)}%`) })],
-      series: [{}, series('assistance', COLORS.third, { points: { show: true, size: 4 } })] }, [xs, measured.map((s) => s.assistance_share)]).rehabDispose);
+      series: [{}, series('assistance', COLORS.third, { points: { show: true, size: 4 } })], legend }, [xs, measured.map((s) => s.assistance_share)]).rehabDispose);
   } else {
     for (const b of [rangeBox, errBox, asstBox]) b.append(h('p', { class: 'muted' }, 'No measured session yet.'));
   }

@@ -106,7 +106,7 @@ export async function render(main, _params, ctx) {
     const height = (h1 - h0) * PX_PER_H;
     const grid = h('div', { class: 'cal', role: 'grid', 'aria-label': state.view === 'week' ? `Week of ${days[0]} on ${state.station}` : `${state.day}, all stations` });
     grid.style.gridTemplateColumns = `56px repeat(${cols.length}, minmax(0, 1fr))`;
-    grid.append(h('div', { class: 'colhead' }, ''), cols.map((c) => h('div', { class: 'colhead', role: 'columnheader' }, c.title)));
+    grid.append(h('div', { class: 'colhead' }, ''), ...cols.map((c) => h('div', { class: 'colhead', role: 'columnheader' }, c.title)));
     const hours = h('div', { class: 'hours' });
     hours.style.height = `${height}px`;
     for (let hr = h0; hr < h1; hr++) { const e = h('div', { class: 'hour' }, `${String(hr).padStart(2, '0')}:00`); e.style.top = `${(hr - h0) * PX_PER_H}px`; hours.append(e); }
