@@ -210,14 +210,22 @@ export async function render(main, params, ctx) {
     if (!e || e.arm !== 'sim') { toast('Playback needs the simulated arm: this station drives a real device.'); return; }
     if (!['idle', 'armed'].includes(e.state)) { toast(`The engine is ${e.state}: playback needs it idle.`); return; }
     try {
+      // load the 3D view first, with the arm at rest: loading it holds this page for a moment, which must
+      // not delay the heartbeat (WDG-4) of the playback
+      if (e.viewer && e.viewer.port && !document.getElementById('plan-viewer-frame')) {
+        const host = e.viewer.host && !['0.0.0.0', '::'].includes(e.viewer.host) ? e.viewer.host : location.hostname;
+        const frameEl = h('iframe', { class: 'viewer', id: 'plan-viewer-frame', title: '3D view of the arm (viser)', src: `http://${host}:${e.viewer.port}/` });
+        const loaded = new Promise((res) => frameEl.addEventListener('load', res, { once: true }));
+        viewerBox.replaceWith(frameEl);
+        playBtn.disabled = true;
+        await Promise.race([loaded, new Promise((res) => setTimeout(res, 15000))]);
+        await new Promise((res) => setTimeout(res, 1000));
+        playBtn.disabled = false;
+      }
       await call('POST /api/engine/demo-run', { body: { plan: { blocks: collect(), start_deg: null },
         limits: { theta_min_deg: L.theta_min_deg, theta_max_deg: L.theta_max_deg, speed_limit_deg_s: L.speed_limit_deg_s, p_max_bar: Math.min(L.p_max_bar, 6) } } });
-      if (e.viewer && e.viewer.port && !viewerBox.querySelector('iframe')) {
-        const host = e.viewer.host && !['0.0.0.0', '::'].includes(e.viewer.host) ? e.viewer.host : location.hostname;
-        viewerBox.replaceWith(h('iframe', { class: 'viewer', title: '3D view of the arm (viser)', src: `http://${host}:${e.viewer.port}/` }));
-      }
-      toast('Playing the plan on the simulated arm.');
-    } catch (err) { toast(err.message); }
+      toast('Playing the plan on the simulated arm (no session is recorded).');
+    } catch (err) { playBtn.disabled = false; toast(err.message); }
   } }, 'Play on the simulated arm (3D)');
 
   // -- save -------------------------------------------------------------------------------------------------

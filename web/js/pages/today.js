@@ -4,8 +4,9 @@ import { patientsById, scheduleOfDay, patientLabel } from './common.js';
 
 export async function render(main, _params, ctx) {
   const today = dayKey(new Date());
-  const [{ list, byId }, sessions, runs] = await Promise.all([
-    patientsById(), scheduleOfDay(today), call('GET /api/runs', { query: { limit: 200 } })]);
+  const [{ list, byId }, sessions, runs, plans] = await Promise.all([
+    patientsById(), scheduleOfDay(today), call('GET /api/runs', { query: { limit: 200 } }), call('GET /api/plans')]);
+  const planName = new Map(plans.map((p) => [p.id, p.name]));
   const runBySched = new Map(runs.filter((r) => r.scheduled_session_id).map((r) => [r.scheduled_session_id, r]));
 
   const stations = [...new Set(sessions.map((s) => s.station))].sort();
@@ -27,7 +28,7 @@ export async function render(main, _params, ctx) {
         return h('tr', { 'data-scheduled': s.id },
           h('td', { class: 'num' }, `${clock(s.starts_at)}–${clock(s.ends_at)}`),
           h('td', {}, h('a', { href: `#/patient/${s.patient_id}` }, patientLabel(p))),
-          h('td', {}, `plan ${s.plan_id} v${s.version}`),
+          h('td', {}, `${planName.get(s.plan_id) || `plan ${s.plan_id}`} v${s.version}`),
           h('td', {}, run ? badge(run.status) : badge(s.status)),
           h('td', {}, run ? h('a', { href: `#/run/${run.id}` }, 'Summary')
             : (here && s.status === 'scheduled' ? h('a', { href: `#/live?scheduled=${s.id}` }, 'Run on this station') : '')));
