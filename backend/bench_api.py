@@ -6,7 +6,8 @@ another patient, then, while that session runs at full rate:
 
 read_p99_ms        p99 latency of authenticated reads (patient, run status, schedule of the day, plans)
                    sent open-loop at a fixed 500 requests/s for LOAD_S seconds over keep-alive connections
-rps                the request rate actually achieved
+rps                the rate of successful reads actually achieved (a read over TIMEOUT_S is an error)
+capacity_rps       closed loop (8 clients back to back): the read rate the server sustains
 report_ms          median time of the 200-session progress report (JSON) seen by the client
 telemetry_cpu_pct  CPU time of the telemetry writer thread (encode + commit) per wall second, % of one core
 db_mb_per_30min    database file growth per second of session telemetry (checkpointed WAL) x 1800, MB
@@ -31,6 +32,9 @@ from typing import Any
 
 RATE = 500.0
 LOAD_S = 10.0
+TIMEOUT_S = 2.0  # a read slower than this counts as an error (keeps an overloaded run bounded)
+CAPACITY_S = 3.0
+CAPACITY_WORKERS = 8
 REPORT_SESSIONS = 200
 PASSWORD = "bench password 123"
 SERVER = (
@@ -142,7 +146,7 @@ async def _load(
     lat: list[float] = []
     errors = 0
     limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
-    async with httpx.AsyncClient(base_url=base, headers=headers, limits=limits, timeout=5.0) as client:
+    async with httpx.AsyncClient(base_url=base, headers=headers, limits=limits, timeout=TIMEOUT_S) as client:
 
         async def one(url: str) -> None:
             nonlocal errors
@@ -169,6 +173,30 @@ async def _load(
         await asyncio.gather(*tasks)
         elapsed = time.perf_counter() - start
     return lat, errors, elapsed
+
+
+async def _capacity(base: str, headers: dict[str, str], urls: list[str]) -> float:
+    """Closed loop: CAPACITY_WORKERS clients back to back for CAPACITY_S; the request rate the server sustains."""
+    import httpx
+
+    done = 0
+    async with httpx.AsyncClient(base_url=base, headers=headers, timeout=TIMEOUT_S) as client:
+        stop = time.perf_counter() + CAPACITY_S
+
+        async def worker(k: int) -> None:
+            nonlocal done
+            i = k
+            while time.perf_counter() < stop:
+                try:
+                    await client.get(urls[i % len(urls)])
+                    done += 1
+                except httpx.HTTPError:
+                    pass
+                i += 1
+
+        t0 = time.perf_counter()
+        await asyncio.gather(*(worker(k) for k in range(CAPACITY_WORKERS)))
+        return done / (time.perf_counter() - t0)
 
 
 def measure() -> dict[str, Any]:
@@ -233,6 +261,8 @@ def measure() -> dict[str, Any]:
 
                 lat, errors, elapsed = asyncio.run(with_heartbeat())
                 c.post("/api/engine/heartbeat")
+                capacity = asyncio.run(_capacity(base, headers, urls))
+                c.post("/api/engine/heartbeat")
                 report = []
                 for _ in range(10):
                     t0 = time.perf_counter()
@@ -256,7 +286,8 @@ def measure() -> dict[str, Any]:
     return {
         "read_p99_ms": round(lat[int(0.99 * (len(lat) - 1))], 2),
         "read_p50_ms": round(statistics.median(lat), 2),
-        "rps": round(len(lat) / elapsed, 1),
+        "rps": round((len(lat) - errors) / elapsed, 1),
+        "capacity_rps": round(capacity, 1),
         "read_errors": errors,
         "report_ms": round(statistics.median(report), 2),
         "telemetry_cpu_pct": round(100.0 * (h1["cpu_s"] - h0["cpu_s"]) / (wall1 - wall0), 3),
