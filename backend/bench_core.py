@@ -43,9 +43,9 @@ def realtime_factor(seconds: float) -> float:
 
     simulate_session(_sine_ref(1.0))  # compile
     ref = _sine_ref(seconds)
-    t0 = time.perf_counter()
+    t0 = time.thread_time()  # CPU time of this thread: robust to other load on a shared machine
     simulate_session(ref)
-    return seconds / (time.perf_counter() - t0)
+    return seconds / (time.thread_time() - t0)
 
 
 def solve_ivp_rate(sim_seconds: float = 1.0) -> float:
@@ -69,7 +69,7 @@ def solve_ivp_rate(sim_seconds: float = 1.0) -> float:
     x[0] = math.radians(rest_angle_deg(p))
     ev = pack_elbow(p.elbow)
     ref = _sine_ref(sim_seconds)
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     for i in range(ref.shape[0]):
         x1, x2, _, _ = kinematics_k(x[0], ev)
         m = Measurement(i * 1e-3, math.degrees(x[0]), x1, x2, x[2], x[3], i)
@@ -77,7 +77,7 @@ def solve_ivp_rate(sim_seconds: float = 1.0) -> float:
         u = np.array([cmd.p1_bar, cmd.p2_bar])
         sol = solve_ivp(dynamics, (0.0, 1e-3), x, args=(u, p), rtol=1e-6, atol=1e-9)
         x = sol.y[:, -1]
-    return sim_seconds / (time.perf_counter() - t0)
+    return sim_seconds / (time.thread_time() - t0)
 
 
 def batch_rate(n_plants: int, seconds: float, workers: int) -> float:
@@ -98,7 +98,7 @@ def batch_rate(n_plants: int, seconds: float, workers: int) -> float:
                     biceps=replace(base.biceps, k_n_per_m=base.biceps.k_n_per_m * float(rng.uniform(0.5, 2.0))))
         plants.append(PlantParams(elbow=e, patient=patients[i % len(patients)], seed=i))
     simulate_session(ref[:100], plants[0])
-    t0 = time.perf_counter()
+    t0 = time.perf_counter()  # wall time: this one measures the parallel batch as a user waits for it
     with ThreadPoolExecutor(workers) as pool:
         list(pool.map(lambda pl: simulate_session(ref, pl), plants))
     return n_plants * seconds / (time.perf_counter() - t0)
@@ -123,14 +123,17 @@ def run(json_path: str | None = None, full: bool = False) -> dict[str, Any]:
     studies = study_all_s()
     res = {"control_step_us_median": step, "realtime_factor": rt, "solve_ivp_speedup": rt / ivp,
            "batch_sim_s_per_s": batch, "study_all_s": studies, "batch_plants": n, "workers": workers}
+    load = os.getloadavg()[0]
     rows = [("control step (both muscles), median", f"{step:.2f} µs", "target ≤ 10 µs"),
-            ("closed-loop sim, real-time factor", f"{rt:,.0f}×", "target ≥ 1,000×"),
+            ("closed-loop sim, real-time factor (thread CPU time)", f"{rt:,.0f}×", "target ≥ 1,000×"),
             ("  vs solve_ivp per period (same run)", f"{rt / ivp:,.0f}× faster", "target ≥ 20×"),
             (f"Monte-Carlo batch ({n} plants × 60 s, {workers} threads)", f"{batch:,.0f} sim-s/s",
              "target ≥ 1,000 sim-s/s"),
             ("rehab study all (compute only)", f"{studies:.1f} s", "target < 60 s")]
     for name, val, target in rows:
         print(f"{name:55s} {val:>18s}   {target}")
+    print(f"(load average at the end: {load:.1f} on {workers} cores; wall-clock figures suffer from other load)")
+    res["load_average"] = load
     if json_path:
         with open(json_path, "w") as f:
             json.dump(res, f, indent=2)

@@ -152,7 +152,9 @@ def load_pam(name_or_path: str | Path) -> PamParams:
         return PamParams.from_dict(json.loads(text))
     p = Path(name_or_path)
     if not p.exists():
-        raise ValueError(f"PAM parameters {name_or_path!s}: neither a preset {list(PRESETS)} nor an existing file")
+        raise ValueError(
+            f"PAM parameters {name_or_path!s}: neither a preset {list(PRESETS)} nor an existing file"
+        )
     data = read_param_file(p)
     data = data.get("pam", data)  # identification output nests the PAM under "pam"
     return PamParams.from_dict(data)
@@ -358,7 +360,9 @@ def check_time(t: np.ndarray, name: str = "t") -> np.ndarray:
         raise ValueError(f"column {name!r} has non-finite values")
     if np.any(np.diff(t) <= 0):
         i = int(np.argmax(np.diff(t) <= 0))
-        raise ValueError(f"column {name!r} must be strictly increasing: sample {i + 1} (0-based) has {t[i + 1]} after {t[i]}")
+        raise ValueError(
+            f"column {name!r} must be strictly increasing: sample {i + 1} (0-based) has {t[i + 1]} after {t[i]}"
+        )
     return t
 
 

@@ -95,7 +95,9 @@ PO_SENS = PO_VALVE + VALVE_PACKED_LEN
 PO_PAT = PO_SENS + SENSOR_PACKED_LEN
 PO_SUBDT = PO_PAT + PATIENT_PACKED_LEN
 PO_SEED = PO_SUBDT + 1
-PLANT_PACKED_LEN = PO_SEED + 1
+# A cache of the exact-update factors for the last substep used (recomputed when the step changes).
+PO_FCACHE_H = PO_SEED + 1
+PO_FCACHE = PO_FCACHE_H + 1
 
 # State vector layout.
 S_TH, S_OM, S_P1, S_P2, S_T = 0, 1, 2, 3, 4
@@ -107,6 +109,7 @@ STATE_LEN = S_XH2 + MAX_ORDER
 F_TRI = 2 * MAX_ORDER
 F_VALVE = 4 * MAX_ORDER
 F_LEN = F_VALVE + 1
+PLANT_PACKED_LEN = PO_FCACHE + F_LEN
 
 # Sensor history (true θ, x1, x2 at the end of each step) for latency.
 HIST_LEN = 256
@@ -286,10 +289,12 @@ def plant_step_kernel(
         n = 1
     h = dt / n
     # exact-update factors depend only on h: once per period, not per substep
-    f = np.empty(F_LEN)
-    maxwell_factors_k(h, pp[PO_BIC:PO_TRI], f[0:F_TRI])
-    maxwell_factors_k(h, pp[PO_TRI:PO_VALVE], f[F_TRI:F_VALVE])
-    f[F_VALVE] = math.exp(-h / pp[PO_VALVE + V_TAU])
+    f = pp[PO_FCACHE:PLANT_PACKED_LEN]
+    if pp[PO_FCACHE_H] != h:
+        maxwell_factors_k(h, pp[PO_BIC:PO_TRI], f[0:F_TRI])
+        maxwell_factors_k(h, pp[PO_TRI:PO_VALVE], f[F_TRI:F_VALVE])
+        f[F_VALVE] = math.exp(-h / pp[PO_VALVE + V_TAU])
+        pp[PO_FCACHE_H] = h
     for _ in range(n):
         _substep_k(f, s, p1_cmd, p2_cmd, h, tau_ext, target, pp)
 

@@ -141,18 +141,30 @@ def cmac_active_k(s0: float, s1: float, cv: np.ndarray, idx: np.ndarray, g: np.n
     c1 = int(math.floor(u1 + 0.5))
     sig = cv[C_SIG]
     inv = 1.0 / (sig * sig)
+    dd = math.exp(-2.0 * inv)
     b0 = max(0, c1 - WINDOW)
     b1 = min(n1, c1 + WINDOW + 1)
-    # separable: the column factors once (kept after the cells in g), not once per row
+    # Separable, and along each axis the Gaussians at consecutive centres follow a recurrence:
+    # exp(-(d-m)²/σ²) = exp(-d²/σ²) · Π ratios with ratio_m = exp((2d - 2m + 1)/σ²): three exps an axis.
+    d = u1 - b0
+    gv = math.exp(-d * d * inv)
+    r = math.exp((2.0 * d - 1.0) * inv)
     for b in range(b0, b1):
-        g[WINDOW_CELLS + b - b0] = math.exp(-((u1 - b) ** 2) * inv)
+        g[WINDOW_CELLS + b - b0] = gv  # the column factors, kept after the cells
+        gv *= r
+        r *= dd
+    a0 = max(0, c0 - WINDOW)
+    d = u0 - a0
+    ga = math.exp(-d * d * inv)
+    r = math.exp((2.0 * d - 1.0) * inv)
     k = 0
-    for a in range(max(0, c0 - WINDOW), min(n0, c0 + WINDOW + 1)):
-        ga = math.exp(-((u0 - a) ** 2) * inv)
+    for a in range(a0, min(n0, c0 + WINDOW + 1)):
         for b in range(b0, b1):
             idx[k] = a * n1 + b
             g[k] = ga * g[WINDOW_CELLS + b - b0]
             k += 1
+        ga *= r
+        r *= dd
     return k
 
 
