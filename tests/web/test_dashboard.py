@@ -338,6 +338,8 @@ def test_progress_report_charts_csv_and_print(browser, ids) -> None:
     # the patient page with its plans, history and proposal controls
     b.goto(f"#/patient/{ids['hist']}", "patient")
     expect(page.locator("[data-plan]")).to_have_count(1)
+    expect(page.locator("[data-run]")).to_have_count(20)
+    page.get_by_role("button", name="Show all 200 sessions").click()
     expect(page.locator("[data-run]")).to_have_count(200)
     b.shot("patient")
 

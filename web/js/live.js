@@ -38,14 +38,29 @@ class EngineLink {
       this.worker.onmessage = () => this.beat();
       this.worker.postMessage({ periodMs: HEARTBEAT_MS });
     } catch {
-      setInterval(() => this.beat(), HEARTBEAT_MS);
+      this.beatTimer = setInterval(() => this.beat(), HEARTBEAT_MS);
     }
     this.poll();
     let tick = 0; // every 0.5 s while the arm may move (block, repetition), every 2 s otherwise
     this.pollTimer = setInterval(() => { tick += 1; if (MOVING.has(this.state) || tick % 4 === 0) this.poll(); }, 500);
   }
 
+  // Logged out: no supervising dashboard any more, so no heartbeat (a running session then stops, WDG-4).
+  stop() {
+    if (!this.started) return;
+    this.started = false;
+    clearInterval(this.pollTimer);
+    if (this.worker) { this.worker.terminate(); this.worker = null; }
+    clearInterval(this.beatTimer);
+    const ws = this.ws;
+    this.ws = null;
+    this.wsUp = false;
+    if (ws) { ws.onclose = null; ws.close(); }
+    this.emit('link');
+  }
+
   connect() {
+    if (!this.started) return;
     const proto = location.protocol === 'https:' ? 'wss' : 'ws';
     const ws = new WebSocket(`${proto}://${location.host}/api/live`);
     this.ws = ws;

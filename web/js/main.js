@@ -128,7 +128,7 @@ function showShell() {
   const on = !!ctx.user;
   for (const id of ['nav', 'who', 'engine-pill', 'estop-mini']) document.getElementById(id).hidden = !on;
   document.getElementById('who-name').textContent = on ? ctx.user.display_name : '';
-  if (on) { link.start(); alarms.start(); } else { alarms.stop(); }
+  if (on) { link.start(); alarms.start(); } else { alarms.stop(); link.stop(); }
 }
 
 // -- header: engine state and E-STOP --------------------------------------------------------------------
@@ -156,7 +156,10 @@ window.addEventListener('keydown', (ev) => {
     estopNow('dashboard');
   }
 });
-document.getElementById('logout').addEventListener('click', () => logout());
+document.getElementById('logout').addEventListener('click', () => {
+  if (MOVING.has(link.state) && !window.confirm('A session is running. Logging out ends the supervision: the engine stops it protectively. Log out?')) return;
+  logout();
+});
 
 // -- inactivity (the server logs off after inactivity_logout_s without a request; the dashboard's own
 // polls would keep it alive, so the page logs off after that long without input, unless the arm moves)

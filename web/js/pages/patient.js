@@ -12,7 +12,7 @@ function patientForm(patient, ctx) {
   const fields = {};
   for (const k of [...DETAIL_KEYS, ...LIMIT_KEYS]) {
     fields[k] = schemaField(comp, k, patient ? patient[k] : (k === 'affected_side' ? 'right' : undefined),
-      { required: required.has(k), hint: LIMIT_KEYS.includes(k) ? 'checked against the device\'s engineering caps' : '' });
+      { required: required.has(k), hint: LIMIT_KEYS.includes(k) ? null : '' });
   }
   const formErr = h('p', { class: 'formerr', role: 'alert' });
   const save = h('button', { type: 'submit', class: 'primary' }, creating ? 'Create patient' : 'Save changes');
@@ -21,6 +21,7 @@ function patientForm(patient, ctx) {
     h('div', { class: 'fields' }, DETAIL_KEYS.filter((k) => k !== 'notes').map((k) => fields[k])),
     fields.notes,
     h('h3', {}, 'Limits'),
+    h('p', { class: 'hint' }, 'Checked against the device\'s engineering caps when saved: a value above a cap is refused and logged.'),
     h('div', { class: 'fields' }, LIMIT_KEYS.map((k) => fields[k])),
     formErr, h('div', { class: 'row end' }, save));
   form.addEventListener('submit', async (ev) => {
@@ -102,22 +103,34 @@ function plansSection(patient, plans, ctx, rerender) {
   return sec;
 }
 
+const FIRST = 20;
 function historySection(runs) {
+  const body = h('tbody');
+  const more = h('button', { type: 'button', id: 'history-all' }, `Show all ${runs.length} sessions`);
+  const paint = (all) => {
+    body.replaceChildren(...(all ? runs : runs.slice(0, FIRST)).map(rowOf));
+    more.hidden = all || runs.length <= FIRST;
+  };
+  more.addEventListener('click', () => paint(true));
+  paint(false);
   return h('section', { class: 'panel', 'aria-labelledby': 'pt-history' }, h('h2', { id: 'pt-history' }, 'Session history'),
-    runs.length ? h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, 'Started'), h('th', {}, 'Status'),
-      h('th', { class: 'num' }, 'Range [°]'), h('th', { class: 'num' }, 'RMSE [°]'), h('th', { class: 'num' }, 'Assistance'), h('th', {}, ''))),
-    h('tbody', {}, runs.map((r) => h('tr', { 'data-run': r.id },
+    runs.length ? [h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, 'Started'), h('th', {}, 'Status'),
+      h('th', { class: 'num' }, 'Range [°]'), h('th', { class: 'num' }, 'RMSE [°]'), h('th', { class: 'num' }, 'Assistance'), h('th', {}, ''))), body), more]
+      : h('p', { class: 'muted' }, 'No sessions yet.'));
+}
+
+function rowOf(r) {
+  return h('tr', { 'data-run': r.id },
       h('td', {}, when(r.started_at)), h('td', {}, badge(r.status)),
       h('td', { class: 'num' }, r.range_max_deg === null ? '–' : `${fmt(r.range_min_deg)}–${fmt(r.range_max_deg)}`),
       h('td', { class: 'num' }, fmt(r.rmse_deg, 2)), h('td', { class: 'num' }, pct(r.assistance_share)),
-      h('td', {}, h('a', { href: `#/run/${r.id}` }, 'Summary'))))))
-      : h('p', { class: 'muted' }, 'No sessions yet.'));
+      h('td', {}, h('a', { href: `#/run/${r.id}` }, 'Summary')));
 }
 
 function eventsSection(events) {
   return h('section', { class: 'panel', 'aria-labelledby': 'pt-events' }, h('h2', { id: 'pt-events' }, 'Safety events'),
     events.length ? h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, 'When'), h('th', {}, 'Priority'), h('th', {}, 'Cause'), h('th', {}, 'Acknowledged'))),
-      h('tbody', {}, events.map((e) => h('tr', {}, h('td', {}, when(e.at)), h('td', {}, e.priority), h('td', {}, `${e.cause_code} · ${e.message}`),
+      h('tbody', {}, events.slice(0, FIRST).map((e) => h('tr', {}, h('td', {}, when(e.at)), h('td', {}, e.priority), h('td', {}, `${e.cause_code} · ${e.message}`),
         h('td', {}, e.acknowledged_at ? when(e.acknowledged_at) : 'no'))))) : h('p', { class: 'muted' }, 'None.'));
 }
 

@@ -157,6 +157,8 @@ export async function render(main, params, ctx) {
       const r = await call('POST /api/plans/{plan_id}/preview', { path: { plan_id: previewCtx }, body });
       if (seq !== previewSeq) return;
       clearBlockErrors();
+      plotBox.classList.remove('stale');
+      facts.classList.remove('stale');
       const lim = r.patient_limits;
       const n = r.t_s.length;
       const data = [r.t_s, r.theta_deg, r.dtheta_deg_s, new Array(n).fill(lim.theta_min_deg), new Array(n).fill(lim.theta_max_deg),
@@ -172,6 +174,7 @@ export async function render(main, params, ctx) {
             series('range max', COLORS.limit, { scale: 'deg', dash: [6, 4], width: 1 }),
             series('speed cap', '#d39a4a', { scale: 'speed', dash: [2, 4], width: 1 }),
             series('−speed cap', '#d39a4a', { scale: 'speed', dash: [2, 4], width: 1 })],
+          legend: { live: false },
         }, data);
         disposers.push(() => u.rehabDispose());
       } else u.setData(data);
@@ -188,6 +191,8 @@ export async function render(main, params, ctx) {
     } catch (e) {
       if (seq !== previewSeq) return;
       clearBlockErrors();
+      plotBox.classList.add('stale'); // the plot shows the last valid plan, not this one
+      facts.classList.add('stale');
       if (e instanceof ApiError && e.status === 422) {
         const left = [];
         for (const f of e.fields()) {
