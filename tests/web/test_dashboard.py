@@ -392,3 +392,24 @@ def test_live_page_embeds_the_3d_view_from_the_reported_port(browser, live_serve
     expect(frame).to_have_attribute("title", re.compile("3D view"))
     expect(page.frame_locator("iframe#viewer").locator("canvas").first).to_be_attached(timeout=20000)
     b.shot("live-3d", full_page=False)
+
+
+def test_progression_proposal_edit_then_accept(browser, ids) -> None:
+    b, page = browser, browser.page
+    b.login()
+    b.wait_page("today")
+    b.goto(f"#/patient/{ids['prog']}", "patient")
+    proposal = page.locator("[data-proposal='2']")
+    expect(proposal).to_contain_text("Progression proposal: version 2")
+    b.shot("patient-proposal")
+    proposal.get_by_role("link", name="Edit proposal").click()
+    b.wait_page("plan")
+    expect(page.locator(".pagehead")).to_contain_text("editing proposal v2")
+    expect(page.locator("[data-block='0']").get_by_label("High [°]")).to_have_value("16")
+    expect(page.locator("#preview-status")).to_have_text("Within the patient's limits.")
+    b.shot("plan-edit-proposal")
+    page.get_by_role("link", name="Back to the patient").click()
+    b.wait_page("patient")
+    page.locator("[data-proposal='2']").get_by_role("button", name="Accept proposal").click()
+    expect(page.locator("[data-proposal]")).to_have_count(0)
+    expect(page.locator("[data-plan]")).to_contain_text("active version 2")

@@ -77,7 +77,7 @@ def seed(database_url: str, *, history: int = 200) -> Seeded:
     from sessions_db.db import Database
     from sessions_db.models import PlanVersion, SafetyEvent, ScheduledSession, SessionRun
     from sessions_db.patients import create_patient
-    from sessions_db.plans import create_plan
+    from sessions_db.plans import add_version, create_plan
 
     out = Seeded()
     db = Database(database_url)
@@ -130,6 +130,37 @@ def seed(database_url: str, *, history: int = 200) -> Seeded:
                 note="seed",
             )
             out.ids.update(alice=alice.id, bob=bob.id, hist=hist.id, other=other.id, hist_plan=plan.id)
+            # a patient whose plan has a progression proposal waiting for the clinician
+            prog = create_patient(
+                s,
+                alice,
+                {
+                    "code": "PROG-01",
+                    "display_name": "Proposal Patient",
+                    "affected_side": "left",
+                    "notes": "",
+                    **limits,
+                },
+            )
+            pplan = create_plan(
+                s,
+                alice,
+                prog,
+                name="range extension plan",
+                blocks=[{"kind": "convex", "low_deg": 1.0, "high_deg": 14.0, "period_s": 9.0, "cycles": 3}],
+                progression=None,
+                note="seed",
+            )
+            add_version(
+                s,
+                None,
+                pplan,
+                blocks=[{"kind": "convex", "low_deg": 1.0, "high_deg": 16.0, "period_s": 9.0, "cycles": 3}],
+                progression=None,
+                note="progression: 3 sessions under both thresholds",
+                status="proposed",
+            )
+            out.ids.update(prog=prog.id, prog_plan=pplan.id)
         with db.transaction() as s:
             v = s.query(PlanVersion).filter_by(plan_id=out.ids["hist_plan"]).one()
             t0 = dt.datetime.now(dt.UTC).replace(hour=9, minute=0, second=0, microsecond=0) - dt.timedelta(
