@@ -67,7 +67,17 @@ def run(seconds: float, json_path: str | None, *, trials: int | None = None, rps
     env = dict(os.environ, REHAB_DATA_DIR=tmp, REHAB_HEARTBEAT_TIMEOUT_S="2.0")
     log = open(os.path.join(tmp, "server.log"), "w")  # noqa: SIM115 - closed below
     server = subprocess.Popen(
-        [sys.executable, "-c", REHAB, "serve", "--port", str(port), "--viser-port", str(vport)],
+        [
+            sys.executable,
+            "-c",
+            REHAB,
+            "serve",
+            "--port",
+            str(port),
+            "--viser-port",
+            str(vport),
+            "--no-access-log",
+        ],
         stdout=log,
         stderr=subprocess.STDOUT,
         env=env,

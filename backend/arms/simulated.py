@@ -96,8 +96,6 @@ class SimulatedArm(ArmBase):
         ir[IR_VOLUNTARY] = 1 if self.voluntary else 0
         if host._reanchor:
             ir[IR_REANCHOR] = 1
-            if host.clock.virtual:
-                ir[IR_NEXT] = host.clock.now_ns()
             host._reanchor = False
         ctl = self._ctl
         sc = self._scratch

@@ -22,6 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     p.add_argument("--viser-port", type=int, default=None, help="viser port (0: no 3D view)")
     p.add_argument("--no-clinical", action="store_true", help="engine endpoints only (no database)")
+    p.add_argument("--no-access-log", action="store_true", help="no per-request log lines (benchmarks)")
     p.set_defaults(handler=run)
 
 
@@ -41,5 +42,7 @@ def run(args: argparse.Namespace) -> int:
     from backend.app import create_app
 
     app = create_app(settings, clinical=not args.no_clinical)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+    uvicorn.run(
+        app, host=settings.host, port=settings.port, log_level="info", access_log=not args.no_access_log
+    )
     return 0

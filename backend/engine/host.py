@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import math
 import threading
 import traceback
 from collections import deque
@@ -244,7 +245,10 @@ class LoopHost:
         L[L_ANGLE_MARGIN] = 3.0
         L[L_SPEED_MARGIN] = max(20.0, 0.25 * L[L_SPEED])
         L[L_HB_TIMEOUT] = self._defaults["hb"]
-        L[L_STALE_PERIODS] = self._defaults["stale"]
+        # WDG-3: k periods, but never less than 1.5 samples of a sensor slower than the loop (mocap at 500 Hz
+        # under a 2 kHz loop would otherwise look stale every other period)
+        sample_s = float(getattr(self.arm, "sample_period_s", 0.0) or 0.0)
+        L[L_STALE_PERIODS] = max(self._defaults["stale"], math.ceil(1.5 * sample_s / self.dt_s - 1e-9))
         L[L_MISS_LIMIT] = self._defaults["miss"]
         L[L_P_HW_CAP] = P_HW_CAP_BAR
         L[L_STUCK_S] = 0.5

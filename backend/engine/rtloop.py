@@ -104,8 +104,9 @@ def run_sim(
     """Run up to ``n_max`` periods; returns ``(action_bits, periods_run)``."""
     T = int(S[S_PERIOD_NS])
     dt = T * 1e-9
-    if IR[IR_REANCHOR] != 0:
-        IR[IR_NEXT] = (IR[IR_NEXT] if virtual else clock_ns(ts)) + T
+    if IR[IR_REANCHOR] != 0:  # after a hand-over: a fresh schedule from now (virtual time has no gap)
+        if not virtual:
+            IR[IR_NEXT] = clock_ns(ts) + T
         IR[IR_REANCHOR] = 0
     m6 = np.zeros(6)
     for i in range(n_max):

@@ -254,7 +254,9 @@ def test_WDG_3_emulator_killed_mid_session_trips_within_the_freshness_bound():
             arm=f"udp://127.0.0.1:{port}", viser_port=0, missed_deadline_limit=20, sensor_freshness_periods=50
         )
         eng = Engine(settings, lambda: NetworkArm("127.0.0.1", port), heartbeat_required=False)
+        got: list = []
         with eng:
+            eng.add_session_listener(got.append)
             assert eng.snapshot().loop["loop_mode"] == "python"
             assert wait_for(lambda: eng.snapshot().counters.get("arm_rx_ok", 0) > 50, 5.0)
             plan = Sequence([Hold(angle_deg=5.0, duration_s=20.0, speed_limit_deg_s=60.0)])
@@ -266,10 +268,15 @@ def test_WDG_3_emulator_killed_mid_session_trips_within_the_freshness_bound():
             emu.send_signal(signal.SIGKILL)
             snap = wait_for(lambda: (s := eng.snapshot()).state == "fault" and s, 5.0)
             assert snap, eng.snapshot()
-            trip = snap.trip
-            assert trip["cause"] == "sensor_stale", trip
-            # the check runs every period: the age at the trip is just past k*T (k = 50, T = 1 ms)
-            assert 50e-3 < trip["value"] <= 50e-3 + 3e-3
+            assert wait_for(lambda: got, 5.0)
+        trip = snap.trip
+        assert trip["cause"] == "sensor_stale", trip
+        assert got[0].status == "stopped_by_safety" and got[0].fault_record.cause == "sensor_stale"
+        # the check runs every period, so the age at the trip is just past k*T (k = 50, T = 1 ms), plus
+        # however long the loop itself was held up in that last stretch (a Python driver on a busy box)
+        rec = got[0].fault_record.channels
+        stall_s = float(rec["lateness_us"][-200:].max()) * 1e-6
+        assert 50e-3 < trip["value"] <= 50e-3 + 3e-3 + stall_s, (trip, stall_s)
     finally:
         stop_process(emu)
     assert isinstance(emu.returncode, int)
