@@ -94,8 +94,10 @@ def batch_rate(n_plants: int, seconds: float, workers: int) -> float:
     patients = list(PATIENT_PRESETS.values())
     plants = []
     for i in range(n_plants):
-        e = replace(base.with_mass_scale(float(rng.uniform(0.7, 1.5))),
-                    biceps=replace(base.biceps, k_n_per_m=base.biceps.k_n_per_m * float(rng.uniform(0.5, 2.0))))
+        e = replace(
+            base.with_mass_scale(float(rng.uniform(0.7, 1.5))),
+            biceps=replace(base.biceps, k_n_per_m=base.biceps.k_n_per_m * float(rng.uniform(0.5, 2.0))),
+        )
         plants.append(PlantParams(elbow=e, patient=patients[i % len(patients)], seed=i))
     simulate_session(ref[:100], plants[0])
     t0 = time.perf_counter()  # wall time: this one measures the parallel batch as a user waits for it
@@ -121,18 +123,32 @@ def run(json_path: str | None = None, full: bool = False) -> dict[str, Any]:
     n = 1000 if full else 100
     batch = batch_rate(n, 60.0, workers)
     studies = study_all_s()
-    res = {"control_step_us_median": step, "realtime_factor": rt, "solve_ivp_speedup": rt / ivp,
-           "batch_sim_s_per_s": batch, "study_all_s": studies, "batch_plants": n, "workers": workers}
+    res = {
+        "control_step_us_median": step,
+        "realtime_factor": rt,
+        "solve_ivp_speedup": rt / ivp,
+        "batch_sim_s_per_s": batch,
+        "study_all_s": studies,
+        "batch_plants": n,
+        "workers": workers,
+    }
     load = os.getloadavg()[0]
-    rows = [("control step (both muscles), median", f"{step:.2f} µs", "target ≤ 10 µs"),
-            ("closed-loop sim, real-time factor (thread CPU time)", f"{rt:,.0f}×", "target ≥ 1,000×"),
-            ("  vs solve_ivp per period (same run)", f"{rt / ivp:,.0f}× faster", "target ≥ 20×"),
-            (f"Monte-Carlo batch ({n} plants × 60 s, {workers} threads)", f"{batch:,.0f} sim-s/s",
-             "target ≥ 1,000 sim-s/s"),
-            ("rehab study all (compute only)", f"{studies:.1f} s", "target < 60 s")]
+    rows = [
+        ("control step (both muscles), median", f"{step:.2f} µs", "target ≤ 10 µs"),
+        ("closed-loop sim, real-time factor (thread CPU time)", f"{rt:,.0f}×", "target ≥ 1,000×"),
+        ("  vs solve_ivp per period (same run)", f"{rt / ivp:,.0f}× faster", "target ≥ 20×"),
+        (
+            f"Monte-Carlo batch ({n} plants × 60 s, {workers} threads)",
+            f"{batch:,.0f} sim-s/s",
+            "target ≥ 1,000 sim-s/s",
+        ),
+        ("rehab study all (compute only)", f"{studies:.1f} s", "target < 60 s"),
+    ]
     for name, val, target in rows:
         print(f"{name:55s} {val:>18s}   {target}")
-    print(f"(load average at the end: {load:.1f} on {workers} cores; wall-clock figures suffer from other load)")
+    print(
+        f"(load average at the end: {load:.1f} on {workers} cores; wall-clock figures suffer from other load)"
+    )
     res["load_average"] = load
     if json_path:
         with open(json_path, "w") as f:

@@ -23,4 +23,4 @@ def kernel(fn: F) -> F:
         return fn
     import numba
 
-    return numba.njit(cache=True, nogil=True, fastmath=False)(fn)  # type: ignore[no-any-return]
+    return numba.njit(cache=True, nogil=True, fastmath=False)(fn)  # type: ignore[return-value]

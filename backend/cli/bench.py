@@ -5,13 +5,20 @@ from __future__ import annotations
 import argparse
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("bench", help="speed benchmarks: core (control_core), loop (live engine), api (REST)",
-                       description="Print benchmark figures; --json writes them to a file.")
-    p.add_argument("which", nargs="?", default="core", choices=["core", "loop", "api"], help="what to measure")
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
+    p = sub.add_parser(
+        "bench",
+        help="speed benchmarks: core (control_core), loop (live engine), api (REST)",
+        description="Print benchmark figures; --json writes them to a file.",
+    )
+    p.add_argument(
+        "which", nargs="?", default="core", choices=["core", "loop", "api"], help="what to measure"
+    )
     p.add_argument("--json", dest="json_path", default=None, help="write the figures to this JSON file")
     p.add_argument("--seconds", type=float, default=10.0, help="duration for 'loop' (default 10 s)")
-    p.add_argument("--full", action="store_true", help="core: the issue's full sizes (600 s run, 1,000 plants)")
+    p.add_argument(
+        "--full", action="store_true", help="core: the issue's full sizes (600 s run, 1,000 plants)"
+    )
     p.set_defaults(handler=run)
 
 
@@ -29,5 +36,5 @@ def run(args: argparse.Namespace) -> int:
     else:
         from backend import bench_api
 
-        bench_api.run(args.json_path)  # type: ignore[attr-defined]
+        bench_api.run(args.json_path)
     return 0

@@ -10,14 +10,19 @@ from pathlib import Path
 from typing import Any
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     from control_core.studies import STUDIES
 
-    p = sub.add_parser("study", help="run a paper study (figs. 10-15, 17) and write csv, json and png",
-                       description="Run one of the paper's studies, or 'all'. Writes DIR/NAME/timeseries.csv, "
-                                   "metrics.json and NAME.png.")
+    p = sub.add_parser(
+        "study",
+        help="run a paper study (figs. 10-15, 17) and write csv, json and png",
+        description="Run one of the paper's studies, or 'all'. Writes DIR/NAME/timeseries.csv, "
+        "metrics.json and NAME.png.",
+    )
     p.add_argument("name", choices=[*STUDIES, "all"], help="study name or 'all'")
-    p.add_argument("--out", type=Path, default=Path("out/studies"), help="output directory (default out/studies)")
+    p.add_argument(
+        "--out", type=Path, default=Path("out/studies"), help="output directory (default out/studies)"
+    )
     p.add_argument("--no-png", action="store_true", help="skip the figures")
     p.set_defaults(handler=run)
 
@@ -32,7 +37,12 @@ def write_study(result: Any, out_dir: Path, png: bool = True) -> Path:
         cols = [result.series[k] for k in keys]
         for row in zip(*cols, strict=True):
             w.writerow([f"{v:.7g}" for v in row])
-    meta = {"study": result.name, "title": result.title, "paper_figure": result.paper_figure, **result.metrics}
+    meta = {
+        "study": result.name,
+        "title": result.title,
+        "paper_figure": result.paper_figure,
+        **result.metrics,
+    }
     (d / "metrics.json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
     if png:
         _plot(result, d / f"{result.name}.png")
@@ -46,7 +56,9 @@ def _plot(result: Any, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     t = result.series["t_s"]
-    fig, axes = plt.subplots(len(result.plot), 1, figsize=(8, 2.6 * len(result.plot)), sharex=True, squeeze=False)
+    fig, axes = plt.subplots(
+        len(result.plot), 1, figsize=(8, 2.6 * len(result.plot)), sharex=True, squeeze=False
+    )
     for ax, group in zip(axes[:, 0], result.plot, strict=True):
         for name in group:
             ax.plot(t, result.series[name], label=name, lw=1.0)
@@ -68,8 +80,14 @@ def run(args: argparse.Namespace) -> int:
         t1 = time.perf_counter()
         result = STUDIES[name]()
         d = write_study(result, args.out, png=not args.no_png)
-        keys = [k for k in result.metrics if k.startswith(("rmse", "max_error", "steady_state", "lag", "overshoot"))]
-        summary = ", ".join(f"{k}={result.metrics[k]:.4g}" for k in keys if isinstance(result.metrics[k], float))
+        keys = [
+            k
+            for k in result.metrics
+            if k.startswith(("rmse", "max_error", "steady_state", "lag", "overshoot"))
+        ]
+        summary = ", ".join(
+            f"{k}={result.metrics[k]:.4g}" for k in keys if isinstance(result.metrics[k], float)
+        )
         print(f"{name:16s} {time.perf_counter() - t1:6.2f} s  {summary}  -> {d}")
     print(f"{len(names)} stud{'y' if len(names) == 1 else 'ies'} in {time.perf_counter() - t0:.1f} s")
     return 0
