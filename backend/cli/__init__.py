@@ -16,7 +16,9 @@ SUBCOMMANDS = ("study", "simulate", "identify", "bench", "serve", "demo", "devic
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="rehab", description="Antagonistic-PAM elbow rehabilitation platform")
+    parser = argparse.ArgumentParser(
+        prog="rehab", description="Antagonistic-PAM elbow rehabilitation platform"
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in SUBCOMMANDS:
         try:
