@@ -1,19 +1,21 @@
 """``rehab bench loop [--seconds S] [--json FILE]``: the live loop's timing beside a busy server.
 
-It starts ``rehab serve`` (simulated arm, 1 kHz, the 3D view on) as a child process, then, from this
-process:
+First a 10 s *platform probe*: a bare ``SCHED_FIFO`` numba loop (sleep to the deadline, spin, no work) in
+this process, the machine's own floor. Then it starts ``rehab serve`` (simulated arm, 1 kHz, the 3D view
+on, no access log) as a child process and, from this process:
 
-1. a session (a plan long enough for ``S`` seconds) runs while a load generator keeps the API busy
-   (``--rps`` target, default 600 requests/s over keep-alive connections), 5 WebSocket clients read
-   ``/api/live`` (and send the dashboard heartbeat) and one client holds the viser view open;
+1. for ``S`` seconds, sessions run while a load generator keeps the API busy (``--rps`` target, default
+   600 requests/s over keep-alive connections), 5 WebSocket clients read ``/api/live`` (sending the
+   dashboard heartbeat) and one client holds the viser view open; a safety trip is counted, re-armed and
+   a new session started, so the whole window is measured;
 2. then ``--trials`` e-stops under the same load: start a plan, wait until it runs, ``POST
    /api/engine/estop``, read back when the loop vented (``last_stop``: CLOCK_MONOTONIC, the same clock
    in both processes), re-arm.
 
 Figures (JSON keys): ``rate_hz``, ``lateness_p50_us``, ``lateness_p99_us``, ``lateness_max_us``,
-``missed_periods`` (the session's own timing summary from the engine), ``safety_trips`` during the
-session, ``stop_to_vent_ms_p99`` (HTTP request sent -> vented), ``stop_periods_max`` (loop saw the
-command -> vented, in periods), ``api_rps`` (achieved), plus the loop mode and real-time policy.
+``missed_periods`` (the loop's live statistics over the window, reset at its start), ``safety_trips``
+(with their causes), ``stop_to_vent_ms_p99`` (HTTP request sent -> vented), ``stop_periods_max`` (loop saw
+the command -> vented, in periods), ``api_rps`` (achieved), ``platform_probe``, loop mode and policy.
 """
 
 from __future__ import annotations
@@ -82,8 +84,10 @@ def run(seconds: float, json_path: str | None, *, trials: int | None = None, rps
         stderr=subprocess.STDOUT,
         env=env,
     )
+    probe = platform_probe(min(10.0, seconds))
     try:
         figures = asyncio.run(_bench(port, vport, seconds, n_trials, rps))
+        figures["platform_probe"] = probe
     finally:
         server.terminate()
         try:
@@ -97,6 +101,52 @@ def run(seconds: float, json_path: str | None, *, trials: int | None = None, rps
         with open(json_path, "w") as f:
             json.dump(figures, f, indent=2)
     return figures
+
+
+def platform_probe(seconds: float) -> dict:
+    """The machine's own floor: a bare SCHED_FIFO numba loop (sleep to the deadline, spin), no work, no load."""
+    import threading
+
+    from backend.engine.core import clock_ns, jit, sleep_until_ns
+    from backend.engine.engine import try_realtime
+
+    @jit
+    def bare(n, period_ns, spin_ns, lat, ts):  # pragma: no cover - compiled
+        t0 = clock_ns(ts)
+        for k in range(n):
+            dl = t0 + (k + 1) * period_ns
+            if dl - clock_ns(ts) > spin_ns:
+                sleep_until_ns(ts, dl - spin_ns)
+            now = clock_ns(ts)
+            while now < dl:
+                now = clock_ns(ts)
+            lat[k] = now - dl
+        return 0
+
+    n = int(seconds * 1000)
+    lat = np.zeros(n, dtype=np.int64)
+    ts = np.zeros(2, dtype=np.int64)
+    bare(10, 1_000_000, 80_000, lat[:10].copy(), ts)  # compile
+    out: dict = {}
+
+    def body() -> None:
+        out["rt"] = try_realtime()
+        bare(n, 1_000_000, 80_000, lat, ts)
+
+    t = threading.Thread(target=body, name="rehab-probe")
+    t.start()
+    t.join()
+    us = lat / 1e3
+    return {
+        "seconds": seconds,
+        "policy": out["rt"]["policy"],
+        "lateness_p50_us": float(np.percentile(us, 50)),
+        "lateness_p99_us": float(np.percentile(us, 99)),
+        "lateness_p999_us": float(np.percentile(us, 99.9)),
+        "lateness_max_us": float(us.max()),
+        "periods_over_1ms": int((us >= 1000).sum()),
+        "periods_over_3ms": int((us >= 3000).sum()),
+    }
 
 
 def _print(fig: dict) -> None:
@@ -184,7 +234,7 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         tasks.append(asyncio.create_task(viser_client()))
         await asyncio.sleep(1.0)
 
-        # -- 1. a session under load ---------------------------------------------------------------------
+        # -- 1. sessions under load for `seconds` (a trip is counted, re-armed and a new session started) ---
         cycles = int(math.ceil(seconds * 0.5)) + 1
         plan = {
             "blocks": [
@@ -200,25 +250,38 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
             ],
             "start_deg": None,
         }
-        r = await c.post("/api/engine/demo-run", json={"plan": plan, "run_id": "bench-session"})
-        if r.status_code != 202:
-            raise RuntimeError(f"demo-run refused: {r.text}")
+        trips: list[dict] = []
+        sessions: list[dict] = []
+        await c.post("/api/engine/reset-stats")
+        await asyncio.sleep(0.05)
         req0, t0 = counts["requests"], time.monotonic()
         ws0 = counts["ws_samples"]
-        await _wait_state(c, "running", 10.0)
-        await asyncio.sleep(seconds)
-        snap = (await c.get("/api/engine")).json()
+        t_end = t0 + seconds
+        while time.monotonic() < t_end:
+            r = await c.post(
+                "/api/engine/demo-run", json={"plan": plan, "run_id": f"bench-session-{len(sessions)}"}
+            )
+            if r.status_code != 202:
+                raise RuntimeError(f"demo-run refused: {r.text}")
+            await _wait_state(c, "running", 10.0, raise_=False)
+            snap = (await c.get("/api/engine")).json()
+            while time.monotonic() < t_end:
+                await asyncio.sleep(0.25)
+                s = (await c.get("/api/engine")).json()
+                if s["state"] != "running":
+                    break
+                snap = s
+            sessions.append((snap.get("timing") or {}).get("session") or {})
+            s = (await c.get("/api/engine")).json()
+            if s["state"] == "fault" or (s["state"] != "running" and time.monotonic() < t_end):
+                trips.append(s.get("trip") or {"state": s["state"]})
+            await _recover(c)
+        final_window = (await c.get("/api/engine")).json()
         t1 = time.monotonic()
         api_rps = (counts["requests"] - req0) / (t1 - t0)
         ws_rate = (counts["ws_samples"] - ws0) / (t1 - t0) / 5
-        sess = (snap["timing"] or {}).get("session") or {}
-        trips = 0 if snap["state"] == "running" else 1
-        trip = snap.get("trip")
-        await c.post("/api/engine/stop")
-        await _wait_state(c, "idle", 5.0, also=("fault",))
-        if (await c.get("/api/engine")).json()["state"] == "fault":
-            await c.post("/api/engine/rearm", json={"user": "bench"})
-            await _wait_state(c, "idle", 5.0)
+        window = final_window["timing"]
+        longest = max(sessions, key=lambda x: x.get("periods", 0)) if sessions else {}
 
         # -- 2. e-stop trials under load -------------------------------------------------------------------
         lat_ms: list[float] = []
@@ -255,7 +318,7 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
                     and ls.get("vented_ns", 0)
                 ):
                     break
-                await asyncio.sleep(0.002)
+                await asyncio.sleep(0.005)
             ls = (s or {}).get("last_stop") or {}
             if ls.get("vented_ns"):
                 lat_ms.append((ls["vented_ns"] - t_send) / 1e6)
@@ -269,13 +332,16 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         final = (await c.get("/api/engine")).json()
     loop = final.get("loop", {})
     return {
-        "rate_hz": round(sess.get("periods", 0) / max(seconds, 1e-9), 1) if sess else 0.0,
-        "lateness_p50_us": sess.get("lateness_p50_us"),
-        "lateness_p99_us": sess.get("lateness_p99_us"),
-        "lateness_max_us": sess.get("lateness_max_us"),
-        "missed_periods": sess.get("missed_periods"),
-        "safety_trips": trips,
-        "session_trip": trip,
+        # the loop over the whole window under load (every period: sessions, re-arms, hand-overs)
+        "rate_hz": round(window.get("periods", 0) / seconds, 1),
+        "lateness_p50_us": window.get("lateness_p50_us"),
+        "lateness_p99_us": window.get("lateness_p99_us"),
+        "lateness_max_us": window.get("lateness_max_us"),
+        "missed_periods": window.get("missed_periods"),
+        "safety_trips": len(trips),
+        "trips": trips[:20],
+        "sessions": len(sessions),
+        "longest_session": longest,
         "stop_to_vent_ms_p50": float(np.percentile(lat_ms, 50)) if lat_ms else None,
         "stop_to_vent_ms_p99": float(np.percentile(lat_ms, 99)) if lat_ms else None,
         "stop_to_vent_ms_max": float(np.max(lat_ms)) if lat_ms else None,
@@ -290,7 +356,6 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         "realtime_policy": loop.get("policy"),
         "realtime_reason": loop.get("reason"),
         "session_s": seconds,
-        "engine_timing_all": final.get("timing"),
     }
 
 

@@ -224,6 +224,16 @@ async def resume(request: Request) -> Any:
     return _accepted("resume", t)
 
 
+@router.post("/engine/reset-stats", status_code=202, response_model=Accepted)
+async def reset_stats(request: Request) -> Any:
+    """Restart the live timing statistics at the next period boundary (benchmarks, diagnostics)."""
+    from backend.engine.commands import ResetStats
+
+    t = time.monotonic_ns()
+    _submit(_engine(request), ResetStats())
+    return _accepted("reset_stats", t)
+
+
 @router.get("/engine/presets")
 def presets() -> dict[str, Any]:
     from control_core.trajectories import paper_trajectories

@@ -90,4 +90,11 @@ class InjectFault:
     """Test hook: raise inside the next control step (WDG-5)."""
 
 
-Command = LoadPlan | Start | Pause | Resume | Stop | EStop | Rearm | Heartbeat | SetGains | InjectFault
+@dataclass(frozen=True)
+class ResetStats:
+    """Restart the live timing statistics (benchmarks, diagnostics); session statistics are untouched."""
+
+
+Command = (
+    LoadPlan | Start | Pause | Resume | Stop | EStop | Rearm | Heartbeat | SetGains | InjectFault | ResetStats
+)

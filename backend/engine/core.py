@@ -106,6 +106,7 @@ from backend.engine.layout import (
     OP_LOAD,
     OP_PAUSE,
     OP_REARM,
+    OP_RESET_STATS,
     OP_RESUME,
     OP_SHUTDOWN,
     OP_START,
@@ -148,6 +149,7 @@ from backend.engine.layout import (
     S_PHASE,
     S_PREV_THETA,
     S_REJECTED,
+    S_RESET_REQ,
     S_SESS_K0,
     S_SESS_MAX_LAT,
     S_SESS_MISSES,
@@ -375,6 +377,9 @@ def _apply(
     elif op == OP_INJECT_FAULT:
         S[S_INJECT] = 1.0
         return ACT_NONE
+    elif op == OP_RESET_STATS:  # the live timing figures restart (benchmarks); session figures untouched
+        S[S_RESET_REQ] = 1.0
+        return ACT_NONE
     elif op == OP_SHUTDOWN:
         act = ACT_SHUTDOWN
         if state == RUNNING or state == PAUSED or state == ARMED:
@@ -594,6 +599,11 @@ def end_period(
     S[S_P1C] = p1
     S[S_P2C] = p2
     # -- timing ------------------------------------------------------------------------------------
+    if S[S_RESET_REQ] != 0.0:
+        S[S_RESET_REQ] = 0.0
+        H[:] = 0
+        S[S_MAX_LAT_NS] = 0.0
+        S[S_MISSES] = 0.0
     lat_us = lateness_ns // 1000
     b_ = min(max(lat_us, 0), HIST_BINS - 1)
     H[b_] += 1

@@ -37,6 +37,7 @@ from backend.engine.commands import (
     LoadPlan,
     Pause,
     Rearm,
+    ResetStats,
     Resume,
     SetGains,
     Start,
@@ -99,6 +100,7 @@ from backend.engine.layout import (
     OP_LOAD,
     OP_PAUSE,
     OP_REARM,
+    OP_RESET_STATS,
     OP_RESUME,
     OP_SHUTDOWN,
     OP_START,
@@ -109,7 +111,6 @@ from backend.engine.layout import (
     S_GAINS_N,
     S_HB_ON,
     S_INJECT,
-    S_K,
     S_MAX_LAT_NS,
     S_MISSES,
     S_OUTCOME,
@@ -289,6 +290,8 @@ class LoopHost:
                 self._post_locked(OP_GAINS, slot)
         elif isinstance(cmd, InjectFault):
             self._post(OP_INJECT_FAULT)
+        elif isinstance(cmd, ResetStats):
+            self._post(OP_RESET_STATS)
         else:
             raise ValueError(f"unknown command {type(cmd).__name__}")
 
@@ -525,7 +528,7 @@ class LoopHost:
         H = self.HS if session else self.H
         S = self.S
         return {
-            "periods": int(S[S_SESS_N]) if session else int(S[S_K]),
+            "periods": int(S[S_SESS_N]) if session else int(H.sum()),
             "rate_hz": float(self.rate_hz),
             "lateness_p50_us": core.hist_percentile_us(H, 50.0),
             "lateness_p99_us": core.hist_percentile_us(H, 99.0),

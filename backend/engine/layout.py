@@ -32,7 +32,7 @@ OP_LOAD, OP_START, OP_PAUSE, OP_RESUME, OP_STOP, OP_ESTOP, OP_REARM, OP_HEARTBEA
     8,
     9,
 )
-OP_INJECT_FAULT, OP_SHUTDOWN = 10, 11
+OP_INJECT_FAULT, OP_SHUTDOWN, OP_RESET_STATS = 10, 11, 12
 OP_NAMES = {
     1: "load_plan",
     2: "start",
@@ -45,6 +45,7 @@ OP_NAMES = {
     9: "gains",
     10: "inject_fault",
     11: "shutdown",
+    12: "reset_stats",
 }
 MB_N = 1024
 MB_W = 6  # opcode, a0, a1, a2, a3, t_submit_ns
@@ -186,9 +187,10 @@ NL = 16
     S_INJECT,
     S_GAINS_N,
     S_STOP_SEEN_NS,
-) = range(54)
+    S_RESET_REQ,
+) = range(55)
 NS_HIST = 8  # speed estimate window (samples)
-S_SPD_BUF = 54
+S_SPD_BUF = 55
 NS = S_SPD_BUF + NS_HIST
 
 APPROACH, PLAN = 0.0, 1.0

@@ -513,3 +513,19 @@ def test_timing_statistics_live_and_per_session():
     assert t["lateness_p50_us"] == 0.0 and t["missed_periods"] == 0
     ring = host.ring_tail(0.1)
     assert np.isclose(ring["lateness_us"], 150.0).sum() == 1
+
+
+def test_reset_stats_restarts_live_timing_at_a_boundary_not_the_session_figures():
+    from backend.engine.commands import ResetStats
+
+    host, arm = make_host()
+    start_running(host)
+    host.clock._k = 0
+    host.clock.jitter_ns = {3: 500_000}
+    host.run_periods(50)
+    assert host.timing_summary(session=False)["lateness_max_us"] == pytest.approx(500.0)
+    host.submit(ResetStats())
+    host.run_periods(10)
+    live = host.timing_summary(session=False)
+    assert live["lateness_max_us"] == 0.0 and live["periods"] == 10
+    assert host.timing_summary(session=True)["lateness_max_us"] == pytest.approx(500.0)
