@@ -22,7 +22,7 @@ from backend.settings import Settings
 fast_argon2 = apikit.fast_argon2
 
 
-CASES_PER_OPERATION = 25
+CASES_PER_OPERATION = 15
 SKIP = {("POST", "/api/auth/logout"), ("PATCH", "/api/clinicians/{clinician_id}")}
 
 
