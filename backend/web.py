@@ -20,6 +20,7 @@ from starlette.staticfiles import StaticFiles
 from starlette.types import Receive, Scope, Send
 
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+LOOPBACK_NAMES = {"127.0.0.1", "localhost"}
 
 
 def content_security_policy(request: Request) -> str:
@@ -34,6 +35,8 @@ def content_security_policy(request: Request) -> str:
         names = {hostname}
         if vhost and vhost not in ("0.0.0.0", "::"):
             names.add(vhost)
+        if names & LOOPBACK_NAMES:  # the dashboard frames the view under the other loopback name
+            names |= LOOPBACK_NAMES
         frames += [f"http://{n}:{port}" for n in sorted(names)]
     return "; ".join(
         (

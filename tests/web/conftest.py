@@ -102,7 +102,8 @@ class Browser:
         default in these tests: headless Chromium renders its WebGL on the CPU (SwiftShader) in the same
         process, which would slow every other check; one test turns it on."""
         script = f"localStorage.setItem('rehab.viewer', '{'on' if on else 'off'}')"
-        self.context.add_init_script(script)
+        # init scripts run in every frame: only the dashboard's own
+        self.context.add_init_script(f"if (location.origin === {self.base!r}) {{ {script} }}")
         if self.page.url.startswith(self.base):
             self.page.evaluate(f"() => {script}")
 

@@ -131,8 +131,12 @@ def test_bench_first_paint_live_plot_and_report(browser, live_server, ids, capsy
     fig["live_3d_on"] = on
     if page.evaluate("() => document.getElementById('viewer-on').checked"):
         page.evaluate("() => document.getElementById('viewer-on').click()")  # the 3D view off
+    _live_window(page, frames=30)  # let the frame's process go first
     fig["live_3d_off"] = _live_window(page)
-    fig["session_state_after_both"] = httpx.get(f"{live_server.url}/api/engine").json()["state"]
+    e = httpx.get(f"{live_server.url}/api/engine").json()
+    fig["session_state_after_both"] = e["state"] + (
+        f" ({e['trip']['cause']}, {e['trip']['safety_id']})" if e["trip"] else ""
+    )
     httpx.post(f"{live_server.url}/api/engine/stop", json={"reason": "api"})
     expect(page.locator("#live-state")).to_have_attribute(
         "data-state", re.compile("idle|fault"), timeout=15000

@@ -388,7 +388,8 @@ def test_live_page_embeds_the_3d_view_from_the_reported_port(browser, live_serve
     b.wait_page("today")
     b.goto("#/live", "live")
     frame = page.locator("iframe#viewer")
-    expect(frame).to_have_attribute("src", f"http://127.0.0.1:{live_server.viser_port}/")
+    # another site than the dashboard's (localhost vs 127.0.0.1): Chromium renders it in its own process
+    expect(frame).to_have_attribute("src", f"http://localhost:{live_server.viser_port}/")
     expect(frame).to_have_attribute("title", re.compile("3D view"))
     expect(page.frame_locator("iframe#viewer").locator("canvas").first).to_be_attached(timeout=20000)
     b.shot("live-3d", full_page=False)

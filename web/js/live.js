@@ -166,4 +166,17 @@ class EngineLink {
 }
 
 export const link = new EngineLink();
+
+// The address of the 3D view (viser) from what GET /api/engine reports. On loopback the frame is given the
+// *other* loopback name (127.0.0.1 <-> localhost): another site than the dashboard's, so Chromium's site
+// isolation renders it in its own process, and its WebGL (on the CPU where there is no GPU) cannot hold up
+// this page's main thread: the live plot and the engine heartbeat (WDG-4).
+const LOOPBACK = new Set(['127.0.0.1', 'localhost']);
+export function viewerUrl(v) {
+  if (!v || !v.port) return null;
+  const page = location.hostname;
+  let host = v.host && !['0.0.0.0', '::'].includes(v.host) ? v.host : page;
+  if (LOOPBACK.has(host) && LOOPBACK.has(page)) host = page === 'localhost' ? '127.0.0.1' : 'localhost';
+  return `http://${host}:${v.port}/`;
+}
 export const MOVING = new Set(['running', 'paused', 'stopping']);

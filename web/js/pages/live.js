@@ -5,7 +5,7 @@
 import { call } from '../api.js';
 import { h, field, fmt, pct, toast, badge, clock, dayKey } from '../dom.js';
 import { plot, axis, series, COLORS } from '../charts.js';
-import { link, MOVING, HEARTBEAT_MS } from '../live.js';
+import { link, MOVING, HEARTBEAT_MS, viewerUrl } from '../live.js';
 import { patientsById, scheduleOfDay, patientLabel } from './common.js';
 import { refreshAlarms } from '../main.js';
 
@@ -133,8 +133,7 @@ export async function render(main, _params, ctx) {
     }
     viewerShown = true;
     if (!e.viewer || !e.viewer.port) { viewBox.textContent = 'The 3D view is off on this server (REHAB_VISER_PORT=0).'; return; }
-    const host = e.viewer.host && !['0.0.0.0', '::'].includes(e.viewer.host) ? e.viewer.host : location.hostname;
-    viewBox.replaceWith(h('iframe', { class: 'viewer', id: 'viewer', title: '3D view of the arm and both muscles (viser)', src: `http://${host}:${e.viewer.port}/` }));
+    viewBox.replaceWith(h('iframe', { class: 'viewer', id: 'viewer', title: '3D view of the arm and both muscles (viser)', src: viewerUrl(e.viewer) }));
   };
 
   // -- state, buttons ---------------------------------------------------------------------------------------

@@ -5,7 +5,7 @@ import { call, component, blockKinds, ApiError } from '../api.js';
 import { h, field, toast, debounce, fmt, clear } from '../dom.js';
 import { schemaField, showErrors, label } from '../forms.js';
 import { plot, axis, series, COLORS } from '../charts.js';
-import { link } from '../live.js';
+import { link, viewerUrl } from '../live.js';
 
 const KIND_NAMES = { convex: 'Convex (fig. 17c/d)', stepped_square: 'Stepped square (fig. 17b)', trapezoid: 'Trapezoid (fig. 17a)',
   saturated_sinusoid: 'Saturated sinusoid (fig. 13/14)', sinusoid: 'Sinusoid (fig. 10-12)', range_extension: 'Range extension (§5.2)', hold: 'Hold' };
@@ -218,8 +218,7 @@ export async function render(main, params, ctx) {
       // load the 3D view first, with the arm at rest: loading it holds this page for a moment, which must
       // not delay the heartbeat (WDG-4) of the playback
       if (e.viewer && e.viewer.port && !document.getElementById('plan-viewer-frame')) {
-        const host = e.viewer.host && !['0.0.0.0', '::'].includes(e.viewer.host) ? e.viewer.host : location.hostname;
-        const frameEl = h('iframe', { class: 'viewer', id: 'plan-viewer-frame', title: '3D view of the arm (viser)', src: `http://${host}:${e.viewer.port}/` });
+        const frameEl = h('iframe', { class: 'viewer', id: 'plan-viewer-frame', title: '3D view of the arm (viser)', src: viewerUrl(e.viewer) });
         const loaded = new Promise((res) => frameEl.addEventListener('load', res, { once: true }));
         viewerBox.replaceWith(frameEl);
         playBtn.disabled = true;
