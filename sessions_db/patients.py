@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sqlalchemy import Select, select
+from sqlalchemy import Select, bindparam, select
 from sqlalchemy.orm import Session
 
 from sessions_db import audit
@@ -43,11 +43,16 @@ def visible(actor: Clinician) -> Select[Any]:
     return q if actor.role == "admin" else q.where(Patient.clinician_id == actor.id)
 
 
+# Hot-path statements built once: building a statement and its cache key costs more than running it.
+_BY_ID = select(Patient).where(Patient.id == bindparam("pid"))
+_BY_ID_OWN = _BY_ID.where(Patient.clinician_id == bindparam("cid"))
+
+
 def get_patient(session: Session, actor: Clinician, patient_id: int, *, for_update: bool = False) -> Patient:
-    q = visible(actor).where(Patient.id == patient_id)
+    q = _BY_ID if actor.role == "admin" else _BY_ID_OWN
     if for_update and session.get_bind().dialect.name == "postgresql":
         q = q.with_for_update()
-    p = session.scalar(q)
+    p = session.scalar(q, {"pid": patient_id, "cid": actor.id})
     if p is None:
         raise NotFound("patient_id", f"patient {patient_id} not found")
     return p

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session
 
 from sessions_db import audit
@@ -67,11 +67,17 @@ def _version_snapshot(v: PlanVersion) -> dict[str, Any]:
     }
 
 
+_PLAN = select(Plan).where(Plan.id == bindparam("plid"))  # hot path: built once
+_PLAN_OWN = (
+    select(Plan)
+    .join(Patient, Plan.patient_id == Patient.id)
+    .where(Plan.id == bindparam("plid"), Patient.clinician_id == bindparam("cid"))
+)
+
+
 def get_plan(session: Session, actor: Clinician, plan_id: int) -> Plan:
-    q = select(Plan).join(Patient, Plan.patient_id == Patient.id).where(Plan.id == plan_id)
-    if actor.role != "admin":
-        q = q.where(Patient.clinician_id == actor.id)
-    plan = session.scalar(q)
+    q = _PLAN if actor.role == "admin" else _PLAN_OWN
+    plan = session.scalar(q, {"plid": plan_id, "cid": actor.id})
     if plan is None:
         raise NotFound("plan_id", f"plan {plan_id} not found")
     return plan

@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import delete, func, select, update
+from sqlalchemy import bindparam, delete, func, select, update
 from sqlalchemy.orm import Session
 
 from sessions_db import audit
@@ -34,9 +34,17 @@ SUMMARY_FIELDS = (
 )
 
 
+_RUN = select(SessionRun).where(SessionRun.id == bindparam("rid"))  # hot path: built once
+_RUN_OWN = (
+    select(SessionRun)
+    .join(Patient, SessionRun.patient_id == Patient.id)
+    .where(SessionRun.id == bindparam("rid"), Patient.clinician_id == bindparam("cid"))
+)
+
+
 def get_run(session: Session, actor: Clinician, run_id: int) -> SessionRun:
-    pids = visible(actor).with_only_columns(Patient.id)
-    run = session.scalar(select(SessionRun).where(SessionRun.id == run_id, SessionRun.patient_id.in_(pids)))
+    q = _RUN if actor.role == "admin" else _RUN_OWN
+    run = session.scalar(q, {"rid": run_id, "cid": actor.id})
     if run is None:
         raise NotFound("run_id", f"session run {run_id} not found")
     return run
