@@ -149,11 +149,10 @@ export async function render(main, _params, ctx) {
     fitY();
     const st = link.wsUp ? link.state : 'unknown';
     stateBar.dataset.state = st;
-    const s = link.latest;
-    const vent = s && st === 'fault' ? ` (p1 ${fmt(s.p1_bar, 2)}, p2 ${fmt(s.p2_bar, 2)} bar)` : '';
-    stateBar.textContent = (STATE_TEXT[st] || st) + vent;
     const e = link.engine;
-    if (st === 'fault' && e && e.trip) stateBar.textContent += ` · cause ${e.trip.cause}${e.trip.safety_id ? ` (${e.trip.safety_id})` : ''}`;
+    let text = STATE_TEXT[st] || st;
+    if (st === 'fault' && e && e.trip) text += ` · cause ${e.trip.cause}${e.trip.safety_id ? ` (${e.trip.safety_id})` : ''}`;
+    if (stateBar.textContent !== text) stateBar.textContent = text; // a live region: set only on a change
     startBtn.disabled = !['idle', 'armed'].includes(st) || !schedSel.value;
     pauseBtn.disabled = st !== 'running';
     resumeBtn.disabled = st !== 'paused';

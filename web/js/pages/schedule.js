@@ -104,15 +104,15 @@ export async function render(main, _params, ctx) {
     for (const s of sessions) { const a = new Date(s.starts_at); const b = new Date(s.ends_at); h0 = Math.min(h0, a.getHours()); h1 = Math.max(h1, b.getHours() + 1); }
     h1 = Math.min(24, h1);
     const height = (h1 - h0) * PX_PER_H;
-    const grid = h('div', { class: 'cal', role: 'grid', 'aria-label': state.view === 'week' ? `Week of ${days[0]} on ${state.station}` : `${state.day}, all stations` });
+    const grid = h('div', { class: 'cal', role: 'region', 'aria-label': state.view === 'week' ? `Week of ${days[0]} on ${state.station}` : `${state.day}, all stations` });
     grid.style.gridTemplateColumns = `56px repeat(${cols.length}, minmax(0, 1fr))`;
-    grid.append(h('div', { class: 'colhead' }, ''), ...cols.map((c) => h('div', { class: 'colhead', role: 'columnheader' }, c.title)));
+    grid.append(h('div', { class: 'colhead' }, ''), ...cols.map((c) => h('div', { class: 'colhead' }, c.title)));
     const hours = h('div', { class: 'hours' });
     hours.style.height = `${height}px`;
     for (let hr = h0; hr < h1; hr++) { const e = h('div', { class: 'hour' }, `${String(hr).padStart(2, '0')}:00`); e.style.top = `${(hr - h0) * PX_PER_H}px`; hours.append(e); }
     grid.append(hours);
     for (const c of cols) {
-      const col = h('div', { class: 'col', role: 'gridcell' });
+      const col = h('div', { class: 'col', role: 'group', 'aria-label': c.title });
       col.style.height = `${height}px`;
       for (let hr = h0; hr < h1; hr++) { const e = h('div', { class: 'hour' }); e.style.top = `${(hr - h0) * PX_PER_H}px`; col.append(e); }
       for (const s of c.items) {
