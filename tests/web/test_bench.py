@@ -161,12 +161,15 @@ def test_bench_first_paint_live_plot_and_report(browser, live_server, ids, capsy
     fig["report_200_sessions_fresh_load_max_ms"] = max(r["load"] for r in reports)
     fig["report_200_sessions_route_ms"] = statistics.median(r["route"] for r in reports)
     fig["server_startup_s"] = round(live_server.startup_s, 1)
+    fig["load_average_1_5_15"] = [round(x, 2) for x in os.getloadavg()]
+    fig["cpus"] = os.cpu_count()
 
     out = webkit.ARTIFACTS / "web-bench.json"
     out.write_text(json.dumps(fig, indent=1))
     off, on = fig["live_3d_off"], fig["live_3d_on"]
     with capsys.disabled():
         print("\n== dashboard benchmark (headless Chromium, --disable-gpu, loopback) ==")
+        print(f"machine: {fig['cpus']} CPUs, load average {fig['load_average_1_5_15']} (1, 5, 15 min)")
         print(
             f"first contentful paint (log-in page)   {fig['login_first_contentful_paint_ms']:7.0f} ms   target <= 1000"
         )
