@@ -8,7 +8,7 @@ let onUnauthorised = () => {};
 
 export async function loadSchema() {
   if (SCHEMA) return SCHEMA;
-  const r = await fetch('api-schema.json', { cache: 'no-cache' });
+  const r = await fetch('api-schema.json'); // preloaded by index.html; revalidated (Cache-Control: no-cache)
   SCHEMA = await r.json();
   return SCHEMA;
 }

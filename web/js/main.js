@@ -223,18 +223,20 @@ link.on((kind, d) => {
 
 async function boot() {
   await loadSchema();
-  try {
-    // no CSRF cookie: never logged in here (or logged out), so do not ask the server (it would answer 401)
-    if (!csrfFromCookie()) throw new ApiError(401, 'not logged in', 'GET /api/auth/me');
-    const me = await call('GET /api/auth/me', { quiet401: true });
-    ctx.user = me;
+  // who am I and which station, at once (no CSRF cookie: never logged in here, or logged out, so do not
+  // ask the server: it would answer 401)
+  const [me, health] = await Promise.allSettled([
+    csrfFromCookie() ? call('GET /api/auth/me', { quiet401: true }) : Promise.reject(new ApiError(401, 'not logged in', 'GET /api/auth/me')),
+    call('GET /api/health')]);
+  if (me.status === 'fulfilled') {
+    ctx.user = me.value;
     ctx.inactivityS = Number(sessionStorage.getItem('rehab.inactivity_s')) || 900;
     showShell();
-  } catch (e) {
-    if (!(e instanceof ApiError) || e.status !== 401) console.error(e);
+  } else {
+    if (!(me.reason instanceof ApiError) || me.reason.status !== 401) console.error(me.reason);
     ctx.user = null;
   }
-  try { ctx.station = (await call('GET /api/health')).station; } catch { ctx.station = null; }
+  ctx.station = health.status === 'fulfilled' ? health.value.station : null;
   window.addEventListener('hashchange', route);
   await route();
   ctx.firstPaint = performance.now();
