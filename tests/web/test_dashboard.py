@@ -414,3 +414,19 @@ def test_progression_proposal_edit_then_accept(browser, ids) -> None:
     page.locator("[data-proposal='2']").get_by_role("button", name="Accept proposal").click()
     expect(page.locator("[data-proposal]")).to_have_count(0)
     expect(page.locator("[data-plan]")).to_contain_text("active version 2")
+
+
+def test_log_off_after_inactivity_without_input(browser, live_server) -> None:
+    """The page's own polls would keep the server's inactivity timer alive: the page logs itself off after
+    the server's inactivity bound without keyboard or pointer input (shortened here), and says why."""
+    b, page = browser, browser.page
+    b.login()
+    b.wait_page("today")
+    cookie = {c["name"]: c["value"] for c in b.context.cookies()}["rehab_session"]
+    page.evaluate(
+        "() => { window.__rehab.ctx.inactivityS = 1; window.__rehab.ctx.lastInput = Date.now() - 5000; }"
+    )
+    b.wait_page("login")
+    expect(page.locator("#login-msg")).to_have_text("You were logged off after inactivity: log in again.")
+    r = httpx.get(f"{live_server.url}/api/auth/me", cookies={"rehab_session": cookie})
+    assert r.status_code == 401  # the server session is revoked, not only forgotten by the page
