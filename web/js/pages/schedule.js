@@ -163,14 +163,22 @@ export async function render(main, _params, ctx) {
     const body = { patient_id: s.patient_id, plan_id: s.plan_id, version: s.version, station,
       starts_at: localIso(day, time), duration_s: (new Date(s.ends_at) - new Date(s.starts_at)) / 1000 };
     try {
-      await call('POST /api/schedule/{scheduled_id}/cancel', { path: { scheduled_id: s.id } });
-      let moved;
+      let moved = null;
+      let cancelled = false;
+      // book the new slot first and cancel the old one after: nothing is lost if the new slot is refused
       try { moved = await call('POST /api/schedule', { body }); }
       catch (e) {
-        // give the old slot back
-        try { const back = await call('POST /api/schedule', { body: { ...body, station: s.station, starts_at: s.starts_at } }); state.selected = back.id; } catch { /* reported below */ }
-        throw e;
+        // the new slot overlaps this very booking (a small move): cancel it first, re-book it if refused
+        if (!(e instanceof ApiError && e.status === 409 && new RegExp(`overlaps scheduled session ${s.id}\\b`).test(e.message))) throw e;
+        await call('POST /api/schedule/{scheduled_id}/cancel', { path: { scheduled_id: s.id } });
+        cancelled = true;
+        try { moved = await call('POST /api/schedule', { body }); }
+        catch (e2) {
+          try { const back = await call('POST /api/schedule', { body: { ...body, station: s.station, starts_at: s.starts_at } }); state.selected = back.id; } catch { /* reported below */ }
+          throw e2;
+        }
       }
+      if (!cancelled) await call('POST /api/schedule/{scheduled_id}/cancel', { path: { scheduled_id: s.id } });
       state.selected = moved.id;
       state.day = day; dayIn.value = day;
       toast(`Moved to ${new Date(moved.starts_at).toLocaleString()} on ${moved.station}.`);
