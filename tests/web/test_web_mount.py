@@ -1,0 +1,51 @@
+"""backend.web: the dashboard served at ``/`` by the app (no browser, no lifespan: the engine is not needed)."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+
+with warnings.catch_warnings():  # starlette 1.x deprecates its httpx-based TestClient at import
+    warnings.filterwarnings("ignore", message="Using `httpx` with")
+    from fastapi.testclient import TestClient
+
+from backend.app import create_app
+from backend.settings import load_settings
+
+
+@pytest.fixture(scope="module")
+def client() -> TestClient:
+    app = create_app(load_settings(viser_port=0))
+    app.state.viewer = type("V", (), {"host": "127.0.0.1", "port": 8765})()
+    return TestClient(app)  # not entered: no lifespan, no engine
+
+
+def test_index_has_a_strict_csp_framing_only_the_3d_view(client: TestClient) -> None:
+    r = client.get("/", headers={"host": "127.0.0.1:8000"})
+    assert r.status_code == 200 and "<main" in r.text and 'src="js/main.js"' in r.text
+    csp = r.headers["content-security-policy"]
+    assert "default-src 'self'" in csp and "script-src 'self'" in csp and "frame-ancestors 'none'" in csp
+    assert "connect-src 'self' ws://127.0.0.1:8000" in csp
+    # the view is framed under the other loopback name too (its own process, see docs/web.md)
+    assert "http://127.0.0.1:8765" in csp and "http://localhost:8765" in csp
+    assert "unsafe-inline" not in csp and "unsafe-eval" not in csp
+    assert r.headers["cache-control"] == "no-cache" and r.headers["x-content-type-options"] == "nosniff"
+
+
+def test_static_files_are_served_and_revalidated(client: TestClient) -> None:
+    r = client.get("/js/main.js")
+    assert r.status_code == 200 and "javascript" in r.headers["content-type"]
+    assert r.headers["cache-control"] == "no-cache" and "etag" in r.headers
+    assert client.get("/vendor/uplot/uPlot.esm.js").status_code == 200
+    assert client.get("/api-schema.json").json()["operations"]
+
+
+def test_api_paths_never_fall_through_to_the_files(client: TestClient) -> None:
+    r = client.get("/api/no-such-endpoint")
+    assert r.status_code == 404 and r.json() == {"detail": "Not Found"}
+    assert client.get("/api").status_code == 404
+    assert client.get("/openapi.json").status_code == 200  # the API's own routes still answer
+    assert client.get("/no-such-file.js").status_code == 404
+    assert client.get("/../backend/app.py").status_code == 404
+    assert client.get("/%2e%2e/backend/app.py").status_code == 404
