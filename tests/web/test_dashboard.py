@@ -402,6 +402,7 @@ def test_progression_proposal_edit_then_accept(browser, ids) -> None:
     b.goto(f"#/patient/{ids['prog']}", "patient")
     proposal = page.locator("[data-proposal='2']")
     expect(proposal).to_contain_text("Progression proposal: version 2")
+    expect(proposal).to_contain_text("block 1 high_deg 14 → 16")
     b.shot("patient-proposal")
     proposal.get_by_role("link", name="Edit proposal").click()
     b.wait_page("plan")

@@ -12,7 +12,7 @@ function patientForm(patient, ctx) {
   const fields = {};
   for (const k of [...DETAIL_KEYS, ...LIMIT_KEYS]) {
     fields[k] = schemaField(comp, k, patient ? patient[k] : (k === 'affected_side' ? 'right' : undefined),
-      { required: required.has(k), hint: LIMIT_KEYS.includes(k) ? null : '' });
+      { required: required.has(k), hint: '' }); // the caps are the server's (sessions_db.limits), not the schema's plausible bounds
   }
   const formErr = h('p', { class: 'formerr', role: 'alert' });
   const save = h('button', { type: 'submit', class: 'primary' }, creating ? 'Create patient' : 'Save changes');
@@ -58,6 +58,24 @@ function blocksSummary(blocks) {
   return blocks.map((b) => b.kind.replaceAll('_', ' ')).join(' → ');
 }
 
+// What a proposal changes against the active version: "block 1 high_deg 14 → 16".
+export function blocksDiff(from, to) {
+  if (!from) return blocksSummary(to);
+  const out = [];
+  const n = Math.max(from.length, to.length);
+  for (let i = 0; i < n; i++) {
+    const a = from[i]; const b = to[i];
+    if (!a) { out.push(`block ${i + 1} added (${b.kind})`); continue; }
+    if (!b) { out.push(`block ${i + 1} removed (${a.kind})`); continue; }
+    if (a.kind !== b.kind) { out.push(`block ${i + 1}: ${a.kind} → ${b.kind}`); continue; }
+    for (const k of new Set([...Object.keys(a), ...Object.keys(b)])) {
+      const x = JSON.stringify(a[k]); const y = JSON.stringify(b[k]);
+      if (x !== y) out.push(`block ${i + 1} ${k} ${x ?? '–'} → ${y ?? '–'}`);
+    }
+  }
+  return out.length ? out.join('; ') : 'no change to the blocks';
+}
+
 function plansSection(patient, plans, ctx, rerender) {
   const sec = h('section', { class: 'panel', 'aria-labelledby': 'pt-plans' },
     h('div', { class: 'row' }, h('h2', { id: 'pt-plans' }, 'Plans'), h('span', { class: 'spacer' }),
@@ -87,7 +105,7 @@ function plansSection(patient, plans, ctx, rerender) {
         h('a', { class: 'button', href: `#/plan/${plan.id}` }, 'Edit plan')),
       proposed.map((v) => h('div', { class: 'panel proposal', 'data-proposal': v.version },
         h('b', {}, `Progression proposal: version ${v.version}`), ' ', h('span', {}, v.note || ''),
-        h('p', { class: 'muted' }, blocksSummary(v.blocks)),
+        h('p', { class: 'muted' }, blocksDiff((plan.versions.find((x) => x.status === 'active') || {}).blocks, v.blocks)),
         h('div', { class: 'row' },
           h('button', { type: 'button', class: 'primary', onclick: decide(v, true) }, 'Accept proposal'),
           h('a', { class: 'button', href: `#/plan/${plan.id}/from/${v.version}` }, 'Edit proposal'),
