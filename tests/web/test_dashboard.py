@@ -393,6 +393,19 @@ def test_live_page_embeds_the_3d_view_from_the_reported_port(browser, live_serve
     expect(frame).to_have_attribute("title", re.compile("3D view"))
     expect(page.frame_locator("iframe#viewer").locator("canvas").first).to_be_attached(timeout=20000)
     b.shot("live-3d", full_page=False)
+    # the plan editor plays a plan on the simulated arm in the 3D view (a demo run: no session recorded)
+    api = live_server.api("alice")
+    p = new_patient(api, "PLAY-01")
+    plan = new_plan(api, p["id"], webkit.SHORT_PLAN, name="playback")
+    b.goto(f"#/plan/{plan['id']}", "plan")
+    page.get_by_role("button", name="Play on the simulated arm (3D)").click()
+    expect(page.locator("iframe#plan-viewer-frame")).to_have_attribute(
+        "src", f"http://localhost:{live_server.viser_port}/"
+    )
+    assert wait_engine(live_server, ("running",), timeout_s=30)["state"] == "running"
+    e = wait_engine(live_server, ("idle", "fault"), timeout_s=40)
+    assert e["state"] == "idle", e["trip"]  # ran to its end, the page's heartbeat kept up
+    b.shot("plan-playback-3d", full_page=False)
 
 
 def test_progression_proposal_edit_then_accept(browser, ids) -> None:
