@@ -35,6 +35,7 @@ LOAD_S = 10.0
 TIMEOUT_S = 2.0  # a read slower than this counts as an error (keeps an overloaded run bounded)
 CAPACITY_S = 3.0
 CAPACITY_WORKERS = 8
+IN_FLIGHT = 32
 REPORT_SESSIONS = 200
 PASSWORD = "bench password 123"
 SERVER = (
@@ -141,35 +142,41 @@ def _db_bytes(db_file: Path) -> int:
 async def _load(
     base: str, headers: dict[str, str], urls: list[str], rate: float, seconds: float
 ) -> tuple[list[float], int, float]:
+    """Open loop at ``rate``: request i is due at start + i / rate; its latency counts from that due time
+    (so queueing in the client or the server is measured, no coordinated omission). At most IN_FLIGHT
+    requests are outstanding (httpx's pool degrades badly with thousands of queued requests)."""
     import httpx
 
     lat: list[float] = []
     errors = 0
-    limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
+    limits = httpx.Limits(max_connections=IN_FLIGHT, max_keepalive_connections=IN_FLIGHT)
+    sem = asyncio.Semaphore(IN_FLIGHT)
     async with httpx.AsyncClient(base_url=base, headers=headers, limits=limits, timeout=TIMEOUT_S) as client:
 
-        async def one(url: str) -> None:
+        async def one(url: str, due: float) -> None:
             nonlocal errors
-            t0 = time.perf_counter()
-            try:
-                r = await client.get(url)
-                if r.status_code != 200:
+            async with sem:
+                try:
+                    r = await client.get(url)
+                    if r.status_code != 200:
+                        errors += 1
+                except httpx.HTTPError:
                     errors += 1
-            except httpx.HTTPError:
-                errors += 1
-            lat.append((time.perf_counter() - t0) * 1000.0)
+            lat.append((time.perf_counter() - due) * 1000.0)
 
         for u in urls:  # warm the connections
-            await one(u)
+            await one(u, time.perf_counter())
         lat.clear()
+        errors = 0
         n = int(rate * seconds)
         tasks = []
         start = time.perf_counter()
         for i in range(n):
-            delay = start + i / rate - time.perf_counter()
+            due = start + i / rate
+            delay = due - time.perf_counter()
             if delay > 0:
                 await asyncio.sleep(delay)
-            tasks.append(asyncio.create_task(one(urls[i % len(urls)])))
+            tasks.append(asyncio.create_task(one(urls[i % len(urls)], due)))
         await asyncio.gather(*tasks)
         elapsed = time.perf_counter() - start
     return lat, errors, elapsed

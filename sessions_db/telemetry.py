@@ -10,8 +10,9 @@ A chunk holds up to 1 s of samples of every channel. Each channel is encoded on 
   lossless. Used for channels with no known unit, and for any chunk of a channel with a non-finite value
   or a value too large to quantise exactly.
 
-Layout: ``b"RT1"``, a 4-byte little-endian header length, the JSON header
-``{"n": samples, "ch": [[name, codec, q, dtype, nbytes], ...]}``, then the channel blobs in order.
+Layout: ``b"RT2"``, a 4-byte little-endian header length, the zlib-compressed JSON header
+``{"n": samples, "ch": [[name, codec, q, dtype, nbytes], ...]}``, then the channel blobs in order
+(``b"RT1"``: the same with a plain JSON header; still decoded).
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-MAGIC = b"RT1"
+MAGIC = b"RT1"  # plain JSON header
+MAGIC2 = b"RT2"  # zlib-compressed JSON header (written since the header was ~4 % of a chunk)
 ENCODING = "rt1"
 ZLEVEL = 6
 
@@ -36,7 +38,7 @@ SUFFIX_QUANTA: tuple[tuple[str, float], ...] = (
     ("_deg", 1e-3),  # deg
     ("_bar", 1e-4),  # bar (0.1 mbar)
     ("_m", 1e-6),  # m (1 um)
-    ("_us", 0.1),  # us (timing channels)
+    ("_us", 1.0),  # us (timing channels: the loop measures lateness in 1 us bins)
     ("_s", 1e-6),  # s
     ("_nm", 1e-4),  # N m
     ("_n", 1e-3),  # N
@@ -101,15 +103,16 @@ def encode_chunk(channels: Mapping[str, np.ndarray]) -> tuple[bytes, int]:
         entry, blob = _encode_channel(name, values)
         entries.append(entry)
         blobs.append(blob)
-    header = json.dumps({"n": n, "ch": entries}, separators=(",", ":")).encode()
-    return MAGIC + struct.pack("<I", len(header)) + header + b"".join(blobs), n
+    header = zlib.compress(json.dumps({"n": n, "ch": entries}, separators=(",", ":")).encode(), ZLEVEL)
+    return MAGIC2 + struct.pack("<I", len(header)) + header + b"".join(blobs), n
 
 
 def decode_chunk(data: bytes) -> dict[str, np.ndarray]:
-    if data[:3] != MAGIC:
+    if data[:3] not in (MAGIC, MAGIC2):
         raise ValueError("not an rt1 telemetry chunk")
     (hlen,) = struct.unpack("<I", data[3:7])
-    header = json.loads(data[7 : 7 + hlen])
+    raw_header = data[7 : 7 + hlen]
+    header = json.loads(zlib.decompress(raw_header) if data[:3] == MAGIC2 else raw_header)
     n = int(header["n"])
     pos = 7 + hlen
     out: dict[str, np.ndarray] = {}
