@@ -10,6 +10,7 @@ import { patientsById, scheduleOfDay, patientLabel } from './common.js';
 import { refreshAlarms } from '../main.js';
 
 const WINDOW_S = 10;
+const MAX_STREAM_HZ = 120; // the live stream carries ~50-70 samples/s (docs/engine.md); the windows take up to this
 const STATE_TEXT = {
   idle: 'Idle: vented, no session', armed: 'Armed: vented, ready for a session', running: 'Running', paused: 'Paused: holding',
   stopping: 'Stopping: venting', fault: 'FAULT: latched, both muscles vented', unknown: 'Connecting to the engine…',
@@ -221,7 +222,7 @@ export async function render(main, _params, ctx) {
     }
     if (link.n !== drawnN) {
       drawnN = link.n;
-      const n = link.window(Math.round(WINDOW_S * 50 * 1.2), ['t_s', 'theta_d_deg', 'theta_deg', 'p1_bar', 'p2_bar'], buf);
+      const n = link.window(Math.round(WINDOW_S * MAX_STREAM_HZ), ['t_s', 'theta_d_deg', 'theta_deg', 'p1_bar', 'p2_bar'], buf);
       const t = buf.t_s;
       let k = 0;
       const tEnd = t[n - 1];
@@ -247,9 +248,14 @@ export async function render(main, _params, ctx) {
       ro.theta.textContent = fmt(s.theta_deg, 2);
       ro.thetaD.textContent = fmt(s.theta_d_deg, 2);
       ro.err.textContent = s.theta_d_deg === null || s.theta_deg === null ? '–' : fmt(s.theta_d_deg - s.theta_deg, 2);
-      const n = link.window(100, ['theta_d_deg', 'theta_deg'], rmsBuf);
+      const n = link.window(2 * MAX_STREAM_HZ, ['t_s', 'theta_d_deg', 'theta_deg'], rmsBuf);
       let acc = 0; let m = 0;
-      for (let i = 0; i < n; i++) { const d = rmsBuf.theta_d_deg[i] - rmsBuf.theta_deg[i]; if (Number.isFinite(d)) { acc += d * d; m++; } }
+      const since = n ? rmsBuf.t_s[n - 1] - 2 : 0; // the last 2 s, whatever the stream's rate
+      for (let i = 0; i < n; i++) {
+        if (rmsBuf.t_s[i] < since) continue;
+        const d = rmsBuf.theta_d_deg[i] - rmsBuf.theta_deg[i];
+        if (Number.isFinite(d)) { acc += d * d; m++; }
+      }
       ro.rms.textContent = m && MOVING.has(link.state) ? fmt(Math.sqrt(acc / m), 2) : '–';
       const pmax = patient ? patient.p_max_bar : 6;
       const cmd = ((s.p1_cmd_bar || 0) + (s.p2_cmd_bar || 0)) / 2;
