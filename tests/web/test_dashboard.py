@@ -286,6 +286,11 @@ def test_estop_during_a_session_latches_vented_shows_the_alarm_then_rearm(browse
     page.get_by_role("button", name="Start").click()
     expect(page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=10000)
     webkit.wait_js(page, "() => window.__rehab.liveStats.drawn > 30")
+    page.get_by_role("button", name="Pause").click()
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "paused", timeout=5000)
+    expect(page.get_by_role("button", name="Pause")).to_be_disabled()
+    page.get_by_role("button", name="Resume").click()
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=5000)
     page.keyboard.press("Escape")  # the E-STOP shortcut
     state = page.locator("#live-state")
     expect(state).to_have_attribute("data-state", "fault", timeout=5000)
