@@ -19,6 +19,7 @@ demo: $(STAMP) ## set up and run the demo
 	$(BIN)/rehab demo
 
 test: $(STAMP) ## set up and run the whole suite
+	$(BIN)/python -m backend.warmup
 	$(BIN)/pytest
 
 lint: $(STAMP) ## ruff + mypy

@@ -3,17 +3,52 @@
 Kernels are ``numba.njit(cache=True, nogil=True)`` so the live loop can run them beside a web server
 without holding the GIL. ``REHAB_NO_JIT=1`` runs the same code as plain Python (the reference path used
 to test the compiled one, and a debugging aid).
+
+numba keys its on-disk cache by the source file of each function only, so a kernel that calls kernels
+or freezes constants from other modules (``simulate`` calls ``plant`` and ``controllers``) would keep
+running old code after those change. Before the first kernel is defined we hash every control_core
+source and drop control_core's cache files when the hash moved.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
+import pathlib
 from collections.abc import Callable
 from typing import Any, TypeVar
 
 F = TypeVar("F", bound=Callable[..., Any])
 
 JIT_ENABLED = os.environ.get("REHAB_NO_JIT", "") not in ("1", "true", "yes")
+_PACKAGE = pathlib.Path(__file__).resolve().parent
+_checked = False
+
+
+def _drop_stale_caches() -> None:
+    """Remove control_core's numba cache files if any control_core source changed since they were made."""
+    global _checked
+    if _checked:
+        return
+    _checked = True
+    sources = sorted(_PACKAGE.glob("*.py")) + sorted(_PACKAGE.glob("controllers/*.py"))
+    digest = hashlib.sha256(b"".join(p.read_bytes() for p in sources)).hexdigest()
+    stamp = _PACKAGE / "__pycache__" / "numba-sources.sha256"
+    try:
+        if stamp.exists() and stamp.read_text() == digest:
+            return
+        for pattern in (
+            "__pycache__/*.nbi",
+            "__pycache__/*.nbc",
+            "controllers/__pycache__/*.nbi",
+            "controllers/__pycache__/*.nbc",
+        ):
+            for f in _PACKAGE.glob(pattern):
+                f.unlink(missing_ok=True)
+        stamp.parent.mkdir(exist_ok=True)
+        stamp.write_text(digest)
+    except OSError:  # a read-only install: numba then compiles in memory, which is only slower
+        pass
 
 
 def kernel(fn: F) -> F:
@@ -23,4 +58,5 @@ def kernel(fn: F) -> F:
         return fn
     import numba
 
+    _drop_stale_caches()
     return numba.njit(cache=True, nogil=True, fastmath=False)(fn)  # type: ignore[return-value]
