@@ -3,8 +3,11 @@
 numba's on-disk cache is keyed by the source file of the cached function only: a kernel that calls a
 kernel in another module (``rtloop.run_sim`` calls ``core`` and ``control_core``), or freezes another
 module's constants (``core`` and ``layout``), keeps running the *old* code after that module changes.
-Before the first compiled call we hash every source the loop kernels depend on and drop the engine's cache
-files when the hash moved.
+Before the first compiled call we hash every source the loop kernels depend on and, when the hash moved,
+drop the numba cache files of the engine *and* of ``control_core`` (a cached ``control_core`` kernel is
+exposed the same way: ``joint.py``'s kernels freeze ``cmac.py``'s layout constants). Seen in practice: a
+``control_core`` change left the compiled loop computing with a stale packed-parameter layout while the
+Python path was right. The price is one recompile (~30-60 s) after a ``control_core`` change.
 """
 
 from __future__ import annotations
@@ -28,6 +31,19 @@ def _sources() -> list[pathlib.Path]:
     return files
 
 
+def _cache_dirs() -> list[pathlib.Path]:
+    here = pathlib.Path(__file__).resolve().parent
+    dirs = [here / "__pycache__"]
+    try:
+        import control_core
+
+        cc = pathlib.Path(control_core.__file__).resolve().parent
+        dirs += [cc / "__pycache__", cc / "controllers" / "__pycache__"]
+    except Exception:  # pragma: no cover
+        pass
+    return dirs
+
+
 def ensure_fresh() -> None:
     global _DONE
     if _DONE:
@@ -48,9 +64,10 @@ def ensure_fresh() -> None:
         if stamp.exists() and stamp.read_text() == digest:
             return
         cache.mkdir(exist_ok=True)
-        for pattern in ("core.*.nbi", "core.*.nbc", "rtloop.*.nbi", "rtloop.*.nbc"):
-            for p in cache.glob(pattern):
-                p.unlink(missing_ok=True)
+        for d in _cache_dirs():
+            for pattern in ("*.nbi", "*.nbc"):
+                for p in d.glob(pattern):
+                    p.unlink(missing_ok=True)
         stamp.write_text(digest)
     except OSError:  # read-only install: numba then falls back to compiling in memory
         pass
