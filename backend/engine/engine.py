@@ -50,6 +50,31 @@ RT_PRIORITY = 80
 PY_DRIVER_SWITCH_INTERVAL_S = 2e-4
 
 
+def kernel_self_test(rate_hz: int = 1000) -> str | None:
+    """Run a short plan through the compiled and the Python driver (same period code, virtual clock): they
+    must agree to the last bit. Guards against stale compiled code (numba caches) reaching the valves.
+    Returns None when they agree, else what differs."""
+    import numpy as np
+
+    from backend.engine.offline import run_plan_offline
+    from backend.engine.types import PatientLimits
+    from control_core.trajectories import Hold, Sequence
+
+    seq = Sequence([Hold(angle_deg=5.0, duration_s=0.2, speed_limit_deg_s=60.0)])
+    limits = PatientLimits(-10.0, 60.0, 200.0, 6.0, 45.0)
+    try:
+        runs = [
+            run_plan_offline("self-test", seq, limits, rate_hz=rate_hz, compiled=c) for c in (True, False)
+        ]
+    except Exception as exc:  # noqa: BLE001 - reported, and the compiled path is not used
+        return f"self-test raised {exc!r}"
+    for name in ("theta_deg", "p1_cmd_bar", "p2_cmd_bar", "flags"):
+        a, b = (np.concatenate([c.channels[name] for c in r.chunks]) for r in runs)
+        if a.shape != b.shape or not np.allclose(a, b, atol=1e-9, equal_nan=True):
+            return f"compiled and Python drivers disagree on {name}"
+    return None
+
+
 def try_realtime(priority: int = RT_PRIORITY) -> dict[str, Any]:
     """Put the calling thread on SCHED_FIFO; on refusal keep SCHED_OTHER and say why."""
     try:
@@ -145,8 +170,18 @@ class Engine:
         try:
             arm = self.arm_factory()
             self.arm_name = getattr(arm, "name", type(arm).__name__)
+            compiled = None
+            self_test = None
+            if getattr(arm, "supports_compiled_loop", False):
+                self_test = kernel_self_test(self.rate_hz)
+                if (
+                    self_test is not None
+                ):  # never drive an arm with a compiled loop that disagrees with itself
+                    log.error("compiled loop self-test failed, using the Python driver: %s", self_test)
+                    compiled = False
             self.host = LoopHost(
                 arm,
+                compiled=compiled,
                 rate_hz=self.rate_hz,
                 clock=RealClock(),
                 controller_factory=self.controller_factory,
@@ -175,6 +210,7 @@ class Engine:
                 "reason": "disabled by REHAB_REALTIME_PRIORITY=false",
             }
         self.realtime["loop_mode"] = self.host.loop_mode
+        self.realtime["self_test"] = "passed" if self_test is None else self_test
         if not self.host.compiled:
             # the Python driver needs the GIL every period: ask other threads to hand it over sooner
             sys.setswitchinterval(min(sys.getswitchinterval(), PY_DRIVER_SWITCH_INTERVAL_S))

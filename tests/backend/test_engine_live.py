@@ -87,6 +87,7 @@ def test_FLT_1_server_comes_up_vented_and_idle_and_reports_loop_and_viewer(clien
     assert s["state"] == "idle" and s["arm"] == "sim" and s["rate_hz"] == 1000
     assert s["last_sample"]["p1_cmd_bar"] == 0.0 and s["last_sample"]["flags"] & 1  # vented
     assert s["loop"]["loop_mode"] == "compiled-nogil" and s["loop"]["policy"] in ("SCHED_FIFO", "SCHED_OTHER")
+    assert s["loop"]["self_test"] == "passed"
     assert (s["loop"]["reason"] is None) == s["loop"]["realtime"]
     assert s["viewer"]["host"] == "127.0.0.1" and s["viewer"]["port"] > 0
 
@@ -296,3 +297,18 @@ def test_rehab_serve_help_runs():
         timeout=60,
     )
     assert out.returncode == 0 and "--viser-port" in out.stdout
+
+
+def test_a_failed_compiled_self_test_falls_back_to_the_python_driver(monkeypatch):
+    import backend.engine.engine as engine_mod
+    from backend.app import make_arm_factory
+
+    monkeypatch.setattr(
+        engine_mod, "kernel_self_test", lambda rate: "compiled and Python drivers disagree on theta_deg"
+    )
+    settings = load_settings(viser_port=0)
+    eng = Engine(settings, make_arm_factory(settings), heartbeat_required=False)
+    with eng:
+        loop = eng.snapshot().loop
+        assert loop["loop_mode"] == "python" and "disagree" in loop["self_test"]
+        assert eng.snapshot().state == "idle"
