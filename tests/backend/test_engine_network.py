@@ -168,7 +168,7 @@ def test_network_arm_with_loss_duplication_and_corruption_counts_and_drops():
         assert all(math.isfinite(r.theta_deg) for r in readings if r.age_s < 1)
         assert not any(r.flags & FLAG_LINK_ERROR for r in readings)
         assert emu.dev.stats["rx_ok"] > 300
-    assert emu.dev.vented  # leaving the arm's context vented the device
+        assert wait_for(lambda: emu.dev.vented, 2.0)  # leaving the arm's context vented the device
 
 
 def test_FLT_2_many_bad_frames_in_a_row_raise_link_error():
