@@ -79,6 +79,7 @@ def run(seconds: float, json_path: str | None, *, trials: int | None = None, rps
             "--viser-port",
             str(vport),
             "--no-access-log",
+            "--no-clinical",  # the engine's own endpoints, which an engine-only app serves without logins
         ],
         stdout=log,
         stderr=subprocess.STDOUT,

@@ -29,10 +29,18 @@ class Settings(BaseSettings):
     database_url: str | None = Field(None, description="SQLAlchemy URL; default: SQLite file in data_dir")
     demo: bool = Field(False, description="Demo mode (seeded data, simulated arm)")
     heartbeat_timeout_s: float = Field(2.0, ge=0.2, le=30.0, description="Dashboard heartbeat bound (WDG-4)")
-    missed_deadline_limit: int = Field(3, ge=1, le=20, description="Consecutive missed deadlines before a trip (WDG-1)")
-    sensor_freshness_periods: int = Field(3, ge=1, le=50, description="k: no fresh sample for k*T trips (WDG-3)")
-    inactivity_logout_min: float = Field(15.0, ge=1.0, le=240.0, description="Automatic log-off after inactivity")
-    station: str = Field("station-1", pattern=r"^[A-Za-z0-9_.\-]{1,32}$", description="This server's station name")
+    missed_deadline_limit: int = Field(
+        3, ge=1, le=20, description="Consecutive missed deadlines before a trip (WDG-1)"
+    )
+    sensor_freshness_periods: int = Field(
+        3, ge=1, le=50, description="k: no fresh sample for k*T trips (WDG-3)"
+    )
+    inactivity_logout_min: float = Field(
+        15.0, ge=1.0, le=240.0, description="Automatic log-off after inactivity"
+    )
+    station: str = Field(
+        "station-1", pattern=r"^[A-Za-z0-9_.\-]{1,32}$", description="This server's station name"
+    )
     realtime_priority: bool = Field(True, description="Try SCHED_FIFO for the loop (falls back cleanly)")
 
     @field_validator("arm")

@@ -3,6 +3,12 @@ and the live stream ``WS /api/live``.
 
 Bad input answers 4xx naming the field (422), a command the engine's state does not allow answers 409,
 an engine that is not taking commands 503; never a 500.
+
+Who may command the engine: with the clinical layer, a logged-in clinician (401 otherwise; cookie
+sessions echo the CSRF token) for heartbeat, pause, resume, re-arm, demo runs and statistics. Stops and
+e-stops are never refused for want of a login — a stop is always safe and must always get through
+(STOP-1) — but they, and re-arms, are audited with whoever sent them (LOG-2). Engine-only apps
+(``clinical=False``: tests, benchmarks, ``rehab serve --no-clinical``) have no users.
 """
 
 from __future__ import annotations
@@ -17,7 +23,8 @@ from typing import Any
 from urllib.parse import urlsplit
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Depends, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -71,6 +78,42 @@ def snapshot_json(engine: Any) -> dict[str, Any]:
     return out
 
 
+async def engine_operator(request: Request) -> Any:
+    """The logged-in clinician commanding the engine (401/403 from the auth rules), or None in an
+    engine-only app."""
+    clinical = getattr(request.app.state, "clinical", None)
+    if clinical is None:
+        return None
+    from backend.auth import get_auth
+
+    return (await get_auth(request, clinical, clinical.clock())).user
+
+
+async def stop_sender(request: Request) -> Any:
+    """Like :func:`engine_operator`, but a stop is never refused: an unauthenticated stop is taken and
+    audited as such."""
+    try:
+        return await engine_operator(request)
+    except HTTPException:
+        return None
+
+
+Operator = Depends(engine_operator)
+StopSender = Depends(stop_sender)
+
+
+async def _audit(request: Request, action: str, user: Any, detail: dict[str, Any]) -> None:
+    """LOG-2, after the command is queued (the audit write never delays a stop)."""
+    if getattr(request.app.state, "clinical", None) is None:
+        return
+    from backend.api.clinical import audit_engine_command
+
+    detail = {**detail, "authenticated": user is not None}
+    await run_in_threadpool(
+        audit_engine_command, request.app, action, actor_id=getattr(user, "id", None), detail=detail
+    )
+
+
 def _submit(engine: Any, cmd: Any) -> None:
     from backend.engine import EngineBusy
 
@@ -118,7 +161,12 @@ class StopIn(BaseModel):
 
 class RearmIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    user: str = Field(..., min_length=1, max_length=128)
+    user: str | None = Field(
+        None,
+        min_length=1,
+        max_length=128,
+        description="engine-only apps: who re-arms; with the clinical layer the logged-in clinician is recorded",
+    )
 
 
 class Accepted(BaseModel):
@@ -146,7 +194,7 @@ async def get_engine(request: Request) -> dict[str, Any]:
 
 
 @router.post("/engine/estop", status_code=202, response_model=Accepted)
-async def estop(request: Request, body: EStopIn | None = None) -> Any:
+async def estop(request: Request, body: EStopIn | None = None, sender: Any = StopSender) -> Any:
     """Emergency stop (any state): vents within 2 periods of reaching the loop and latches a fault."""
     from backend.engine.commands import EStop
 
@@ -158,11 +206,12 @@ async def estop(request: Request, body: EStopIn | None = None) -> Any:
         return _err(422, "source", str(exc))
     t = time.monotonic_ns()
     _submit(engine, cmd)
+    await _audit(request, "estop", sender, {"source": source})
     return _accepted("estop", t)
 
 
 @router.post("/engine/stop", status_code=202, response_model=Accepted)
-async def stop(request: Request, body: StopIn | None = None) -> Any:
+async def stop(request: Request, body: StopIn | None = None, sender: Any = StopSender) -> Any:
     """Stop the current run (vents; the run ends as ``stopped``)."""
     from backend.engine.commands import Stop
 
@@ -173,25 +222,30 @@ async def stop(request: Request, body: StopIn | None = None) -> Any:
         return _err(422, "reason", str(exc))
     t = time.monotonic_ns()
     _submit(engine, cmd)
+    await _audit(request, "stop", sender, {"reason": cmd.reason})
     return _accepted("stop", t)
 
 
 @router.post("/engine/rearm", status_code=202, response_model=Accepted)
-async def rearm(request: Request, body: RearmIn) -> Any:
+async def rearm(request: Request, body: RearmIn | None = None, user: Any = Operator) -> Any:
     """Clear a latched fault (the arm stays vented; motion needs a new plan and a new start, STOP-3)."""
     from backend.engine.commands import Rearm
 
     engine = _engine(request)
+    who = user.username if user is not None else (body.user if body is not None else None)
+    if who is None:
+        return _err(422, "user", "say who re-arms (STOP-3: an explicit, logged clinician re-arm)")
     state = engine.snapshot().state
     if state != "fault":
         return _err(409, "state", f"the engine is {state}: only a fault is re-armed", "conflict")
     t = time.monotonic_ns()
-    _submit(engine, Rearm(body.user))
+    _submit(engine, Rearm(who))
+    await _audit(request, "rearm", user, {"user": who})
     return _accepted("rearm", t)
 
 
 @router.post("/engine/heartbeat", status_code=202, response_model=Accepted)
-async def heartbeat(request: Request) -> Any:
+async def heartbeat(request: Request, user: Any = Operator) -> Any:
     """The supervising dashboard is alive (WDG-4: a running session stops when these stop)."""
     from backend.engine.commands import Heartbeat
 
@@ -201,7 +255,7 @@ async def heartbeat(request: Request) -> Any:
 
 
 @router.post("/engine/pause", status_code=202, response_model=Accepted)
-async def pause(request: Request) -> Any:
+async def pause(request: Request, user: Any = Operator) -> Any:
     from backend.engine.commands import Pause
 
     engine = _engine(request)
@@ -213,7 +267,7 @@ async def pause(request: Request) -> Any:
 
 
 @router.post("/engine/resume", status_code=202, response_model=Accepted)
-async def resume(request: Request) -> Any:
+async def resume(request: Request, user: Any = Operator) -> Any:
     from backend.engine.commands import Resume
 
     engine = _engine(request)
@@ -225,7 +279,7 @@ async def resume(request: Request) -> Any:
 
 
 @router.post("/engine/reset-stats", status_code=202, response_model=Accepted)
-async def reset_stats(request: Request) -> Any:
+async def reset_stats(request: Request, user: Any = Operator) -> Any:
     """Restart the live timing statistics at the next period boundary (benchmarks, diagnostics)."""
     from backend.engine.commands import ResetStats
 
@@ -242,7 +296,7 @@ def presets() -> dict[str, Any]:
 
 
 @router.post("/engine/demo-run", status_code=202)
-def demo_run(request: Request, body: DemoRunIn) -> Any:
+def demo_run(request: Request, body: DemoRunIn, user: Any = Operator) -> Any:
     """Start a plan on the simulated arm (usable without the clinical API): a preset or a wire-form plan."""
     from backend.engine import PatientLimits
     from backend.engine.commands import LoadPlan, Start
@@ -307,6 +361,9 @@ async def live(ws: WebSocket) -> None:
     if engine is None:
         await ws.close(code=1013, reason="no engine")
         return
+    if not await _ws_logged_in(ws):
+        await ws.close(code=1008, reason="not logged in")
+        return
     await ws.accept()
     sub = engine.live.subscribe(maxlen=16, loop=asyncio.get_running_loop())
     receiver = asyncio.create_task(_receive(ws, engine))
@@ -322,6 +379,31 @@ async def live(ws: WebSocket) -> None:
         receiver.cancel()
         with contextlib.suppress(BaseException):
             await receiver
+
+
+class _Handshake:
+    """The parts of a WebSocket handshake the auth rules read (a GET: no CSRF token is due)."""
+
+    method = "GET"
+
+    def __init__(self, ws: WebSocket) -> None:
+        self.headers = ws.headers
+        self.cookies = ws.cookies
+
+
+async def _ws_logged_in(ws: WebSocket) -> bool:
+    """With the clinical layer the live stream (patient data, and the heartbeat that keeps a session
+    going, WDG-4) needs a logged-in clinician: the browser sends its session cookie on the handshake."""
+    clinical = getattr(ws.app.state, "clinical", None)
+    if clinical is None:
+        return True
+    from backend.auth import get_auth
+
+    try:
+        await get_auth(_Handshake(ws), clinical, clinical.clock())  # type: ignore[arg-type]
+    except HTTPException:
+        return False
+    return True
 
 
 async def _receive(ws: WebSocket, engine: Any) -> None:

@@ -21,6 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "--rate", dest="control_rate_hz", type=int, default=None, help="control rate [Hz], 100-2000"
     )
     p.add_argument("--viser-port", type=int, default=None, help="viser port (0: no 3D view)")
+    p.add_argument(
+        "--data-dir", type=Path, default=None, help="data directory (SQLite database; default ./data)"
+    )
     p.add_argument("--no-clinical", action="store_true", help="engine endpoints only (no database)")
     p.add_argument("--no-access-log", action="store_true", help="no per-request log lines (benchmarks)")
     p.set_defaults(handler=run)
@@ -36,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
         arm=args.arm,
         control_rate_hz=args.control_rate_hz,
         viser_port=args.viser_port,
+        data_dir=args.data_dir,
     )
     import uvicorn
 

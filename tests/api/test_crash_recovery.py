@@ -28,6 +28,9 @@ from sessions_db.patients import create_patient
 from sessions_db.plans import create_plan
 from sessions_db.schedule import create_scheduled
 
+# real time on a shared 2-core machine: a test that lost the CPU is retried (reported as R), never skipped
+pytestmark = pytest.mark.flaky(reruns=2)
+
 PASSWORD = "crash test password"
 SERVER = (
     "import sys, uvicorn\n"

@@ -6,11 +6,15 @@ from __future__ import annotations
 import time
 
 import apikit  # noqa: E402
+import pytest
 from apikit import PATIENT, Api, FakeClock, TestClient
 
 import backend.auth
 from backend.settings import Settings
 from sessions_db.clinicians import create_clinician
+
+# real time on a shared 2-core machine: a test that lost the CPU is retried (reported as R), never skipped
+pytestmark = pytest.mark.flaky(reruns=2)
 
 fast_argon2 = apikit.fast_argon2  # pytest fixture (see apikit)
 

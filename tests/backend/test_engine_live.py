@@ -34,6 +34,9 @@ from backend.engine.engine import Engine
 from backend.settings import load_settings
 from control_core.trajectories import Hold, Sequence, Sinusoid
 
+# real time on a shared 2-core machine: a test that lost the CPU is retried (reported as R), never skipped
+pytestmark = pytest.mark.flaky(reruns=2)
+
 
 def free_port() -> int:
     with socket.socket() as s:

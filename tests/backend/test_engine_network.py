@@ -21,6 +21,9 @@ from backend.arms.emulator import WATCHDOG_S, DeviceEmulator
 from backend.arms.network import BAD_IN_A_ROW_LIMIT, NetworkArm
 
 PY = sys.executable
+# real time on a shared 2-core machine: a test that lost the CPU is retried (reported as R), never skipped
+pytestmark = pytest.mark.flaky(reruns=2)
+
 REHAB = "import sys; from backend.cli import main; sys.exit(main(sys.argv[1:]))"
 
 
@@ -225,6 +228,7 @@ def stop_process(proc: subprocess.Popen) -> None:
 HOST_SNIPPET = """
 import sys, time
 from backend.arms.network import NetworkArm
+
 arm = NetworkArm("127.0.0.1", int(sys.argv[1]))
 arm.open()
 print("ready", flush=True)

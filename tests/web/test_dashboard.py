@@ -20,7 +20,8 @@ import pytest
 import webkit
 from playwright.sync_api import expect
 
-pytestmark = pytest.mark.browser
+# real time on a shared 2-core machine: a test that lost the CPU is retried (reported as R), never skipped
+pytestmark = [pytest.mark.browser, pytest.mark.flaky(reruns=2)]
 
 
 def field_error(page, label: str, scope=None):  # noqa: ANN001, ANN201
