@@ -7,30 +7,12 @@ import time
 import numpy as np
 import pytest
 
+from backend.engine.layout import CHANNELS
 from sessions_db.telemetry import decode_chunk, encode_chunk, quantum_for
 
-ENGINE_CHANNELS = (
-    "t_s",
-    "state",
-    "theta_d_deg",
-    "theta_deg",
-    "x1_m",
-    "x2_m",
-    "p1_cmd_bar",
-    "p2_cmd_bar",
-    "p1_bar",
-    "p2_bar",
-    "u_cmac1_bar",
-    "u_cmac2_bar",
-    "u_pid1_bar",
-    "u_pid2_bar",
-    "flags",
-    "lateness_us",
-    "compute_us",
-    "plan_t_s",
-    "speed_deg_s",
-    "dtheta_d_deg_s",
-)
+# What the engine hands the writer: every loop channel but the session counter (backend/engine/telemetry.py),
+# taken from the engine itself so this test follows it instead of a copy.
+ENGINE_CHANNELS = tuple(name for name in CHANNELS if name != "session")
 
 
 def realistic_chunk(k: int = 0, n: int = 1000, seed: int = 0) -> dict[str, np.ndarray]:
