@@ -31,7 +31,7 @@ from control_core.controllers.joint import (
     muscle_step_k,
 )
 from control_core.errors import check_range
-from control_core.pam import active_force_k, pam_substep_k
+from control_core.pam import active_force_k, fa_k, pam_substep_k
 from control_core.plant import (
     HIST_LEN,
     PO_BIC,
@@ -233,7 +233,7 @@ def pam_closed_loop_k(
     h = dt / n_sub
     for i in range(ref.shape[0]):
         x = s[0]
-        fa = (pp[7] * x + pp[8]) * x + pp[9]
+        fa = fa_k(x, pp)
         uc, up = muscle_step_k(
             q,
             gp,
