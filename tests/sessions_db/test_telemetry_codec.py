@@ -94,3 +94,21 @@ def test_mismatched_lengths_refused() -> None:
         encode_chunk({"a_deg": np.zeros(3), "b_deg": np.zeros(4)})
     with pytest.raises(ValueError, match="rt1"):
         decode_chunk(b"nope")
+
+
+def test_commanded_pressure_stored_against_its_parts_exactly_even_when_clamped() -> None:
+    rng = np.random.default_rng(3)
+    n = 1000
+    u_cmac = 0.5 * np.sin(np.arange(n) / 100)
+    u_pid = rng.normal(0, 0.07, n)  # the PID's sample-to-sample noise on the noisy angle
+    p_cmd = np.clip(2.0 + u_cmac + u_pid, 0.0, 6.0)
+    p_cmd[300:400] = 6.0  # saturated stretch: the residual is no longer constant, still exact
+    ch = {"p1_cmd_bar": p_cmd, "u_cmac1_bar": u_cmac, "u_pid1_bar": u_pid}
+    data, _ = encode_chunk(ch)
+    back = decode_chunk(data)
+    assert list(back) == list(ch)
+    for name, x in ch.items():
+        assert np.max(np.abs(back[name] - x)) <= 0.5e-4 + 1e-12, name
+    alone, _ = encode_chunk({"p1_cmd_bar": p_cmd})  # no parts: plain deltas, the noise stored twice
+    parts, _ = encode_chunk({"u_cmac1_bar": u_cmac, "u_pid1_bar": u_pid})
+    assert len(data) - len(parts) < 0.4 * len(alone)
