@@ -3,24 +3,89 @@
 Both paths compute the metrics from the telemetry that was saved, store them with the run summary, record
 a safety event when the run was stopped by safety or aborted, and (completed runs) evaluate the plan's
 progression rule. Each caller runs this in one short write transaction.
+
+One safety trip is one safety event. The engine reports a trip that ends a run twice: the run's outcome
+(``stopped_by_safety``, or ``aborted`` by a trip while armed) carries the trip's alarm
+(``SessionOutcome.alarm``), and the same alarm goes to the alarm listeners (ALM-1). The telemetry writer
+hands both to this module with a :class:`TripEvents` ledger: whichever arrives first stores the event,
+the other finds it there and completes it instead of adding a second one. The event keeps the alarm's
+UTC time, priority, cause code, SAFETY id and message and names the run, whose ``fault_record`` and
+post-mortem telemetry (``seq = -1``) hold the loop data of the trip.
 """
 
 from __future__ import annotations
 
+import datetime as dt
 import io
 import math
+from collections import OrderedDict
 from typing import Any
 
 import numpy as np
 from sqlalchemy.orm import Session
 
-from sessions_db import runs
-from sessions_db.models import Patient, Plan, PlanVersion, SessionRun, TelemetryChunkRow, utcnow
+from sessions_db import audit, runs
+from sessions_db.models import Patient, Plan, PlanVersion, SafetyEvent, SessionRun, TelemetryChunkRow, utcnow
 from sessions_db.plans import build_sequence
 from sessions_db.session_metrics import compute
 from sessions_db.telemetry import ENCODING, encode_chunk
 
 POST_MORTEM_SEQ = -1  # the fault record's last seconds of loop data (FLT-3)
+#: Run outcomes that store a safety event (with the trip's alarm when a trip caused them).
+EVENT_STATUSES = ("stopped_by_safety", "aborted")
+
+
+class TripEvents:
+    """Which safety event holds each engine alarm, so that a trip reported both as the alarm and in the
+    run's outcome is stored once. Bounded (the newest ``maxlen`` alarms); one per telemetry writer, i.e.
+    per engine, whose alarm ids are unique (the key adds the UTC time and the code all the same)."""
+
+    def __init__(self, maxlen: int = 1024) -> None:
+        self.maxlen = maxlen
+        self._events: OrderedDict[tuple[str, str, str], int] = OrderedDict()
+
+    @staticmethod
+    def key(alarm: Any) -> tuple[str, str, str]:
+        return (
+            str(getattr(alarm, "id", "")),
+            str(getattr(alarm, "utc", "")),
+            str(getattr(alarm, "code", "")),
+        )
+
+    def get(self, alarm: Any) -> int | None:
+        return self._events.get(self.key(alarm))
+
+    def put(self, alarm: Any, event_id: int) -> None:
+        self._events[self.key(alarm)] = event_id
+        while len(self._events) > self.maxlen:
+            self._events.popitem(last=False)
+
+
+def _event_of(session: Session, trips: TripEvents | None, alarm: Any) -> SafetyEvent | None:
+    """The stored event of ``alarm`` (the ledger's entry, checked against the row: a rolled-back
+    transaction leaves an entry whose row does not exist, or whose id a later row took)."""
+    if trips is None or alarm is None:
+        return None
+    event_id = trips.get(alarm)
+    ev = session.get(SafetyEvent, event_id) if event_id is not None else None
+    if ev is None or ev.cause_code != str(alarm.code)[:64] or ev.message != _alarm_message(alarm)[:500]:
+        return None
+    return ev
+
+
+def _utc(value: Any) -> dt.datetime | None:
+    """An ISO 8601 time from the engine (``...Z`` or ``+00:00``) as an aware datetime; None if unreadable."""
+    if not value:
+        return None
+    try:
+        at = dt.datetime.fromisoformat(str(value).replace("Z", "+00:00"))
+    except ValueError:
+        return None
+    return at if at.tzinfo else at.replace(tzinfo=dt.UTC)
+
+
+def _alarm_message(alarm: Any) -> str:
+    return f"{getattr(alarm, 'safety_id', '') or ''} {getattr(alarm, 'message', '') or ''}".strip()
 
 
 def weights_to_bytes(w: Any) -> bytes | None:
@@ -72,8 +137,12 @@ def compute_and_store_metrics(session: Session, run: SessionRun) -> None:
     runs.store_metrics(session, run, blocks, summary)
 
 
-def apply_outcome(session: Session, outcome: Any, *, station: str) -> SessionRun | None:
-    """Store an engine ``SessionOutcome`` for the run it names; None if that run is unknown here."""
+def apply_outcome(
+    session: Session, outcome: Any, *, station: str, trips: TripEvents | None = None
+) -> SessionRun | None:
+    """Store an engine ``SessionOutcome`` for the run it names; None if that run is unknown here.
+
+    ``trips``: the writer's ledger of alarms already stored (the trip's alarm may have come first)."""
     try:
         run_id = int(outcome.run_id)
     except (TypeError, ValueError):
@@ -106,18 +175,8 @@ def apply_outcome(session: Session, outcome: Any, *, station: str) -> SessionRun
         )
     session.flush()
     compute_and_store_metrics(session, run)
-    if outcome.status in ("stopped_by_safety", "aborted"):
-        fd = run.fault_record or {}
-        runs.add_safety_event(
-            session,
-            station=station,
-            kind=outcome.status,
-            priority="high",
-            cause_code=str(fd.get("cause") or outcome.status),
-            message=f"{fd.get('safety_id') or ''} {fd.get('cause') or ''}".strip(),
-            run_id=run.id,
-            patient_id=run.patient_id,
-        )
+    if outcome.status in EVENT_STATUSES:
+        _store_run_event(session, run, outcome, station=station, trips=trips)
     if outcome.status == "completed":
         from sessions_db.progression import evaluate
 
@@ -125,6 +184,52 @@ def apply_outcome(session: Session, outcome: Any, *, station: str) -> SessionRun
         if plan is not None:
             evaluate(session, plan)
     return run
+
+
+def _store_run_event(
+    session: Session, run: SessionRun, outcome: Any, *, station: str, trips: TripEvents | None
+) -> SafetyEvent:
+    """The safety event of a run that ended by safety or was aborted: one per trip (module docstring)."""
+    alarm = getattr(outcome, "alarm", None)
+    fd = run.fault_record or {}
+    ev = _event_of(session, trips, alarm)
+    if ev is not None:  # the alarm came first: this is its trip; name the run and how it ended
+        old = {"kind": ev.kind, "run_id": ev.run_id}
+        ev.kind, ev.run_id, ev.patient_id = outcome.status, run.id, run.patient_id
+        audit.record(
+            session,
+            actor_id=None,
+            action=f"safety.{outcome.status}",
+            entity="safety_event",
+            entity_id=ev.id,
+            old=old,
+            new={"kind": ev.kind, "run_id": run.id},
+        )
+        return ev
+    if alarm is not None:
+        cause = str(getattr(alarm, "code", "") or fd.get("cause") or outcome.status)
+        priority = str(getattr(alarm, "priority", "") or "high")[:8]
+        message = _alarm_message(alarm)
+        at = _utc(getattr(alarm, "utc", None))
+    else:  # an outcome without an alarm: an abort (plan replaced, stopped while armed), or an older engine
+        cause = str(fd.get("cause") or outcome.status)
+        priority = "high"
+        message = f"{fd.get('safety_id') or ''} {fd.get('cause') or ''}".strip()
+        at = _utc(fd.get("utc"))
+    ev = runs.add_safety_event(
+        session,
+        station=station,
+        kind=outcome.status,
+        priority=priority,
+        cause_code=cause,
+        message=message,
+        run_id=run.id,
+        patient_id=run.patient_id,
+        at=at,
+    )
+    if trips is not None and alarm is not None:
+        trips.put(alarm, ev.id)
+    return ev
 
 
 def v_plan_id(session: Session, run: SessionRun) -> int | None:
@@ -152,10 +257,14 @@ def recover_interrupted(session: Session, station: str | None) -> list[int]:
     return ids
 
 
-def store_alarm(session: Session, alarm: Any, *, station: str) -> None:
-    """An engine ``Alarm`` (priority, UTC time, cause code, run) as a safety event (ALM-1)."""
-    import datetime as dt
+def store_alarm(
+    session: Session, alarm: Any, *, station: str, trips: TripEvents | None = None
+) -> SafetyEvent | None:
+    """An engine ``Alarm`` (priority, UTC time, cause code, run) as a safety event (ALM-1).
 
+    None when ``trips`` shows the alarm already stored, with the outcome of the run its trip ended."""
+    if _event_of(session, trips, alarm) is not None:
+        return None
     run_id = patient_id = None
     try:
         run = session.get(SessionRun, int(alarm.run_id)) if alarm.run_id is not None else None
@@ -163,19 +272,17 @@ def store_alarm(session: Session, alarm: Any, *, station: str) -> None:
         run = None
     if run is not None:
         run_id, patient_id = run.id, run.patient_id
-    try:
-        at = dt.datetime.fromisoformat(str(alarm.utc).replace("Z", "+00:00"))
-        at = at if at.tzinfo else at.replace(tzinfo=dt.UTC)
-    except ValueError:
-        at = utcnow()
-    runs.add_safety_event(
+    ev = runs.add_safety_event(
         session,
         station=station,
         kind="alarm",
         priority=str(alarm.priority)[:8],
         cause_code=str(alarm.code),
-        message=f"{alarm.safety_id} {alarm.message}".strip(),
+        message=_alarm_message(alarm),
         run_id=run_id,
         patient_id=patient_id,
-        at=at,
+        at=_utc(alarm.utc) or utcnow(),
     )
+    if trips is not None:
+        trips.put(alarm, ev.id)
+    return ev

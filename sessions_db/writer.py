@@ -21,7 +21,7 @@ from sqlalchemy import select
 from sessions_db import runs
 from sessions_db.db import Database
 from sessions_db.models import SessionRun
-from sessions_db.outcomes import apply_outcome, store_alarm
+from sessions_db.outcomes import TripEvents, apply_outcome, store_alarm
 
 log = logging.getLogger("rehab.telemetry_writer")
 
@@ -47,6 +47,7 @@ class TelemetryWriter:
         self._thread: threading.Thread | None = None
         self._seq: dict[int, int] = {}
         self._running_ids: set[int] = set()
+        self._trips = TripEvents()  # one safety event per trip (alarm and outcome, sessions_db.outcomes)
         self._idle = threading.Condition()
         self._busy = False
         self.chunks_written = 0
@@ -181,10 +182,10 @@ class TelemetryWriter:
     def _apply(self, outcome: Any) -> None:
         if not hasattr(outcome, "status"):  # an engine Alarm
             with self.db.transaction() as s:
-                store_alarm(s, outcome, station=self.station)
+                store_alarm(s, outcome, station=self.station, trips=self._trips)
             return
         with self.db.transaction() as s:
-            run = apply_outcome(s, outcome, station=self.station)
+            run = apply_outcome(s, outcome, station=self.station, trips=self._trips)
         if run is not None:
             self._running_ids.discard(run.id)
             self._seq.pop(run.id, None)

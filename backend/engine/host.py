@@ -445,10 +445,16 @@ class LoopHost:
     # ------------------------------------------------------------------ hand-overs (loop thread, vented)
     def _handle(self, act: int) -> None:
         try:
-            if act & ACT_SESSION_END:
-                self._end_session()
-            if act & ACT_FAULT:
-                self._raise_alarm()
+            alarm = None
+            if act & ACT_FAULT:  # built first: the outcome of the run this trip ended names its alarm
+                ended = self.run.run_id if act & ACT_SESSION_END and self.run is not None else None
+                alarm = self._new_alarm(ended)
+            try:
+                if act & ACT_SESSION_END:
+                    self._end_session(alarm)
+            finally:
+                if alarm is not None:
+                    self._publish_alarm(alarm)
             if act & ACT_LOAD:
                 self._install(int(self.S[S_PENDING_TOKEN]))
         except (
@@ -487,7 +493,7 @@ class LoopHost:
         S[S_STATE] = ARMED
         self.K[K_STATE] = ARMED
 
-    def _end_session(self) -> None:
+    def _end_session(self, alarm: Alarm | None = None) -> None:
         S = self.S
         run, self.run = self.run, None
         status = OUTCOME_NAMES[int(S[S_OUTCOME])]
@@ -502,23 +508,34 @@ class LoopHost:
         elif run.cmac_weights is not None:
             weights = run.cmac_weights
         record = self.fault_record() if status == "stopped_by_safety" else None
-        self._emit(run, status, timing, weights, record)
+        if status not in ("stopped_by_safety", "aborted"):
+            alarm = None  # a trip in the same period as a plain stop did not end this run
+        self._emit(run, status, timing, weights, record, alarm)
 
-    def _emit(self, run: PreparedPlan, status: str, timing: dict, weights: Any, record: Any) -> None:
+    def _emit(
+        self, run: PreparedPlan, status: str, timing: dict, weights: Any, record: Any, alarm: Any = None
+    ) -> None:
         self.events.append((utc_now(), f"run {status}", run.run_id))
         if self.on_outcome is not None:
-            self.on_outcome(SessionOutcome(run.run_id, status, timing, weights, record))
+            self.on_outcome(SessionOutcome(run.run_id, status, timing, weights, record, alarm))
 
     def _raise_alarm(self) -> None:
+        self._publish_alarm(self._new_alarm(None))
+
+    def _new_alarm(self, run_id: str | None) -> Alarm:
+        """The alarm of the latched trip; ``run_id``: the run the trip ended (else the current session's)."""
         code = int(self.S[S_TRIP])
         name = TRIP_NAMES.get(code, "unknown")
-        run_id = self.session_runs.get(int(self.S[S_SESSION])) if self.S[S_SESSION] else None
+        if run_id is None:
+            run_id = self.session_runs.get(int(self.S[S_SESSION])) if self.S[S_SESSION] else None
         msg = f"{name} (value {self.S[S_TRIP_VAL]:.4g})"
         if code == TRIP_EXCEPTION and self.last_exception:
             msg += f": {self.last_exception}"
-        alarm = Alarm(
+        return Alarm(
             next(self._alarm_ids), "high", utc_now(), name, TRIP_SAFETY_IDS.get(code, ""), run_id, msg
         )
+
+    def _publish_alarm(self, alarm: Alarm) -> None:
         self.alarms.append(alarm)
         if self.on_alarm is not None:
             self.on_alarm(alarm)

@@ -67,13 +67,19 @@ class FaultRecord:
 
 @dataclass(frozen=True)
 class SessionOutcome:
-    """How a run ended. ``status``: completed | stopped | stopped_by_safety | aborted."""
+    """How a run ended. ``status``: completed | stopped | stopped_by_safety | aborted.
+
+    ``alarm``: the alarm of the safety trip that ended the run (``stopped_by_safety``, or ``aborted`` by a
+    trip while armed), else None. The same alarm also goes to the alarm listeners: one trip, one alarm, so
+    a listener of both (the clinical data layer) can store it once.
+    """
 
     run_id: str
     status: str
     timing_summary: dict[str, float]
     cmac_weights: np.ndarray | None
     fault_record: FaultRecord | None = None
+    alarm: Alarm | None = None
 
 
 @dataclass(frozen=True)

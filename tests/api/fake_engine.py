@@ -1,8 +1,10 @@
 """A stand-in for ``backend.engine.Engine`` that honours the contract's surface (submit, snapshot, telemetry,
-session listeners) and plays a loaded plan as telemetry on demand: the run API is tested without the loop."""
+session and alarm listeners) and plays a loaded plan as telemetry on demand: the run API is tested without
+the loop."""
 
 from __future__ import annotations
 
+import itertools
 import queue
 from types import SimpleNamespace
 from typing import Any
@@ -10,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from backend.engine.commands import LoadPlan, Start, Stop
-from backend.engine.types import FaultRecord, SessionOutcome, TelemetryChunk
+from backend.engine.types import Alarm, FaultRecord, SessionOutcome, TelemetryChunk
 
 
 class FakeEngine:
@@ -18,12 +20,17 @@ class FakeEngine:
         self.telemetry: queue.Queue[TelemetryChunk] = queue.Queue(maxsize=4096)
         self.commands: list[Any] = []
         self.listeners: list[Any] = []
+        self.alarm_listeners: list[Any] = []
+        self._alarm_ids = itertools.count(1)
         self.state, self.run_id, self.plan, self.t = "idle", None, None, 0.0
         self.rate_hz = rate_hz
         self.refuse_next = False
 
     def add_session_listener(self, fn: Any) -> None:
         self.listeners.append(fn)
+
+    def add_alarm_listener(self, fn: Any) -> None:
+        self.alarm_listeners.append(fn)
 
     def snapshot(self) -> Any:
         return SimpleNamespace(
@@ -72,8 +79,29 @@ class FakeEngine:
             self.telemetry.put(TelemetryChunk(self.run_id, float(t[0]), ch))
             self.t += n / self.rate_hz
 
-    def finish(self, status: str = "completed", fault: FaultRecord | None = None) -> None:
+    def finish(
+        self, status: str = "completed", fault: FaultRecord | None = None, *, alarm_first: bool = False
+    ) -> None:
+        """End the run. A safety stop is a trip, reported as the real engine does: the trip's alarm goes to
+        the alarm listeners and the run's outcome carries it (``SessionOutcome.alarm``); the engine sends the
+        outcome first, ``alarm_first`` the other order."""
         run_id, self.state = self.run_id, ("fault" if status == "stopped_by_safety" else "idle")
-        out = SessionOutcome(run_id, status, {"p99_lateness_us": 12.0, "missed": 0.0}, np.arange(6.0), fault)
-        for fn in self.listeners:
-            fn(out)
+        alarm = None
+        if status == "stopped_by_safety":
+            cause, sid, value, utc = (
+                (fault.cause, fault.safety_id, fault.value, fault.utc)
+                if fault is not None
+                else ("estop", "STOP-1", 1.0, "2026-03-02T09:00:02.000+00:00")
+            )
+            alarm = Alarm(
+                next(self._alarm_ids), "high", utc, cause, sid, run_id, f"{cause} (value {value:.4g})"
+            )
+        out = SessionOutcome(
+            run_id, status, {"p99_lateness_us": 12.0, "missed": 0.0}, np.arange(6.0), fault, alarm
+        )
+        calls = [(fn, out) for fn in self.listeners]
+        if alarm is not None:
+            raised = [(fn, alarm) for fn in self.alarm_listeners]
+            calls = raised + calls if alarm_first else calls + raised
+        for fn, item in calls:
+            fn(item)

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from apikit import CONVEX, Api, FakeClock, make_api, new_patient, new_plan
 from fake_engine import FakeEngine
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from backend.engine.commands import LoadPlan, Start, Stop
 from backend.engine.types import FaultRecord
-from sessions_db.models import AuditLog, SessionRun
+from sessions_db.models import AuditLog, SafetyEvent, SessionRun, TelemetryChunkRow
 
 # pytest fixtures (see apikit for why they are not in a conftest.py)
 api, clock, settings, fast_argon2 = apikit.FIXTURES
@@ -161,6 +161,64 @@ def test_safety_stop_records_event_and_post_mortem(eapi: Api, engine: FakeEngine
     assert r.status_code == 200 and r.json()["acknowledged_by"] == eapi.ids["alice"]
     assert eapi.as_("alice", "POST", f"/api/events/{events[0]['id']}/ack").status_code == 409
     assert eapi.as_("bob", "POST", f"/api/events/{events[0]['id']}/ack").status_code == 404
+
+
+@pytest.mark.parametrize("alarm_first", [False, True], ids=["outcome_first", "alarm_first"])
+def test_ALM_1_one_safety_trip_stores_one_safety_event(
+    eapi: Api, engine: FakeEngine, alarm_first: bool
+) -> None:
+    """A trip reaches the clinical layer twice (the alarm, and the run's outcome carrying it): one event,
+    with the alarm's time, cause and SAFETY id, naming the run that keeps the fault record."""
+    from backend.engine.types import Alarm
+
+    p, _, sid = _scheduled(eapi)
+    run_id = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
+    engine.play(2.0)
+    fr = FaultRecord(
+        "heartbeat_lost",
+        "WDG-4",
+        2.3,
+        1.95,
+        "2026-03-02T09:00:03.250+00:00",
+        0,
+        {"t_s": np.arange(100) / 1000, "theta_deg": np.linspace(0, 5, 100)},
+    )
+    engine.finish("stopped_by_safety", fr, alarm_first=alarm_first)
+    _flush(eapi)
+    (ev,) = eapi.as_("alice", "GET", f"/api/patients/{p['id']}/events").json()
+    assert (ev["kind"], ev["cause_code"], ev["priority"], ev["run_id"]) == (
+        "stopped_by_safety",
+        "heartbeat_lost",
+        "high",
+        run_id,
+    )
+    assert (
+        ev["at"].startswith("2026-03-02T09:00:03.25") and ev["message"] == "WDG-4 heartbeat_lost (value 2.3)"
+    )
+    run = eapi.as_("alice", "GET", f"/api/runs/{run_id}").json()
+    assert run["fault_record"]["safety_id"] == "WDG-4" and run["fault_record"]["t_s"] == 1.95
+    with eapi.db.read_session() as s:
+        assert s.scalar(select(func.count()).select_from(SafetyEvent)) == 1
+        post_mortem = s.scalar(
+            select(TelemetryChunkRow.n_samples).where(
+                TelemetryChunkRow.run_id == run_id, TelemetryChunkRow.seq == -1
+            )
+        )
+        kinds = list(s.scalars(select(AuditLog.action).where(AuditLog.entity == "safety_event")))
+    assert post_mortem == 100
+    assert kinds == (
+        ["safety.alarm", "safety.stopped_by_safety"] if alarm_first else ["safety.stopped_by_safety"]
+    )
+    # a later trip (re-armed, then an e-stop while idle) is another event, even when the engine names the run
+    engine.alarm_listeners[0](
+        Alarm(7, "high", "2026-03-02T09:05:00.000+00:00", "estop", "STOP-1", str(run_id), "estop (value 1)")
+    )
+    _flush(eapi)
+    events = eapi.as_("alice", "GET", f"/api/patients/{p['id']}/events").json()
+    assert [(e["kind"], e["cause_code"]) for e in events] == [
+        ("alarm", "estop"),
+        ("stopped_by_safety", "heartbeat_lost"),
+    ]
 
 
 def test_engine_refusal_aborts_the_run_with_409(eapi: Api, engine: FakeEngine) -> None:

@@ -145,6 +145,31 @@ def test_STOP_1_estop_overrides_every_mode(where):
     assert host.state_name == "fault"
 
 
+@pytest.mark.parametrize("where", ["armed", "running"])
+def test_ALM_1_a_trip_that_ends_a_run_is_one_alarm_which_its_outcome_names(where):
+    """The clinical layer stores one safety event per trip: the outcome carries the alarm it was sent."""
+    host, arm = make_host()
+    start_running(host, ArrayPlan.hold(10.0, 0.05))  # an earlier session, completed
+    host.run_periods(400)
+    assert host.outcomes[-1].status == "completed" and host.outcomes[-1].alarm is None
+    host.submit(LoadPlan("run-2", ArrayPlan.hold(10.0, 5.0), LIMITS))
+    host.run_periods(2)
+    if where == "running":
+        host.submit(Start())
+        host.run_periods(3)
+    host.submit(EStop("test"))
+    host.run_periods(2)
+    (alarm,) = host.alarm_list
+    out = host.outcomes[-1]
+    assert (out.run_id, out.status) == ("run-2", "stopped_by_safety" if where == "running" else "aborted")
+    assert out.alarm is alarm and alarm.run_id == "run-2" and alarm.code == "estop"
+    host.submit(Rearm("dr-test"))
+    host.run_periods(2)
+    host.submit(EStop("test"))  # idle: an alarm, no run ended
+    host.run_periods(2)
+    assert len(host.alarm_list) == 2 and host.outcomes[-1] is out
+
+
 def test_STOP_1_while_latched_no_command_changes_valve_output():
     host, arm = make_host()
     start_running(host)

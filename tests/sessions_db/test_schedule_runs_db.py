@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as dt
 import queue
 import threading
+from types import SimpleNamespace
 
 import dbkit  # noqa: E402
 import numpy as np
@@ -16,7 +17,7 @@ from sessions_db import runs
 from sessions_db.db import Database
 from sessions_db.errors import Conflict, Invalid
 from sessions_db.models import BlockMetric, SafetyEvent, ScheduledSession, SessionRun
-from sessions_db.outcomes import recover_interrupted
+from sessions_db.outcomes import TripEvents, apply_outcome, recover_interrupted, store_alarm
 from sessions_db.plans import active_version, build_sequence
 from sessions_db.schedule import create_scheduled, list_scheduled
 from sessions_db.writer import TelemetryWriter
@@ -145,6 +146,43 @@ def test_writer_drains_telemetry_then_applies_the_outcome(db: Database) -> None:
         )
         tel = runs.load_telemetry(s, run_id)
     assert tel["t_s"].size == 18_000 and np.all(np.diff(tel["t_s"]) > 0)
+
+
+def test_ALM_1_a_trip_reported_as_alarm_and_outcome_is_one_event_even_after_a_rollback(db: Database) -> None:
+    ids = setup_patient(db)
+    sid = _book(db, ids, NOW + dt.timedelta(hours=1))
+    with db.transaction() as s:
+        run_id = runs.start_run(s, None, s.get(ScheduledSession, sid), now=NOW).id
+    alarm = SimpleNamespace(
+        id=3,
+        priority="high",
+        utc="2026-03-02T09:00:01.500+00:00",
+        code="sensor_stale",
+        safety_id="WDG-3",
+        run_id=str(run_id),
+        message="sensor_stale (value 4)",
+    )
+    trips = TripEvents()
+    with pytest.raises(RuntimeError), db.transaction() as s:  # stored, then rolled back: not stored
+        assert store_alarm(s, alarm, station="st-1", trips=trips) is not None
+        raise RuntimeError("the writer's transaction failed")
+    with db.transaction() as s:
+        assert store_alarm(s, alarm, station="st-1", trips=trips) is not None
+    with db.transaction() as s:
+        assert store_alarm(s, alarm, station="st-1", trips=trips) is None  # the same alarm again
+    outcome = _Outcome(str(run_id), "stopped_by_safety")
+    outcome.alarm = alarm  # type: ignore[attr-defined]
+    with db.transaction() as s:
+        apply_outcome(s, outcome, station="st-1", trips=trips)
+    with db.read_session() as s:
+        rows = s.execute(
+            select(SafetyEvent.kind, SafetyEvent.run_id, SafetyEvent.cause_code, SafetyEvent.message)
+        ).all()
+        at = s.scalar(select(SafetyEvent.at))
+    assert [tuple(r) for r in rows] == [
+        ("stopped_by_safety", run_id, "sensor_stale", "WDG-3 sensor_stale (value 4)")
+    ]
+    assert at == dt.datetime(2026, 3, 2, 9, 0, 1, 500_000, tzinfo=dt.UTC)
 
 
 def test_recover_interrupted_computes_metrics_from_saved_telemetry(db: Database) -> None:
