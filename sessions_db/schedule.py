@@ -1,19 +1,28 @@
-"""Scheduled sessions: a time slot on a station for a patient and a plan version; overlaps are refused."""
+"""Scheduled sessions: a time slot on a station for a patient and a plan version; overlaps are refused.
+
+Which booked sessions hold their slot (docs/data.md, "Schedule: which sessions hold their slot"): one not
+started yet (``scheduled``), one whose run is running, and one whose run ``completed`` (the session took
+place: the slot stays in the record as used). A ``cancelled`` session, and one whose run ended without
+the session taking place (``aborted``, ``stopped``, ``stopped_by_safety``, ``interrupted``), free the slot
+for a re-booking; the session and its run stay as they are, for the record.
+"""
 
 from __future__ import annotations
 
 import datetime as dt
 import zlib
+from typing import Any
 
-from sqlalchemy import or_, select, text
+from sqlalchemy import and_, exists, or_, select, text
 from sqlalchemy.orm import Session
 
 from sessions_db import audit
 from sessions_db.errors import Conflict, Invalid, NotFound
-from sessions_db.models import Clinician, Patient, PlanVersion, ScheduledSession, utcnow
+from sessions_db.models import Clinician, Patient, PlanVersion, ScheduledSession, SessionRun, utcnow
 from sessions_db.patients import visible
 
-ACTIVE = ("scheduled", "started")
+#: Run outcomes of a session that did not take place: its slot is free for a re-booking.
+SLOT_FREEING_RUN_STATUSES = ("aborted", "stopped", "stopped_by_safety", "interrupted")
 MAX_AHEAD = dt.timedelta(days=2 * 365)
 MAX_DURATION_S = 4 * 3600.0
 
@@ -27,6 +36,30 @@ def _snapshot(s: ScheduledSession) -> dict[str, object]:
         "ends_at": s.ends_at,
         "status": s.status,
     }
+
+
+def holds_slot() -> Any:
+    """SQL condition: this scheduled session still holds its slot (module docstring)."""
+    ended_unfinished = exists().where(
+        SessionRun.scheduled_session_id == ScheduledSession.id,
+        SessionRun.status.in_(SLOT_FREEING_RUN_STATUSES),
+    )
+    return or_(
+        ScheduledSession.status == "scheduled",
+        and_(ScheduledSession.status == "started", ~ended_unfinished),
+    )
+
+
+def _slot_state(session: Session, s: ScheduledSession) -> str:
+    """How a slot-holding session holds it, for the 409 message: booked, running or completed."""
+    if s.status != "started":
+        return "booked"
+    status = session.scalar(
+        select(SessionRun.status)
+        .where(SessionRun.scheduled_session_id == s.id)
+        .order_by(SessionRun.id.desc())
+    )
+    return {"running": "running now", "completed": "completed"}.get(str(status), "started")
 
 
 def get_scheduled(session: Session, actor: Clinician, scheduled_id: int) -> ScheduledSession:
@@ -75,19 +108,23 @@ def create_scheduled(
     clash = session.scalar(
         select(ScheduledSession)
         .where(
-            ScheduledSession.status.in_(ACTIVE),
+            holds_slot(),
             or_(ScheduledSession.station == station, ScheduledSession.patient_id == patient.id),
             ScheduledSession.starts_at < ends_at,
             ScheduledSession.ends_at > starts_at,
         )
+        .order_by(ScheduledSession.starts_at, ScheduledSession.id)
         .limit(1)
     )
     if clash is not None:
         what = "station" if clash.station == station else "patient_id"
+        state = _slot_state(session, clash)
+        hint = " (a completed session keeps its slot)" if state == "completed" else ""
         raise Conflict(
             what,
             f"overlaps scheduled session {clash.id} ({clash.starts_at.isoformat()} - "
-            f"{clash.ends_at.isoformat()}) on the same {'station' if what == 'station' else 'patient'}",
+            f"{clash.ends_at.isoformat()}, {state}) on the same "
+            f"{'station' if what == 'station' else 'patient'}{hint}",
         )
     s = ScheduledSession(
         patient_id=patient.id,

@@ -5,6 +5,9 @@ from __future__ import annotations
 import apikit  # noqa: E402
 from apikit import Api, new_patient, new_plan
 
+from sessions_db import runs
+from sessions_db.models import ScheduledSession
+
 # pytest fixtures (see apikit for why they are not in a conftest.py)
 api, clock, settings, fast_argon2 = apikit.FIXTURES
 
@@ -40,6 +43,31 @@ def test_cancelled_slot_can_be_rebooked(api: Api) -> None:
     assert api.as_("alice", "POST", f"/api/schedule/{sid}/cancel").json()["status"] == "cancelled"
     assert api.as_("alice", "POST", f"/api/schedule/{sid}/cancel").status_code == 409
     assert _book(api, p["id"], plan["id"], "2026-03-02T09:00:00Z").status_code == 201
+
+
+def _ran(api: Api, sid: int, status: str) -> None:
+    """The booked session was started and its run ended as ``status`` (the run API is tested elsewhere)."""
+    with api.db.transaction() as s:
+        run = runs.start_run(s, None, s.get(ScheduledSession, sid), now=api.clock())
+        runs.finish_run(s, run, status=status)
+
+
+def test_aborted_session_frees_its_slot_for_a_redo_a_completed_one_keeps_it(api: Api) -> None:
+    p1, p2 = new_patient(api, suffix="a"), new_patient(api, suffix="b")
+    plan1, plan2 = new_plan(api, p1["id"]), new_plan(api, p2["id"])
+    aborted = _book(api, p1["id"], plan1["id"], "2026-03-02T09:00:00Z", duration_s=600).json()["id"]
+    _ran(api, aborted, "aborted")
+    redo = _book(api, p1["id"], plan1["id"], "2026-03-02T09:00:00Z", duration_s=600)
+    assert redo.status_code == 201, redo.text
+    assert api.as_("alice", "GET", f"/api/schedule/{aborted}").json()["status"] == "started"
+    done = _book(api, p2["id"], plan2["id"], "2026-03-02T10:00:00Z", duration_s=600).json()["id"]
+    _ran(api, done, "completed")
+    r = _book(api, p1["id"], plan1["id"], "2026-03-02T10:05:00Z")
+    assert r.status_code == 409 and r.json()["detail"][0]["loc"][-1] == "station"
+    msg = r.json()["detail"][0]["msg"]
+    assert f"overlaps scheduled session {done} (" in msg and "completed" in msg and "keeps its slot" in msg
+    r = _book(api, p2["id"], plan2["id"], "2026-03-02T10:05:00Z", station="st-2")
+    assert r.status_code == 409 and r.json()["detail"][0]["loc"][-1] == "patient_id"
 
 
 def test_past_far_future_and_naive_times_refused(api: Api) -> None:

@@ -19,7 +19,7 @@ from sessions_db.errors import Conflict, Invalid
 from sessions_db.models import BlockMetric, SafetyEvent, ScheduledSession, SessionRun
 from sessions_db.outcomes import TripEvents, apply_outcome, recover_interrupted, store_alarm
 from sessions_db.plans import active_version, build_sequence
-from sessions_db.schedule import create_scheduled, list_scheduled
+from sessions_db.schedule import cancel_scheduled, create_scheduled, list_scheduled
 from sessions_db.writer import TelemetryWriter
 
 # the db / sqlite_db fixtures (see dbkit for why they are not in a conftest.py)
@@ -51,6 +51,57 @@ def test_overlaps_refused_on_both_databases(db: Database) -> None:
         c, _, _ = load(s, *a)
         assert len(list_scheduled(s, c)) == 2
         assert len(list_scheduled(s, c, patient_id=a[1])) == 1
+
+
+@pytest.mark.parametrize(
+    ("run_status", "freed"),
+    [
+        ("aborted", True),
+        ("stopped", True),
+        ("stopped_by_safety", True),
+        ("interrupted", True),
+        ("completed", False),
+        ("running", False),
+    ],
+)
+def test_a_session_whose_run_did_not_take_place_frees_its_slot(
+    db: Database, run_status: str, freed: bool
+) -> None:
+    a = setup_patient(db, code="A")
+    b = setup_patient(db, code="B")
+    at = NOW + dt.timedelta(hours=1)
+    sid = _book(db, a, at)
+    with db.transaction() as s:
+        run = runs.start_run(s, None, s.get(ScheduledSession, sid), now=NOW)
+        if run_status != "running":
+            runs.finish_run(s, run, status=run_status, ended_at=NOW + dt.timedelta(minutes=2))
+    later = at + dt.timedelta(minutes=5)  # inside the booked slot [at, at + 10 min)
+    if freed:  # the same patient again (a redo) and another patient on the station
+        again = _book(db, a, at, station="st-2")
+        _book(db, b, later)
+        with db.read_session() as s:
+            assert s.get(ScheduledSession, sid).status == "started"  # the record stays as it was
+            assert s.get(ScheduledSession, again).status == "scheduled"
+        return
+    state = "completed" if run_status == "completed" else "running now"
+    for ids, station, field in ((a, "st-2", "patient_id"), (b, "st-1", "station")):
+        with pytest.raises(Conflict) as e:
+            _book(db, ids, later, station=station)
+        assert e.value.field == field
+        assert f"overlaps scheduled session {sid} (" in str(e.value) and state in str(e.value)
+
+
+def test_a_cancelled_session_frees_its_slot(db: Database) -> None:
+    a = setup_patient(db, code="A")
+    at = NOW + dt.timedelta(hours=1)
+    sid = _book(db, a, at)
+    with pytest.raises(Conflict) as e:
+        _book(db, a, at)
+    assert "booked" in str(e.value)
+    with db.transaction() as s:
+        c, _, _ = load(s, *a)
+        cancel_scheduled(s, c, s.get(ScheduledSession, sid))
+    _book(db, a, at)
 
 
 def test_concurrent_bookings_of_one_slot_from_two_stations_one_wins(db: Database) -> None:
