@@ -27,6 +27,10 @@ from sqlalchemy.orm import Session, sessionmaker
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 SQLITE_BUSY_TIMEOUT_MS = 5000
 _PG_MIGRATION_LOCK = 0x5245_4841  # "REHA"
+# Connections kept open: enough for the requests in flight at once (the server's threadpool, the
+# writer thread). SQLAlchemy's default (5 + 10 overflow) closed and reopened an overflow connection,
+# with its four PRAGMAs, on most requests once 8 clients read at once: ~0.7 ms of CPU per request.
+POOL = {"pool_size": 16, "max_overflow": 16}
 
 
 def normalise_url(url: str) -> str:
@@ -42,10 +46,10 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
     if parsed.get_backend_name() == "sqlite":
         if parsed.database and parsed.database != ":memory:":
             Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
-        engine = create_engine(url, connect_args={"check_same_thread": False}, **kwargs)
+        engine = create_engine(url, connect_args={"check_same_thread": False}, **{**POOL, **kwargs})
         _sqlite_events(engine)
         return engine
-    return create_engine(url, pool_pre_ping=True, **kwargs)
+    return create_engine(url, pool_pre_ping=True, **{**POOL, **kwargs})
 
 
 def _sqlite_events(engine: Engine) -> None:
