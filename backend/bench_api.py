@@ -139,71 +139,109 @@ def _db_bytes(db_file: Path) -> int:
         con.close()
 
 
+class _Conn:
+    """One keep-alive HTTP/1.1 connection that sends prepared GETs and reads Content-Length bodies.
+
+    The load generator must cost far less CPU than the server it measures: on this 2-core machine httpx
+    spends ~1-2 ms of CPU per request, as much as the server, so it capped the measured capacity. This
+    client spends a few tens of µs."""
+
+    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.reader, self.writer = reader, writer
+
+    @classmethod
+    async def open(cls, host: str, port: int) -> _Conn:
+        return cls(*await asyncio.open_connection(host, port))
+
+    async def get(self, request: bytes) -> int:
+        self.writer.write(request)
+        head = await self.reader.readuntil(b"\r\n\r\n")
+        status = int(head[9:12])
+        length = 0
+        for line in head.split(b"\r\n")[1:]:
+            if line[:15].lower() == b"content-length:":
+                length = int(line[15:])
+        if length:
+            await self.reader.readexactly(length)
+        return status
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+def _requests(host: str, headers: dict[str, str], urls: list[str]) -> list[bytes]:
+    extra = "".join(f"{k}: {v}\r\n" for k, v in headers.items())
+    return [f"GET {u} HTTP/1.1\r\nHost: {host}\r\n{extra}\r\n".encode() for u in urls]
+
+
 async def _load(
-    base: str, headers: dict[str, str], urls: list[str], rate: float, seconds: float
+    host: str, port: int, headers: dict[str, str], urls: list[str], rate: float, seconds: float
 ) -> tuple[list[float], int, float]:
     """Open loop at ``rate``: request i is due at start + i / rate; its latency counts from that due time
     (so queueing in the client or the server is measured, no coordinated omission). At most IN_FLIGHT
-    requests are outstanding (httpx's pool degrades badly with thousands of queued requests)."""
-    import httpx
-
+    requests are outstanding, one per keep-alive connection; a request that waits for a connection is
+    still timed from its due time."""
+    reqs = _requests(f"{host}:{port}", headers, urls)
+    pool: asyncio.Queue[_Conn] = asyncio.Queue()
+    for _ in range(IN_FLIGHT):
+        pool.put_nowait(await _Conn.open(host, port))
     lat: list[float] = []
     errors = 0
-    limits = httpx.Limits(max_connections=IN_FLIGHT, max_keepalive_connections=IN_FLIGHT)
-    sem = asyncio.Semaphore(IN_FLIGHT)
-    async with httpx.AsyncClient(base_url=base, headers=headers, limits=limits, timeout=TIMEOUT_S) as client:
 
-        async def one(url: str, due: float) -> None:
-            nonlocal errors
-            async with sem:
-                try:
-                    r = await client.get(url)
-                    if r.status_code != 200:
-                        errors += 1
-                except httpx.HTTPError:
-                    errors += 1
-            lat.append((time.perf_counter() - due) * 1000.0)
+    async def one(req: bytes, due: float) -> None:
+        nonlocal errors
+        conn = await pool.get()
+        try:
+            if await asyncio.wait_for(conn.get(req), TIMEOUT_S) != 200:
+                errors += 1
+            pool.put_nowait(conn)
+        except (TimeoutError, OSError, asyncio.IncompleteReadError, ValueError):
+            errors += 1
+            conn.close()
+            pool.put_nowait(await _Conn.open(host, port))
+        lat.append((time.perf_counter() - due) * 1000.0)
 
-        for u in urls:  # warm the connections
-            await one(u, time.perf_counter())
-        lat.clear()
-        errors = 0
-        n = int(rate * seconds)
-        tasks = []
-        start = time.perf_counter()
-        for i in range(n):
-            due = start + i / rate
-            delay = due - time.perf_counter()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            tasks.append(asyncio.create_task(one(urls[i % len(urls)], due)))
-        await asyncio.gather(*tasks)
-        elapsed = time.perf_counter() - start
+    for r in reqs:  # warm the server's caches
+        await one(r, time.perf_counter())
+    lat.clear()
+    errors = 0
+    n = int(rate * seconds)
+    tasks = []
+    start = time.perf_counter()
+    for i in range(n):
+        due = start + i / rate
+        delay = due - time.perf_counter()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        tasks.append(asyncio.create_task(one(reqs[i % len(reqs)], due)))
+    await asyncio.gather(*tasks)
+    elapsed = time.perf_counter() - start
+    while not pool.empty():
+        pool.get_nowait().close()
     return lat, errors, elapsed
 
 
-async def _capacity(base: str, headers: dict[str, str], urls: list[str]) -> float:
+async def _capacity(host: str, port: int, headers: dict[str, str], urls: list[str]) -> float:
     """Closed loop: CAPACITY_WORKERS clients back to back for CAPACITY_S; the request rate the server sustains."""
-    import httpx
-
+    reqs = _requests(f"{host}:{port}", headers, urls)
     done = 0
-    async with httpx.AsyncClient(base_url=base, headers=headers, timeout=TIMEOUT_S) as client:
-        stop = time.perf_counter() + CAPACITY_S
+    stop = time.perf_counter() + CAPACITY_S
 
-        async def worker(k: int) -> None:
-            nonlocal done
-            i = k
+    async def worker(k: int) -> None:
+        nonlocal done
+        conn = await _Conn.open(host, port)
+        i = k
+        try:
             while time.perf_counter() < stop:
-                try:
-                    await client.get(urls[i % len(urls)])
+                if await asyncio.wait_for(conn.get(reqs[i % len(reqs)]), TIMEOUT_S) == 200:
                     done += 1
-                except httpx.HTTPError:
-                    pass
                 i += 1
+        finally:
+            conn.close()
 
-        t0 = time.perf_counter()
-        await asyncio.gather(*(worker(k) for k in range(CAPACITY_WORKERS)))
-        return done / (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    await asyncio.gather(*(worker(k) for k in range(CAPACITY_WORKERS)))
+    return done / (time.perf_counter() - t0)
 
 
 def measure() -> dict[str, Any]:
@@ -262,13 +300,13 @@ def measure() -> dict[str, Any]:
 
                     t = asyncio.create_task(beat())
                     try:
-                        return await _load(base, headers, urls, RATE, LOAD_S)
+                        return await _load("127.0.0.1", port, headers, urls, RATE, LOAD_S)
                     finally:
                         t.cancel()
 
                 lat, errors, elapsed = asyncio.run(with_heartbeat())
                 c.post("/api/engine/heartbeat")
-                capacity = asyncio.run(_capacity(base, headers, urls))
+                capacity = asyncio.run(_capacity("127.0.0.1", port, headers, urls))
                 c.post("/api/engine/heartbeat")
                 report = []
                 for _ in range(10):
