@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from typing import Annotated, Any
 
 import numpy as np
@@ -10,7 +11,9 @@ from fastapi import APIRouter, Query
 
 from backend.api.deps import SessionDep, id_path
 from backend.api.schemas import (
+    LimitsSource,
     PlanCreate,
+    PlanPreviewRequest,
     PlanPublic,
     PlanUpdate,
     PlanVersionCreate,
@@ -23,7 +26,15 @@ from backend.auth import CurrentUser
 from sessions_db import audit
 from sessions_db import plans as data
 from sessions_db.errors import Invalid
-from sessions_db.limits import ACCEL_LIMIT_DEG_S2
+from sessions_db.limits import (
+    ACCEL_LIMIT_DEG_S2,
+    MAX_PLAN_DURATION_S,
+    PRESSURE_CAP_BAR,
+    SPEED_CAP_DEG_S,
+    THETA_MAX_CAP_DEG,
+    THETA_MIN_CAP_DEG,
+    Limits,
+)
 from sessions_db.models import Patient, Plan
 from sessions_db.patients import get_patient, limits_of
 from sessions_db.progression import evaluate
@@ -141,6 +152,78 @@ def run_progression(plan_id: PlanId, user: CurrentUser, db: SessionDep) -> Progr
     return ProgressionDecision(proposed=proposed, reason=decision.reason)
 
 
+#: Without a patient an unsaved plan is checked against the device's engineering caps (LIM-4).
+ENGINEERING_CAPS = Limits(THETA_MIN_CAP_DEG, THETA_MAX_CAP_DEG, SPEED_CAP_DEG_S, PRESSURE_CAP_BAR)
+_AT_BLOCK = re.compile(r"^(?:ramp into )?block (\d+) \(\w+\): (?:(\w+)(\[\d+\])?=|peak (speed|acceleration))")
+
+
+def problem_field(problem: str) -> str | None:
+    """Where a ``Sequence.validate`` message points, as a body path: ``blocks[1].high_deg``,
+    ``blocks[0].levels_deg[2]``, ``blocks[0].speed_limit_deg_s`` (a peak speed), ``blocks[0]``."""
+    m = _AT_BLOCK.match(problem)
+    if m is None:
+        return problem.split("=", 1)[0] if re.match(r"^\w+=", problem) else None
+    block, name, index, peak = m.groups()
+    if name:
+        return f"blocks[{block}].{name}{index or ''}"
+    return f"blocks[{block}].speed_limit_deg_s" if peak == "speed" else f"blocks[{block}]"
+
+
+def preview_of(
+    blocks: list[dict[str, Any]], limits: Limits, dt_s: float, source: LimitsSource
+) -> PreviewResponse:
+    """Sample ``blocks`` (at most 20000 points) and check them against ``limits`` as storing them would.
+
+    Blocks that do not build, or a plan longer than a session may last, are refused (``Invalid``: 422
+    naming the field); a plan outside the limits is previewed with ``within_limits`` false and the first
+    problem named (``problem``, ``problem_field``)."""
+    seq = data.build_sequence(blocks)
+    if seq.duration_s > MAX_PLAN_DURATION_S:
+        raise Invalid(
+            "blocks", f"blocks: the plan lasts {seq.duration_s:.0f} s, more than {MAX_PLAN_DURATION_S:.0f} s"
+        )
+    problem = None
+    try:
+        seq.validate(limits.theta_min_deg, limits.theta_max_deg, limits.speed_limit_deg_s, ACCEL_LIMIT_DEG_S2)
+    except ValueError as exc:
+        problem = str(exc)
+    dt_s = max(dt_s, seq.duration_s / (MAX_PREVIEW_POINTS - 1))
+    dt_s = math.ceil(dt_s * 1e6) / 1e6
+    s = seq.sample(dt_s)
+    lo, hi = seq.range_deg()
+    return PreviewResponse(
+        duration_s=seq.duration_s,
+        dt_s=dt_s,
+        t_s=np.round(s.t_s, 6).tolist(),
+        theta_deg=np.round(s.theta_deg, 4).tolist(),
+        dtheta_deg_s=np.round(s.dtheta_deg_s, 4).tolist(),
+        block_index=s.block_index.tolist(),
+        range_deg=(lo, hi),
+        peak_speed_deg_s=seq.peak_speed_deg_s(),
+        within_limits=problem is None,
+        problem=problem,
+        problem_field=problem_field(problem) if problem else None,
+        patient_limits={
+            "theta_min_deg": limits.theta_min_deg,
+            "theta_max_deg": limits.theta_max_deg,
+            "speed_limit_deg_s": limits.speed_limit_deg_s,
+            "p_max_bar": limits.p_max_bar,
+        },
+        limits_source=source,
+    )
+
+
+@router.post("/preview", response_model=PreviewResponse)
+def preview_unsaved(body: PlanPreviewRequest, user: CurrentUser, db: SessionDep) -> PreviewResponse:
+    """Sampled θ_d(t) and speed of an unsaved plan body (as for ``POST /api/plans``), checked against the
+    limits of ``patient_id`` (one of the caller's patients, else 404) or, without it, the engineering caps.
+    Nothing is stored."""
+    if body.patient_id is None:
+        return preview_of(_blocks(body.blocks), ENGINEERING_CAPS, body.dt_s, "engineering_caps")
+    patient = get_patient(db, user, body.patient_id)
+    return preview_of(_blocks(body.blocks), limits_of(patient), body.dt_s, "patient")
+
+
 @router.post("/{plan_id}/preview", response_model=PreviewResponse)
 def preview(plan_id: PlanId, body: PreviewRequest, user: CurrentUser, db: SessionDep) -> PreviewResponse:
     """Sampled θ_d(t) and speed of a stored version (or of unsaved ``blocks``), checked against the patient's limits."""
@@ -156,32 +239,4 @@ def preview(plan_id: PlanId, body: PreviewRequest, user: CurrentUser, db: Sessio
         if v is None:
             raise Invalid("version", "the plan has no active version: give version or blocks")
         blocks = v.blocks
-    seq = data.build_sequence(blocks)
-    limits = limits_of(patient)
-    problem = None
-    try:
-        seq.validate(limits.theta_min_deg, limits.theta_max_deg, limits.speed_limit_deg_s, ACCEL_LIMIT_DEG_S2)
-    except ValueError as exc:
-        problem = str(exc)
-    dt_s = max(body.dt_s, seq.duration_s / (MAX_PREVIEW_POINTS - 1))
-    dt_s = math.ceil(dt_s * 1e6) / 1e6
-    s = seq.sample(dt_s)
-    lo, hi = seq.range_deg()
-    return PreviewResponse(
-        duration_s=seq.duration_s,
-        dt_s=dt_s,
-        t_s=np.round(s.t_s, 6).tolist(),
-        theta_deg=np.round(s.theta_deg, 4).tolist(),
-        dtheta_deg_s=np.round(s.dtheta_deg_s, 4).tolist(),
-        block_index=s.block_index.tolist(),
-        range_deg=(lo, hi),
-        peak_speed_deg_s=seq.peak_speed_deg_s(),
-        within_limits=problem is None,
-        problem=problem,
-        patient_limits={
-            "theta_min_deg": limits.theta_min_deg,
-            "theta_max_deg": limits.theta_max_deg,
-            "speed_limit_deg_s": limits.speed_limit_deg_s,
-            "p_max_bar": limits.p_max_bar,
-        },
-    )
+    return preview_of(blocks, limits_of(patient), body.dt_s, "patient")

@@ -272,6 +272,21 @@ class PreviewRequest(Strict):
     )
 
 
+LimitsSource = Literal["patient", "engineering_caps"]
+
+
+class PlanPreviewRequest(PlanVersionCreate):
+    """The body of ``POST /api/plans`` (only ``blocks`` required), previewed without storing anything."""
+
+    patient_id: Id | None = Field(
+        None, description="check against this patient's limits; default: the device's engineering caps"
+    )
+    name: str | None = Field(None, min_length=1, max_length=128, description="ignored (a plan body's name)")
+    dt_s: float = Field(
+        0.05, ge=0.001, le=10.0, description="sample step [s] (coarsened to at most 20000 points)"
+    )
+
+
 class PreviewResponse(BaseModel):
     duration_s: float
     dt_s: float
@@ -282,8 +297,14 @@ class PreviewResponse(BaseModel):
     range_deg: tuple[float, float]
     peak_speed_deg_s: float
     within_limits: bool
-    problem: str | None
-    patient_limits: dict[str, float]
+    problem: str | None = Field(description="the first limit the plan breaks, naming the block and field")
+    problem_field: str | None = Field(
+        None, description="where the problem is, e.g. blocks[1].high_deg or blocks[0].speed_limit_deg_s"
+    )
+    patient_limits: dict[str, float] = Field(description="the limits checked against (see limits_source)")
+    limits_source: LimitsSource = Field(
+        "patient", description="the patient's limits, or the device's engineering caps (no patient given)"
+    )
 
 
 class ProgressionDecision(BaseModel):

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import apikit  # noqa: E402
-from apikit import CONVEX, Api, new_patient, new_plan
+from apikit import CONVEX, RULE, Api, new_patient, new_plan
 from sqlalchemy import select
 
 from sessions_db.models import AuditLog
@@ -98,6 +98,82 @@ def test_preview_samples_the_plan_and_checks_limits(api: Api) -> None:
     assert r.status_code == 200 and not r.json()["within_limits"] and "45" in r.json()["problem"]
     assert len(r.json()["t_s"]) <= 20_000
     assert api.as_("alice", "GET", f"/api/plans/{plan['id']}").json()["active_version"] == 1
+
+
+def test_preview_of_an_unsaved_plan_body_against_a_patient_or_the_caps(api: Api) -> None:
+    p = new_patient(api, theta_max_deg=30.0)
+    body = {"patient_id": p["id"], "name": "draft", "blocks": [CONVEX], "progression": RULE, "dt_s": 0.1}
+    r = api.as_("alice", "POST", "/api/plans/preview", json=body)
+    got = r.json()
+    assert r.status_code == 200 and got["within_limits"] and got["problem"] is None
+    assert got["duration_s"] == 18.0 and len(got["t_s"]) == len(got["dtheta_deg_s"]) == 181
+    assert got["limits_source"] == "patient" and got["patient_limits"]["theta_max_deg"] == 30.0
+    # the same shape as the stored plan's preview
+    plan = new_plan(api, p["id"])
+    stored = api.as_("alice", "POST", f"/api/plans/{plan['id']}/preview", json={"dt_s": 0.1}).json()
+    assert stored == got
+    # beyond the patient's range: previewed, the block and field named
+    over = {
+        **body,
+        "blocks": [{"kind": "hold", "angle_deg": 2.0, "duration_s": 1.0}, {**CONVEX, "high_deg": 35.0}],
+    }
+    got = api.as_("alice", "POST", "/api/plans/preview", json=over).json()
+    assert not got["within_limits"] and "high_deg=35" in got["problem"]
+    assert got["problem_field"] == "blocks[1].high_deg"
+    fast = {**body, "blocks": [{**CONVEX, "period_s": 0.5, "speed_limit_deg_s": 600.0}]}
+    got = api.as_("alice", "POST", "/api/plans/preview", json=fast).json()
+    assert not got["within_limits"] and got["problem_field"] == "blocks[0].speed_limit_deg_s"
+    # no patient: the device's engineering caps (60 deg, 120 deg/s, 6 bar)
+    got = api.as_("bob", "POST", "/api/plans/preview", json={"blocks": [{**CONVEX, "high_deg": 35.0}]}).json()
+    assert got["within_limits"] and got["limits_source"] == "engineering_caps"
+    assert got["patient_limits"] == {
+        "theta_min_deg": -10.0,
+        "theta_max_deg": 60.0,
+        "speed_limit_deg_s": 120.0,
+        "p_max_bar": 6.0,
+    }
+    with api.db.read_session() as s:  # nothing stored by a preview
+        actions = list(s.scalars(select(AuditLog.action).where(AuditLog.entity == "plan")))
+    assert actions == ["plan.create"]
+
+
+def test_preview_of_an_unsaved_plan_refuses_bad_input_naming_the_field_and_hides_others_patients(
+    api: Api,
+) -> None:
+    p = new_patient(api)
+    assert (
+        api.as_(
+            "bob", "POST", "/api/plans/preview", json={"patient_id": p["id"], "blocks": [CONVEX]}
+        ).status_code
+        == 404
+    )
+    assert (
+        api.as_(
+            "bob", "POST", "/api/plans/preview", json={"patient_id": 2**31 - 1, "blocks": [CONVEX]}
+        ).status_code
+        == 404
+    )
+    assert api.client.post("/api/plans/preview", json={"blocks": [CONVEX]}).status_code == 401
+    long_hold = {"kind": "hold", "angle_deg": 5.0, "duration_s": 3600.0}
+    cases = [
+        ({"blocks": []}, ["body", "blocks"]),
+        ({}, ["body", "blocks"]),
+        ({"blocks": [{**CONVEX, "period_s": -1}]}, ["body", "blocks", 0, "convex", "period_s"]),
+        ({"blocks": [{"kind": "zigzag"}]}, ["body", "blocks", 0]),
+        ({"blocks": [CONVEX], "dt_s": 0}, ["body", "dt_s"]),
+        ({"blocks": [CONVEX], "patient_id": 2**31}, ["body", "patient_id"]),
+        ({"blocks": [CONVEX], "bogus": 1}, ["body", "bogus"]),
+        ({"blocks": [{**CONVEX, "period_s": 0.2, "speed_limit_deg_s": 20.0}]}, ["body", "blocks[0]"]),
+        ({"blocks": [long_hold] * 3}, ["body", "blocks"]),  # longer than a session may last (2 h)
+    ]
+    for body, loc in cases:
+        r = api.as_("alice", "POST", "/api/plans/preview", json=body)
+        assert r.status_code == 422, (body, r.text)
+        assert r.json()["detail"][0]["loc"] == loc, (body, r.text)
+    plan = new_plan(api, p["id"])  # the stored plan's preview of unsaved blocks too (was a 500 past 55 h)
+    forever = [{"kind": "stepped_square", "low_deg": 1.0, "levels_deg": [2.0] * 100, "hold_s": 3600.0}]
+    r = api.as_("alice", "POST", f"/api/plans/{plan['id']}/preview", json={"blocks": forever})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "blocks"]
 
 
 def test_proposed_version_accept_and_reject(api: Api) -> None:

@@ -156,7 +156,9 @@ def test_create_patient_and_build_plan_with_live_preview(browser) -> None:
 
     page.get_by_role("link", name="New plan").click()
     b.wait_page("plan-new")
-    expect(page.locator("#preview-status")).to_contain_text("Save the plan once")
+    # the unsaved plan is previewed against the patient's limits before it is first saved
+    expect(page.locator("#preview-status")).to_have_text("Within the patient's limits.")
+    expect(page.locator("#preview-plot canvas")).to_have_count(1)
     blk0 = page.locator("[data-block='0']")
     blk0.get_by_label("Period [s]").fill("4")
     blk0.get_by_label("Cycles").fill("1")

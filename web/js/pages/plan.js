@@ -1,5 +1,6 @@
 // Plan editor: blocks (add, reorder, remove) with their parameters and speed limits, the progression rule,
-// a live preview of θ_d(t) and speed from POST /api/plans/{plan_id}/preview (re-run as fields change), API
+// a live preview of θ_d(t) and speed from POST /api/plans/preview (the unsaved plan body against the patient's
+// limits, re-run as fields change, also before the plan is first saved), API
 // validation errors beside the field they name, and playback of the plan on the simulated arm (3D view).
 import { call, component, blockKinds, ApiError } from '../api.js';
 import { h, field, toast, debounce, fmt, clear } from '../dom.js';
@@ -132,7 +133,6 @@ export async function render(main, params, ctx) {
   const status = h('p', { class: 'preview-status', role: 'status', 'aria-live': 'polite', id: 'preview-status' });
   const plotBox = h('div', { class: 'plot-box', id: 'preview-plot', role: 'img', 'aria-label': 'Preview of the desired angle and speed over time' });
   const facts = h('dl', { class: 'kv', id: 'preview-facts' });
-  const previewCtx = plan ? plan.id : null; // the preview endpoint needs a stored plan of the patient
   let u = null;
   let previewSeq = 0;
   const L = patient;
@@ -147,14 +147,10 @@ export async function render(main, params, ctx) {
     return false;
   };
   const runPreview = async () => {
-    if (!previewCtx) {
-      status.textContent = 'Save the plan once to see its preview: the preview is computed by the server for a stored plan of this patient.';
-      return;
-    }
     const seq = ++previewSeq;
-    const body = { blocks: collect(), dt_s: 0.02 };
+    const body = { patient_id: patient.id, blocks: collect(), dt_s: 0.02 };
     try {
-      const r = await call('POST /api/plans/{plan_id}/preview', { path: { plan_id: previewCtx }, body });
+      const r = await call('POST /api/plans/preview', { body });
       if (seq !== previewSeq) return;
       clearBlockErrors();
       plotBox.classList.remove('stale');
