@@ -16,7 +16,7 @@ router = APIRouter(tags=["health"])
 
 
 @router.get("/api/health", response_model=Health)
-def health(db: SessionDep, clinical: ClinicalDep, engine: EngineDep) -> Health:
+async def health(db: SessionDep, clinical: ClinicalDep, engine: EngineDep) -> Health:
     try:
         db.execute(text("SELECT 1"))
         database = "ok"

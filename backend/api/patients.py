@@ -38,7 +38,7 @@ def audit_refusal(
 
 
 @router.get("", response_model=list[PatientPublic])
-def list_patients(
+async def list_patients(
     user: CurrentUser,
     db: SessionDep,
     offset: Annotated[int, Query(ge=0, le=1_000_000)] = 0,
@@ -62,7 +62,7 @@ def create_patient(
 
 
 @router.get("/{patient_id}", response_model=PatientPublic)
-def get_patient(patient_id: PatientId, user: CurrentUser, db: SessionDep) -> Patient:
+async def get_patient(patient_id: PatientId, user: CurrentUser, db: SessionDep) -> Patient:
     return data.get_patient(db, user, patient_id)
 
 

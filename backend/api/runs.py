@@ -102,7 +102,7 @@ def start_run(
 
 
 @router.get("/{run_id}", response_model=RunPublic)
-def get_run(run_id: RunId, user: CurrentUser, db: SessionDep, engine: EngineDep) -> RunPublic:
+async def get_run(run_id: RunId, user: CurrentUser, db: SessionDep, engine: EngineDep) -> RunPublic:
     return run_public(data.get_run(db, user, run_id), engine)
 
 
