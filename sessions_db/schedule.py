@@ -13,7 +13,7 @@ import datetime as dt
 import zlib
 from typing import Any
 
-from sqlalchemy import and_, exists, or_, select, text
+from sqlalchemy import and_, bindparam, exists, or_, select, text
 from sqlalchemy.orm import Session
 
 from sessions_db import audit
@@ -158,20 +158,75 @@ def list_scheduled(
     include_cancelled: bool = False,
     limit: int = 500,
 ) -> list[ScheduledSession]:
-    pids = visible(actor).with_only_columns(Patient.id)
-    q = select(ScheduledSession).where(ScheduledSession.patient_id.in_(pids))
-    if day is not None:
-        start = dt.datetime.combine(day, dt.time(0), tzinfo=dt.UTC)
+    rows = list_scheduled_rows(
+        session,
+        actor,
+        day=day,
+        station=station,
+        patient_id=patient_id,
+        include_cancelled=include_cancelled,
+        limit=limit,
+    )
+    return [r[0] for r in rows]
+
+
+def list_scheduled_rows(
+    session: Session,
+    actor: Clinician,
+    *,
+    day: dt.date | None = None,
+    station: str | None = None,
+    patient_id: int | None = None,
+    include_cancelled: bool = False,
+    limit: int = 500,
+) -> list[tuple[ScheduledSession, int, int]]:
+    """``(scheduled session, plan id, plan version number)`` in time order, in one query."""
+    key = (
+        actor.role == "admin",
+        day is not None,
+        station is not None,
+        patient_id is not None,
+        include_cancelled,
+    )
+    q = _LIST_STATEMENTS.get(key)
+    if q is None:
+        q = _LIST_STATEMENTS[key] = _list_statement(*key)
+    start = dt.datetime.combine(day, dt.time(0), tzinfo=dt.UTC) if day is not None else None
+    params = {
+        "cid": actor.id,
+        "day0": start,
+        "day1": start + dt.timedelta(days=1) if start is not None else None,
+        "station": station,
+        "pid": patient_id,
+        "limit": limit,
+    }
+    return [(r[0], r[1], r[2]) for r in session.execute(q, params)]
+
+
+# One statement per combination of filters, built once: building a statement costs more than running it.
+_LIST_STATEMENTS: dict[tuple[bool, ...], Any] = {}
+
+
+def _list_statement(
+    admin: bool, by_day: bool, by_station: bool, by_patient: bool, with_cancelled: bool
+) -> Any:
+    q = select(ScheduledSession, PlanVersion.plan_id, PlanVersion.version).join(
+        PlanVersion, PlanVersion.id == ScheduledSession.plan_version_id
+    )
+    if not admin:
+        own = select(Patient.id).where(Patient.clinician_id == bindparam("cid"))
+        q = q.where(ScheduledSession.patient_id.in_(own))
+    if by_day:
         q = q.where(
-            ScheduledSession.starts_at >= start, ScheduledSession.starts_at < start + dt.timedelta(days=1)
+            ScheduledSession.starts_at >= bindparam("day0"), ScheduledSession.starts_at < bindparam("day1")
         )
-    if station is not None:
-        q = q.where(ScheduledSession.station == station)
-    if patient_id is not None:
-        q = q.where(ScheduledSession.patient_id == patient_id)
-    if not include_cancelled:
+    if by_station:
+        q = q.where(ScheduledSession.station == bindparam("station"))
+    if by_patient:
+        q = q.where(ScheduledSession.patient_id == bindparam("pid"))
+    if not with_cancelled:
         q = q.where(ScheduledSession.status != "cancelled")
-    return list(session.scalars(q.order_by(ScheduledSession.starts_at, ScheduledSession.id).limit(limit)))
+    return q.order_by(ScheduledSession.starts_at, ScheduledSession.id).limit(bindparam("limit"))
 
 
 def cancel_scheduled(session: Session, actor: Clinician, s: ScheduledSession) -> ScheduledSession:

@@ -86,7 +86,7 @@ def create_plan(body: PlanCreate, user: CurrentUser, db: SessionDep) -> PlanPubl
 
 
 @router.get("/{plan_id}", response_model=PlanPublic)
-def get_plan(plan_id: PlanId, user: CurrentUser, db: SessionDep) -> PlanPublic:
+async def get_plan(plan_id: PlanId, user: CurrentUser, db: SessionDep) -> PlanPublic:
     return plan_public(data.get_plan(db, user, plan_id))
 
 

@@ -22,15 +22,20 @@ ScheduledId = Annotated[int, id_path("scheduled session id")]
 MAX_AHEAD = dt.timedelta(days=2 * 365)
 
 
-def scheduled_public(s: ScheduledSession, db: SessionDep) -> ScheduledPublic:
-    v = db.get(PlanVersion, s.plan_version_id)
-    assert v is not None
+def scheduled_public(
+    s: ScheduledSession, db: SessionDep, plan_version: tuple[int, int] | None = None
+) -> ScheduledPublic:
+    """``plan_version``: (plan id, version number) when the caller has them (a list's join)."""
+    if plan_version is None:
+        v = db.get(PlanVersion, s.plan_version_id)
+        assert v is not None
+        plan_version = (v.plan_id, v.version)
     return ScheduledPublic(
         id=s.id,
         patient_id=s.patient_id,
         plan_version_id=s.plan_version_id,
-        plan_id=v.plan_id,
-        version=v.version,
+        plan_id=plan_version[0],
+        version=plan_version[1],
         station=s.station,
         starts_at=s.starts_at,
         ends_at=s.ends_at,
@@ -40,7 +45,7 @@ def scheduled_public(s: ScheduledSession, db: SessionDep) -> ScheduledPublic:
 
 
 @router.get("", response_model=list[ScheduledPublic])
-def list_schedule(
+async def list_schedule(
     user: CurrentUser,
     db: SessionDep,
     day: Annotated[dt.date | None, Query(description="UTC day, YYYY-MM-DD")] = None,
@@ -48,10 +53,10 @@ def list_schedule(
     patient_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
     include_cancelled: bool = False,
 ) -> list[ScheduledPublic]:
-    rows = data.list_scheduled(
+    rows = data.list_scheduled_rows(
         db, user, day=day, station=station, patient_id=patient_id, include_cancelled=include_cancelled
     )
-    return [scheduled_public(s, db) for s in rows]
+    return [scheduled_public(s, db, (plan_id, version)) for s, plan_id, version in rows]
 
 
 @router.post("", response_model=ScheduledPublic, status_code=201)
@@ -89,7 +94,7 @@ def create_scheduled(
 
 
 @router.get("/{scheduled_id}", response_model=ScheduledPublic)
-def get_scheduled(scheduled_id: ScheduledId, user: CurrentUser, db: SessionDep) -> ScheduledPublic:
+async def get_scheduled(scheduled_id: ScheduledId, user: CurrentUser, db: SessionDep) -> ScheduledPublic:
     return scheduled_public(data.get_scheduled(db, user, scheduled_id), db)
 
 
