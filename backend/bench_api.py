@@ -339,6 +339,7 @@ def measure() -> dict[str, Any]:
         "db_mb_per_30min": round((bytes1 - bytes0) / seconds_of_telemetry * 1800 / 1e6, 2),
         "telemetry_seconds": round(seconds_of_telemetry, 1),
         "run_status_during_load": run["status"],
+        "run_stop_cause": (run.get("fault_record") or {}).get("cause"),
         "loadavg_1min": round(os.getloadavg()[0], 2),  # other processes on the machine skew every figure
         "telemetry_dropped": h1["dropped"],
         "targets": {
