@@ -9,6 +9,11 @@ sessions echo the CSRF token) for heartbeat, pause, resume, re-arm, demo runs an
 e-stops are never refused for want of a login — a stop is always safe and must always get through
 (STOP-1) — but they, and re-arms, are audited with whoever sent them (LOG-2). Engine-only apps
 (``clinical=False``: tests, benchmarks, ``rehab serve --no-clinical``) have no users.
+
+An e-stop is never refused for its body either: ``POST /api/engine/estop`` documents ``{"source": one of
+ESTOP_SOURCES}`` in the OpenAPI but reads its body itself, leniently (:func:`estop_source`), so a missing,
+unknown, mistyped or unreadable source still stops the arm, as ``other``, with what was sent recorded
+(truncated) in the audit row and the answer.
 """
 
 from __future__ import annotations
@@ -16,10 +21,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import inspect
 import json
 import math
 import time
-from typing import Any
+from typing import Any, Literal, get_args
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -149,9 +155,78 @@ class DemoRunIn(BaseModel):
     run_id: str | None = Field(None, min_length=1, max_length=MAX_RUN_ID, pattern=r"^[A-Za-z0-9_.:\-]+$")
 
 
+#: Who sends an e-stop: the engine's ``ESTOP_SOURCES`` (``backend.engine.layout``; a test keeps them equal).
+EStopSource = Literal["api", "dashboard", "hardware", "viewer", "test", "other"]
+ESTOP_SOURCE_NAMES: tuple[str, ...] = get_args(EStopSource)
+ESTOP_BODY_MAX = 1024  # bytes of an e-stop body that are read for its source; a longer body is not parsed
+GIVEN_MAX = 32  # characters of an unknown source kept in the audit row and the answer
+
+
 class EStopIn(BaseModel):
+    """``POST /api/engine/estop``: never refused (STOP-1). A missing body or field is ``api``; anything else
+    than one of the listed sources (another string, a number, a body that is not a JSON object or longer
+    than 1 KiB) still e-stops, recorded as ``other`` with what was sent (``source_given``)."""
+
     model_config = ConfigDict(extra="forbid")
-    source: str = Field("api", max_length=16)
+    source: EStopSource = Field("api", description="who sends the e-stop")
+
+
+class EStopAccepted(BaseModel):
+    accepted: bool = True
+    command: str
+    submitted_ns: int = Field(description="CLOCK_MONOTONIC time the command was queued [ns]")
+    source: EStopSource = Field(description="the source the engine and the audit record")
+    source_given: str | None = Field(
+        None, description="what was sent instead of a listed source (truncated to 32 characters), else null"
+    )
+
+
+def _given(value: Any) -> str:
+    """A printable, truncated copy of a value that was sent instead of a listed source (audit, answer)."""
+    text = value if isinstance(value, str) else json.dumps(value, allow_nan=True, default=str)
+    text = "".join(c if c.isprintable() else "?" for c in text)
+    return text if len(text) <= GIVEN_MAX else text[: GIVEN_MAX - 1] + "…"
+
+
+def estop_source(raw: bytes | None, default: str = "api") -> tuple[str, str | None]:
+    """(source for the engine, what was sent instead of a listed source or None) from an e-stop body.
+
+    Never raises: an e-stop is never refused for its body (STOP-1). ``raw`` None: longer than
+    ``ESTOP_BODY_MAX``."""
+    if raw is None:
+        return "other", f"<body over {ESTOP_BODY_MAX} bytes>"
+    if not raw.strip():
+        return default, None
+    try:
+        msg = json.loads(raw)
+    except (ValueError, RecursionError):
+        return "other", "<not JSON>"
+    return source_of(msg, default)
+
+
+def source_of(msg: Any, default: str) -> tuple[str, str | None]:
+    """:func:`estop_source` of a parsed message (the WebSocket's ``{"type": "estop", "source"?}`` too)."""
+    if not isinstance(msg, dict):
+        return "other", "<not a JSON object>"
+    if msg.get("source") is None:
+        return default, None
+    src = msg["source"]
+    if isinstance(src, str) and src in ESTOP_SOURCE_NAMES:
+        return src, None
+    return "other", _given(src)
+
+
+async def _estop_body(request: Request) -> bytes | None:
+    """The body, at most ``ESTOP_BODY_MAX`` bytes (None past that: the rest is not read)."""
+    buf = b""
+    try:
+        async for chunk in request.stream():
+            buf += chunk
+            if len(buf) > ESTOP_BODY_MAX:
+                return None
+    except Exception:  # noqa: BLE001 - a broken upload still e-stops (the source is then unknown)
+        return None
+    return buf
 
 
 class StopIn(BaseModel):
@@ -193,21 +268,32 @@ async def get_engine(request: Request) -> dict[str, Any]:
     return out
 
 
-@router.post("/engine/estop", status_code=202, response_model=Accepted)
-async def estop(request: Request, body: EStopIn | None = None, sender: Any = StopSender) -> Any:
-    """Emergency stop (any state): vents within 2 periods of reaching the loop and latches a fault."""
+_ESTOP_BODY_DOC = {
+    "requestBody": {
+        "required": False,
+        "description": inspect.cleandoc(EStopIn.__doc__ or ""),
+        "content": {"application/json": {"schema": EStopIn.model_json_schema()}},
+    }
+}
+
+
+@router.post("/engine/estop", status_code=202, response_model=EStopAccepted, openapi_extra=_ESTOP_BODY_DOC)
+async def estop(request: Request, sender: Any = StopSender) -> Any:
+    """Emergency stop (any state): vents within 2 periods of reaching the loop and latches a fault.
+
+    Never refused (STOP-1): the body is read here, leniently, not validated before the stop (see
+    ``EStopIn``); an unknown source stops as ``other`` and is audited with what was sent (LOG-2)."""
     from backend.engine.commands import EStop
 
     engine = _engine(request)
-    source = body.source if body else "api"
-    try:
-        cmd = EStop(source)
-    except ValueError as exc:
-        return _err(422, "source", str(exc))
+    source, given = estop_source(await _estop_body(request))
     t = time.monotonic_ns()
-    _submit(engine, cmd)
-    await _audit(request, "estop", sender, {"source": source})
-    return _accepted("estop", t)
+    _submit(engine, EStop(source))
+    detail: dict[str, Any] = {"source": source}
+    if given is not None:
+        detail["source_given"] = given
+    await _audit(request, "estop", sender, detail)
+    return {**_accepted("estop", t), "source": source, "source_given": given}
 
 
 @router.post("/engine/stop", status_code=202, response_model=Accepted)
@@ -361,12 +447,13 @@ async def live(ws: WebSocket) -> None:
     if engine is None:
         await ws.close(code=1013, reason="no engine")
         return
-    if not await _ws_logged_in(ws):
+    logged_in, user = await _ws_login(ws)
+    if not logged_in:
         await ws.close(code=1008, reason="not logged in")
         return
     await ws.accept()
     sub = engine.live.subscribe(maxlen=16, loop=asyncio.get_running_loop())
-    receiver = asyncio.create_task(_receive(ws, engine))
+    receiver = asyncio.create_task(_receive(ws, engine, user))
     try:
         while not receiver.done():
             batch = await sub.next_batch(timeout=1.0)
@@ -391,22 +478,23 @@ class _Handshake:
         self.cookies = ws.cookies
 
 
-async def _ws_logged_in(ws: WebSocket) -> bool:
+async def _ws_login(ws: WebSocket) -> tuple[bool, Any]:
     """With the clinical layer the live stream (patient data, and the heartbeat that keeps a session
-    going, WDG-4) needs a logged-in clinician: the browser sends its session cookie on the handshake."""
+    going, WDG-4) needs a logged-in clinician: the browser sends its session cookie on the handshake.
+    (logged in, the clinician or None)."""
     clinical = getattr(ws.app.state, "clinical", None)
     if clinical is None:
-        return True
+        return True, None
     from backend.auth import get_auth
 
     try:
-        await get_auth(_Handshake(ws), clinical, clinical.clock())  # type: ignore[arg-type]
+        auth = await get_auth(_Handshake(ws), clinical, clinical.clock())  # type: ignore[arg-type]
     except HTTPException:
-        return False
-    return True
+        return False, None
+    return True, auth.user
 
 
-async def _receive(ws: WebSocket, engine: Any) -> None:
+async def _receive(ws: WebSocket, engine: Any, user: Any = None) -> None:
     from backend.engine.commands import EStop, Heartbeat
 
     while True:
@@ -417,12 +505,29 @@ async def _receive(ws: WebSocket, engine: Any) -> None:
         try:
             msg = json.loads(text)
             kind = msg.get("type") if isinstance(msg, dict) else None
-        except ValueError:
-            kind = None
+        except (ValueError, RecursionError):
+            msg, kind = None, None
         try:
             if kind == "heartbeat":
                 engine.submit(Heartbeat())
-            elif kind == "estop":
-                engine.submit(EStop("dashboard"))
+            elif kind == "estop":  # {"type": "estop", "source"?}: never refused, like the REST e-stop
+                source, given = source_of(msg, "dashboard")
+                engine.submit(EStop(source))
+                detail: dict[str, Any] = {"source": source, "via": "websocket"}
+                if given is not None:
+                    detail["source_given"] = given
+                await _ws_audit(ws, user, detail)
         except Exception:  # noqa: BLE001 - a client message never ends the stream
             pass
+
+
+async def _ws_audit(ws: WebSocket, user: Any, detail: dict[str, Any]) -> None:
+    """LOG-2 for an e-stop over the live stream, after it was submitted."""
+    if getattr(ws.app.state, "clinical", None) is None:
+        return
+    from backend.api.clinical import audit_engine_command
+
+    detail = {**detail, "authenticated": user is not None}
+    await run_in_threadpool(
+        audit_engine_command, ws.app, "estop", actor_id=getattr(user, "id", None), detail=detail
+    )

@@ -4,6 +4,7 @@ the loop."""
 
 from __future__ import annotations
 
+import asyncio
 import itertools
 import queue
 from types import SimpleNamespace
@@ -13,6 +14,45 @@ import numpy as np
 
 from backend.engine.commands import LoadPlan, Start, Stop
 from backend.engine.types import Alarm, FaultRecord, SessionOutcome, TelemetryChunk
+
+
+class FakeLive:
+    """``engine.live`` for ``WS /api/live``: every submitted command is streamed back as a one-sample batch
+    ``{"command": name}``, so a test knows when the server has handled a message it sent."""
+
+    def __init__(self) -> None:
+        self.subs: list[_Sub] = []
+
+    def subscribe(self, maxlen: int, loop: Any = None) -> _Sub:
+        sub = _Sub(self, loop)
+        self.subs.append(sub)
+        return sub
+
+    def publish(self, sample: dict[str, Any]) -> None:
+        for sub in list(self.subs):
+            sub.put(sample)
+
+
+class _Sub:
+    def __init__(self, hub: FakeLive, loop: Any) -> None:
+        self.hub, self.loop = hub, loop
+        self.q: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+
+    def put(self, sample: dict[str, Any]) -> None:
+        if self.loop is None:
+            self.q.put_nowait(sample)
+        else:
+            self.loop.call_soon_threadsafe(self.q.put_nowait, sample)
+
+    async def next_batch(self, timeout: float) -> list[dict[str, Any]]:
+        try:
+            return [await asyncio.wait_for(self.q.get(), timeout)]
+        except TimeoutError:
+            return []
+
+    def close(self) -> None:
+        if self in self.hub.subs:
+            self.hub.subs.remove(self)
 
 
 class FakeEngine:
@@ -25,6 +65,7 @@ class FakeEngine:
         self.state, self.run_id, self.plan, self.t = "idle", None, None, 0.0
         self.rate_hz = rate_hz
         self.refuse_next = False
+        self.live = FakeLive()
 
     def add_session_listener(self, fn: Any) -> None:
         self.listeners.append(fn)
@@ -42,6 +83,7 @@ class FakeEngine:
             self.refuse_next = False
             raise ValueError("arm not ready")
         self.commands.append(cmd)
+        self.live.publish({"command": type(cmd).__name__})
         if isinstance(cmd, LoadPlan):
             self.run_id, self.plan, self.limits, self.state, self.t = (
                 cmd.run_id,

@@ -129,8 +129,13 @@ def test_bad_input_answers_4xx_naming_what_is_wrong(client):
         r = client.post("/api/engine/demo-run", json=body)
         assert r.status_code == 422, (body, r.text)
         assert field in json.dumps(r.json()["detail"]), (field, r.text)
+    # an e-stop is never refused (STOP-1): an unknown source still stops the arm, recorded as "other"
     r = client.post("/api/engine/estop", json={"source": "nobody"})
-    assert r.status_code == 422 and "source" in r.text
+    assert r.status_code == 202 and (r.json()["source"], r.json()["source_given"]) == ("other", "nobody")
+    assert wait_for(lambda: snapshot(client)["state"] == "fault")
+    assert snapshot(client)["trip"]["cause"] == "estop"
+    assert client.post("/api/engine/rearm", json={"user": "dr-test"}).status_code == 202
+    assert wait_for(lambda: snapshot(client)["state"] == "idle")
     r = client.post("/api/engine/rearm", json={"user": "dr-test"})
     assert r.status_code == 409 and "state" in r.text
     assert client.post("/api/engine/rearm", json={}).status_code == 422

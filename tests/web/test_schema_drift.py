@@ -140,6 +140,12 @@ def test_estop_sources_and_stop_reasons_are_ones_the_engine_accepts() -> None:
     src = js_source()
     sources = set(re.findall(r"estop(?:Now)?\('(\w+)'\)", src)) | set(re.findall(r"source = '(\w+)'", src))
     assert sources and sources <= set(ESTOP_SOURCES), sources
+    # the e-stop's sources are a fixed list in the OpenAPI, the engine's (the request is never refused)
+    op = openapi()["paths"]["/api/engine/estop"]["post"]
+    body = op["requestBody"]["content"]["application/json"]["schema"]
+    assert body["properties"]["source"]["enum"] == list(ESTOP_SOURCES) and not op["requestBody"]["required"]
+    answer = openapi()["components"]["schemas"]["EStopAccepted"]["properties"]["source"]
+    assert answer["enum"] == list(ESTOP_SOURCES)
     reasons = set(re.findall(r"reason: '(\w+)'", src))
     run_stop = set(openapi()["components"]["schemas"]["RunStop"]["properties"]["reason"]["enum"])
     assert reasons and reasons <= set(STOP_REASONS) & run_stop, reasons
