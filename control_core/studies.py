@@ -59,9 +59,13 @@ def _arm_series(r: SimResult) -> dict[str, np.ndarray]:
     return {k: r[k] for k in keys}
 
 
-def _arm_metrics(r: SimResult, ref_key: str = "theta_d_deg", window: slice = slice(None)) -> dict[str, Any]:
+def _arm_metrics(
+    r: SimResult, ref_key: str = "theta_d_deg", window: slice = slice(None), min_plateau_s: float = 0.2
+) -> dict[str, Any]:
     t = r["t_s"][window]
-    m = M.tracking_metrics(t, r[ref_key][window], r["theta_deg"][window], unit="deg")
+    m = M.tracking_metrics(
+        t, r[ref_key][window], r["theta_deg"][window], unit="deg", min_plateau_s=min_plateau_s
+    )
     split = M.assistance_split(
         np.abs(r["u_cmac1_bar"][window]) + np.abs(r["u_cmac2_bar"][window]),
         np.abs(r["u_pid1_bar"][window]) + np.abs(r["u_pid2_bar"][window]),
@@ -277,11 +281,15 @@ def disturbance_recovery(
 # --- experiments on the simulated arm: fig. 17 -------------------------------------------------------------
 
 
-def study_fig17(key: str, fig: str, speed_limit_deg_s: float = 0.0) -> StudyResult:
+def study_fig17(
+    key: str, fig: str, speed_limit_deg_s: float = 0.0, min_plateau_s: float = 0.2
+) -> StudyResult:
+    """``min_plateau_s``: shortest hold that counts as a plateau for the step metrics (the 2.6 Hz
+    trapezoid holds for 0.096 s)."""
     seq = T.paper_trajectories()[key]
     ctrl = ControllerParams(speed_limit_deg_s=speed_limit_deg_s)
     r = run_arm(seq, None, ctrl, passes=2)
-    m = _arm_metrics(r, window=slice(RUN_IN_PERIODS, None))
+    m = _arm_metrics(r, window=slice(RUN_IN_PERIODS, None), min_plateau_s=min_plateau_s)
     return StudyResult(
         fig,
         f"Simulated arm, {key.replace('_', ' ')}",
@@ -316,7 +324,7 @@ STUDIES: dict[str, Callable[[], StudyResult]] = {
     "fig13": study_fig13,
     "fig14": study_fig14,
     "fig15": study_fig15,
-    "fig17a": lambda: study_fig17("fig17a_trapezoid", "fig17a"),
+    "fig17a": lambda: study_fig17("fig17a_trapezoid", "fig17a", min_plateau_s=0.05),
     "fig17b": lambda: study_fig17("fig17b_stepped_square", "fig17b"),
     "fig17c": lambda: study_fig17("fig17c_convex_low", "fig17c", speed_limit_deg_s=30.0),
     "fig17d": lambda: study_fig17("fig17d_convex_high", "fig17d", speed_limit_deg_s=30.0),

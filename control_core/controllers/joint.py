@@ -67,16 +67,23 @@ class Command:
 CMAC_INPUTS = ("reference", "paper")
 
 
+# The arm's CMAC and PID settings, from a random search with local refinement over the issue's accuracy
+# targets (control_core.tuning; docs/results.md "Tuning"): robust to ±15 % in each setting.
+ARM_CMAC: dict[str, float] = {"eta": 5e-5, "sigma_scale": 0.8, "kp_eps": 150.0, "kd_eps": 8.5, "preview_s": 0.015}
+ARM_PID = {"kp": 200.0, "ki": 800.0, "kd": 19.0}
+
+
 def default_cmac(
     elbow: ElbowParams,
     muscle: int,
     inputs: str = "reference",
-    r: int = 16,
+    r: int = 12,
     margin: float = 0.15,
     speed_deg_s: float = 450.0,
     **kw: Any,
 ) -> CMACConfig:
-    """A CMAC over the muscle's contraction range on the device range (± margin).
+    """A CMAC over the muscle's contraction range on the device range (± margin), with the arm's tuned
+    learning settings (:data:`ARM_CMAC`, docs/results.md "Tuning"); ``kw`` overrides them.
 
     ``inputs='paper'``: s = [x, x_d] (eq. 29), both over the contraction range. ``'reference'``:
     s = [x_d, ẋ_d], the second over the contraction rate at ``speed_deg_s`` (docs/model.md).
@@ -87,6 +94,7 @@ def default_cmac(
     x = contractions(th, elbow)[muscle]
     lo, hi = float(np.min(x)), float(np.max(x))
     pad = margin * (hi - lo)
+    kw = {**ARM_CMAC, **kw}
     if inputs == "paper":
         return CMACConfig(s_min=(lo - pad, lo - pad), s_max=(hi + pad, hi + pad), r=(r, r), **kw)
     arm = moment_arm_biceps(th, elbow) if muscle == 0 else np.full_like(th, elbow.d3_m)
@@ -107,8 +115,8 @@ class ControllerParams:
 
     mode: str = "ff-fb"
     cmac_inputs: str = "reference"
-    pid1: PIDGains = field(default_factory=lambda: PIDGains(kp=150.0, ki=1500.0, kd=12.0, d_filter_tau_s=0.0))
-    pid2: PIDGains = field(default_factory=lambda: PIDGains(kp=150.0, ki=1500.0, kd=12.0, d_filter_tau_s=0.0))
+    pid1: PIDGains = field(default_factory=lambda: PIDGains(**ARM_PID, d_filter_tau_s=0.0))
+    pid2: PIDGains = field(default_factory=lambda: PIDGains(**ARM_PID, d_filter_tau_s=0.0))
     cmac1: CMACConfig | None = None
     cmac2: CMACConfig | None = None
     base_bar: tuple[float, float] = (2.0, 2.0)

@@ -57,7 +57,24 @@ def test_cmac_pid_beats_pid_only_within_10_cycles() -> None:
     )
     rp = _cycles_rmse(simulate_session(ref, controller=ControllerParams(mode="pid")), 0.5)
     rf = _cycles_rmse(simulate_session(ref, controller=ControllerParams(mode="ff-fb")), 0.5)
-    assert rf[-1] < rp[-1] / 3  # measured 3.6x (the issue asks 5x: not met, docs/results.md)
+    assert rf[-1] < rp[-1] / 5  # measured 7.0x (docs/results.md)
+
+
+def test_trapezoid_2_6hz_lag_and_overshoot() -> None:
+    r = S.STUDIES["fig17a"]()
+    assert r.metrics["lag_ms"] <= 20.0
+    assert r.metrics["overshoot_deg"] <= 1.0  # the largest over the edges: measured 0.84 deg
+    w = slice(S.RUN_IN_PERIODS, None)
+    s = r.series
+    steps = S.M.step_metrics(s["t_s"][w], s["theta_d_deg"][w], s["theta_deg"][w], min_duration_s=0.05)
+    assert steps["overshoot"].size >= 40  # every edge of the 26 cycles is measured
+    assert float(steps["overshoot"].max()) == r.metrics["overshoot_deg"]
+
+
+def test_fig15_disturbance_peak_and_recovery() -> None:
+    m = S.STUDIES["fig15"]().metrics
+    assert m["disturbance_disturbance_peak_error_deg"] <= 1.0  # measured 0.19 deg
+    assert m["disturbance_recovery_s"] <= 0.5
 
 
 @pytest.mark.parametrize(("f_hz", "cycles", "bound"), [(0.5, 1000, 0.3), (2.0, 1000, 1.0)])
