@@ -69,7 +69,13 @@ CMAC_INPUTS = ("reference", "paper")
 
 # The arm's CMAC and PID settings, from a random search with local refinement over the accuracy
 # targets (control_core.tuning; docs/results.md "Tuning"): robust to ±15 % in each setting.
-ARM_CMAC: dict[str, float] = {"eta": 5e-5, "sigma_scale": 0.8, "kp_eps": 150.0, "kd_eps": 8.5, "preview_s": 0.015}
+ARM_CMAC: dict[str, float] = {
+    "eta": 5e-5,
+    "sigma_scale": 0.8,
+    "kp_eps": 150.0,
+    "kd_eps": 8.5,
+    "preview_s": 0.015,
+}
 ARM_PID = {"kp": 200.0, "ki": 800.0, "kd": 19.0}
 
 
