@@ -69,7 +69,7 @@ CMAC_INPUTS = ("reference", "paper")
 
 # The arm's CMAC and PID settings, from a random search with local refinement over the accuracy
 # targets (control_core.tuning; docs/results.md "Tuning"). Every target is met here; ±15 % on one setting
-# keeps most of them, but can lift the trapezoid's worst overshoot to 1.2° and the fig. 15 recovery to 0.8 s.
+# keeps most of them, but can lift the trapezoid's worst overshoot to 1.1° and the fig. 15 recovery to 0.8 s.
 ARM_CMAC: dict[str, float] = {
     "eta": 5e-5,
     "sigma_scale": 0.8,
