@@ -126,6 +126,19 @@ def _seed(data_dir: Path) -> dict[str, int]:
     return ids
 
 
+def _run_samples(db_file: Path, run_id: int) -> int:
+    import sqlite3
+
+    con = sqlite3.connect(db_file)
+    try:
+        row = con.execute(
+            "SELECT SUM(n_samples) FROM telemetry_chunks WHERE run_id = ?", (run_id,)
+        ).fetchone()
+        return int(row[0] or 0)
+    finally:
+        con.close()
+
+
 def _db_bytes(db_file: Path) -> int:
     import sqlite3
 
@@ -244,6 +257,20 @@ async def _capacity(host: str, port: int, headers: dict[str, str], urls: list[st
     return done / (time.perf_counter() - t0)
 
 
+def _settled_telemetry(c: Any, run_id: int, timeout_s: float = 15.0) -> dict[str, Any]:
+    """The writer's counters once the run has ended and no chunk arrived for 0.5 s."""
+    deadline = time.monotonic() + timeout_s
+    last: dict[str, Any] | None = None
+    while time.monotonic() < deadline:
+        status = c.get(f"/api/runs/{run_id}").json()["status"]
+        tel = c.get("/api/health").json()["telemetry"]
+        if status != "running" and last is not None and tel["chunks"] == last["chunks"]:
+            return dict(tel)
+        last = tel
+        time.sleep(0.5)
+    raise RuntimeError(f"the bench run {run_id} did not end within {timeout_s} s of its stop")
+
+
 def measure() -> dict[str, Any]:
     import httpx
 
@@ -275,11 +302,11 @@ def measure() -> dict[str, Any]:
                 headers = {"Authorization": f"Bearer {tok['access_token']}"}
                 c.headers.update(headers)
                 c.post("/api/engine/heartbeat")
+                bytes0 = _db_bytes(data_dir / "rehab.sqlite3")  # before the run: all its rows count
                 r = c.post("/api/runs", json={"scheduled_session_id": ids["scheduled"]})
                 if r.status_code != 201:
                     raise RuntimeError(f"could not start the bench session: {r.text}")
                 run_id = r.json()["id"]
-                bytes0 = _db_bytes(data_dir / "rehab.sqlite3")
                 h0 = c.get("/api/health").json()["telemetry"]
                 wall0 = time.perf_counter()
                 day = dt.datetime.now(dt.UTC).date().isoformat()
@@ -314,11 +341,13 @@ def measure() -> dict[str, Any]:
                     rr = c.get(f"/api/patients/{ids['hist']}/progress")
                     report.append((time.perf_counter() - t0) * 1000.0)
                     assert rr.status_code == 200 and len(rr.json()["sessions"]) == REPORT_SESSIONS
-                h1 = c.get("/api/health").json()["telemetry"]
-                wall1 = time.perf_counter()
                 run = c.get(f"/api/runs/{run_id}").json()
                 c.post(f"/api/runs/{run_id}/stop", json={})
-            bytes1 = _db_bytes(data_dir / "rehab.sqlite3")
+                # the stop flushes the run's last chunk(s): count samples and bytes after it, together
+                h1 = _settled_telemetry(c, run_id)
+                wall1 = time.perf_counter()
+                bytes1 = _db_bytes(data_dir / "rehab.sqlite3")
+                run_samples = _run_samples(data_dir / "rehab.sqlite3", run_id)
         finally:
             proc.terminate()
             try:
@@ -326,8 +355,9 @@ def measure() -> dict[str, Any]:
             except subprocess.TimeoutExpired:
                 proc.kill()
     lat.sort()
-    samples = max(1, h1["samples"] - h0["samples"])
-    seconds_of_telemetry = samples / 1000.0
+    # growth of the file over the whole run (every row it wrote) per second of the run's stored samples
+    seconds_of_telemetry = max(1, run_samples) / 1000.0
+    written_s = max(1, h1["samples"] - h0["samples"]) / 1000.0
     return {
         "read_p99_ms": round(lat[int(0.99 * (len(lat) - 1))], 2),
         "read_p50_ms": round(statistics.median(lat), 2),
@@ -337,6 +367,9 @@ def measure() -> dict[str, Any]:
         "report_ms": round(statistics.median(report), 2),
         "telemetry_cpu_pct": round(100.0 * (h1["cpu_s"] - h0["cpu_s"]) / (wall1 - wall0), 3),
         "db_mb_per_30min": round((bytes1 - bytes0) / seconds_of_telemetry * 1800 / 1e6, 2),
+        # the encoded chunks alone (the file also grows by row and page overhead)
+        "telemetry_blob_mb_per_30min": round((h1["bytes"] - h0["bytes"]) / written_s * 1800 / 1e6, 2),
+        "telemetry_chunks": h1["chunks"] - h0["chunks"],
         "telemetry_seconds": round(seconds_of_telemetry, 1),
         "run_status_during_load": run["status"],
         "run_stop_cause": (run.get("fault_record") or {}).get("cause"),

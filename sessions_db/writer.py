@@ -60,6 +60,10 @@ class TelemetryWriter:
     # -- lifecycle --------------------------------------------------------------------------------------
 
     def start(self) -> None:
+        # The first run's end computes its metrics with control_core.metrics, whose scipy imports hold
+        # the GIL for ~0.5 s: pay that here, at start-up, not in the middle of serving a session.
+        import control_core.metrics  # noqa: F401
+
         self._thread = threading.Thread(target=self._run, name="telemetry-writer", daemon=True)
         self._thread.start()
 
