@@ -18,6 +18,7 @@ Targets (issue 4): p99 <= 20 ms at 500 req/s, report <= 200 ms, telemetry <= 5 %
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import datetime as dt
 import json
 import os
@@ -26,6 +27,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -257,6 +259,31 @@ async def _capacity(host: str, port: int, headers: dict[str, str], urls: list[st
     return done / (time.perf_counter() - t0)
 
 
+class _Heartbeat(threading.Thread):
+    """POST /api/engine/heartbeat every 0.25 s, as the dashboard does, on its own connection."""
+
+    def __init__(self, base: str, headers: dict[str, str]) -> None:
+        super().__init__(name="bench-heartbeat", daemon=True)
+        self.base, self.headers = base, headers
+        self.max_ms = 0.0
+        self._stop_event = threading.Event()
+
+    def run(self) -> None:
+        import httpx
+
+        with httpx.Client(base_url=self.base, headers=self.headers, timeout=5.0) as hb:
+            while not self._stop_event.is_set():
+                t0 = time.perf_counter()
+                with contextlib.suppress(httpx.HTTPError):  # a lost beat shows as a WDG-4 stop
+                    hb.post("/api/engine/heartbeat")
+                self.max_ms = max(self.max_ms, (time.perf_counter() - t0) * 1000.0)
+                self._stop_event.wait(0.25)
+
+    def stop(self) -> None:
+        self._stop_event.set()
+        self.join(10.0)
+
+
 def _settled_telemetry(c: Any, run_id: int, timeout_s: float = 15.0) -> dict[str, Any]:
     """The writer's counters once the run has ended and no chunk arrived for 0.5 s."""
     deadline = time.monotonic() + timeout_s
@@ -307,6 +334,8 @@ def measure() -> dict[str, Any]:
                 if r.status_code != 201:
                     raise RuntimeError(f"could not start the bench session: {r.text}")
                 run_id = r.json()["id"]
+                beat = _Heartbeat(base, headers)  # the dashboard's, through every phase (WDG-4)
+                beat.start()
                 h0 = c.get("/api/health").json()["telemetry"]
                 wall0 = time.perf_counter()
                 day = dt.datetime.now(dt.UTC).date().isoformat()
@@ -318,23 +347,9 @@ def measure() -> dict[str, Any]:
                     "/api/health",
                 ]
 
-                async def with_heartbeat() -> tuple[list[float], int, float]:
-                    async def beat() -> None:
-                        async with httpx.AsyncClient(base_url=base, headers=headers) as hb:
-                            while True:
-                                await hb.post("/api/engine/heartbeat")
-                                await asyncio.sleep(0.25)
-
-                    t = asyncio.create_task(beat())
-                    try:
-                        return await _load("127.0.0.1", port, headers, urls, RATE, LOAD_S)
-                    finally:
-                        t.cancel()
-
-                lat, errors, elapsed = asyncio.run(with_heartbeat())
-                c.post("/api/engine/heartbeat")
+                lat, errors, elapsed = asyncio.run(_load("127.0.0.1", port, headers, urls, RATE, LOAD_S))
+                status_after_load = c.get(f"/api/runs/{run_id}").json()["status"]
                 capacity = asyncio.run(_capacity("127.0.0.1", port, headers, urls))
-                c.post("/api/engine/heartbeat")
                 report = []
                 for _ in range(10):
                     t0 = time.perf_counter()
@@ -342,6 +357,7 @@ def measure() -> dict[str, Any]:
                     report.append((time.perf_counter() - t0) * 1000.0)
                     assert rr.status_code == 200 and len(rr.json()["sessions"]) == REPORT_SESSIONS
                 run = c.get(f"/api/runs/{run_id}").json()
+                beat.stop()
                 c.post(f"/api/runs/{run_id}/stop", json={})
                 # the stop flushes the run's last chunk(s): count samples and bytes after it, together
                 h1 = _settled_telemetry(c, run_id)
@@ -371,7 +387,9 @@ def measure() -> dict[str, Any]:
         "telemetry_blob_mb_per_30min": round((h1["bytes"] - h0["bytes"]) / written_s * 1800 / 1e6, 2),
         "telemetry_chunks": h1["chunks"] - h0["chunks"],
         "telemetry_seconds": round(seconds_of_telemetry, 1),
-        "run_status_during_load": run["status"],
+        "run_status_after_load": status_after_load,
+        "run_status_at_end": run["status"],
+        "heartbeat_max_ms": round(beat.max_ms, 1),
         "run_stop_cause": (run.get("fault_record") or {}).get("cause"),
         "loadavg_1min": round(os.getloadavg()[0], 2),  # other processes on the machine skew every figure
         "telemetry_dropped": h1["dropped"],
