@@ -102,7 +102,12 @@ def batch_rate(n_plants: int, seconds: float, workers: int) -> float:
     simulate_session(ref[:100], plants[0])
     t0 = time.perf_counter()  # wall time: this one measures the parallel batch as a user waits for it
     with ThreadPoolExecutor(workers) as pool:
-        list(pool.map(lambda pl: simulate_session(ref, pl), plants))
+        # each run's result reduced to its summary, as a Monte-Carlo study keeps it: holding every
+        # full-rate trace (8 MB a plant) made the 1,000-plant batch page through 8 GB
+        rmse = list(
+            pool.map(lambda pl: float(np.sqrt(np.mean(simulate_session(ref, pl).error_deg ** 2))), plants)
+        )
+    assert all(np.isfinite(rmse))
     return n_plants * seconds / (time.perf_counter() - t0)
 
 
