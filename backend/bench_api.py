@@ -18,7 +18,6 @@ Targets (issue 4): p99 <= 20 ms at 500 req/s, report <= 200 ms, telemetry <= 5 %
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import datetime as dt
 import json
 import os
@@ -260,7 +259,8 @@ async def _capacity(host: str, port: int, headers: dict[str, str], urls: list[st
 
 
 class _Heartbeat(threading.Thread):
-    """POST /api/engine/heartbeat every 0.25 s, as the dashboard does, on its own connection."""
+    """POST /api/engine/heartbeat every 0.25 s, as the dashboard does, on its own keep-alive connection
+    (stdlib http.client: cheap, so it does not slow the load generator's event loop in this process)."""
 
     def __init__(self, base: str, headers: dict[str, str]) -> None:
         super().__init__(name="bench-heartbeat", daemon=True)
@@ -269,15 +269,23 @@ class _Heartbeat(threading.Thread):
         self._stop_event = threading.Event()
 
     def run(self) -> None:
-        import httpx
+        import http.client
+        from urllib.parse import urlsplit
 
-        with httpx.Client(base_url=self.base, headers=self.headers, timeout=5.0) as hb:
+        u = urlsplit(self.base)
+        conn = http.client.HTTPConnection(u.hostname or "127.0.0.1", u.port or 80, timeout=5.0)
+        try:
             while not self._stop_event.is_set():
                 t0 = time.perf_counter()
-                with contextlib.suppress(httpx.HTTPError):  # a lost beat shows as a WDG-4 stop
-                    hb.post("/api/engine/heartbeat")
+                try:
+                    conn.request("POST", "/api/engine/heartbeat", headers=self.headers)
+                    conn.getresponse().read()
+                except (OSError, http.client.HTTPException):  # a lost beat shows as a WDG-4 stop
+                    conn.close()
                 self.max_ms = max(self.max_ms, (time.perf_counter() - t0) * 1000.0)
                 self._stop_event.wait(0.25)
+        finally:
+            conn.close()
 
     def stop(self) -> None:
         self._stop_event.set()
