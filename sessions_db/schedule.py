@@ -148,26 +148,9 @@ def create_scheduled(
     return s
 
 
-def list_scheduled(
-    session: Session,
-    actor: Clinician,
-    *,
-    day: dt.date | None = None,
-    station: str | None = None,
-    patient_id: int | None = None,
-    include_cancelled: bool = False,
-    limit: int = 500,
-) -> list[ScheduledSession]:
-    rows = list_scheduled_rows(
-        session,
-        actor,
-        day=day,
-        station=station,
-        patient_id=patient_id,
-        include_cancelled=include_cancelled,
-        limit=limit,
-    )
-    return [r[0] for r in rows]
+def list_scheduled(session: Session, actor: Clinician, **filters: Any) -> list[ScheduledSession]:
+    """The scheduled sessions of :func:`list_scheduled_rows` (same filters), without the plan columns."""
+    return [r[0] for r in list_scheduled_rows(session, actor, **filters)]
 
 
 def list_scheduled_rows(

@@ -18,22 +18,25 @@ from sessions_db.models import AuditLog
 fast_argon2 = apikit.fast_argon2  # pytest fixture (see apikit)
 
 
+def _alice(client, app):  # noqa: ANN001, ANN202
+    """Create clinician alice in the app's database and log her in: (her id, the token answer)."""
+    with app.state.clinical.db.transaction() as s:
+        alice = create_clinician(
+            s, username="alice", display_name="A", password_hash=backend.auth.hash_password(apikit.PASSWORD)
+        )
+        s.flush()
+        alice_id = alice.id
+    tok = client.post("/api/auth/token", json={"username": "alice", "password": apikit.PASSWORD}).json()
+    return alice_id, tok
+
+
 @pytest.fixture
 def served(tmp_path):
     from backend.app import create_app
 
     app = create_app(Settings(data_dir=tmp_path, viser_port=0, missed_deadline_limit=20), viewer=False)
     with TestClient(app) as client:
-        with app.state.clinical.db.transaction() as s:
-            alice = create_clinician(
-                s,
-                username="alice",
-                display_name="A",
-                password_hash=backend.auth.hash_password(apikit.PASSWORD),
-            )
-            s.flush()
-            alice_id = alice.id
-        tok = client.post("/api/auth/token", json={"username": "alice", "password": apikit.PASSWORD}).json()
+        alice_id, tok = _alice(client, app)
         yield client, app, {"Authorization": f"Bearer {tok['access_token']}"}, alice_id
 
 
@@ -101,16 +104,7 @@ def faked(tmp_path):
     app = create_clinical_app(Settings(data_dir=tmp_path, station="st-1"), engine_factory=lambda: fake)
     app.include_router(engine_api.router)
     with TestClient(app) as client:
-        with app.state.clinical.db.transaction() as s:
-            alice = create_clinician(
-                s,
-                username="alice",
-                display_name="A",
-                password_hash=backend.auth.hash_password(apikit.PASSWORD),
-            )
-            s.flush()
-            alice_id = alice.id
-        tok = client.post("/api/auth/token", json={"username": "alice", "password": apikit.PASSWORD}).json()
+        alice_id, tok = _alice(client, app)
         yield client, app, fake, {"Authorization": f"Bearer {tok['access_token']}"}, alice_id
 
 
