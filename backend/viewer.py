@@ -173,7 +173,7 @@ class Viewer:
 
         name = self.h["preset"].value
         seq = paper_trajectories()[name]
-        lo, hi = seq.range_deg if hasattr(seq, "range_deg") else (-10.0, 60.0)
+        lo, hi = seq.range_deg()
         try:
             limits = PatientLimits(min(lo, 0.0) - 1, max(hi, 1.0) + 1, 600.0, 6.0, 45.0)
             run = run_plan_offline(f"preview-{name}", seq, limits)

@@ -136,11 +136,11 @@ class NetworkArm(ArmBase):
             self._last = f
             self._rx_ns = time.monotonic_ns()
         flags = FLAG_LINK_ERROR if self._bad_in_a_row >= BAD_IN_A_ROW_LIMIT else 0
-        f = self._last
-        if f is None:  # nothing yet: a plausible vented reading that is infinitely old (stale)
+        last = self._last
+        if last is None:  # nothing yet: a plausible vented reading that is infinitely old (stale)
             return ArmReading(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, flags, 1e9)
-        if f.flags & (P.DEV_WATCHDOG_VENTED | P.DEV_HW_ESTOP):
+        if last.flags & (P.DEV_WATCHDOG_VENTED | P.DEV_HW_ESTOP):
             flags |= FLAG_DEVICE_VENTED
         age = (time.monotonic_ns() - self._rx_ns) * 1e-9
-        th, x1, x2, p1, p2 = f.values
-        return ArmReading(f.t_ns * 1e-9, th, x1, x2, p1, p2, flags, age)
+        th, x1, x2, p1, p2 = last.values
+        return ArmReading(last.t_ns * 1e-9, th, x1, x2, p1, p2, flags, age)

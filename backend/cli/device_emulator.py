@@ -19,7 +19,7 @@ def _fraction(text: str) -> float:
     return v
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     p = sub.add_parser(
         "device-emulator",
         help="run a simulated device board (UDP protocol, 50 ms watchdog)",

@@ -212,7 +212,7 @@ jit = nb.njit(nogil=True, cache=True)
 @jit
 def clock_ns(ts: np.ndarray) -> int:
     """CLOCK_MONOTONIC in ns (``ts`` is an int64 scratch array of 2)."""
-    _clock_gettime(CLOCK_MONOTONIC, ts.ctypes.data)
+    _clock_gettime(CLOCK_MONOTONIC, ts.ctypes.data)  # type: ignore[call-overload]
     return ts[0] * 1_000_000_000 + ts[1]
 
 
@@ -221,7 +221,7 @@ def sleep_until_ns(ts: np.ndarray, t_ns: int) -> None:
     """Absolute-deadline sleep on CLOCK_MONOTONIC (no drift; EINTR just returns early)."""
     ts[0] = t_ns // 1_000_000_000
     ts[1] = t_ns % 1_000_000_000
-    _clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, ts.ctypes.data, 0)
+    _clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, ts.ctypes.data, 0)  # type: ignore[call-overload]
 
 
 @jit

@@ -60,7 +60,7 @@ def kernel_self_test(rate_hz: int = 1000) -> str | None:
     from backend.engine.types import PatientLimits
     from control_core.trajectories import Hold, Sequence
 
-    seq = Sequence([Hold(angle_deg=5.0, duration_s=0.2, speed_limit_deg_s=60.0)])
+    seq = Sequence((Hold(angle_deg=5.0, duration_s=0.2, speed_limit_deg_s=60.0),))
     limits = PatientLimits(-10.0, 60.0, 200.0, 6.0, 45.0)
     try:
         runs = [
@@ -277,8 +277,10 @@ class Engine:
                     pub.flush()
                     break
                 time.sleep(0.005)
-        listeners = self._session_listeners if isinstance(item, SessionOutcome) else self._alarm_listeners
-        for fn in list(listeners):
+        listeners: list[Callable[[Any], None]] = (
+            list(self._session_listeners) if isinstance(item, SessionOutcome) else list(self._alarm_listeners)
+        )
+        for fn in listeners:
             try:
                 fn(item)
             except Exception:  # noqa: BLE001 - a listener's bug must not stop the others
@@ -346,7 +348,7 @@ class Engine:
                 with contextlib.suppress(Exception):
                     b, r = _segment(seg(plan_t))
                     block, rep = b, r
-        timing = host.timing_summary(session=False)
+        timing: dict[str, Any] = dict(host.timing_summary(session=False))
         timing["session"] = host.timing_summary(session=True) if state in ("running", "paused") else None
         last_stop = None
         if S[S_LAST_CMD_NS]:

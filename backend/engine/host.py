@@ -301,7 +301,7 @@ class LoopHost:
         if not isinstance(cmd.limits, PatientLimits):
             raise ValueError("limits must be a PatientLimits")
         samples = sample_plan(cmd.sequence, self.dt_s)
-        validate_plan(cmd.sequence, cmd.limits, samples, self.device_range)  # type: ignore[arg-type]
+        validate_plan(cmd.sequence, cmd.limits, samples, self.device_range)
         return PreparedPlan(
             token=next(self._tokens),
             run_id=cmd.run_id,

@@ -113,4 +113,4 @@ class EngineSnapshot:
     loop: dict[str, Any]
     trip: dict[str, Any] | None
     counters: dict[str, int]
-    last_stop: dict[str, float] | None = field(default=None)
+    last_stop: dict[str, Any] | None = field(default=None)

@@ -74,6 +74,9 @@ def test_viewer_binds_loopback_reports_the_bound_port_and_follows_the_live_strea
         assert v.h["bic"].color == pressure_rgb(3.0)
         v._estop()  # the GUI button only posts a command
         assert type(eng.submitted[-1]).__name__ == "EStop" and eng.submitted[-1].source == "viewer"
+        v._make_preview()  # what the "preview" button runs (in a thread): an offline run of the plan
+        assert "failed" not in v.h["state"].content
+        assert len(v._preview) > 100 and {"theta_deg", "theta_d_deg", "p1_bar"} <= set(v._preview[0])
     finally:
         v.stop()
         taken.close()
