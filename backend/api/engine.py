@@ -105,7 +105,6 @@ async def stop_sender(request: Request) -> Any:
 
 
 Operator = Depends(engine_operator)
-StopSender = Depends(stop_sender)
 
 
 async def _audit(request: Request, action: str, user: Any, detail: dict[str, Any]) -> None:
@@ -151,7 +150,7 @@ class DemoRunIn(BaseModel):
     plan: dict[str, Any] | None = Field(
         None, description="a Sequence in wire form: {'blocks': [...], 'start_deg': ...}"
     )
-    limits: LimitsIn = Field(default_factory=LimitsIn)
+    limits: LimitsIn = Field(default_factory=lambda: LimitsIn.model_validate({}))
     run_id: str | None = Field(None, min_length=1, max_length=MAX_RUN_ID, pattern=r"^[A-Za-z0-9_.:\-]+$")
 
 
@@ -278,17 +277,20 @@ _ESTOP_BODY_DOC = {
 
 
 @router.post("/engine/estop", status_code=202, response_model=EStopAccepted, openapi_extra=_ESTOP_BODY_DOC)
-async def estop(request: Request, sender: Any = StopSender) -> Any:
+async def estop(request: Request) -> Any:
     """Emergency stop (any state): vents within 2 periods of reaching the loop and latches a fault.
 
     Never refused (STOP-1): the body is read here, leniently, not validated before the stop (see
-    ``EStopIn``); an unknown source stops as ``other`` and is audited with what was sent (LOG-2)."""
+    ``EStopIn``); an unknown source stops as ``other`` and is audited with what was sent (LOG-2).
+    The command is queued before the sender is looked up: a login-cache miss (a database read in the
+    threadpool) must not delay a stop."""
     from backend.engine.commands import EStop
 
     engine = _engine(request)
     source, given = estop_source(await _estop_body(request))
     t = time.monotonic_ns()
     _submit(engine, EStop(source))
+    sender = await stop_sender(request)
     detail: dict[str, Any] = {"source": source}
     if given is not None:
         detail["source_given"] = given
@@ -297,8 +299,8 @@ async def estop(request: Request, sender: Any = StopSender) -> Any:
 
 
 @router.post("/engine/stop", status_code=202, response_model=Accepted)
-async def stop(request: Request, body: StopIn | None = None, sender: Any = StopSender) -> Any:
-    """Stop the current run (vents; the run ends as ``stopped``)."""
+async def stop(request: Request, body: StopIn | None = None) -> Any:
+    """Stop the current run (vents; the run ends as ``stopped``); queued before the sender is looked up."""
     from backend.engine.commands import Stop
 
     engine = _engine(request)
@@ -308,7 +310,7 @@ async def stop(request: Request, body: StopIn | None = None, sender: Any = StopS
         return _err(422, "reason", str(exc))
     t = time.monotonic_ns()
     _submit(engine, cmd)
-    await _audit(request, "stop", sender, {"reason": cmd.reason})
+    await _audit(request, "stop", await stop_sender(request), {"reason": cmd.reason})
     return _accepted("stop", t)
 
 
