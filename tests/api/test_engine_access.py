@@ -176,3 +176,25 @@ def test_estop_sources_in_the_schema_are_the_engines() -> None:
     from backend.engine.layout import ESTOP_SOURCES
 
     assert ESTOP_SOURCE_NAMES == ESTOP_SOURCES
+
+
+@pytest.mark.parametrize(
+    ("path", "body", "kind"),
+    [("/api/engine/estop", {"source": "api"}, "EStop"), ("/api/engine/stop", {}, "Stop")],
+)
+def test_STOP_1_a_stop_is_queued_before_the_sender_is_looked_up(faked, monkeypatch, path, body, kind) -> None:
+    """The sender's lookup can wait on the database (a login-cache miss); the stop must not wait with it."""
+    client, app, fake, auth, alice_id = faked
+    import backend.api.engine as engine_api
+
+    seen: list[list[str]] = []
+    real = engine_api.stop_sender
+
+    async def sender_after_the_stop(request):  # noqa: ANN001, ANN202
+        seen.append([type(c).__name__ for c in fake.commands])
+        return await real(request)
+
+    monkeypatch.setattr(engine_api, "stop_sender", sender_after_the_stop)
+    r = client.post(path, json=body, headers=auth)
+    assert r.status_code == 202, r.text
+    assert seen == [[kind]]  # looked up once, with the stop already queued
