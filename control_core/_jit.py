@@ -53,10 +53,23 @@ def _drop_stale_caches() -> None:
 
 def kernel(fn: F) -> F:
     """Compile ``fn`` with numba (cached, GIL released); the plain function stays at ``fn.py_func``."""
+    return _compile(fn, {})
+
+
+def inline_kernel(fn: F) -> F:
+    """A small kernel inlined into its callers by numba (``inline="always"``).
+
+    numba reference-counts, with two atomic operations, every array view it makes and every array it
+    passes to a call it does not inline; in the plant's and controller's hot paths that was half of a
+    simulated period. Hot helpers therefore take the packed array and an offset, and are inlined."""
+    return _compile(fn, {"inline": "always"})
+
+
+def _compile(fn: F, options: dict[str, Any]) -> F:
     if not JIT_ENABLED:
         fn.py_func = fn  # type: ignore[attr-defined]
         return fn
     import numba
 
     _drop_stale_caches()
-    return numba.njit(cache=True, nogil=True, fastmath=False)(fn)  # type: ignore[return-value]
+    return numba.njit(cache=True, nogil=True, fastmath=False, **options)(fn)  # type: ignore[return-value]

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from control_core._jit import kernel
+from control_core._jit import inline_kernel, kernel
 from control_core.errors import check_all, check_int, check_range
 
 MAX_ORDER = 10
@@ -234,25 +234,42 @@ def pack(p: PamParams) -> np.ndarray:
 
 @kernel
 def active_force_k(x: float, p_bar: float, pp: np.ndarray) -> float:
-    fa_ = (pp[P_FA] * x + pp[P_FA + 1]) * x + pp[P_FA + 2]
-    fb_ = (pp[P_FB] * x + pp[P_FB + 1]) * x + pp[P_FB + 2]
+    return active_force_o(x, p_bar, pp, 0)
+
+
+@inline_kernel
+def active_force_o(x: float, p_bar: float, a: np.ndarray, o: int) -> float:
+    """F_active(x, P) ≥ 0 (eqs. 19-20) with the muscle's packed parameters at ``a[o:]``."""
+    fa_ = (a[o + P_FA] * x + a[o + P_FA + 1]) * x + a[o + P_FA + 2]
+    fb_ = (a[o + P_FB] * x + a[o + P_FB + 1]) * x + a[o + P_FB + 2]
     f = fa_ * p_bar + fb_
     return f if f > 0.0 else 0.0
 
 
 @kernel
 def fa_k(x: float, pp: np.ndarray) -> float:
-    return (pp[P_FA] * x + pp[P_FA + 1]) * x + pp[P_FA + 2]
+    return fa_o(x, pp, 0)
+
+
+@inline_kernel
+def fa_o(x: float, a: np.ndarray, o: int) -> float:
+    return (a[o + P_FA] * x + a[o + P_FA + 1]) * x + a[o + P_FA + 2]
 
 
 @kernel
 def maxwell_force_k(xh: np.ndarray, pp: np.ndarray) -> float:
     """Σ_h k_h x_h [N], the force of the spring-dashpot modules."""
-    n = int(pp[P_N])
-    s = 0.0
+    return maxwell_force_o(xh, 0, pp, 0)
+
+
+@inline_kernel
+def maxwell_force_o(s: np.ndarray, so: int, a: np.ndarray, o: int) -> float:
+    """:func:`maxwell_force_k` with the modules' states at ``s[so:]`` and the muscle at ``a[o:]``."""
+    n = int(a[o + P_N])
+    f = 0.0
     for h in range(n):
-        s += pp[P_KH + h] * xh[h]
-    return s
+        f += a[o + P_KH + h] * s[so + h]
+    return f
 
 
 @kernel
@@ -280,9 +297,17 @@ def maxwell_factors_k(dt: float, pp: np.ndarray, out: np.ndarray) -> None:
 @kernel
 def maxwell_update_f_k(xh: np.ndarray, v: float, f: np.ndarray, pp: np.ndarray) -> None:
     """:func:`maxwell_update_k` with precomputed factors ``f`` from :func:`maxwell_factors_k`."""
-    n = int(pp[P_N])
+    maxwell_update_fo(xh, 0, v, f, 0, pp, 0)
+
+
+@inline_kernel
+def maxwell_update_fo(
+    s: np.ndarray, so: int, v: float, f: np.ndarray, fo: int, a: np.ndarray, o: int
+) -> None:
+    """:func:`maxwell_update_f_k` with states at ``s[so:]``, factors at ``f[fo:]``, muscle at ``a[o:]``."""
+    n = int(a[o + P_N])
     for h in range(n):
-        xh[h] = xh[h] * f[h] + v * f[MAX_ORDER + h]
+        s[so + h] = s[so + h] * f[fo + h] + v * f[fo + MAX_ORDER + h]
 
 
 @kernel

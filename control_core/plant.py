@@ -24,7 +24,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from control_core import pam as _pam
-from control_core._jit import kernel
+from control_core._jit import inline_kernel, kernel
 from control_core.elbow import (
     E_A,
     E_ALPHA0,
@@ -52,10 +52,10 @@ from control_core.pam import (
     P_M,
     P_ZETA,
     PACKED_LEN,
-    active_force_k,
+    active_force_o,
     maxwell_factors_k,
-    maxwell_force_k,
-    maxwell_update_f_k,
+    maxwell_force_o,
+    maxwell_update_fo,
 )
 from control_core.patient import (
     PATIENT_PACKED_LEN,
@@ -84,7 +84,13 @@ from control_core.sensors import (
     normal_k,
     pack_sensors,
 )
-from control_core.valves import V_TAU, VALVE_PACKED_LEN, ValveParams, pack_valves, valve_update_k
+from control_core.valves import (
+    V_TAU,
+    VALVE_PACKED_LEN,
+    ValveParams,
+    pack_valves,
+    valve_update_o,
+)
 
 # Offsets of the parts in the packed plant vector.
 PO_ELBOW = 0
@@ -188,68 +194,84 @@ def pack_plant(p: PlantParams) -> np.ndarray:
 @kernel
 def kinematics_k(th: float, ev: np.ndarray) -> tuple[float, float, float, float]:
     """(x1, x2, dx1/dθ, dx2/dθ) at θ [rad] from the packed elbow (eqs. 2-5, 21)."""
-    a = ev[E_A]
-    b = ev[E_B]
-    al = ev[E_ALPHA0] - th
+    return kinematics_o(th, ev, 0)
+
+
+@inline_kernel
+def kinematics_o(th: float, v: np.ndarray, o: int) -> tuple[float, float, float, float]:
+    """:func:`kinematics_k` with the packed elbow at ``v[o:]`` (no view: see ``inline_kernel``)."""
+    a = v[o + E_A]
+    b = v[o + E_B]
+    al = v[o + E_ALPHA0] - th
     l1 = math.sqrt(a * a + b * b - 2.0 * a * b * math.cos(al))
-    x1 = ev[E_X10] + ev[E_L10] - l1
-    x2 = ev[E_X20] - ev[E_D3] * th
-    return x1, x2, a * b * math.sin(al) / l1, -ev[E_D3]
+    x1 = v[o + E_X10] + v[o + E_L10] - l1
+    x2 = v[o + E_X20] - v[o + E_D3] * th
+    return x1, x2, a * b * math.sin(al) / l1, -v[o + E_D3]
 
 
 @kernel
 def moment_arm_rate_k(th: float, l_f: float, ev: np.ndarray) -> float:
     """d l_F / dθ [m/rad] at θ, given l_F there: from eq. 5 with dα/dθ = -1 and dL1/dθ = -l_F."""
-    a = ev[E_A]
-    b = ev[E_B]
-    al = ev[E_ALPHA0] - th
+    return moment_arm_rate_o(th, l_f, ev, 0)
+
+
+@inline_kernel
+def moment_arm_rate_o(th: float, l_f: float, v: np.ndarray, o: int) -> float:
+    """:func:`moment_arm_rate_k` with the packed elbow at ``v[o:]``."""
+    a = v[o + E_A]
+    b = v[o + E_B]
+    al = v[o + E_ALPHA0] - th
     l1 = math.sqrt(a * a + b * b - 2.0 * a * b * math.cos(al))
     return a * b * (-math.cos(al) * l1 + math.sin(al) * l_f) / (l1 * l1)
 
 
 @kernel
 def tension_k(x: float, p_bar: float, xh: np.ndarray, mp: np.ndarray) -> float:
-    t = active_force_k(x, p_bar, mp) - mp[P_K] * x - maxwell_force_k(xh, mp)
+    return tension_o(x, p_bar, xh, 0, mp, 0)
+
+
+@inline_kernel
+def tension_o(x: float, p_bar: float, s: np.ndarray, so: int, a: np.ndarray, o: int) -> float:
+    """A muscle's pull ≥ 0: its Maxwell states at ``s[so:]``, its packed parameters at ``a[o:]``."""
+    t = active_force_o(x, p_bar, a, o) - a[o + P_K] * x - maxwell_force_o(s, so, a, o)
     return t if t > 0.0 else 0.0
 
 
 @kernel
 def patient_torque_k(th: float, om: float, target: float, ptv: np.ndarray) -> float:
     """Patient torque without the limb weight (passive, spastic, voluntary) [N·m]."""
-    tau = -ptv[PT_K] * (th - ptv[PT_REST])
-    excess = abs(om) - ptv[PT_WTH]
+    return patient_torque_o(th, om, target, ptv, 0)
+
+
+@inline_kernel
+def patient_torque_o(th: float, om: float, target: float, a: np.ndarray, o: int) -> float:
+    """:func:`patient_torque_k` with the packed patient at ``a[o:]``."""
+    tau = -a[o + PT_K] * (th - a[o + PT_REST])
+    excess = abs(om) - a[o + PT_WTH]
     if excess > 0.0:
-        tau -= ptv[PT_B] * excess * (1.0 if om > 0.0 else -1.0)
+        tau -= a[o + PT_B] * excess * (1.0 if om > 0.0 else -1.0)
     if not math.isnan(target):
-        tau += ptv[PT_VOL] * math.tanh((target - th) / ptv[PT_VSCALE])
+        tau += a[o + PT_VOL] * math.tanh((target - th) / a[o + PT_VSCALE])
     return tau
 
 
-@kernel
-def _substep_k(
-    f: np.ndarray,
-    s: np.ndarray,
-    p1_cmd: float,
-    p2_cmd: float,
-    h: float,
-    tau_ext: float,
-    target: float,
-    pp: np.ndarray,
+@inline_kernel
+def _substep_o(
+    s: np.ndarray, p1_cmd: float, p2_cmd: float, h: float, tau_ext: float, target: float, pp: np.ndarray
 ) -> None:
-    ev = pp[PO_ELBOW:PO_BIC]
-    bic = pp[PO_BIC:PO_TRI]
-    tri = pp[PO_TRI:PO_VALVE]
-    ptv = pp[PO_PAT:PO_SUBDT]
+    """One substep in place; parameters and factor cache read from ``pp`` by offset (no views)."""
     th = s[S_TH]
     om = s[S_OM]
-    x1, x2, m1, m2 = kinematics_k(th, ev)
-    t1 = tension_k(x1, s[S_P1], s[S_XH1:S_XH2], bic)
-    t2 = tension_k(x2, s[S_P2], s[S_XH2:STATE_LEN], tri)
-    weight = (ev[E_MS] * ev[E_LOG] + ptv[PT_M] * ptv[PT_COM]) * ev[E_G]
-    tau = t1 * m1 + t2 * m2 - weight * math.sin(th + ev[E_BETA]) - ev[E_C] * om
-    tau += patient_torque_k(th, om, target, ptv) + tau_ext
-    j = ev[E_J] + ptv[PT_J] + bic[P_M] * m1 * m1 + tri[P_M] * m2 * m2
-    fric = bic[P_ZETA] * abs(m1) + tri[P_ZETA] * abs(m2)
+    x1, x2, m1, m2 = kinematics_o(th, pp, PO_ELBOW)
+    t1 = tension_o(x1, s[S_P1], s, S_XH1, pp, PO_BIC)
+    t2 = tension_o(x2, s[S_P2], s, S_XH2, pp, PO_TRI)
+    weight = (pp[PO_ELBOW + E_MS] * pp[PO_ELBOW + E_LOG] + pp[PO_PAT + PT_M] * pp[PO_PAT + PT_COM]) * pp[
+        PO_ELBOW + E_G
+    ]
+    tau = t1 * m1 + t2 * m2 - weight * math.sin(th + pp[PO_ELBOW + E_BETA]) - pp[PO_ELBOW + E_C] * om
+    tau += patient_torque_o(th, om, target, pp, PO_PAT) + tau_ext
+    j = pp[PO_ELBOW + E_J] + pp[PO_PAT + PT_J] + pp[PO_BIC + P_M] * m1 * m1 + pp[PO_TRI + P_M] * m2 * m2
+    fric = pp[PO_BIC + P_ZETA] * abs(m1) + pp[PO_TRI + P_ZETA] * abs(m2)
     om_free = om + h * tau / j
     dom = h * fric / j
     if abs(om_free) <= dom:
@@ -259,23 +281,23 @@ def _substep_k(
     else:
         om_new = om_free + dom
     th_new = th + h * om_new
-    if th_new > ev[E_THMAX]:
-        th_new = ev[E_THMAX]
+    if th_new > pp[PO_ELBOW + E_THMAX]:
+        th_new = pp[PO_ELBOW + E_THMAX]
         om_new = min(om_new, 0.0)
-    elif th_new < ev[E_THMIN]:
-        th_new = ev[E_THMIN]
+    elif th_new < pp[PO_ELBOW + E_THMIN]:
+        th_new = pp[PO_ELBOW + E_THMIN]
         om_new = max(om_new, 0.0)
-    maxwell_update_f_k(s[S_XH1:S_XH2], m1 * om_new, f[0:F_TRI], bic)
-    maxwell_update_f_k(s[S_XH2:STATE_LEN], m2 * om_new, f[F_TRI:F_VALVE], tri)
-    vp = pp[PO_VALVE:PO_SENS]
-    s[S_P1] = valve_update_k(s[S_P1], p1_cmd, s[S_T], h, vp, f[F_VALVE])
-    s[S_P2] = valve_update_k(s[S_P2], p2_cmd, s[S_T], h, vp, f[F_VALVE])
+    maxwell_update_fo(s, S_XH1, m1 * om_new, pp, PO_FCACHE, pp, PO_BIC)
+    maxwell_update_fo(s, S_XH2, m2 * om_new, pp, PO_FCACHE + F_TRI, pp, PO_TRI)
+    lag = pp[PO_FCACHE + F_VALVE]
+    s[S_P1] = valve_update_o(s[S_P1], p1_cmd, s[S_T], h, pp, PO_VALVE, lag)
+    s[S_P2] = valve_update_o(s[S_P2], p2_cmd, s[S_T], h, pp, PO_VALVE, lag)
     s[S_TH] = th_new
     s[S_OM] = om_new
     s[S_T] += h
 
 
-@kernel
+@inline_kernel
 def plant_step_kernel(
     s: np.ndarray, p1_cmd: float, p2_cmd: float, dt: float, tau_ext: float, target: float, pp: np.ndarray
 ) -> None:
@@ -289,20 +311,20 @@ def plant_step_kernel(
         n = 1
     h = dt / n
     # exact-update factors depend only on h: once per period, not per substep
-    f = pp[PO_FCACHE:PLANT_PACKED_LEN]
     if pp[PO_FCACHE_H] != h:
+        f = pp[PO_FCACHE:PLANT_PACKED_LEN]
         maxwell_factors_k(h, pp[PO_BIC:PO_TRI], f[0:F_TRI])
         maxwell_factors_k(h, pp[PO_TRI:PO_VALVE], f[F_TRI:F_VALVE])
         f[F_VALVE] = math.exp(-h / pp[PO_VALVE + V_TAU])
         pp[PO_FCACHE_H] = h
     for _ in range(n):
-        _substep_k(f, s, p1_cmd, p2_cmd, h, tau_ext, target, pp)
+        _substep_o(s, p1_cmd, p2_cmd, h, tau_ext, target, pp)
 
 
-@kernel
+@inline_kernel
 def record_history_k(s: np.ndarray, hist: np.ndarray, head: int, pp: np.ndarray) -> int:
     """Store the true (t, θ, x1, x2) after a step in the ring; returns the new head index."""
-    x1, x2, _, _ = kinematics_k(s[S_TH], pp[PO_ELBOW:PO_BIC])
+    x1, x2, _, _ = kinematics_o(s[S_TH], pp, PO_ELBOW)
     head = (head + 1) % hist.shape[0]
     hist[head, H_T] = s[S_T]
     hist[head, H_TH] = s[S_TH]
@@ -311,7 +333,7 @@ def record_history_k(s: np.ndarray, hist: np.ndarray, head: int, pp: np.ndarray)
     return head
 
 
-@kernel
+@inline_kernel
 def measure_kernel(
     s: np.ndarray, hist: np.ndarray, head: int, count: int, pp: np.ndarray, out: np.ndarray
 ) -> None:
@@ -320,11 +342,11 @@ def measure_kernel(
     The mocap sample taken at t_k = k/rate shows the true pose at t_k - latency (linear interpolation
     in the history), plus noise drawn from (seed, k); it is held until the next sample.
     """
-    sp = pp[PO_SENS:PO_PAT]
+    so = PO_SENS  # the sensors' parameters, read by offset (no view)
     seed = int(pp[PO_SEED])
     t = s[S_T]
-    k = math.floor(t * sp[S_RATE] + 1e-9)
-    tq = k / sp[S_RATE] - sp[S_LAT]
+    k = math.floor(t * pp[so + S_RATE] + 1e-9)
+    tq = k / pp[so + S_RATE] - pp[so + S_LAT]
     # walk back to the newest entry at or before tq
     n = hist.shape[0]
     i = head
@@ -339,11 +361,11 @@ def measure_kernel(
         w = 0.0
     for c in range(3):
         val = hist[i, 1 + c] + w * (hist[nxt, 1 + c] - hist[i, 1 + c])
-        sigma = sp[S_NTH] if c == 0 else sp[S_NX]
+        sigma = pp[so + S_NTH] if c == 0 else pp[so + S_NX]
         out[c] = val + sigma * normal_k(seed, 8 * k + c)
-    kp = math.floor(t * sp[S_PRATE] + 1e-9)
-    out[3] = s[S_P1] + sp[S_NP] * normal_k(seed + 1, 2 * kp)
-    out[4] = s[S_P2] + sp[S_NP] * normal_k(seed + 1, 2 * kp + 1)
+    kp = math.floor(t * pp[so + S_PRATE] + 1e-9)
+    out[3] = s[S_P1] + pp[so + S_NP] * normal_k(seed + 1, 2 * kp)
+    out[4] = s[S_P2] + pp[so + S_NP] * normal_k(seed + 1, 2 * kp + 1)
     out[5] = k
 
 

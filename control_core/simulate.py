@@ -33,15 +33,14 @@ from control_core.controllers.joint import (
 from control_core.errors import check_range
 from control_core.pam import active_force_k, fa_k, pam_substep_k
 from control_core.plant import (
+    H_X1,
+    H_X2,
     HIST_LEN,
-    PO_BIC,
-    PO_ELBOW,
     S_P1,
     S_P2,
     S_TH,
     STATE_LEN,
     PlantParams,
-    kinematics_k,
     measure_kernel,
     pack_plant,
     plant_step_kernel,
@@ -49,6 +48,7 @@ from control_core.plant import (
     rest_angle_deg,
 )
 
+R2D = 180.0 / math.pi
 # columns of the result matrix
 CHANNELS = (
     "t_s",
@@ -104,7 +104,8 @@ def closed_loop_k(
     out: np.ndarray,
 ) -> None:
     """Run len(ref) control periods. ref: (n, 3) [rad, rad/s, rad/s²]; tau_ext: (n,) [N·m];
-    s: plant state (modified); w1, w2: CMAC weights (learned in place); out: (n, len(CHANNELS))."""
+    s: plant state (modified); w1, w2: CMAC weights (learned in place); out: (n, len(CHANNELS)), angles
+    in degrees (converted here: a pass over the columns afterwards cost ~5 % of a run)."""
     n = ref.shape[0]
     hist = np.zeros((HIST_LEN, 4))
     head = record_history_k(s, hist, HIST_LEN - 1, pp)
@@ -115,32 +116,37 @@ def closed_loop_k(
     meas = np.zeros(3)
     idx = np.zeros(ACTIVE_MAX, dtype=np.int64)
     g = np.zeros(ACTIVE_MAX)
-    ev = pp[PO_ELBOW:PO_BIC]
+    ref_i = np.zeros(3)
     for i in range(n):
         measure_kernel(s, hist, head, count, pp, meas6)
         meas[0] = meas6[0]
         meas[1] = meas6[1]
         meas[2] = meas6[2]
-        controller_step_kernel(cs, w1, w2, cp, meas, ref[i], dt, idx, g, co)
-        x1, x2, _, _ = kinematics_k(s[S_TH], ev)
-        row = out[i]
-        row[K_T] = i * dt
-        row[K_THD] = ref[i, 0]
-        row[K_TH] = s[S_TH]
-        row[K_THM] = meas6[0]
-        row[K_THR] = co[O_THR]
-        row[K_X1] = x1
-        row[K_X2] = x2
-        row[K_X1D] = co[O_X1D]
-        row[K_X2D] = co[O_X2D]
-        row[K_P1C] = co[O_P1]
-        row[K_P2C] = co[O_P2]
-        row[K_P1] = s[S_P1]
-        row[K_P2] = s[S_P2]
-        row[K_UC1] = co[O_UC1]
-        row[K_UC2] = co[O_UC2]
-        row[K_UP1] = co[O_UP1]
-        row[K_UP2] = co[O_UP2]
+        # copies into preallocated arrays, not row views: numba reference-counts every view it makes
+        # (docs/results.md, "Speed")
+        ref_i[0] = ref[i, 0]
+        ref_i[1] = ref[i, 1]
+        ref_i[2] = ref[i, 2]
+        controller_step_kernel(cs, w1, w2, cp, meas, ref_i, dt, idx, g, co)
+        x1 = hist[head, H_X1]  # the newest history entry is this state's (record_history_k)
+        x2 = hist[head, H_X2]
+        out[i, K_T] = i * dt
+        out[i, K_THD] = ref[i, 0] * R2D
+        out[i, K_TH] = s[S_TH] * R2D
+        out[i, K_THM] = meas6[0] * R2D
+        out[i, K_THR] = co[O_THR] * R2D
+        out[i, K_X1] = x1
+        out[i, K_X2] = x2
+        out[i, K_X1D] = co[O_X1D]
+        out[i, K_X2D] = co[O_X2D]
+        out[i, K_P1C] = co[O_P1]
+        out[i, K_P2C] = co[O_P2]
+        out[i, K_P1] = s[S_P1]
+        out[i, K_P2] = s[S_P2]
+        out[i, K_UC1] = co[O_UC1]
+        out[i, K_UC2] = co[O_UC2]
+        out[i, K_UP1] = co[O_UP1]
+        out[i, K_UP2] = co[O_UP2]
         target = ref[i, 0] if voluntary else math.nan
         plant_step_kernel(s, co[O_P1], co[O_P2], dt, tau_ext[i], target, pp)
         head = record_history_k(s, hist, head, pp)
@@ -198,8 +204,6 @@ def simulate_session(
     s[S_TH] = math.radians(rest_angle_deg(plant) if theta0_deg is None else theta0_deg)
     out = np.zeros((n, len(CHANNELS)))
     closed_loop_k(ref, dt_s, tau, voluntary, pack_plant(plant), jc.packed, w1, w2, s, out)
-    for k in (K_THD, K_TH, K_THM, K_THR):
-        out[:, k] = np.degrees(out[:, k])
     return SimResult(out, np.stack([w1, w2]), s)
 
 

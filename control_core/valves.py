@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from control_core._jit import kernel
+from control_core._jit import inline_kernel, kernel
 from control_core.errors import check_range
 
 MODES = ("proportional", "onoff_pwm")
@@ -74,17 +74,25 @@ def valve_update_k(
     """Pressure after ``dt`` [bar] given the present pressure and the command (already clamped).
 
     ``lag_factor``: exp(-dt/tau) precomputed by the caller (negative: compute it here)."""
-    supply = vp[V_SUPPLY]
+    return valve_update_o(p, p_cmd, t, dt, vp, 0, lag_factor)
+
+
+@inline_kernel
+def valve_update_o(
+    p: float, p_cmd: float, t: float, dt: float, a: np.ndarray, o: int, lag_factor: float
+) -> float:
+    """:func:`valve_update_k` with the valve parameters at ``a[o:]`` (no view: see ``inline_kernel``)."""
+    supply = a[o + V_SUPPLY]
     cmd = min(max(p_cmd, 0.0), supply)
-    if vp[V_MODE] == 0.0:
-        e = lag_factor if lag_factor >= 0.0 else math.exp(-dt / vp[V_TAU])
+    if a[o + V_MODE] == 0.0:
+        e = lag_factor if lag_factor >= 0.0 else math.exp(-dt / a[o + V_TAU])
         return cmd + (p - cmd) * e
     # PWM: duty from the error, sampled at the start of each PWM period (phase from t).
-    period = 1.0 / vp[V_PWM_HZ]
+    period = 1.0 / a[o + V_PWM_HZ]
     phase = (t % period) / period
-    duty = vp[V_GAIN] * (cmd - p)
+    duty = a[o + V_GAIN] * (cmd - p)
     if duty > 0.0 and phase < min(duty, 1.0):
-        return supply + (p - supply) * math.exp(-dt / vp[V_FILL])
+        return supply + (p - supply) * math.exp(-dt / a[o + V_FILL])
     if duty < 0.0 and phase < min(-duty, 1.0):
-        return p * math.exp(-dt / vp[V_EXH])
+        return p * math.exp(-dt / a[o + V_EXH])
     return p

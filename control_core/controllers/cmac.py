@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control_core._jit import kernel
+from control_core._jit import inline_kernel, kernel
 from control_core.errors import check_int, check_range
 
 WINDOW = (
@@ -85,7 +85,8 @@ class CMACConfig:
         return self.n[0] * self.n[1]
 
     def packed(self) -> np.ndarray:
-        """[s0_min, q0, n0, s1_min, q1, n1, sigma_scale, eta, kp_eps, kd_eps, deadzone, w_max, acc_weight, preview_s]."""
+        """[s0_min, q0, n0, s1_min, q1, n1, sigma_scale, eta, kp_eps, kd_eps, deadzone, w_max, acc_weight,
+        preview_s, eps_filter_hz, exp(-2/σ²)]."""
         q0 = (self.s_max[0] - self.s_min[0]) / self.r[0]
         q1 = (self.s_max[1] - self.s_min[1]) / self.r[1]
         return np.array(
@@ -105,12 +106,15 @@ class CMACConfig:
                 self.acc_weight,
                 self.preview_s,
                 self.eps_filter_hz,
+                math.exp(-2.0 / (self.sigma_scale * self.sigma_scale)),  # the recurrence's step, once
             ]
         )
 
 
-C_S0, C_Q0, C_N0, C_S1, C_Q1, C_N1, C_SIG, C_ETA, C_KP, C_KD, C_DZ, C_WMAX, C_ACC, C_PREV, C_EPSF = range(15)
-CMAC_PACKED_LEN = 15
+C_S0, C_Q0, C_N0, C_S1, C_Q1, C_N1, C_SIG, C_ETA, C_KP, C_KD, C_DZ, C_WMAX, C_ACC, C_PREV, C_EPSF, C_DD = (
+    range(16)
+)
+CMAC_PACKED_LEN = 16
 WINDOW_CELLS = (2 * WINDOW + 1) ** 2
 # One lookup's scratch: the active fields, then the separable column factors.
 LOOKUP_LEN = WINDOW_CELLS + 2 * WINDOW + 1
@@ -133,15 +137,23 @@ def phi_dense(s: tuple[float, float], cfg: CMACConfig) -> np.ndarray:
 @kernel
 def cmac_active_k(s0: float, s1: float, cv: np.ndarray, idx: np.ndarray, g: np.ndarray) -> int:
     """Indices and activations of the fields near s; returns how many (≤ ACTIVE_MAX)."""
-    n0 = int(cv[C_N0])
-    n1 = int(cv[C_N1])
-    u0 = (s0 - cv[C_S0]) / cv[C_Q0]
-    u1 = (s1 - cv[C_S1]) / cv[C_Q1]
+    return cmac_active_o(s0, s1, cv, 0, idx, g, 0)
+
+
+@inline_kernel
+def cmac_active_o(
+    s0: float, s1: float, c: np.ndarray, co: int, idx: np.ndarray, g: np.ndarray, io: int
+) -> int:
+    """:func:`cmac_active_k` with the config at ``c[co:]``, writing ``idx[io:]`` and ``g[io:]``."""
+    n0 = int(c[co + C_N0])
+    n1 = int(c[co + C_N1])
+    u0 = (s0 - c[co + C_S0]) / c[co + C_Q0]
+    u1 = (s1 - c[co + C_S1]) / c[co + C_Q1]
     c0 = int(math.floor(u0 + 0.5))
     c1 = int(math.floor(u1 + 0.5))
-    sig = cv[C_SIG]
+    sig = c[co + C_SIG]
     inv = 1.0 / (sig * sig)
-    dd = math.exp(-2.0 * inv)
+    dd = c[co + C_DD]  # exp(-2 inv), packed once
     b0 = max(0, c1 - WINDOW)
     b1 = min(n1, c1 + WINDOW + 1)
     # Separable, and along each axis the Gaussians at consecutive centres follow a recurrence:
@@ -150,7 +162,7 @@ def cmac_active_k(s0: float, s1: float, cv: np.ndarray, idx: np.ndarray, g: np.n
     gv = math.exp(-d * d * inv)
     r = math.exp((2.0 * d - 1.0) * inv)
     for b in range(b0, b1):
-        g[WINDOW_CELLS + b - b0] = gv  # the column factors, kept after the cells
+        g[io + WINDOW_CELLS + b - b0] = gv  # the column factors, kept after the cells
         gv *= r
         r *= dd
     a0 = max(0, c0 - WINDOW)
@@ -160,8 +172,8 @@ def cmac_active_k(s0: float, s1: float, cv: np.ndarray, idx: np.ndarray, g: np.n
     k = 0
     for a in range(a0, min(n0, c0 + WINDOW + 1)):
         for b in range(b0, b1):
-            idx[k] = a * n1 + b
-            g[k] = ga * g[WINDOW_CELLS + b - b0]
+            idx[io + k] = a * n1 + b
+            g[io + k] = ga * g[io + WINDOW_CELLS + b - b0]
             k += 1
         ga *= r
         r *= dd
@@ -170,9 +182,14 @@ def cmac_active_k(s0: float, s1: float, cv: np.ndarray, idx: np.ndarray, g: np.n
 
 @kernel
 def cmac_predict_k(w: np.ndarray, idx: np.ndarray, g: np.ndarray, k: int) -> float:
+    return cmac_predict_o(w, idx, g, 0, k)
+
+
+@inline_kernel
+def cmac_predict_o(w: np.ndarray, idx: np.ndarray, g: np.ndarray, io: int, k: int) -> float:
     u = 0.0
     for i in range(k):
-        u += w[idx[i]] * g[i]
+        u += w[idx[io + i]] * g[io + i]
     return u
 
 
@@ -181,13 +198,29 @@ def cmac_update_k(
     w: np.ndarray, idx: np.ndarray, g: np.ndarray, k: int, eps: float, fa: float, cv: np.ndarray
 ) -> None:
     """Delta rule of eq. 39 on the active fields, with the dead zone and the weight bound."""
-    if abs(eps) <= cv[C_DZ]:
+    cmac_update_o(w, idx, g, 0, k, eps, fa, cv, 0)
+
+
+@inline_kernel
+def cmac_update_o(
+    w: np.ndarray,
+    idx: np.ndarray,
+    g: np.ndarray,
+    io: int,
+    k: int,
+    eps: float,
+    fa: float,
+    c: np.ndarray,
+    co: int,
+) -> None:
+    """:func:`cmac_update_k` on the lookup at ``idx[io:]``/``g[io:]``, config at ``c[co:]``."""
+    if abs(eps) <= c[co + C_DZ]:
         return
-    step = cv[C_ETA] * eps * fa
-    wmax = cv[C_WMAX]
+    step = c[co + C_ETA] * eps * fa
+    wmax = c[co + C_WMAX]
     for i in range(k):
-        j = idx[i]
-        v = w[j] + step * g[i]
+        j = idx[io + i]
+        v = w[j] + step * g[io + i]
         w[j] = min(max(v, -wmax), wmax)
 
 

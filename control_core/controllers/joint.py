@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from control_core import pam as _pam
-from control_core._jit import kernel
+from control_core._jit import inline_kernel, kernel
 from control_core.controllers.cmac import (
     ACTIVE_MAX,
     C_ACC,
@@ -36,15 +36,15 @@ from control_core.controllers.cmac import (
     CMAC_PACKED_LEN,
     LOOKUP_LEN,
     CMACConfig,
-    cmac_active_k,
-    cmac_predict_k,
-    cmac_update_k,
+    cmac_active_o,
+    cmac_predict_o,
+    cmac_update_o,
 )
-from control_core.controllers.pid import G_HI, G_LO, PIDGains, pid_step_k
+from control_core.controllers.pid import G_HI, G_LO, PIDGains, pid_step_o
 from control_core.elbow import ELBOW_PACKED_LEN, ElbowParams, contractions, moment_arm_biceps, pack_elbow
 from control_core.errors import check_range
-from control_core.pam import PACKED_LEN, fa_k
-from control_core.plant import Measurement, kinematics_k, moment_arm_rate_k
+from control_core.pam import PACKED_LEN, fa_o
+from control_core.plant import Measurement, kinematics_o, moment_arm_rate_o
 
 MODES = ("pid", "cmac", "ff-fb")
 
@@ -242,51 +242,108 @@ def muscle_step_k(
     (6) and a critically damped second-order differentiator of x (x_f, ẋ_f, ẍ_f, init).
 
     The CMAC does not learn further into a saturated valve (its anti-windup, like the PID's clamp)."""
-    if q[M_FINIT] == 0.0:
-        q[M_XF] = x
-        q[M_VF] = xd_dot
-        q[M_AF] = 0.0
-        q[M_FINIT] = 1.0
-    acc = fw * fw * (x - q[M_XF]) - 2.0 * fw * q[M_VF]
-    q[M_VF] += acc * dt
-    q[M_XF] += q[M_VF] * dt
-    q[M_AF] = acc
+    return muscle_step_o(
+        q,
+        0,
+        gp,
+        0,
+        cv,
+        0,
+        w,
+        idx,
+        gbuf,
+        mode,
+        learn,
+        paper_inputs,
+        x,
+        xd,
+        xd_dot,
+        xd_ddot,
+        fa,
+        fw,
+        dt,
+        base,
+        pmax,
+    )
+
+
+@inline_kernel
+def muscle_step_o(
+    q: np.ndarray,
+    qo: int,
+    gp: np.ndarray,
+    go: int,
+    cv: np.ndarray,
+    co: int,
+    w: np.ndarray,
+    idx: np.ndarray,
+    gbuf: np.ndarray,
+    mode: int,
+    learn: bool,
+    paper_inputs: bool,
+    x: float,
+    xd: float,
+    xd_dot: float,
+    xd_ddot: float,
+    fa: float,
+    fw: float,
+    dt: float,
+    base: float,
+    pmax: float,
+) -> tuple[float, float]:
+    """:func:`muscle_step_k` with the state at ``q[qo:]``, the PID gains at ``gp[go:]`` and the CMAC
+    config at ``cv[co:]`` (no views: see ``control_core._jit.inline_kernel``)."""
+    if q[qo + M_FINIT] == 0.0:
+        q[qo + M_XF] = x
+        q[qo + M_VF] = xd_dot
+        q[qo + M_AF] = 0.0
+        q[qo + M_FINIT] = 1.0
+    acc = fw * fw * (x - q[qo + M_XF]) - 2.0 * fw * q[qo + M_VF]
+    q[qo + M_VF] += acc * dt
+    q[qo + M_XF] += q[qo + M_VF] * dt
+    q[qo + M_AF] = acc
     e = xd - x
-    e_dot = xd_dot - q[M_VF]
-    e_ddot = xd_ddot - q[M_AF]
+    e_dot = xd_dot - q[qo + M_VF]
+    e_ddot = xd_ddot - q[qo + M_AF]
     u_pid = 0.0
     if mode != 1:
-        u_pid = pid_step_k(q[0:6], gp, xd, x, dt, xd_dot, q[M_VF])
+        u_pid = pid_step_o(q, qo, gp, go, xd, x, dt, xd_dot, q[qo + M_VF])  # the PID's state: q[qo:qo+6]
     u_c = 0.0
     if mode != 0:
         if paper_inputs:
-            k = cmac_active_k(x, xd, cv, idx, gbuf)
-            u_c = cmac_predict_k(w, idx, gbuf, k)
+            k = cmac_active_o(x, xd, cv, co, idx, gbuf, 0)
+            u_c = cmac_predict_o(w, idx, gbuf, 0, k)
         else:
-            k = cmac_active_k(xd, xd_dot, cv, idx, gbuf)
-            d = cv[C_PREV]
-            if d > 0.0:
-                ip = idx[LOOKUP_LEN:]
-                gpv = gbuf[LOOKUP_LEN:]
-                kp = cmac_active_k(xd + d * xd_dot + 0.5 * d * d * xd_ddot, xd_dot + d * xd_ddot, cv, ip, gpv)
-                u_c = cmac_predict_k(w, ip, gpv, kp)
+            k = cmac_active_o(xd, xd_dot, cv, co, idx, gbuf, 0)
+            d = cv[co + C_PREV]
+            if d > 0.0:  # the previewed lookup goes after the present one in the scratch
+                kp = cmac_active_o(
+                    xd + d * xd_dot + 0.5 * d * d * xd_ddot,
+                    xd_dot + d * xd_ddot,
+                    cv,
+                    co,
+                    idx,
+                    gbuf,
+                    LOOKUP_LEN,
+                )
+                u_c = cmac_predict_o(w, idx, gbuf, LOOKUP_LEN, kp)
             else:
-                u_c = cmac_predict_k(w, idx, gbuf, k)
+                u_c = cmac_predict_o(w, idx, gbuf, 0, k)
         if learn:
-            eps = cv[C_ACC] * e_ddot + cv[C_KD] * e_dot + cv[C_KP] * e
+            eps = cv[co + C_ACC] * e_ddot + cv[co + C_KD] * e_dot + cv[co + C_KP] * e
             if (
-                cv[C_EPSF] > 0.0
+                cv[co + C_EPSF] > 0.0
             ):  # low-pass ε (ILC's Q-filter): harmonics the loop cannot follow are not learnt
-                a = dt / (1.0 / (2.0 * math.pi * cv[C_EPSF]) + dt)
-                q[M_EPS] += a * (eps - q[M_EPS])
-                eps = q[M_EPS]
+                a = dt / (1.0 / (2.0 * math.pi * cv[co + C_EPSF]) + dt)
+                q[qo + M_EPS] += a * (eps - q[qo + M_EPS])
+                eps = q[qo + M_EPS]
             p = base + u_c + u_pid
             if not ((p >= pmax and eps > 0.0) or (p <= 0.0 and eps < 0.0)):
-                cmac_update_k(w, idx, gbuf, k, eps, fa, cv)
+                cmac_update_o(w, idx, gbuf, 0, k, eps, fa, cv, co)
     return u_c, u_pid
 
 
-@kernel
+@inline_kernel
 def controller_step_kernel(
     cs: np.ndarray,
     w1: np.ndarray,
@@ -305,7 +362,6 @@ def controller_step_kernel(
     meas: [θ rad, x1 m, x2 m]; ref: [θ_d rad, θ̇_d rad/s, θ̈_d rad/s²]; dt [s]; idx (int64), gbuf:
     scratch of ``ACTIVE_MAX``; out (``O_*``): pressures, CMAC and PID parts, desired contractions.
     """
-    ev = cp[CP_ELBOW:CP_BIC]
     th_d = ref[0]
     om_d = ref[1]
     al_d = ref[2]
@@ -327,8 +383,8 @@ def controller_step_kernel(
         th_r, om_r, al_r = cs[CS_THR], om, al
     else:
         th_r, om_r, al_r = th_d, om_d, al_d
-    x1d, x2d, m1, m2 = kinematics_k(th_r, ev)
-    dm1 = moment_arm_rate_k(th_r, m1, ev)
+    x1d, x2d, m1, m2 = kinematics_o(th_r, cp, CP_ELBOW)
+    dm1 = moment_arm_rate_o(th_r, m1, cp, CP_ELBOW)
     x1d_dot = m1 * om_r
     x1d_ddot = m1 * al_r + dm1 * om_r * om_r
     x2d_dot = m2 * om_r
@@ -337,8 +393,8 @@ def controller_step_kernel(
     learn = cp[CP_LEARN] > 0.0
     paper = cp[CP_CIN] == 1.0
     fw = cp[CP_FW]
-    fa1 = fa_k(meas[1], cp[CP_BIC:CP_TRI])
-    fa2 = fa_k(meas[2], cp[CP_TRI:CP_LEN])
+    fa1 = fa_o(meas[1], cp, CP_BIC)
+    fa2 = fa_o(meas[2], cp, CP_TRI)
     pmax = cp[CP_PMAX]
     # soft start: the base (co-contraction) pressure ramps in after a reset
     ramp = 1.0
@@ -347,10 +403,14 @@ def controller_step_kernel(
         ramp = min(1.0, cs[CS_T] / cp[CP_SOFT])
     pb1 = cp[CP_PB1] * ramp
     pb2 = cp[CP_PB2] * ramp
-    uc1, up1 = muscle_step_k(
-        cs[CS_M1:CS_M2],
-        cp[CP_PID1:CP_PID2],
-        cp[CP_CMAC1:CP_CMAC2],
+    # the muscles' state, gains and CMAC configs by offset into cs and cp (no views)
+    uc1, up1 = muscle_step_o(
+        cs,
+        CS_M1,
+        cp,
+        CP_PID1,
+        cp,
+        CP_CMAC1,
         w1,
         idx,
         gbuf,
@@ -367,10 +427,13 @@ def controller_step_kernel(
         pb1,
         pmax,
     )
-    uc2, up2 = muscle_step_k(
-        cs[CS_M2:CS_LEN],
-        cp[CP_PID2:CP_CMAC1],
-        cp[CP_CMAC2:CP_ELBOW],
+    uc2, up2 = muscle_step_o(
+        cs,
+        CS_M2,
+        cp,
+        CP_PID2,
+        cp,
+        CP_CMAC2,
         w2,
         idx,
         gbuf,

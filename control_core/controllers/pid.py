@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control_core._jit import kernel
+from control_core._jit import inline_kernel, kernel
 from control_core.errors import check_range
 
 # packed gains
@@ -29,26 +29,42 @@ def pid_step_k(
     ``sp_rate``: the set-point's rate (NaN: none, pure derivative on measurement); ``meas_rate``: an
     already filtered measurement rate (NaN: differentiate ``meas`` here through the first-order filter).
     """
+    return pid_step_o(q, 0, g, 0, setpoint, meas, dt, sp_rate, meas_rate)
+
+
+@inline_kernel
+def pid_step_o(
+    q: np.ndarray,
+    qo: int,
+    g: np.ndarray,
+    go: int,
+    setpoint: float,
+    meas: float,
+    dt: float,
+    sp_rate: float,
+    meas_rate: float,
+) -> float:
+    """:func:`pid_step_k` with the state at ``q[qo:]`` and the gains at ``g[go:]`` (no views)."""
     e = setpoint - meas
-    if q[Q_INIT] == 0.0:
-        q[Q_LAST] = meas
-        q[Q_DF] = 0.0
-        q[Q_INIT] = 1.0
-    raw_rate = (meas - q[Q_LAST]) / dt
-    q[Q_LAST] = meas
-    a = dt / (g[G_DTAU] + dt)
-    q[Q_DF] += a * (raw_rate - q[Q_DF])
+    if q[qo + Q_INIT] == 0.0:
+        q[qo + Q_LAST] = meas
+        q[qo + Q_DF] = 0.0
+        q[qo + Q_INIT] = 1.0
+    raw_rate = (meas - q[qo + Q_LAST]) / dt
+    q[qo + Q_LAST] = meas
+    a = dt / (g[go + G_DTAU] + dt)
+    q[qo + Q_DF] += a * (raw_rate - q[qo + Q_DF])
     if not math.isnan(meas_rate):
-        q[Q_DF] = meas_rate
-    de = -q[Q_DF] if math.isnan(sp_rate) else sp_rate - q[Q_DF]
-    p = g[G_KP] * e
-    d = g[G_KD] * de
-    i = q[Q_I] + g[G_KI] * e * dt
-    i = min(max(i, g[G_LO]), g[G_HI])
-    q[Q_I] = i
-    q[Q_P] = p
-    q[Q_D] = d
-    return min(max(p + i + d, g[G_LO]), g[G_HI])
+        q[qo + Q_DF] = meas_rate
+    de = -q[qo + Q_DF] if math.isnan(sp_rate) else sp_rate - q[qo + Q_DF]
+    p = g[go + G_KP] * e
+    d = g[go + G_KD] * de
+    i = q[qo + Q_I] + g[go + G_KI] * e * dt
+    i = min(max(i, g[go + G_LO]), g[go + G_HI])
+    q[qo + Q_I] = i
+    q[qo + Q_P] = p
+    q[qo + Q_D] = d
+    return min(max(p + i + d, g[go + G_LO]), g[go + G_HI])
 
 
 @dataclass(frozen=True)
