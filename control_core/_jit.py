@@ -72,4 +72,4 @@ def _compile(fn: F, options: dict[str, Any]) -> F:
     import numba
 
     _drop_stale_caches()
-    return numba.njit(cache=True, nogil=True, fastmath=False, **options)(fn)  # type: ignore[return-value]
+    return numba.njit(cache=True, nogil=True, fastmath=False, **options)(fn)  # type: ignore[no-any-return,unused-ignore]
