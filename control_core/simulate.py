@@ -28,7 +28,7 @@ from control_core.controllers.joint import (
     ControllerParams,
     JointController,
     controller_step_kernel,
-    muscle_step_k,
+    muscle_step_o,
 )
 from control_core.errors import check_range
 from control_core.pam import active_force_k, fa_k, pam_substep_k
@@ -238,10 +238,13 @@ def pam_closed_loop_k(
     for i in range(ref.shape[0]):
         x = s[0]
         fa = fa_k(x, pp)
-        uc, up = muscle_step_k(
+        uc, up = muscle_step_o(
             q,
+            0,
             gp,
+            0,
             cv,
+            0,
             w,
             idx,
             g,

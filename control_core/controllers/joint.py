@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from control_core import pam as _pam
-from control_core._jit import inline_kernel, kernel
+from control_core._jit import inline_kernel
 from control_core.controllers.cmac import (
     ACTIVE_MAX,
     C_ACC,
@@ -217,56 +217,6 @@ def pack_controller(c: ControllerParams) -> np.ndarray:
     return v
 
 
-@kernel
-def muscle_step_k(
-    q: np.ndarray,
-    gp: np.ndarray,
-    cv: np.ndarray,
-    w: np.ndarray,
-    idx: np.ndarray,
-    gbuf: np.ndarray,
-    mode: int,
-    learn: bool,
-    paper_inputs: bool,
-    x: float,
-    xd: float,
-    xd_dot: float,
-    xd_ddot: float,
-    fa: float,
-    fw: float,
-    dt: float,
-    base: float,
-    pmax: float,
-) -> tuple[float, float]:
-    """One muscle's CMAC + PID step (eq. 41); returns (u_cmac, u_pid) [bar]. ``q`` holds the PID state
-    (6) and a critically damped second-order differentiator of x (x_f, ẋ_f, ẍ_f, init).
-
-    The CMAC does not learn further into a saturated valve (its anti-windup, like the PID's clamp)."""
-    return muscle_step_o(
-        q,
-        0,
-        gp,
-        0,
-        cv,
-        0,
-        w,
-        idx,
-        gbuf,
-        mode,
-        learn,
-        paper_inputs,
-        x,
-        xd,
-        xd_dot,
-        xd_ddot,
-        fa,
-        fw,
-        dt,
-        base,
-        pmax,
-    )
-
-
 @inline_kernel
 def muscle_step_o(
     q: np.ndarray,
@@ -291,8 +241,12 @@ def muscle_step_o(
     base: float,
     pmax: float,
 ) -> tuple[float, float]:
-    """:func:`muscle_step_k` with the state at ``q[qo:]``, the PID gains at ``gp[go:]`` and the CMAC
-    config at ``cv[co:]`` (no views: see ``control_core._jit.inline_kernel``)."""
+    """One muscle's CMAC + PID step (eq. 41); returns (u_cmac, u_pid) [bar]. ``q[qo:]`` holds the PID
+    state (6) and a critically damped second-order differentiator of x (x_f, ẋ_f, ẍ_f, init); the PID
+    gains are at ``gp[go:]`` and the CMAC config at ``cv[co:]`` (offsets, not views: see
+    ``control_core._jit.inline_kernel``).
+
+    The CMAC does not learn further into a saturated valve (its anti-windup, like the PID's clamp)."""
     if q[qo + M_FINIT] == 0.0:
         q[qo + M_XF] = x
         q[qo + M_VF] = xd_dot
