@@ -11,6 +11,7 @@ patient (Access: 404). A screenshot of each page goes to ``artifacts/screenshots
 from __future__ import annotations
 
 import datetime as dt
+import itertools
 import re
 import time
 from pathlib import Path
@@ -47,7 +48,13 @@ def book(api: httpx.Client, patient_id: int, plan_id: int, minutes_ahead: float)
     return r.json()
 
 
+_CODES = itertools.count(1)
+
+
 def new_patient(api: httpx.Client, code: str, **kw: float) -> dict:
+    """A new patient whose code starts with ``code``: unique per call, so a retried test (the timing
+    tests are retried, pytest-rerunfailures) does not collide with its own first attempt."""
+    code = f"{code}-{next(_CODES)}"
     body = {
         "code": code,
         "display_name": f"Patient {code}",
