@@ -294,17 +294,12 @@ def maxwell_factors_k(dt: float, pp: np.ndarray, out: np.ndarray) -> None:
         out[MAX_ORDER + h] = (1.0 - e) / a
 
 
-@kernel
-def maxwell_update_f_k(xh: np.ndarray, v: float, f: np.ndarray, pp: np.ndarray) -> None:
-    """:func:`maxwell_update_k` with precomputed factors ``f`` from :func:`maxwell_factors_k`."""
-    maxwell_update_fo(xh, 0, v, f, 0, pp, 0)
-
-
 @inline_kernel
 def maxwell_update_fo(
     s: np.ndarray, so: int, v: float, f: np.ndarray, fo: int, a: np.ndarray, o: int
 ) -> None:
-    """:func:`maxwell_update_f_k` with states at ``s[so:]``, factors at ``f[fo:]``, muscle at ``a[o:]``."""
+    """:func:`maxwell_update_k` with precomputed factors (:func:`maxwell_factors_k`) at ``f[fo:]``, the
+    module states at ``s[so:]`` and the muscle at ``a[o:]``."""
     n = int(a[o + P_N])
     for h in range(n):
         s[so + h] = s[so + h] * f[fo + h] + v * f[fo + MAX_ORDER + h]

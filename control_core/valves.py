@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from control_core._jit import inline_kernel, kernel
+from control_core._jit import inline_kernel
 from control_core.errors import check_range
 
 MODES = ("proportional", "onoff_pwm")
@@ -67,21 +67,14 @@ def pack_valves(v: ValveParams) -> np.ndarray:
     return out
 
 
-@kernel
-def valve_update_k(
-    p: float, p_cmd: float, t: float, dt: float, vp: np.ndarray, lag_factor: float = -1.0
-) -> float:
-    """Pressure after ``dt`` [bar] given the present pressure and the command (already clamped).
-
-    ``lag_factor``: exp(-dt/tau) precomputed by the caller (negative: compute it here)."""
-    return valve_update_o(p, p_cmd, t, dt, vp, 0, lag_factor)
-
-
 @inline_kernel
 def valve_update_o(
     p: float, p_cmd: float, t: float, dt: float, a: np.ndarray, o: int, lag_factor: float
 ) -> float:
-    """:func:`valve_update_k` with the valve parameters at ``a[o:]`` (no view: see ``inline_kernel``)."""
+    """Pressure after ``dt`` [bar] given the present pressure and the command (clamped here), with the
+    valve parameters at ``a[o:]`` (an offset, not a view: see ``inline_kernel``).
+
+    ``lag_factor``: exp(-dt/tau) precomputed by the caller (negative: compute it here)."""
     supply = a[o + V_SUPPLY]
     cmd = min(max(p_cmd, 0.0), supply)
     if a[o + V_MODE] == 0.0:
