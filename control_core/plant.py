@@ -120,6 +120,8 @@ PLANT_PACKED_LEN = PO_FCACHE + F_LEN
 # Sensor history (true θ, x1, x2 at the end of each step) for latency.
 HIST_LEN = 256
 H_T, H_TH, H_X1, H_X2 = range(4)
+# measure_kernel's output: θ, x1, x2, p1, p2, mocap sample index, 'out[0:3] hold that sample'
+MEAS_LEN = 7
 
 
 @dataclass(frozen=True)
@@ -337,15 +339,23 @@ def record_history_k(s: np.ndarray, hist: np.ndarray, head: int, pp: np.ndarray)
 def measure_kernel(
     s: np.ndarray, hist: np.ndarray, head: int, count: int, pp: np.ndarray, out: np.ndarray
 ) -> None:
-    """What the sensors report now: ``out = [θ, x1, x2, p1, p2, mocap sample index]``.
+    """What the sensors report now: ``out = [θ, x1, x2, p1, p2, mocap sample index, held]``.
 
     The mocap sample taken at t_k = k/rate shows the true pose at t_k - latency (linear interpolation
-    in the history), plus noise drawn from (seed, k); it is held until the next sample.
+    in the history), plus noise drawn from (seed, k); it is held until the next sample. ``out[6]`` is 1
+    while ``out[0:3]`` hold sample ``out[5]``: a caller that keeps ``out`` between periods then gets the
+    held sample without recomputing it (at 500 Hz mocap, half the periods; its three normal deviates
+    were a tenth of a simulated period). A fresh ``out`` (zeros) holds nothing.
     """
     so = PO_SENS  # the sensors' parameters, read by offset (no view)
     seed = int(pp[PO_SEED])
     t = s[S_T]
     k = math.floor(t * pp[so + S_RATE] + 1e-9)
+    kp = math.floor(t * pp[so + S_PRATE] + 1e-9)
+    out[3] = s[S_P1] + pp[so + S_NP] * normal_k(seed + 1, 2 * kp)
+    out[4] = s[S_P2] + pp[so + S_NP] * normal_k(seed + 1, 2 * kp + 1)
+    if out[6] == 1.0 and out[5] == k:
+        return
     tq = k / pp[so + S_RATE] - pp[so + S_LAT]
     # walk back to the newest entry at or before tq
     n = hist.shape[0]
@@ -363,10 +373,8 @@ def measure_kernel(
         val = hist[i, 1 + c] + w * (hist[nxt, 1 + c] - hist[i, 1 + c])
         sigma = pp[so + S_NTH] if c == 0 else pp[so + S_NX]
         out[c] = val + sigma * normal_k(seed, 8 * k + c)
-    kp = math.floor(t * pp[so + S_PRATE] + 1e-9)
-    out[3] = s[S_P1] + pp[so + S_NP] * normal_k(seed + 1, 2 * kp)
-    out[4] = s[S_P2] + pp[so + S_NP] * normal_k(seed + 1, 2 * kp + 1)
     out[5] = k
+    out[6] = 1.0
 
 
 # --- Python interface -------------------------------------------------------------------------------------
@@ -441,7 +449,7 @@ class ArmPlant:
         self.packed = pack_plant(self.params)
         self.state = np.zeros(STATE_LEN)
         self.hist = np.zeros((HIST_LEN, 4))
-        self._out = np.zeros(6)
+        self._out = np.zeros(MEAS_LEN)
         self.head = 0
         self.count = 0
         self.reset()
@@ -462,6 +470,7 @@ class ArmPlant:
         self.state[:] = 0.0
         self.state[S_TH] = math.radians(th)
         self.hist[:] = 0.0
+        self._out[:] = 0.0  # the sensors hold no sample of the old state
         self.head = record_history_k(self.state, self.hist, HIST_LEN - 1, self.packed)
         self.count = 1
 

@@ -36,6 +36,7 @@ from control_core.plant import (
     H_X1,
     H_X2,
     HIST_LEN,
+    MEAS_LEN,
     S_P1,
     S_P2,
     S_TH,
@@ -112,7 +113,7 @@ def closed_loop_k(
     count = 1
     cs = np.zeros(CS_LEN)
     co = np.zeros(OUT_LEN)
-    meas6 = np.zeros(6)
+    meas6 = np.zeros(MEAS_LEN)  # kept across periods: the held mocap sample is not recomputed
     meas = np.zeros(3)
     idx = np.zeros(ACTIVE_MAX, dtype=np.int64)
     g = np.zeros(ACTIVE_MAX)

@@ -62,7 +62,7 @@ from control_core.controllers.joint import (
     controller_step_kernel,
 )
 from control_core.controllers.pid import G_KD, G_KI, G_KP
-from control_core.plant import S_T, measure_kernel, plant_step_kernel, record_history_k
+from control_core.plant import MEAS_LEN, S_T, measure_kernel, plant_step_kernel, record_history_k
 
 # int64 loop registers (IR): deadline, plant history head/count, gains seen, voluntary flag, spin margin
 IR_NEXT, IR_HEAD, IR_COUNT, IR_GAINS, IR_VOLUNTARY, IR_SPIN, IR_LAST_SAMPLE, IR_REANCHOR = range(8)
@@ -108,7 +108,7 @@ def run_sim(
         if not virtual:
             IR[IR_NEXT] = clock_ns(ts) + T
         IR[IR_REANCHOR] = 0
-    m6 = np.zeros(6)
+    m6 = np.zeros(MEAS_LEN)
     for i in range(n_max):
         deadline = IR[IR_NEXT]
         if virtual:
