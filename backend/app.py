@@ -7,7 +7,9 @@ telemetry writer and the viser view, and stops them in reverse (docs/architectur
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
+import sys
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
@@ -17,6 +19,7 @@ from starlette.concurrency import run_in_threadpool
 from backend.settings import Settings
 
 log = logging.getLogger("rehab.app")
+SERVER_SWITCH_INTERVAL_S = 1e-3  # the GIL switch interval while the server runs (see the lifespan)
 
 
 def make_arm_factory(settings: Settings) -> Callable[[], Any]:
@@ -56,6 +59,12 @@ def create_app(
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         stack = contextlib.ExitStack()
+        frozen = False
+        # Threads beside the event loop (telemetry publisher and writer, viser, threadpool) hold the GIL
+        # up to the switch interval before the loop may take it; CPython's 5 ms default is a queue
+        # that every request and e-stop waits in. 1 ms costs a few more hand-overs per second.
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch_interval, SERVER_SWITCH_INTERVAL_S))
         try:
             # ---- 1. database (clinical data layer, issue 4) -------------------------------------------
             if clinical:
@@ -92,10 +101,19 @@ def create_app(
                 f"{loop.get('policy', '?')}{why}; 3D view {url}",
                 flush=True,
             )
+            # Everything built so far lives as long as the server: freezing it keeps the collector's
+            # full passes from walking it again. Those passes had held the GIL for 160-250 ms on
+            # this machine, a stall of every request and of the e-stop path (docs/engine.md, "GC").
+            gc.collect()
+            gc.freeze()
+            frozen = True
             yield
         finally:
+            if frozen:
+                gc.unfreeze()  # the next app in this process (tests) must not inherit our objects
             await run_in_threadpool(stack.close)  # reverse order; joins threads, frees ports
             app.state.engine = None
+            sys.setswitchinterval(switch_interval)
 
     app = FastAPI(title="rehab-pam", version="0.1.0", lifespan=lifespan)
     app.state.settings = settings

@@ -306,7 +306,7 @@ def _settled_telemetry(c: Any, run_id: int, timeout_s: float = 15.0) -> dict[str
     raise RuntimeError(f"the bench run {run_id} did not end within {timeout_s} s of its stop")
 
 
-def measure() -> dict[str, Any]:
+def measure(rate: float = RATE) -> dict[str, Any]:
     import httpx
 
     with tempfile.TemporaryDirectory(prefix="rehab-bench-api-") as tmp:
@@ -355,7 +355,7 @@ def measure() -> dict[str, Any]:
                     "/api/health",
                 ]
 
-                lat, errors, elapsed = asyncio.run(_load("127.0.0.1", port, headers, urls, RATE, LOAD_S))
+                lat, errors, elapsed = asyncio.run(_load("127.0.0.1", port, headers, urls, rate, LOAD_S))
                 status_after_load = c.get(f"/api/runs/{run_id}").json()["status"]
                 capacity = asyncio.run(_capacity("127.0.0.1", port, headers, urls))
                 report = []
@@ -386,6 +386,7 @@ def measure() -> dict[str, Any]:
         "read_p99_ms": round(lat[int(0.99 * (len(lat) - 1))], 2),
         "read_p50_ms": round(statistics.median(lat), 2),
         "rps": round((len(lat) - errors) / elapsed, 1),
+        "offered_rps": rate,
         "capacity_rps": round(capacity, 1),
         "read_errors": errors,
         "report_ms": round(statistics.median(report), 2),
@@ -403,7 +404,7 @@ def measure() -> dict[str, Any]:
         "telemetry_dropped": h1["dropped"],
         "targets": {
             "read_p99_ms": 20.0,
-            "rps": RATE,
+            "rps": rate,
             "report_ms": 200.0,
             "telemetry_cpu_pct": 5.0,
             "db_mb_per_30min": 40.0,
@@ -411,8 +412,8 @@ def measure() -> dict[str, Any]:
     }
 
 
-def run(json_path: str | None = None) -> dict[str, Any]:
-    figures = measure()
+def run(json_path: str | None = None, rate: float = RATE) -> dict[str, Any]:
+    figures = measure(rate)
     for k, v in figures.items():
         if k != "targets":
             print(f"{k:24s} {v}")

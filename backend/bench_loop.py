@@ -20,7 +20,6 @@ the command -> vented, in periods), ``api_rps`` (achieved), ``platform_probe``, 
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import contextlib
 import json
@@ -36,20 +35,6 @@ from typing import Any
 import numpy as np
 
 REHAB = "import sys; from backend.cli import main; sys.exit(main(sys.argv[1:]))"
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seconds", type=float, default=10.0, help="session length under load (default 10 s)")
-    p.add_argument("--json", dest="json_path", default=None, help="write the figures to this JSON file")
-    p.add_argument(
-        "--trials", type=int, default=None, help="e-stop trials (default 1000 for >= 600 s, else 100)"
-    )
-    p.add_argument("--rps", type=float, default=600.0, help="API load target [requests/s]")
-
-
-def main(args: argparse.Namespace) -> int:
-    run(args.seconds, args.json_path, trials=getattr(args, "trials", None), rps=getattr(args, "rps", 600.0))
-    return 0
 
 
 def _free_port() -> int:
@@ -254,6 +239,7 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         trips: list[dict] = []
         sessions: list[dict] = []
         await c.post("/api/engine/reset-stats")
+        t_reset = time.monotonic()  # the loop applies the reset within a period of this answer
         await asyncio.sleep(0.05)
         req0, t0 = counts["requests"], time.monotonic()
         ws0 = counts["ws_samples"]
@@ -278,7 +264,7 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
                 trips.append(s.get("trip") or {"state": s["state"]})
             await _recover(c)
         final_window = (await c.get("/api/engine")).json()
-        t1 = time.monotonic()
+        t1 = t_window_end = time.monotonic()
         api_rps = (counts["requests"] - req0) / (t1 - t0)
         ws_rate = (counts["ws_samples"] - ws0) / (t1 - t0) / 5
         window = final_window["timing"]
@@ -334,7 +320,8 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
     loop = final.get("loop", {})
     return {
         # the loop over the whole window under load (every period: sessions, re-arms, hand-overs)
-        "rate_hz": round(window.get("periods", 0) / seconds, 1),
+        # over the window the statistics cover (it outlasts ``seconds`` by the last session's wind-down)
+        "rate_hz": round(window.get("periods", 0) / (t_window_end - t_reset), 1),
         "lateness_p50_us": window.get("lateness_p50_us"),
         "lateness_p99_us": window.get("lateness_p99_us"),
         "lateness_max_us": window.get("lateness_max_us"),

@@ -19,10 +19,22 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument(
         "--full", action="store_true", help="core: the issue's full sizes (600 s run, 1,000 plants)"
     )
+    p.add_argument(
+        "--rps",
+        type=float,
+        default=None,
+        help="loop, api: the API load [requests/s] (defaults: loop 600, api 500, the issues' figures; "
+        "a lower rate compares two builds on a machine too slow to serve the target)",
+    )
+    p.add_argument(
+        "--trials", type=int, default=None, help="loop: e-stop trials (default 1000 for >= 600 s, else 100)"
+    )
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.rps is not None and not 10.0 <= args.rps <= 5000.0:
+        raise ValueError(f"--rps={args.rps} is outside [10, 5000] requests/s")
     if args.which == "core":
         from backend import bench_core
 
@@ -32,9 +44,9 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--seconds={args.seconds} is outside [1, 3600]")
         from backend import bench_loop
 
-        bench_loop.run(args.seconds, args.json_path)
+        bench_loop.run(args.seconds, args.json_path, trials=args.trials, rps=args.rps or 600.0)
     else:
         from backend import bench_api
 
-        bench_api.run(args.json_path)
+        bench_api.run(args.json_path, rate=args.rps or bench_api.RATE)
     return 0
