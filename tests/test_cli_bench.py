@@ -1,0 +1,25 @@
+"""``rehab bench``'s options: bad values exit 2 with one line naming the option, before anything starts."""
+
+from __future__ import annotations
+
+import pytest
+
+from backend.cli import main
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["bench", "loop", "--rps", "5"], "--rps=5.0 is outside [10, 5000]"),
+        (["bench", "api", "--rps", "9000"], "--rps=9000.0 is outside [10, 5000]"),
+        (["bench", "loop", "--trials", "-1"], "--trials=-1 is outside [0, 100000]"),
+        (["bench", "loop", "--seconds", "0.5"], "--seconds=0.5 is outside [1, 3600]"),
+    ],
+)
+def test_bench_refuses_bad_options(argv: list[str], needle: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert needle in err, err
