@@ -17,13 +17,17 @@
 
 from __future__ import annotations
 
+import asyncio
 import collections
 import datetime as dt
 import hashlib
 import hmac
+import logging
+import math
 import secrets
 import threading
 import time
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
 
@@ -37,6 +41,7 @@ from sessions_db import audit
 from sessions_db.clinicians import lookup_login, revoke_auth_session, touch_auth_session
 from sessions_db.models import Clinician
 
+log = logging.getLogger("rehab.auth")
 SESSION_COOKIE = "rehab_session"
 CSRF_COOKIE = "rehab_csrf"
 CSRF_HEADER = "X-CSRF-Token"
@@ -128,38 +133,94 @@ def _unauthorised(detail: str) -> HTTPException:
 
 
 class LoginCache:
-    """Recently verified logins (token digest -> clinician and session), kept ``ttl_s`` seconds.
+    """Recently verified logins (token digest -> clinician and session), for at most ``max_age_s``.
 
     Saves the session lookup on most requests. Revocations made by this server (log-out, inactivity,
     deactivation, password change) take effect at once (the entries are dropped); one made by *another*
-    station sharing the database takes effect within ``ttl_s``.
+    station sharing the database takes effect within ``max_age_s``.
+
+    An entry older than ``fresh_s`` is still served while one lookup refreshes it in the background, and
+    concurrent misses of one token share one lookup: under load, an entry expiring had sent every request
+    in flight (32 in the API bench) to the threadpool for the same database read at once, once a second.
+    A lookup that started before a drop or clear does not put its (possibly revoked) result back.
     """
 
-    def __init__(self, ttl_s: float = 1.0, max_entries: int = 10_000) -> None:
-        self.ttl_s, self.max_entries = ttl_s, max_entries
+    def __init__(
+        self,
+        fresh_s: float = 0.5,
+        max_age_s: float = 1.0,
+        max_entries: int = 10_000,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not 0.0 < fresh_s <= max_age_s:
+            raise ValueError(f"LoginCache needs 0 < fresh_s <= max_age_s, got {fresh_s} and {max_age_s}")
+        self.fresh_s, self.max_age_s, self.max_entries = fresh_s, max_age_s, max_entries
+        self._clock = clock
         self._d: dict[str, list[Any]] = {}
         self._lock = threading.Lock()
+        self._generation = 0  # bumped by drop and clear: a lookup begun before must not store its result
+        self._inflight: dict[str, asyncio.Task[Any]] = {}  # touched only on the event loop
 
-    def get(self, digest: str) -> list[Any] | None:
+    def get(self, digest: str) -> tuple[list[Any] | None, bool]:
+        """(entry or None, whether it is older than ``fresh_s`` and wants a refresh)."""
         with self._lock:
             e = self._d.get(digest)
-            if e is None or time.monotonic() - e[-1] > self.ttl_s:
-                return None
-            return e
+            age = self._clock() - e[-1] if e is not None else math.inf
+            if age > self.max_age_s:
+                return None, False
+            return e, age > self.fresh_s
 
-    def put(self, digest: str, entry: list[Any]) -> None:
+    def put(self, digest: str, entry: list[Any], generation: int | None = None) -> None:
         with self._lock:
+            if generation is not None and generation != self._generation:
+                return  # dropped or cleared while it was being looked up
             if len(self._d) >= self.max_entries:
                 self._d.clear()
-            self._d[digest] = [*entry, time.monotonic()]
+            self._d[digest] = [*entry, self._clock()]
 
     def drop(self, digest: str) -> None:
         with self._lock:
+            self._generation += 1
             self._d.pop(digest, None)
 
     def clear(self) -> None:
         with self._lock:
+            self._generation += 1
             self._d.clear()
+
+    async def load(self, digest: str, lookup: Callable[[], Awaitable[Any]]) -> Any:
+        """The login of ``digest`` from ``lookup()`` (None: not a live login), one lookup per digest at a
+        time; the result is cached (or the entry dropped). A cancelled caller does not cancel it."""
+        return await asyncio.shield(self._start(digest, lookup))
+
+    def refresh_soon(self, digest: str, lookup: Callable[[], Awaitable[Any]]) -> None:
+        """Refresh ``digest``'s entry in the background unless a lookup for it is already running."""
+        self._start(digest, lookup).add_done_callback(_log_failed_refresh)
+
+    def _start(self, digest: str, lookup: Callable[[], Awaitable[Any]]) -> asyncio.Task[Any]:
+        task = self._inflight.get(digest)
+        if task is None:
+            with self._lock:
+                generation = self._generation  # now, not when the task first runs
+            task = asyncio.ensure_future(self._run(digest, lookup, generation))
+            self._inflight[digest] = task
+        return task
+
+    async def _run(self, digest: str, lookup: Callable[[], Awaitable[Any]], generation: int) -> Any:
+        try:
+            found = await lookup()
+            if found is None:
+                self.drop(digest)
+            else:
+                self.put(digest, list(found), generation)
+            return found
+        finally:
+            self._inflight.pop(digest, None)
+
+
+def _log_failed_refresh(task: asyncio.Task[Any]) -> None:
+    if not task.cancelled() and task.exception() is not None:  # the next miss looks it up again
+        log.warning("background login refresh failed: %s", task.exception())
 
 
 def _lookup(clinical: Any, digest: str) -> Any:
@@ -201,13 +262,18 @@ async def get_auth(request: Request, clinical: ClinicalDep, now: NowDep) -> Auth
         raise _unauthorised("not logged in")
     digest = sha256(token)
     cache: LoginCache = clinical.login_cache
-    entry = cache.get(digest)
+
+    def lookup() -> Awaitable[Any]:
+        return run_in_threadpool(_lookup, clinical, digest)
+
+    entry, wants_refresh = cache.get(digest)
     if entry is None:
-        found = await run_in_threadpool(_lookup, clinical, digest)
+        found = await cache.load(digest, lookup)
         if found is None:
             raise _unauthorised("session expired or revoked: log in again")
-        cache.put(digest, list(found))
-        entry = cache.get(digest) or [*found, 0.0]
+        entry = cache.get(digest)[0] or [*found, 0.0]
+    elif wants_refresh:
+        cache.refresh_soon(digest, lookup)
     user, sid, row_kind, last_seen, csrf = entry[:5]
     if row_kind != kind or not user.active:
         raise _unauthorised("session expired or revoked: log in again")
@@ -221,8 +287,8 @@ async def get_auth(request: Request, clinical: ClinicalDep, now: NowDep) -> Auth
         if not csrf or not sent or not hmac.compare_digest(sha256(sent), csrf):
             raise HTTPException(status.HTTP_403_FORBIDDEN, detail=f"missing or wrong {CSRF_HEADER} header")
     if idle_s > TOUCH_EVERY_S:
+        entry[3] = now  # before the write: the requests in flight beside this one must not write it too
         await run_in_threadpool(_touch, clinical, sid, now)
-        entry[3] = now
     return AuthContext(user=user, auth_session_id=sid, kind=kind, token_sha256=digest)
 
 

@@ -119,7 +119,6 @@ def token(
 def logout(response: Response, auth: AuthDep, db: SessionDep, clinical: ClinicalDep, now: NowDep) -> Response:
     """Revoke the current session (cookie or bearer token)."""
     revoke_auth_session(db, auth.auth_session_id, now)
-    clinical.login_cache.drop(auth.token_sha256)
     audit.record(
         db,
         actor_id=auth.user.id,
@@ -130,6 +129,8 @@ def logout(response: Response, auth: AuthDep, db: SessionDep, clinical: Clinical
         at=now,
     )
     db.commit()
+    # after the commit: a lookup between a drop and the commit would read the live row and cache it again
+    clinical.login_cache.drop(auth.token_sha256)
     response.status_code = 204
     response.delete_cookie(SESSION_COOKIE, path="/")
     response.delete_cookie(CSRF_COOKIE, path="/")
