@@ -83,7 +83,18 @@ def create_app(
                 clinical_wiring.attach_engine(app, engine)
                 stack.callback(clinical_wiring.detach_engine, app)
             # ---- end clinical section ------------------------------------------------------------------
-            # ---- 4. the viser view -----------------------------------------------------------------
+            # ---- 4. the e-stop port: stops that do not queue behind the event loop -------------------
+            app.state.stop_port = None
+            if settings.stop_port >= 0:
+                from backend.api.stop_port import StopPort
+
+                stop_port = StopPort(
+                    engine, settings.host, settings.stop_port, _stop_port_audit(app, clinical)
+                )
+                await run_in_threadpool(stop_port.start)
+                app.state.stop_port = stop_port
+                stack.callback(stop_port.stop)
+            # ---- 5. the viser view -----------------------------------------------------------------
             app.state.viewer = None
             if want_viewer:
                 from backend.viewer import Viewer
@@ -96,9 +107,11 @@ def create_app(
             view = app.state.viewer
             why = f" ({loop['reason']})" if loop.get("reason") else ""
             url = f"http://{view.host}:{view.port}" if view else "off"
+            sp = app.state.stop_port
+            stop_url = f"http://{sp.host}:{sp.port}/api/engine/estop" if sp else "off"
             print(  # one start-up line for the operator (not on any hot path)
                 f"rehab: engine {loop.get('loop_mode', '?')} at {settings.control_rate_hz} Hz, "
-                f"{loop.get('policy', '?')}{why}; 3D view {url}",
+                f"{loop.get('policy', '?')}{why}; 3D view {url}; e-stop port {stop_url}",
                 flush=True,
             )
             # Everything built so far lives as long as the server: freezing it keeps the collector's
@@ -129,6 +142,21 @@ def create_app(
 
     web.mount(app)
     return app
+
+
+def _stop_port_audit(app: FastAPI, clinical: bool) -> Callable[[str, str | None, str], None] | None:
+    """LOG-2 for e-stops on the stop port, written after the stop was submitted and answered."""
+    if not clinical:
+        return None
+    from backend.api.clinical import audit_engine_command
+
+    def audit(source: str, given: str | None, _client: str) -> None:
+        detail: dict[str, Any] = {"source": source, "via": "stop-port", "authenticated": False}
+        if given is not None:
+            detail["source_given"] = given
+        audit_engine_command(app, "estop", detail=detail)
+
+    return audit
 
 
 def _default_engine(settings: Settings) -> Any:

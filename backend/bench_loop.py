@@ -14,7 +14,8 @@ on, no access log) as a child process and, from this process:
 
 Figures (JSON keys): ``rate_hz``, ``lateness_p50_us``, ``lateness_p99_us``, ``lateness_max_us``,
 ``missed_periods`` (the loop's live statistics over the window, reset at its start), ``safety_trips``
-(with their causes), ``stop_to_vent_ms_p99`` (HTTP request sent -> vented), ``stop_periods_max`` (loop saw
+(with their causes), ``stop_to_vent_ms_p99`` (HTTP request sent -> vented), ``stop_port_to_vent_ms_p99``
+(the same through the e-stop port, ``backend.api.stop_port``; the trials alternate), ``stop_periods_max`` (loop saw
 the command -> vented, in periods), ``api_rps`` (achieved), ``platform_probe``, loop mode and policy.
 """
 
@@ -153,6 +154,9 @@ def _print(fig: dict) -> None:
         "realtime_policy",
         "session_s",
         "trials",
+        "stop_port_to_vent_ms_p50",
+        "stop_port_to_vent_ms_p99",
+        "stop_port_trials",
     )
     for k in keys:
         print(f"{k:22s} {fig.get(k)}")
@@ -285,7 +289,16 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
             ],
             "start_deg": None,
         }
-        for i in range(n_trials):
+        # each trial is an e-stop on the API port and one on the e-stop port (outside the event loop)
+        port_info = (await c.get("/api/engine")).json().get("stop_port") or {}
+        sc = (
+            httpx.AsyncClient(base_url=f"http://127.0.0.1:{port_info['port']}", timeout=10.0)
+            if port_info
+            else None
+        )
+        lat_port_ms: list[float] = []
+        for i in range(n_trials * (2 if sc is not None else 1)):
+            via_port = sc is not None and i % 2 == 1
             r = await c.post("/api/engine/demo-run", json={"plan": short, "run_id": f"bench-estop-{i}"})
             if r.status_code != 202:
                 await _recover(c)
@@ -294,7 +307,9 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
                 await _recover(c)
                 continue
             t_send = time.monotonic_ns()
-            await c.post("/api/engine/estop", json={"source": "test"})
+            await (sc if via_port and sc is not None else c).post(
+                "/api/engine/estop", json={"source": "test"}
+            )
             s = None
             for _ in range(500):
                 s = (await c.get("/api/engine")).json()
@@ -308,10 +323,12 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
                 await asyncio.sleep(0.005)
             ls = (s or {}).get("last_stop") or {}
             if ls.get("vented_ns"):
-                lat_ms.append((ls["vented_ns"] - t_send) / 1e6)
+                (lat_port_ms if via_port else lat_ms).append((ls["vented_ns"] - t_send) / 1e6)
                 periods.append((ls["vented_ns"] - ls["seen_ns"]) / 1e6)  # T = 1 ms
             await c.post("/api/engine/rearm", json={"user": "bench"})
             await _wait_state(c, "idle", 5.0, raise_=False)
+        if sc is not None:
+            await sc.aclose()
         stop.set()
         for t in tasks:
             t.cancel()
@@ -333,8 +350,12 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         "stop_to_vent_ms_p50": float(np.percentile(lat_ms, 50)) if lat_ms else None,
         "stop_to_vent_ms_p99": float(np.percentile(lat_ms, 99)) if lat_ms else None,
         "stop_to_vent_ms_max": float(np.max(lat_ms)) if lat_ms else None,
+        "stop_port_to_vent_ms_p50": float(np.percentile(lat_port_ms, 50)) if lat_port_ms else None,
+        "stop_port_to_vent_ms_p99": float(np.percentile(lat_port_ms, 99)) if lat_port_ms else None,
+        "stop_port_to_vent_ms_max": float(np.max(lat_port_ms)) if lat_port_ms else None,
         "stop_periods_max": float(np.max(periods)) if periods else None,
         "trials": len(lat_ms),
+        "stop_port_trials": len(lat_port_ms),
         "api_rps": round(api_rps, 1),
         "api_errors": counts["errors"],
         "ws_clients": 5,

@@ -25,6 +25,13 @@ class Settings(BaseSettings):
     host: str = Field("127.0.0.1", description="HTTP bind address (loopback by default)")
     port: int = Field(8000, ge=1, le=65535, description="HTTP port")
     viser_port: int = Field(8080, ge=0, le=65535, description="viser 3D view port (0: disabled)")
+    stop_port: int = Field(
+        0,
+        ge=-1,
+        le=65535,
+        description="e-stop listener port, outside the event loop (0: any free port, reported in "
+        "GET /api/engine; -1: off)",
+    )
     data_dir: Path = Field(Path("data"), description="Directory for the SQLite database and exports")
     database_url: str | None = Field(None, description="SQLAlchemy URL; default: SQLite file in data_dir")
     demo: bool = Field(False, description="Demo mode (seeded data, simulated arm)")

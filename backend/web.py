@@ -26,25 +26,31 @@ LOOPBACK_NAMES = {"127.0.0.1", "localhost"}
 def content_security_policy(request: Request) -> str:
     host = request.headers.get("host", "127.0.0.1")
     ws = "wss" if request.url.scheme == "https" else "ws"
-    frames = ["'self'"]
-    view = getattr(request.app.state, "viewer", None)
-    port = getattr(view, "port", None)
-    if port:
-        hostname = host.rsplit(":", 1)[0] if not host.endswith("]") else host
-        vhost = getattr(view, "host", None)
+    hostname = host.rsplit(":", 1)[0] if not host.endswith("]") else host
+
+    def origins(service: Any) -> list[str]:
+        """``service``'s origins under the names the page may reach it by (its port on this host)."""
+        port = getattr(service, "port", None)
+        if not port:
+            return []
         names = {hostname}
-        if vhost and vhost not in ("0.0.0.0", "::"):
-            names.add(vhost)
+        bound = getattr(service, "host", None)
+        if bound and bound not in ("0.0.0.0", "::"):
+            names.add(bound)
         if names & LOOPBACK_NAMES:  # the dashboard frames the view under the other loopback name
             names |= LOOPBACK_NAMES
-        frames += [f"http://{n}:{port}" for n in sorted(names)]
+        return [f"http://{n}:{port}" for n in sorted(names)]
+
+    frames = ["'self'", *origins(getattr(request.app.state, "viewer", None))]
+    # the dashboard's e-stop also goes to the e-stop port (backend.api.stop_port)
+    stops = origins(getattr(request.app.state, "stop_port", None))
     return "; ".join(
         (
             "default-src 'self'",
             "script-src 'self'",
             "style-src 'self'",
             "img-src 'self' data: blob:",
-            f"connect-src 'self' {ws}://{host}",
+            " ".join(["connect-src 'self'", f"{ws}://{host}", *stops]),
             f"frame-src {' '.join(frames)}",
             "frame-ancestors 'none'",
             "base-uri 'none'",

@@ -18,6 +18,7 @@ from backend.settings import load_settings
 def client() -> TestClient:
     app = create_app(load_settings(viser_port=0))
     app.state.viewer = type("V", (), {"host": "127.0.0.1", "port": 8765})()
+    app.state.stop_port = type("S", (), {"host": "127.0.0.1", "port": 8766})()
     return TestClient(app)  # not entered: no lifespan, no engine
 
 
@@ -29,6 +30,12 @@ def test_index_has_a_strict_csp_framing_only_the_3d_view(client: TestClient) -> 
     assert "connect-src 'self' ws://127.0.0.1:8000" in csp
     # the view is framed under the other loopback name too (its own process, see docs/web.md)
     assert "http://127.0.0.1:8765" in csp and "http://localhost:8765" in csp
+    # the dashboard's e-stop reaches the e-stop port (connect-src), and only there
+    connect = next(d for d in csp.split("; ") if d.startswith("connect-src"))
+    assert "http://127.0.0.1:8766" in connect and "http://localhost:8766" in connect
+    assert "8765" not in connect
+    frames = next(d for d in csp.split("; ") if d.startswith("frame-src"))
+    assert "8766" not in frames
     assert "unsafe-inline" not in csp and "unsafe-eval" not in csp
     assert r.headers["cache-control"] == "no-cache" and r.headers["x-content-type-options"] == "nosniff"
 

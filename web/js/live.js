@@ -152,8 +152,16 @@ class EngineLink {
   pageTime(t_s) { return this.offsetMs === null ? null : t_s * 1000 + this.offsetMs; }
 
   async estop(source = 'dashboard') {
-    // both paths: the WebSocket (already open, no request set-up) and the REST endpoint (acknowledged)
+    // three paths: the WebSocket (already open, no request set-up), the e-stop port (served outside the
+    // API's event loop, so it does not queue behind other requests; fire and forget: its answer is
+    // opaque to this page) and the REST endpoint (acknowledged)
     if (this.ws && this.wsUp) { try { this.ws.send('{"type":"estop"}'); } catch { /* REST below */ } }
+    const sp = this.engine && this.engine.stop_port;
+    if (sp && sp.port && location.protocol === 'http:') {
+      fetch(`http://${location.hostname}:${sp.port}/api/engine/estop`, {
+        method: 'POST', mode: 'no-cors', keepalive: true, body: JSON.stringify({ source }),
+      }).catch(() => { /* the other two paths still stop */ });
+    }
     try {
       await call('POST /api/engine/estop', { body: { source } });
     } finally {

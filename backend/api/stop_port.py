@@ -1,0 +1,154 @@
+"""The e-stop on a port of its own: ``POST /api/engine/estop`` served by threads that never wait for the
+web server's event loop.
+
+On the API port an e-stop queues behind every request the event loop already holds (under the issue's
+load, tens of ms at p99). Here a stdlib ``ThreadingHTTPServer`` accepts in its own thread (blocking in
+``accept``/``recv`` without the GIL), reads at most ``ESTOP_BODY_MAX`` bytes, submits the stop to the
+engine's mailbox, answers, and only then writes the audit row. Same contract as the API route: never
+refused (STOP-1), the body is read leniently, every stop is audited (LOG-2) with ``"via": "stop-port"``.
+Nothing else is served here (404), no other method (405). The host is the API's (loopback by default).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any
+
+from backend.api.engine import ESTOP_BODY_MAX, estop_source
+
+log = logging.getLogger("rehab.stop_port")
+PATHS = ("/api/engine/estop", "/estop")
+# A kept-alive client (a button box, the dashboard) reuses its connection: no TCP set-up before a stop.
+# An idle or silent connection holds only its own thread, and only this long.
+READ_TIMEOUT_S = 30.0
+
+#: ``(source, source_given, client address)`` -> None, called after the answer (the audit row)
+AuditFn = Callable[[str, str | None, str], None]
+
+
+class StopPort:
+    """Owns the listener; ``start`` binds (``port`` 0: any free port, read back in ``port``)."""
+
+    def __init__(self, engine: Any, host: str, port: int, audit: AuditFn | None = None) -> None:
+        self.engine, self.host, self.requested_port, self.audit = engine, host, port, audit
+        self.port: int | None = None
+        self.stops = 0
+        self._server: ThreadingHTTPServer | None = None
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        try:
+            server = _Server((self.host, self.requested_port), _Handler)
+        except OSError as exc:
+            raise OSError(
+                f"stop_port={self.requested_port}: cannot listen on {self.host}: {exc.strerror}"
+            ) from None
+        server.owner = self
+        self._server = server
+        self.port = int(server.server_address[1])
+        self._thread = threading.Thread(
+            target=server.serve_forever, kwargs={"poll_interval": 0.25}, name="rehab-stop-port", daemon=True
+        )
+        self._thread.start()
+
+    def stop(self) -> None:
+        if self._server is not None:
+            self._server.shutdown()
+            self._server.server_close()
+            self._server = None
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+
+    def describe(self) -> dict[str, Any] | None:
+        return None if self.port is None else {"host": self.host, "port": self.port, "stops": self.stops}
+
+    def estop(self, raw: bytes | None, client: str) -> dict[str, Any]:
+        """Submit the e-stop first; the answer's body."""
+        from backend.engine.commands import EStop
+
+        source, given = estop_source(raw)
+        t = time.monotonic_ns()
+        self.engine.submit(EStop(source))  # stops are never refused by the mailbox (a sticky counter)
+        self.stops += 1
+        return {
+            "accepted": True,
+            "command": "estop",
+            "submitted_ns": t,
+            "source": source,
+            "source_given": given,
+        }
+
+
+class _Server(ThreadingHTTPServer):
+    daemon_threads = True
+    allow_reuse_address = True
+    owner: StopPort
+
+    def handle_error(self, request: Any, client_address: Any) -> None:  # one line, never a traceback
+        log.warning("stop port: request from %s failed", client_address[0], exc_info=False)
+
+
+class _Handler(BaseHTTPRequestHandler):
+    server: _Server
+    timeout = READ_TIMEOUT_S
+    protocol_version = "HTTP/1.1"
+    server_version = "rehab-stop-port"
+    sys_version = ""
+
+    def do_POST(self) -> None:  # noqa: N802 - http.server's name
+        if self.path.split("?", 1)[0] not in PATHS:
+            self._answer(404, {"detail": f"only POST {PATHS[0]} is served on this port"})
+            return
+        raw = self._body()
+        owner = self.server.owner
+        try:
+            answer = owner.estop(raw, self.client_address[0])
+        except Exception as exc:  # noqa: BLE001 - no engine (shutting down): say so, do not crash
+            self._answer(503, {"detail": f"the engine did not take the stop: {exc}"})
+            return
+        self._answer(202, answer)
+        if owner.audit is not None:
+            try:
+                owner.audit(answer["source"], answer["source_given"], self.client_address[0])
+            except Exception as exc:  # noqa: BLE001 - the stop is in; a failed audit row is logged
+                log.error("stop port: the e-stop was applied but not audited: %s", exc)
+
+    def do_GET(self) -> None:  # noqa: N802
+        self._answer(405, {"detail": f"use POST {PATHS[0]}"}, allow="POST")
+
+    do_PUT = do_DELETE = do_PATCH = do_HEAD = do_GET  # noqa: N815
+
+    def _body(self) -> bytes | None:
+        """At most ESTOP_BODY_MAX bytes of the body (None past that: the rest is not read)."""
+        try:
+            n = int(self.headers.get("Content-Length") or 0)
+        except ValueError:
+            return b""
+        if n > ESTOP_BODY_MAX:
+            self.close_connection = True
+            return None
+        try:
+            return self.rfile.read(max(0, n))
+        except OSError:
+            return None
+
+    def _answer(self, status: int, body: dict[str, Any], allow: str | None = None) -> None:
+        data = json.dumps(body).encode()
+        self.send_response(status)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(data)))
+        self.send_header("Cache-Control", "no-store")
+        if allow:
+            self.send_header("Allow", allow)
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(data)
+
+    def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - no access log (LOG-3)
+        pass

@@ -1,0 +1,103 @@
+"""The e-stop port (backend.api.stop_port): e-stops served outside the event loop, with the API route's
+contract (STOP-1 never refused, LOG-2 audited)."""
+
+from __future__ import annotations
+
+import http.client
+import json
+import socket
+
+import apikit  # noqa: F401 - sets up the test database helpers
+import pytest
+from apikit import TestClient
+from sqlalchemy import select
+
+from backend.api.stop_port import StopPort
+from backend.settings import Settings
+from sessions_db.models import AuditLog
+
+
+@pytest.fixture
+def served(tmp_path):
+    from backend.app import create_app
+
+    app = create_app(Settings(data_dir=tmp_path, viser_port=0, missed_deadline_limit=20), viewer=False)
+    with TestClient(app) as client:
+        yield client, app
+
+
+def _post(port: int, path: str = "/api/engine/estop", body: bytes = b"", method: str = "POST"):
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    try:
+        conn.request(method, path, body=body, headers={"Content-Type": "text/plain"})
+        r = conn.getresponse()
+        return r.status, json.loads(r.read() or b"null")
+    finally:
+        conn.close()
+
+
+def _wait_state(client, state: str) -> dict:
+    for _ in range(2000):  # the loop applies a stop at its next period (polling, no sleeps)
+        e = client.get("/api/engine").json()
+        if e["state"] == state:
+            return e
+    raise AssertionError(f"engine never reached {state}: {e['state']}")
+
+
+def test_STOP_1_LOG_2_an_estop_on_the_stop_port_latches_a_fault_and_is_audited(served) -> None:
+    client, app = served
+    info = client.get("/api/engine").json()["stop_port"]
+    assert info["host"] == "127.0.0.1" and info["port"] > 0
+    status, answer = _post(info["port"], body=b'{"source": "hardware"}')
+    assert status == 202 and answer["command"] == "estop" and answer["source"] == "hardware"
+    e = _wait_state(client, "fault")
+    assert e["last_stop"]["submitted_ns"] >= answer["submitted_ns"]  # this very stop reached the loop
+    with app.state.clinical.db.transaction() as s:
+        row = s.scalars(select(AuditLog).where(AuditLog.action == "engine.estop")).one()
+        assert row.actor_id is None
+        assert row.new == {"source": "hardware", "via": "stop-port", "authenticated": False}
+
+
+@pytest.mark.parametrize(
+    ("body", "source", "given"),
+    [
+        (b"", "api", None),
+        (b"not json", "other", "<not JSON>"),
+        (b'{"source": "the patient"}', "other", '"the patient"'[1:-1]),
+        (b"x" * 2000, "other", "<body over 1024 bytes>"),
+    ],
+)
+def test_STOP_1_the_stop_port_never_refuses_for_the_body(served, body: bytes, source: str, given) -> None:
+    client, _ = served
+    port = client.get("/api/engine").json()["stop_port"]["port"]
+    status, answer = _post(port, body=body)
+    assert status == 202 and (answer["source"], answer["source_given"]) == (source, given)
+    _wait_state(client, "fault")
+
+
+def test_the_stop_port_serves_nothing_else(served) -> None:
+    client, _ = served
+    port = client.get("/api/engine").json()["stop_port"]["port"]
+    status, answer = _post(port, "/api/patients")
+    assert status == 404 and "POST /api/engine/estop" in answer["detail"]
+    status, answer = _post(port, method="GET")
+    assert status == 405
+    assert client.get("/api/engine").json()["state"] == "idle"  # neither stopped anything
+
+
+def test_a_taken_stop_port_stops_start_up_naming_it_and_shutdown_frees_it(served) -> None:
+    client, app = served
+    port = client.get("/api/engine").json()["stop_port"]["port"]
+    with pytest.raises(OSError, match=f"stop_port={port}: cannot listen on 127.0.0.1"):
+        StopPort(app.state.engine, "127.0.0.1", port).start()
+    app.state.stop_port.stop()
+    with socket.socket() as s:  # freed: it binds again
+        s.bind(("127.0.0.1", port))
+
+
+def test_stop_port_minus_one_is_off(tmp_path) -> None:
+    from backend.app import create_app
+
+    app = create_app(Settings(data_dir=tmp_path, viser_port=0, stop_port=-1), viewer=False)
+    with TestClient(app) as client:
+        assert client.get("/api/engine").json()["stop_port"] is None
