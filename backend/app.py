@@ -1,7 +1,8 @@
 """The FastAPI app factory. ``create_app(settings)`` builds the app; nothing is created at import time.
 
 The lifespan starts, in order, the database (clinical data layer), the engine (arm + loop thread), the
-telemetry writer and the viser view, and stops them in reverse (docs/architecture.md, App factory).
+telemetry writer, the e-stop port and the viser view, and stops them in reverse (docs/architecture.md,
+App factory).
 """
 
 from __future__ import annotations
@@ -116,7 +117,7 @@ def create_app(
             )
             # Everything built so far lives as long as the server: freezing it keeps the collector's
             # full passes from walking it again. Those passes had held the GIL for 160-250 ms on
-            # this machine, a stall of every request and of the e-stop path (docs/engine.md, "GC").
+            # this machine, a stall of every request and of the e-stop path (docs/engine.md, "Third session").
             gc.collect()
             gc.freeze()
             frozen = True

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -29,6 +30,19 @@ READ_TIMEOUT_S = 30.0
 
 #: ``(source, source_given, client address)`` -> None, called after the answer (the audit row)
 AuditFn = Callable[[str, str | None, str], None]
+
+
+def check_port_free(host: str, port: int) -> None:
+    """Before start-up (``rehab serve``/``demo``): a fixed e-stop port that is taken is a ValueError
+    naming it, one line, rather than a failed lifespan's traceback. Port 0 (any) or -1 (off): nothing."""
+    if port <= 0:
+        return
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds it
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise ValueError(f"stop_port={port}: cannot listen on {host}: {exc.strerror}") from None
 
 
 class StopPort:

@@ -39,6 +39,9 @@ def run(args: argparse.Namespace) -> int:
         arm="sim",
         database_url=f"sqlite:///{db_file}",
     )
+    from backend.api.stop_port import check_port_free
+
+    check_port_free(settings.host, settings.stop_port)  # before seeding, not after
     if args.reset:
         for suffix in ("", "-wal", "-shm"):
             Path(f"{db_file}{suffix}").unlink(missing_ok=True)

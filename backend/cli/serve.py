@@ -22,6 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     )
     p.add_argument("--viser-port", type=int, default=None, help="viser port (0: no 3D view)")
     p.add_argument(
+        "--stop-port", type=int, default=None, help="e-stop port (0: any free port, the default; -1: off)"
+    )
+    p.add_argument(
         "--data-dir", type=Path, default=None, help="data directory (SQLite database; default ./data)"
     )
     p.add_argument("--no-clinical", action="store_true", help="engine endpoints only (no database)")
@@ -39,11 +42,15 @@ def run(args: argparse.Namespace) -> int:
         arm=args.arm,
         control_rate_hz=args.control_rate_hz,
         viser_port=args.viser_port,
+        stop_port=args.stop_port,
         data_dir=args.data_dir,
     )
     import uvicorn
 
+    from backend.api.stop_port import check_port_free
     from backend.app import create_app
+
+    check_port_free(settings.host, settings.stop_port)
 
     app = create_app(settings, clinical=not args.no_clinical)
     uvicorn.run(

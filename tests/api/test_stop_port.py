@@ -101,3 +101,25 @@ def test_stop_port_minus_one_is_off(tmp_path) -> None:
     app = create_app(Settings(data_dir=tmp_path, viser_port=0, stop_port=-1), viewer=False)
     with TestClient(app) as client:
         assert client.get("/api/engine").json()["stop_port"] is None
+
+
+@pytest.mark.parametrize("command", ["serve", "demo"])
+def test_a_taken_fixed_stop_port_is_one_line_before_start_up(
+    command: str, tmp_path, monkeypatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from backend.cli import main
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        monkeypatch.setenv("REHAB_STOP_PORT", str(port))
+        argv = [command, "--data-dir", str(tmp_path), "--port", "1"]
+        if command == "demo":
+            argv += ["--weeks", "1"]
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert f"stop_port={port}: cannot listen on 127.0.0.1" in err, err
