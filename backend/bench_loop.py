@@ -72,10 +72,13 @@ def run(seconds: float, json_path: str | None, *, trials: int | None = None, rps
         env=env,
     )
     probe = platform_probe(min(10.0, seconds))
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(1e-3)  # the e-stop sender thread must not wait 5 ms for this process's GIL
     try:
         figures = asyncio.run(_bench(port, vport, seconds, n_trials, rps))
         figures["platform_probe"] = probe
     finally:
+        sys.setswitchinterval(switch)
         server.terminate()
         try:
             server.wait(15)
@@ -289,16 +292,13 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
             ],
             "start_deg": None,
         }
-        # each trial is an e-stop on the API port and one on the e-stop port (outside the event loop)
+        # each trial is an e-stop on the API port and one on the e-stop port (outside the event loop),
+        # sent from a thread of their own so that this process's busy event loop is not in the figure
         port_info = (await c.get("/api/engine")).json().get("stop_port") or {}
-        sc = (
-            httpx.AsyncClient(base_url=f"http://127.0.0.1:{port_info['port']}", timeout=10.0)
-            if port_info
-            else None
-        )
+        sender = _EStopSender(port, port_info.get("port"))
         lat_port_ms: list[float] = []
-        for i in range(n_trials * (2 if sc is not None else 1)):
-            via_port = sc is not None and i % 2 == 1
+        for i in range(n_trials * (2 if sender.stop_port else 1)):
+            via_port = bool(sender.stop_port) and i % 2 == 1
             r = await c.post("/api/engine/demo-run", json={"plan": short, "run_id": f"bench-estop-{i}"})
             if r.status_code != 202:
                 await _recover(c)
@@ -306,10 +306,7 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
             if not await _wait_state(c, "running", 5.0, raise_=False):
                 await _recover(c)
                 continue
-            t_send = time.monotonic_ns()
-            await (sc if via_port and sc is not None else c).post(
-                "/api/engine/estop", json={"source": "test"}
-            )
+            t_send = await asyncio.to_thread(sender.estop, via_port)
             s = None
             for _ in range(500):
                 s = (await c.get("/api/engine")).json()
@@ -327,8 +324,7 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
                 periods.append((ls["vented_ns"] - ls["seen_ns"]) / 1e6)  # T = 1 ms
             await c.post("/api/engine/rearm", json={"user": "bench"})
             await _wait_state(c, "idle", 5.0, raise_=False)
-        if sc is not None:
-            await sc.aclose()
+        sender.close()
         stop.set()
         for t in tasks:
             t.cancel()
@@ -366,6 +362,40 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         "realtime_reason": loop.get("reason"),
         "session_s": seconds,
     }
+
+
+class _EStopSender:
+    """Blocking keep-alive connections to the API port and the e-stop port (stdlib http.client)."""
+
+    def __init__(self, api_port: int, stop_port: int | None) -> None:
+        import http.client
+
+        self.stop_port = stop_port
+        self._conns = {
+            False: http.client.HTTPConnection("127.0.0.1", api_port, timeout=10.0),
+            True: http.client.HTTPConnection("127.0.0.1", stop_port or api_port, timeout=10.0),
+        }
+
+    def estop(self, via_port: bool) -> int:
+        """POST the e-stop; the CLOCK_MONOTONIC time just before it was sent [ns]."""
+        import http.client
+
+        conn = self._conns[via_port]
+        body = b'{"source": "test"}'
+        t_send = time.monotonic_ns()
+        try:
+            conn.request("POST", "/api/engine/estop", body=body, headers={"Content-Type": "application/json"})
+            conn.getresponse().read()
+        except (OSError, http.client.HTTPException):  # a dropped keep-alive: once more on a new one
+            conn.close()
+            t_send = time.monotonic_ns()
+            conn.request("POST", "/api/engine/estop", body=body, headers={"Content-Type": "application/json"})
+            conn.getresponse().read()
+        return t_send
+
+    def close(self) -> None:
+        for conn in self._conns.values():
+            conn.close()
 
 
 async def _wait_state(
