@@ -28,6 +28,7 @@ PATHS = ("/api/engine/estop", "/estop")
 # An idle or silent connection holds only its own thread, and only this long.
 READ_TIMEOUT_S = 30.0
 
+CHUNKED = b"<chunked>"  # _body's answer for a chunked upload (not read; the stop is still applied)
 #: ``(source, source_given, client address)`` -> None, called after the answer (the audit row)
 AuditFn = Callable[[str, str | None, str], None]
 
@@ -86,7 +87,7 @@ class StopPort:
         """Submit the e-stop first; the answer's body."""
         from backend.engine.commands import EStop
 
-        source, given = estop_source(raw)
+        source, given = estop_source(raw) if raw is not CHUNKED else ("other", "<chunked body, not read>")
         t = time.monotonic_ns()
         self.engine.submit(EStop(source))  # stops are never refused by the mailbox (a sticky counter)
         self.stops += 1
@@ -139,7 +140,10 @@ class _Handler(BaseHTTPRequestHandler):
     do_PUT = do_DELETE = do_PATCH = do_HEAD = do_GET  # noqa: N815
 
     def _body(self) -> bytes | None:
-        """At most ESTOP_BODY_MAX bytes of the body (None past that: the rest is not read)."""
+        """At most ESTOP_BODY_MAX bytes of the body (None past that, or chunked: the rest is not read)."""
+        if self.headers.get("Transfer-Encoding"):
+            self.close_connection = True  # what follows on this connection is not a request
+            return CHUNKED
         try:
             n = int(self.headers.get("Content-Length") or 0)
         except ValueError:

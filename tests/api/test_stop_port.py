@@ -75,6 +75,23 @@ def test_STOP_1_the_stop_port_never_refuses_for_the_body(served, body: bytes, so
     _wait_state(client, "fault")
 
 
+def test_STOP_1_a_chunked_body_still_stops(served) -> None:
+    client, _ = served
+    port = client.get("/api/engine").json()["stop_port"]["port"]
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    try:
+        conn.request("POST", "/api/engine/estop", body=iter([b'{"source": ', b'"hardware"}']))  # chunked
+        r = conn.getresponse()
+        answer = json.loads(r.read())
+        assert r.status == 202 and (answer["source"], answer["source_given"]) == (
+            "other",
+            "<chunked body, not read>",
+        )
+    finally:
+        conn.close()
+    _wait_state(client, "fault")
+
+
 def test_the_stop_port_serves_nothing_else(served) -> None:
     client, _ = served
     port = client.get("/api/engine").json()["stop_port"]["port"]
