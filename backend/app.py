@@ -145,16 +145,15 @@ def create_app(
     return app
 
 
-def _stop_port_audit(app: FastAPI, clinical: bool) -> Callable[[str, str | None, str], None] | None:
+def _stop_port_audit(app: FastAPI, clinical: bool) -> Callable[[str, str | None], None] | None:
     """LOG-2 for e-stops on the stop port, written after the stop was submitted and answered."""
     if not clinical:
         return None
     from backend.api.clinical import audit_engine_command
+    from backend.api.engine import estop_detail
 
-    def audit(source: str, given: str | None, _client: str) -> None:
-        detail: dict[str, Any] = {"source": source, "via": "stop-port", "authenticated": False}
-        if given is not None:
-            detail["source_given"] = given
+    def audit(source: str, given: str | None) -> None:
+        detail = estop_detail(source, given, via="stop-port", authenticated=False)
         audit_engine_command(app, "estop", detail=detail)
 
     return audit

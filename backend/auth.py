@@ -193,9 +193,12 @@ class LoginCache:
         time; the result is cached (or the entry dropped). A cancelled caller does not cancel it."""
         return await asyncio.shield(self._start(digest, lookup))
 
-    def refresh_soon(self, digest: str, lookup: Callable[[], Awaitable[Any]]) -> None:
-        """Refresh ``digest``'s entry in the background unless a lookup for it is already running."""
-        self._start(digest, lookup).add_done_callback(_log_failed_refresh)
+    def refresh_soon(self, digest: str, lookup: Callable[[], Awaitable[Any]]) -> asyncio.Task[Any]:
+        """Refresh ``digest``'s entry in the background unless a lookup for it is already running; the
+        refresh (requests do not wait for it)."""
+        task = self._start(digest, lookup)
+        task.add_done_callback(_log_failed_refresh)
+        return task
 
     def _start(self, digest: str, lookup: Callable[[], Awaitable[Any]]) -> asyncio.Task[Any]:
         task = self._inflight.get(digest)

@@ -381,16 +381,21 @@ class _EStopSender:
         import http.client
 
         conn = self._conns[via_port]
-        body = b'{"source": "test"}'
-        t_send = time.monotonic_ns()
-        try:
-            conn.request("POST", "/api/engine/estop", body=body, headers={"Content-Type": "application/json"})
-            conn.getresponse().read()
-        except (OSError, http.client.HTTPException):  # a dropped keep-alive: once more on a new one
-            conn.close()
+        for attempt in (1, 2):  # a dropped keep-alive: once more, on a new connection
             t_send = time.monotonic_ns()
-            conn.request("POST", "/api/engine/estop", body=body, headers={"Content-Type": "application/json"})
-            conn.getresponse().read()
+            try:
+                conn.request(
+                    "POST",
+                    "/api/engine/estop",
+                    body=b'{"source": "test"}',
+                    headers={"Content-Type": "application/json"},
+                )
+                conn.getresponse().read()
+                break
+            except (OSError, http.client.HTTPException):
+                conn.close()
+                if attempt == 2:
+                    raise
         return t_send
 
     def close(self) -> None:

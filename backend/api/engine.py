@@ -203,6 +203,14 @@ def estop_source(raw: bytes | None, default: str = "api") -> tuple[str, str | No
     return source_of(msg, default)
 
 
+def estop_detail(source: str, given: str | None, **extra: Any) -> dict[str, Any]:
+    """The audit detail of an e-stop (LOG-2): its source, what was sent instead of a listed one, ``extra``."""
+    detail: dict[str, Any] = {"source": source, **extra}
+    if given is not None:
+        detail["source_given"] = given
+    return detail
+
+
 def source_of(msg: Any, default: str) -> tuple[str, str | None]:
     """:func:`estop_source` of a parsed message (the WebSocket's ``{"type": "estop", "source"?}`` too)."""
     if not isinstance(msg, dict):
@@ -253,6 +261,11 @@ def _accepted(name: str, t_ns: int) -> dict[str, Any]:
     return {"accepted": True, "command": name, "submitted_ns": t_ns}
 
 
+def estop_accepted(t_ns: int, source: str, given: str | None) -> dict[str, Any]:
+    """The answer to an e-stop (``EStopAccepted``), on the API port and on the e-stop port."""
+    return {**_accepted("estop", t_ns), "source": source, "source_given": given}
+
+
 # -- routes ----------------------------------------------------------------------------------------------
 
 
@@ -293,11 +306,8 @@ async def estop(request: Request) -> Any:
     t = time.monotonic_ns()
     _submit(engine, EStop(source))
     sender = await stop_sender(request)
-    detail: dict[str, Any] = {"source": source}
-    if given is not None:
-        detail["source_given"] = given
-    await _audit(request, "estop", sender, detail)
-    return {**_accepted("estop", t), "source": source, "source_given": given}
+    await _audit(request, "estop", sender, estop_detail(source, given))
+    return estop_accepted(t, source, given)
 
 
 @router.post("/engine/stop", status_code=202, response_model=Accepted)
@@ -517,10 +527,7 @@ async def _receive(ws: WebSocket, engine: Any, user: Any = None) -> None:
             elif kind == "estop":  # {"type": "estop", "source"?}: never refused, like the REST e-stop
                 source, given = source_of(msg, "dashboard")
                 engine.submit(EStop(source))
-                detail: dict[str, Any] = {"source": source, "via": "websocket"}
-                if given is not None:
-                    detail["source_given"] = given
-                await _ws_audit(ws, user, detail)
+                await _ws_audit(ws, user, estop_detail(source, given, via="websocket"))
         except Exception:  # noqa: BLE001 - a client message never ends the stream
             pass
 

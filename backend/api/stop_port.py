@@ -20,7 +20,7 @@ from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
-from backend.api.engine import ESTOP_BODY_MAX, estop_source
+from backend.api.engine import ESTOP_BODY_MAX, estop_accepted, estop_source
 
 log = logging.getLogger("rehab.stop_port")
 PATHS = ("/api/engine/estop", "/estop")
@@ -29,8 +29,12 @@ PATHS = ("/api/engine/estop", "/estop")
 READ_TIMEOUT_S = 30.0
 
 CHUNKED = b"<chunked>"  # _body's answer for a chunked upload (not read; the stop is still applied)
-#: ``(source, source_given, client address)`` -> None, called after the answer (the audit row)
-AuditFn = Callable[[str, str | None, str], None]
+#: ``(source, source_given)`` -> None, called after the answer (the audit row)
+AuditFn = Callable[[str, str | None], None]
+
+
+def _cannot_listen(host: str, port: int, exc: OSError) -> str:
+    return f"stop_port={port}: cannot listen on {host}: {exc.strerror}"
 
 
 def check_port_free(host: str, port: int) -> None:
@@ -43,7 +47,7 @@ def check_port_free(host: str, port: int) -> None:
         try:
             s.bind((host, port))
         except OSError as exc:
-            raise ValueError(f"stop_port={port}: cannot listen on {host}: {exc.strerror}") from None
+            raise ValueError(_cannot_listen(host, port, exc)) from None
 
 
 class StopPort:
@@ -60,9 +64,7 @@ class StopPort:
         try:
             server = _Server((self.host, self.requested_port), _Handler)
         except OSError as exc:
-            raise OSError(
-                f"stop_port={self.requested_port}: cannot listen on {self.host}: {exc.strerror}"
-            ) from None
+            raise OSError(_cannot_listen(self.host, self.requested_port, exc)) from None
         server.owner = self
         self._server = server
         self.port = int(server.server_address[1])
@@ -83,7 +85,7 @@ class StopPort:
     def describe(self) -> dict[str, Any] | None:
         return None if self.port is None else {"host": self.host, "port": self.port, "stops": self.stops}
 
-    def estop(self, raw: bytes | None, client: str) -> dict[str, Any]:
+    def estop(self, raw: bytes | None) -> dict[str, Any]:
         """Submit the e-stop first; the answer's body."""
         from backend.engine.commands import EStop
 
@@ -91,13 +93,7 @@ class StopPort:
         t = time.monotonic_ns()
         self.engine.submit(EStop(source))  # stops are never refused by the mailbox (a sticky counter)
         self.stops += 1
-        return {
-            "accepted": True,
-            "command": "estop",
-            "submitted_ns": t,
-            "source": source,
-            "source_given": given,
-        }
+        return estop_accepted(t, source, given)
 
 
 class _Server(ThreadingHTTPServer):
@@ -123,14 +119,14 @@ class _Handler(BaseHTTPRequestHandler):
         raw = self._body()
         owner = self.server.owner
         try:
-            answer = owner.estop(raw, self.client_address[0])
+            answer = owner.estop(raw)
         except Exception as exc:  # noqa: BLE001 - no engine (shutting down): say so, do not crash
             self._answer(503, {"detail": f"the engine did not take the stop: {exc}"})
             return
         self._answer(202, answer)
         if owner.audit is not None:
             try:
-                owner.audit(answer["source"], answer["source_given"], self.client_address[0])
+                owner.audit(answer["source"], answer["source_given"])
             except Exception as exc:  # noqa: BLE001 - the stop is in; a failed audit row is logged
                 log.error("stop port: the e-stop was applied but not audited: %s", exc)
 

@@ -34,6 +34,14 @@ class Lookups:
         return self.result
 
 
+def _cached_login() -> tuple[Clock, LoginCache]:
+    """A cache (fresh 0.5 s, at most 1 s) holding LOGIN, verified now, and the clock it reads."""
+    clock = Clock()
+    cache = LoginCache(fresh_s=0.5, max_age_s=1.0, clock=clock)
+    cache.put("d", list(LOGIN))
+    return clock, cache
+
+
 def test_concurrent_misses_share_one_lookup() -> None:
     async def main() -> None:
         cache, lookups = LoginCache(clock=Clock()), Lookups()
@@ -50,17 +58,15 @@ def test_concurrent_misses_share_one_lookup() -> None:
 
 def test_stale_entry_is_served_while_one_background_lookup_refreshes_it() -> None:
     async def main() -> None:
-        clock = Clock()
-        cache = LoginCache(fresh_s=0.5, max_age_s=1.0, clock=clock)
-        cache.put("d", list(LOGIN))
+        clock, cache = _cached_login()
         clock.t += 0.6
         entry, stale = cache.get("d")
         assert entry is not None and stale
         lookups = Lookups(result=(*LOGIN[:3], "seen later", "csrf"))
-        for _ in range(10):
-            cache.refresh_soon("d", lookups)
+        refreshes = {cache.refresh_soon("d", lookups) for _ in range(10)}
+        assert len(refreshes) == 1  # one background lookup for all ten
         lookups.release.set()
-        await asyncio.sleep(0.01)
+        await refreshes.pop()
         assert lookups.calls == 1
         entry, stale = cache.get("d")
         assert entry is not None and entry[3] == "seen later" and not stale
@@ -70,17 +76,14 @@ def test_stale_entry_is_served_while_one_background_lookup_refreshes_it() -> Non
 
 def test_Access_revocation_elsewhere_applies_within_max_age() -> None:
     async def main() -> None:
-        clock = Clock()
-        cache = LoginCache(fresh_s=0.5, max_age_s=1.0, clock=clock)
-        cache.put("d", list(LOGIN))
+        clock, cache = _cached_login()
         clock.t += 1.01  # nobody refreshed it: past max_age it is not served at all
         assert cache.get("d") == (None, False)
         cache.put("d", list(LOGIN))
         clock.t += 0.7
         revoked = Lookups(result=None)  # another station revoked the session meanwhile
         revoked.release.set()
-        cache.refresh_soon("d", revoked)
-        await asyncio.sleep(0.01)
+        await cache.refresh_soon("d", revoked)
         assert cache.get("d") == (None, False)
 
     asyncio.run(main())
