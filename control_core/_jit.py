@@ -65,6 +65,43 @@ def inline_kernel(fn: F) -> F:
     return _compile(fn, {"inline": "always"})
 
 
+def _make_borrow() -> Callable[[Any], Any]:
+    if not JIT_ENABLED:
+        return lambda a: a
+    from numba.core import types
+    from numba.extending import intrinsic
+    from numba.np.arrayobj import make_array, populate_array
+
+    @intrinsic
+    def borrow(typingctx: Any, arr: Any) -> Any:
+        if not isinstance(arr, types.Array):
+            return None
+
+        def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+            src = make_array(sig.args[0])(context, builder, args[0])
+            dst = make_array(sig.return_type)(context, builder)
+            populate_array(
+                dst, data=src.data, shape=src.shape, strides=src.strides, itemsize=src.itemsize, meminfo=None
+            )
+            return dst._getvalue()
+
+        return arr(arr), codegen
+
+    return borrow  # type: ignore[return-value]
+
+
+borrow = _make_borrow()
+"""``a = borrow(a)``: the same array with no reference count, for a compiled loop's own arguments.
+
+Inlining (:func:`inline_kernel`) removed the reference counts of calls, but numba still counts an array
+every time an inlined helper takes it as an argument or makes a view of it, with two atomic
+instructions, and LLVM can prune only the pairs it sees in straight-line code: after inlining, the
+closed loop still made ~30 atomic operations a period. A borrowed array has no memory-info pointer, so
+numba's increments and decrements on it (and on its views) compile to nothing. It is only safe for an
+argument, which the caller keeps alive for the whole call, and only while it does not escape the call
+(stored or returned). In the plain-Python reference path it is the identity."""
+
+
 def _compile(fn: F, options: dict[str, Any]) -> F:
     if not JIT_ENABLED:
         fn.py_func = fn  # type: ignore[attr-defined]

@@ -449,7 +449,8 @@ class ArmPlant:
         self.packed = pack_plant(self.params)
         self.state = np.zeros(STATE_LEN)
         self.hist = np.zeros((HIST_LEN, 4))
-        self._out = np.zeros(MEAS_LEN)
+        # the sensors' output and held sample (measure_kernel); a compiled loop stepping this plant passes it
+        self.sensor_out = np.zeros(MEAS_LEN)
         self.head = 0
         self.count = 0
         self.reset()
@@ -470,7 +471,7 @@ class ArmPlant:
         self.state[:] = 0.0
         self.state[S_TH] = math.radians(th)
         self.hist[:] = 0.0
-        self._out[:] = 0.0  # the sensors hold no sample of the old state
+        self.sensor_out[:] = 0.0  # the sensors hold no sample of the old state
         self.head = record_history_k(self.state, self.hist, HIST_LEN - 1, self.packed)
         self.count = 1
 
@@ -489,8 +490,8 @@ class ArmPlant:
         self.count = min(self.count + 1, HIST_LEN)
 
     def measure(self) -> Measurement:
-        measure_kernel(self.state, self.hist, self.head, self.count, self.packed, self._out)
-        o = self._out
+        measure_kernel(self.state, self.hist, self.head, self.count, self.packed, self.sensor_out)
+        o = self.sensor_out
         return Measurement(
             float(self.state[S_T]),
             math.degrees(o[0]),

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control_core._jit import kernel
+from control_core._jit import borrow, kernel
 from control_core.controllers.cmac import ACTIVE_MAX
 from control_core.controllers.joint import (
     CS_LEN,
@@ -107,17 +107,60 @@ def closed_loop_k(
     """Run len(ref) control periods. ref: (n, 3) [rad, rad/s, rad/s²]; tau_ext: (n,) [N·m];
     s: plant state (modified); w1, w2: CMAC weights (learned in place); out: (n, len(CHANNELS)), angles
     in degrees (converted here: a pass over the columns afterwards cost ~5 % of a run)."""
+    # the periods' scratch is allocated here so that the loop below only ever holds its arguments,
+    # which it may borrow (control_core._jit.borrow)
+    closed_loop_periods_k(
+        ref,
+        dt,
+        tau_ext,
+        voluntary,
+        pp,
+        cp,
+        w1,
+        w2,
+        s,
+        out,
+        np.zeros((HIST_LEN, 4)),
+        np.zeros(CS_LEN),
+        np.zeros(OUT_LEN),
+        np.zeros(MEAS_LEN),
+        np.zeros(3),
+        np.zeros(ACTIVE_MAX, dtype=np.int64),
+        np.zeros(ACTIVE_MAX),
+        np.zeros(3),
+    )
+
+
+@kernel
+def closed_loop_periods_k(
+    ref: np.ndarray,
+    dt: float,
+    tau_ext: np.ndarray,
+    voluntary: bool,
+    pp: np.ndarray,
+    cp: np.ndarray,
+    w1: np.ndarray,
+    w2: np.ndarray,
+    s: np.ndarray,
+    out: np.ndarray,
+    hist: np.ndarray,
+    cs: np.ndarray,
+    co: np.ndarray,
+    meas6: np.ndarray,
+    meas: np.ndarray,
+    idx: np.ndarray,
+    g: np.ndarray,
+    ref_i: np.ndarray,
+) -> None:
+    """:func:`closed_loop_k` with its scratch (zeroed) passed in; every array borrowed."""
+    # fmt: off
+    ref, tau_ext, pp, cp, w1, w2 = borrow(ref), borrow(tau_ext), borrow(pp), borrow(cp), borrow(w1), borrow(w2)
+    s, out, hist, cs, co = borrow(s), borrow(out), borrow(hist), borrow(cs), borrow(co)
+    meas6, meas, idx, g, ref_i = borrow(meas6), borrow(meas), borrow(idx), borrow(g), borrow(ref_i)
+    # fmt: on
     n = ref.shape[0]
-    hist = np.zeros((HIST_LEN, 4))
     head = record_history_k(s, hist, HIST_LEN - 1, pp)
     count = 1
-    cs = np.zeros(CS_LEN)
-    co = np.zeros(OUT_LEN)
-    meas6 = np.zeros(MEAS_LEN)  # kept across periods: the held mocap sample is not recomputed
-    meas = np.zeros(3)
-    idx = np.zeros(ACTIVE_MAX, dtype=np.int64)
-    g = np.zeros(ACTIVE_MAX)
-    ref_i = np.zeros(3)
     for i in range(n):
         measure_kernel(s, hist, head, count, pp, meas6)
         meas[0] = meas6[0]

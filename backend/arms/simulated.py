@@ -134,6 +134,7 @@ class SimulatedArm(ArmBase):
                 sc["idx"],
                 sc["gbuf"],
                 sc["cout"],
+                self.plant.sensor_out,
             )
         finally:
             self.plant.head = int(ir[IR_HEAD])

@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from backend.engine.core import (
     begin_period,
     clock_ns,
@@ -50,6 +48,7 @@ from backend.engine.layout import (
     U_PID1,
     U_PID2,
 )
+from control_core._jit import borrow
 from control_core.controllers.joint import (
     CP_PID1,
     CP_PID2,
@@ -62,7 +61,7 @@ from control_core.controllers.joint import (
     controller_step_kernel,
 )
 from control_core.controllers.pid import G_KD, G_KI, G_KP
-from control_core.plant import MEAS_LEN, S_T, measure_kernel, plant_step_kernel, record_history_k
+from control_core.plant import S_T, measure_kernel, plant_step_kernel, record_history_k
 
 # int64 loop registers (IR): deadline, plant history head/count, gains seen, voluntary flag, spin margin
 IR_NEXT, IR_HEAD, IR_COUNT, IR_GAINS, IR_VOLUNTARY, IR_SPIN, IR_LAST_SAMPLE, IR_REANCHOR = range(8)
@@ -100,15 +99,24 @@ def run_sim(
     idx,
     gbuf,
     cout,
+    m6,
 ):
     """Run up to ``n_max`` periods; returns ``(action_bits, periods_run)``."""
+    # every array is the caller's, alive for the whole call: borrowed, the periods make no atomic
+    # reference-count operations (control_core._jit.borrow)
+    # fmt: off
+    S, K, MB, L, plan, HS = borrow(S), borrow(K), borrow(MB), borrow(L), borrow(plan), borrow(HS)
+    G, GSTAGE, M, U, RING, H = borrow(G), borrow(GSTAGE), borrow(M), borrow(U), borrow(RING), borrow(H)
+    ts, IR, ps, hist, pp, cs = borrow(ts), borrow(IR), borrow(ps), borrow(hist), borrow(pp), borrow(cs)
+    w1, w2, cp, cmeas, cref = borrow(w1), borrow(w2), borrow(cp), borrow(cmeas), borrow(cref)
+    idx, gbuf, cout, m6 = borrow(idx), borrow(gbuf), borrow(cout), borrow(m6)
+    # fmt: on
     T = int(S[S_PERIOD_NS])
     dt = T * 1e-9
     if IR[IR_REANCHOR] != 0:  # after a hand-over: a fresh schedule from now (virtual time has no gap)
         if not virtual:
             IR[IR_NEXT] = clock_ns(ts) + T
         IR[IR_REANCHOR] = 0
-    m6 = np.zeros(MEAS_LEN)
     for i in range(n_max):
         deadline = IR[IR_NEXT]
         if virtual:
