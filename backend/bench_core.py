@@ -20,20 +20,20 @@ def _sine_ref(seconds: float, f_hz: float = 0.5) -> np.ndarray:
 
 
 def control_step_us() -> float:
-    from control_core.controllers.cmac import ACTIVE_MAX
+    from control_core.controllers.cmac import COLS_MAX
     from control_core.controllers.joint import CS_LEN, OUT_LEN, JointController, controller_step_kernel
 
     jc = JointController()
     cs, out = np.zeros(CS_LEN), np.zeros(OUT_LEN)
-    idx, g = np.zeros(ACTIVE_MAX, dtype=np.int64), np.zeros(ACTIVE_MAX)
+    cols = np.zeros(COLS_MAX)
     meas, ref = np.array([0.3, 0.012, 0.02]), np.array([0.31, 0.1, 0.0])
-    controller_step_kernel(cs, jc.w1, jc.w2, jc.packed, meas, ref, 1e-3, idx, g, out)  # compile
+    controller_step_kernel(cs, jc.w1, jc.w2, jc.packed, meas, ref, 1e-3, cols, out)  # compile
     samples = np.empty(20000)
     clock = time.perf_counter_ns
     for i in range(samples.size):
         meas[0] = 0.3 + 1e-4 * (i % 50)
         t0 = clock()
-        controller_step_kernel(cs, jc.w1, jc.w2, jc.packed, meas, ref, 1e-3, idx, g, out)
+        controller_step_kernel(cs, jc.w1, jc.w2, jc.packed, meas, ref, 1e-3, cols, out)
         samples[i] = clock() - t0
     return float(np.median(samples) / 1e3)
 

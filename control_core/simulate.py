@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from control_core._jit import borrow, kernel
-from control_core.controllers.cmac import ACTIVE_MAX
+from control_core.controllers.cmac import COLS_MAX
 from control_core.controllers.joint import (
     CS_LEN,
     O_P1,
@@ -125,8 +125,7 @@ def closed_loop_k(
         np.zeros(OUT_LEN),
         np.zeros(MEAS_LEN),
         np.zeros(3),
-        np.zeros(ACTIVE_MAX, dtype=np.int64),
-        np.zeros(ACTIVE_MAX),
+        np.zeros(COLS_MAX),
         np.zeros(3),
     )
 
@@ -148,15 +147,14 @@ def closed_loop_periods_k(
     co: np.ndarray,
     meas6: np.ndarray,
     meas: np.ndarray,
-    idx: np.ndarray,
-    g: np.ndarray,
+    cols: np.ndarray,
     ref_i: np.ndarray,
 ) -> None:
     """:func:`closed_loop_k` with its scratch (zeroed) passed in; every array borrowed."""
     # fmt: off
     ref, tau_ext, pp, cp, w1, w2 = borrow(ref), borrow(tau_ext), borrow(pp), borrow(cp), borrow(w1), borrow(w2)
     s, out, hist, cs, co = borrow(s), borrow(out), borrow(hist), borrow(cs), borrow(co)
-    meas6, meas, idx, g, ref_i = borrow(meas6), borrow(meas), borrow(idx), borrow(g), borrow(ref_i)
+    meas6, meas, cols, ref_i = borrow(meas6), borrow(meas), borrow(cols), borrow(ref_i)
     # fmt: on
     n = ref.shape[0]
     head = record_history_k(s, hist, HIST_LEN - 1, pp)
@@ -171,7 +169,7 @@ def closed_loop_periods_k(
         ref_i[0] = ref[i, 0]
         ref_i[1] = ref[i, 1]
         ref_i[2] = ref[i, 2]
-        controller_step_kernel(cs, w1, w2, cp, meas, ref_i, dt, idx, g, co)
+        controller_step_kernel(cs, w1, w2, cp, meas, ref_i, dt, cols, co)
         x1 = hist[head, H_X1]  # the newest history entry is this state's (record_history_k)
         x2 = hist[head, H_X2]
         out[i, K_T] = i * dt
@@ -275,8 +273,7 @@ def pam_closed_loop_k(
     back. ref: (n, 3) x_d [m], ẋ_d, ẍ_d; out: (n, 6) t, x_d, x, P, u_cmac, u_pid."""
     s = np.zeros(2 + 10)
     q = np.zeros(10)
-    idx = np.zeros(ACTIVE_MAX, dtype=np.int64)
-    g = np.zeros(ACTIVE_MAX)
+    cols = np.zeros(COLS_MAX)
     p = 0.0
     h = dt / n_sub
     for i in range(ref.shape[0]):
@@ -290,8 +287,7 @@ def pam_closed_loop_k(
             cv,
             0,
             w,
-            idx,
-            g,
+            cols,
             mode,
             eta_on,
             paper_inputs,

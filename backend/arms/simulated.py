@@ -73,7 +73,7 @@ class SimulatedArm(ArmBase):
             NIR,
             run_sim,
         )
-        from control_core.controllers.cmac import ACTIVE_MAX
+        from control_core.controllers.cmac import COLS_MAX
         from control_core.controllers.joint import CS_LEN, OUT_LEN
 
         if self._ir is None:
@@ -82,8 +82,7 @@ class SimulatedArm(ArmBase):
             self._scratch = {
                 "cmeas": np.zeros(3),
                 "cref": np.zeros(3),
-                "idx": np.zeros(ACTIVE_MAX, dtype=np.int64),
-                "gbuf": np.zeros(ACTIVE_MAX),
+                "cols": np.zeros(COLS_MAX),
                 "cout": np.zeros(OUT_LEN),
                 "cs": np.zeros(CS_LEN),
                 "w": np.zeros(1),
@@ -131,8 +130,7 @@ class SimulatedArm(ArmBase):
                 cp,
                 sc["cmeas"],
                 sc["cref"],
-                sc["idx"],
-                sc["gbuf"],
+                sc["cols"],
                 sc["cout"],
                 self.plant.sensor_out,
             )

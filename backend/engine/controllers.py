@@ -87,7 +87,7 @@ class JointLoopController:
         self._ref[1] = np.radians(dthd)
         self._ref[2] = np.radians(ddthd)
         controller_step_kernel(
-            jc.state, jc.w1, jc.w2, jc.packed, self._meas, self._ref, dt_s, jc._idx, jc._g, jc.out
+            jc.state, jc.w1, jc.w2, jc.packed, self._meas, self._ref, dt_s, jc._cols, jc.out
         )
         o = jc.out
         U[U_P1], U[U_P2], U[U_CMAC1], U[U_CMAC2], U[U_PID1], U[U_PID2] = (

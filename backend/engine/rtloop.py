@@ -96,8 +96,7 @@ def run_sim(
     cp,
     cmeas,
     cref,
-    idx,
-    gbuf,
+    cols,
     cout,
     m6,
 ):
@@ -109,7 +108,7 @@ def run_sim(
     G, GSTAGE, M, U, RING, H = borrow(G), borrow(GSTAGE), borrow(M), borrow(U), borrow(RING), borrow(H)
     ts, IR, ps, hist, pp, cs = borrow(ts), borrow(IR), borrow(ps), borrow(hist), borrow(pp), borrow(cs)
     w1, w2, cp, cmeas, cref = borrow(w1), borrow(w2), borrow(cp), borrow(cmeas), borrow(cref)
-    idx, gbuf, cout, m6 = borrow(idx), borrow(gbuf), borrow(cout), borrow(m6)
+    cols, cout, m6 = borrow(cols), borrow(cout), borrow(m6)
     # fmt: on
     T = int(S[S_PERIOD_NS])
     dt = T * 1e-9
@@ -160,7 +159,7 @@ def run_sim(
             cref[0] = math.radians(S[S_THD])
             cref[1] = math.radians(S[S_DTHD])
             cref[2] = math.radians(S[S_DDTHD])
-            controller_step_kernel(cs, w1, w2, cp, cmeas, cref, dt, idx, gbuf, cout)
+            controller_step_kernel(cs, w1, w2, cp, cmeas, cref, dt, cols, cout)
             U[U_P1] = cout[O_P1]
             U[U_P2] = cout[O_P2]
             U[U_CMAC1] = cout[O_UC1]

@@ -118,8 +118,10 @@ CMAC_PACKED_LEN = 16
 WINDOW_CELLS = (2 * WINDOW + 1) ** 2
 # One lookup's scratch: the active fields, then the separable column factors.
 LOOKUP_LEN = WINDOW_CELLS + 2 * WINDOW + 1
-# Scratch a caller allocates for one muscle step: the lookups at the input and at the previewed input.
+# Scratch for the stored lookups (the CMAC class): a lookup at the input and one at the previewed input.
 ACTIVE_MAX = 2 * LOOKUP_LEN
+# Scratch a caller allocates for the control step's fused lookups: one window's column factors.
+COLS_MAX = 2 * WINDOW + 1
 
 
 def phi_dense(s: tuple[float, float], cfg: CMACConfig) -> np.ndarray:
@@ -178,6 +180,79 @@ def cmac_active_o(
         ga *= r
         r *= dd
     return k
+
+
+# --- fused lookups for the control step: the fields are used as they are computed, none stored ------------
+
+
+@inline_kernel
+def cmac_window_o(
+    s0: float, s1: float, c: np.ndarray, co: int, cols: np.ndarray
+) -> tuple[int, int, int, int, int, float, float, float]:
+    """The window of active fields at s: writes the column factors to ``cols[0:b1-b0]`` and returns
+    (n1, a0, a1, b0, b1, first row factor, its ratio, the ratio's step), as :func:`cmac_active_o`."""
+    n0 = int(c[co + C_N0])
+    n1 = int(c[co + C_N1])
+    u0 = (s0 - c[co + C_S0]) / c[co + C_Q0]
+    u1 = (s1 - c[co + C_S1]) / c[co + C_Q1]
+    c0 = int(math.floor(u0 + 0.5))
+    c1 = int(math.floor(u1 + 0.5))
+    sig = c[co + C_SIG]
+    inv = 1.0 / (sig * sig)
+    dd = c[co + C_DD]
+    b0 = max(0, c1 - WINDOW)
+    b1 = min(n1, c1 + WINDOW + 1)
+    d = u1 - b0
+    gv = math.exp(-d * d * inv)
+    r = math.exp((2.0 * d - 1.0) * inv)
+    for b in range(b1 - b0):
+        cols[b] = gv
+        gv *= r
+        r *= dd
+    a0 = max(0, c0 - WINDOW)
+    d = u0 - a0
+    ga = math.exp(-d * d * inv)
+    r = math.exp((2.0 * d - 1.0) * inv)
+    return n1, a0, min(n0, c0 + WINDOW + 1), b0, b1, ga, r, dd
+
+
+@inline_kernel
+def cmac_output_at_o(s0: float, s1: float, c: np.ndarray, co: int, w: np.ndarray, cols: np.ndarray) -> float:
+    """u_c = wᵀφ(s) (eq. 33) with φ computed on the fly: the same products in the same order as
+    :func:`cmac_active_o` then :func:`cmac_predict_o`, so the same number, without storing the fields."""
+    n1, a0, a1, b0, b1, ga, r, dd = cmac_window_o(s0, s1, c, co, cols)
+    u = 0.0
+    nb = b1 - b0
+    for a in range(a0, a1):
+        wr = w[a * n1 + b0 :]  # a row's view, so that the inner index is a range's (no wrap-around test)
+        for b in range(nb):
+            gk = ga * cols[b]
+            u += wr[b] * gk
+        ga *= r
+        r *= dd
+    return u
+
+
+@inline_kernel
+def cmac_learn_at_o(
+    s0: float, s1: float, c: np.ndarray, co: int, w: np.ndarray, cols: np.ndarray, eps: float, fa: float
+) -> None:
+    """The delta rule (eq. 39) at s with φ computed on the fly: :func:`cmac_update_o` after
+    :func:`cmac_active_o`, the same numbers without storing the fields."""
+    if abs(eps) <= c[co + C_DZ]:
+        return
+    step = c[co + C_ETA] * eps * fa
+    wmax = c[co + C_WMAX]
+    n1, a0, a1, b0, b1, ga, r, dd = cmac_window_o(s0, s1, c, co, cols)
+    nb = b1 - b0
+    for a in range(a0, a1):
+        wr = w[a * n1 + b0 :]
+        for b in range(nb):
+            gk = ga * cols[b]
+            v = wr[b] + step * gk
+            wr[b] = min(max(v, -wmax), wmax)
+        ga *= r
+        r *= dd
 
 
 @kernel

@@ -27,18 +27,16 @@ import numpy as np
 from control_core import pam as _pam
 from control_core._jit import inline_kernel
 from control_core.controllers.cmac import (
-    ACTIVE_MAX,
     C_ACC,
     C_EPSF,
     C_KD,
     C_KP,
     C_PREV,
     CMAC_PACKED_LEN,
-    LOOKUP_LEN,
+    COLS_MAX,
     CMACConfig,
-    cmac_active_o,
-    cmac_predict_o,
-    cmac_update_o,
+    cmac_learn_at_o,
+    cmac_output_at_o,
 )
 from control_core.controllers.pid import G_HI, G_LO, PIDGains, pid_step_o
 from control_core.elbow import ELBOW_PACKED_LEN, ElbowParams, contractions, moment_arm_biceps, pack_elbow
@@ -226,8 +224,7 @@ def muscle_step_o(
     cv: np.ndarray,
     co: int,
     w: np.ndarray,
-    idx: np.ndarray,
-    gbuf: np.ndarray,
+    cols: np.ndarray,
     mode: int,
     learn: bool,
     paper_inputs: bool,
@@ -264,25 +261,15 @@ def muscle_step_o(
         u_pid = pid_step_o(q, qo, gp, go, xd, x, dt, xd_dot, q[qo + M_VF])  # the PID's state: q[qo:qo+6]
     u_c = 0.0
     if mode != 0:
-        if paper_inputs:
-            k = cmac_active_o(x, xd, cv, co, idx, gbuf, 0)
-            u_c = cmac_predict_o(w, idx, gbuf, 0, k)
+        # the fields are computed where they are used (cmac_output_at_o, cmac_learn_at_o), never stored
+        s0, s1 = (x, xd) if paper_inputs else (xd, xd_dot)  # the lookup learning uses
+        d = 0.0 if paper_inputs else cv[co + C_PREV]
+        if d > 0.0:  # the output is read at the previewed reference
+            u_c = cmac_output_at_o(
+                xd + d * xd_dot + 0.5 * d * d * xd_ddot, xd_dot + d * xd_ddot, cv, co, w, cols
+            )
         else:
-            k = cmac_active_o(xd, xd_dot, cv, co, idx, gbuf, 0)
-            d = cv[co + C_PREV]
-            if d > 0.0:  # the previewed lookup goes after the present one in the scratch
-                kp = cmac_active_o(
-                    xd + d * xd_dot + 0.5 * d * d * xd_ddot,
-                    xd_dot + d * xd_ddot,
-                    cv,
-                    co,
-                    idx,
-                    gbuf,
-                    LOOKUP_LEN,
-                )
-                u_c = cmac_predict_o(w, idx, gbuf, LOOKUP_LEN, kp)
-            else:
-                u_c = cmac_predict_o(w, idx, gbuf, 0, k)
+            u_c = cmac_output_at_o(s0, s1, cv, co, w, cols)
         if learn:
             eps = cv[co + C_ACC] * e_ddot + cv[co + C_KD] * e_dot + cv[co + C_KP] * e
             if (
@@ -293,7 +280,7 @@ def muscle_step_o(
                 eps = q[qo + M_EPS]
             p = base + u_c + u_pid
             if not ((p >= pmax and eps > 0.0) or (p <= 0.0 and eps < 0.0)):
-                cmac_update_o(w, idx, gbuf, 0, k, eps, fa, cv, co)
+                cmac_learn_at_o(s0, s1, cv, co, w, cols, eps, fa)
     return u_c, u_pid
 
 
@@ -306,15 +293,14 @@ def controller_step_kernel(
     meas: np.ndarray,
     ref: np.ndarray,
     dt: float,
-    idx: np.ndarray,
-    gbuf: np.ndarray,
+    cols: np.ndarray,
     out: np.ndarray,
 ) -> None:
     """One control period for both muscles, in place.
 
     cs: state (``CS_*``, zeros = fresh); w1, w2: CMAC weights (n_r each); cp: ``pack_controller(params)``;
-    meas: [θ rad, x1 m, x2 m]; ref: [θ_d rad, θ̇_d rad/s, θ̈_d rad/s²]; dt [s]; idx (int64), gbuf:
-    scratch of ``ACTIVE_MAX``; out (``O_*``): pressures, CMAC and PID parts, desired contractions.
+    meas: [θ rad, x1 m, x2 m]; ref: [θ_d rad, θ̇_d rad/s, θ̈_d rad/s²]; dt [s]; cols: scratch of
+    ``COLS_MAX``; out (``O_*``): pressures, CMAC and PID parts, desired contractions.
     """
     th_d = ref[0]
     om_d = ref[1]
@@ -366,8 +352,7 @@ def controller_step_kernel(
         cp,
         CP_CMAC1,
         w1,
-        idx,
-        gbuf,
+        cols,
         mode,
         learn,
         paper,
@@ -389,8 +374,7 @@ def controller_step_kernel(
         cp,
         CP_CMAC2,
         w2,
-        idx,
-        gbuf,
+        cols,
         mode,
         learn,
         paper,
@@ -432,8 +416,7 @@ class JointController:
         self.out = np.zeros(OUT_LEN)
         self._meas = np.zeros(3)
         self._ref = np.zeros(3)
-        self._idx = np.zeros(ACTIVE_MAX, dtype=np.int64)
-        self._g = np.zeros(ACTIVE_MAX)
+        self._cols = np.zeros(COLS_MAX)
         if weights is not None:
             self.set_weights(weights)
 
@@ -471,8 +454,7 @@ class JointController:
             self._meas,
             self._ref,
             dt_s,
-            self._idx,
-            self._g,
+            self._cols,
             self.out,
         )
         o = self.out

@@ -78,6 +78,25 @@ def test_cmac_local_phi_equals_dense_reference() -> None:
         np.testing.assert_allclose(c.phi(s), phi_dense(s, cfg), atol=1e-5)  # window truncation < 5e-6
 
 
+def test_cmac_fused_lookups_give_the_stored_lookups_numbers_exactly() -> None:
+    """The control step's lookups compute the fields where they use them (cmac_output_at_o,
+    cmac_learn_at_o); the same products in the same order as a stored lookup, so bit-identical."""
+    from control_core.controllers.cmac import COLS_MAX, cmac_learn_at_o, cmac_output_at_o
+
+    cfg = CMACConfig(s_min=(0.0, -1.0), s_max=(0.05, 1.0), r=(24, 16), eta=0.3, w_max=0.5, deadzone=0.01)
+    rng = np.random.default_rng(7)
+    stored = CMAC(cfg, weights=rng.uniform(-0.6, 0.6, cfg.n_r))  # some beyond ±w_max: the clamp acts
+    fused_w = stored.w.copy()
+    cv, cols = cfg.packed(), np.zeros(COLS_MAX)
+    for _ in range(300):  # inside, at and beyond the edges of the input ranges
+        s = (float(rng.uniform(-0.01, 0.06)), float(rng.uniform(-1.2, 1.2)))
+        assert cmac_output_at_o(s[0], s[1], cv, 0, fused_w, cols) == stored.predict(s)
+        eps, fa = float(rng.choice([0.005, -2.0, 3.0])), float(rng.uniform(0.5, 2.0))  # 0.005: dead zone
+        stored.update(s, eps=eps, fa=fa)
+        cmac_learn_at_o(s[0], s[1], cv, 0, fused_w, cols, eps, fa)
+        assert np.array_equal(fused_w, stored.w)
+
+
 def test_cmac_eq31_field_value_by_hand() -> None:
     cfg = CMACConfig(s_min=(0.0, 0.0), s_max=(1.0, 1.0), r=(10, 10), sigma_scale=1.0)
     phi = phi_dense((0.05, 0.1), cfg)  # halfway between centres 0 and 1 on s1, on centre 1 of s2
