@@ -96,10 +96,11 @@ borrow = _make_borrow()
 Inlining (:func:`inline_kernel`) removed the reference counts of calls, but numba still counts an array
 every time an inlined helper takes it as an argument or makes a view of it, with two atomic
 instructions, and LLVM can prune only the pairs it sees in straight-line code: after inlining, the
-closed loop still made ~30 atomic operations a period. A borrowed array has no memory-info pointer, so
-numba's increments and decrements on it (and on its views) compile to nothing. It is only safe for an
-argument, which the caller keeps alive for the whole call, and only while it does not escape the call
-(stored or returned). In the plain-Python reference path it is the identity."""
+closed loop's IR still held 56 increments and 96 decrements (docs/results.md, "Speed"). A borrowed
+array has no memory-info pointer, so numba's increments and decrements on it (and on its views)
+compile to nothing. It is only safe for an argument, which the caller keeps alive for the whole call,
+and only while it does not escape the call (stored or returned). In the plain-Python reference path it
+is the identity."""
 
 
 def _compile(fn: F, options: dict[str, Any]) -> F:
