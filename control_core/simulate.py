@@ -123,7 +123,7 @@ def closed_loop_k(
         np.zeros((HIST_LEN, 4)),
         np.zeros(CS_LEN),
         np.zeros(OUT_LEN),
-        np.zeros(MEAS_LEN),
+        np.zeros(MEAS_LEN),  # kept across periods: the held mocap sample is not recomputed
         np.zeros(3),
         np.zeros(COLS_MAX),
         np.zeros(3),
