@@ -309,6 +309,11 @@ def _settled_telemetry(c: Any, run_id: int, timeout_s: float = 15.0) -> dict[str
 def measure(rate: float = RATE) -> dict[str, Any]:
     import httpx
 
+    from backend.warmup import compile_kernels
+
+    # compiled here first, so the server loads its kernels from the cache: a changed build's compile
+    # (tens of seconds) neither outlasts the start-up wait nor lands in a figure
+    compile_kernels()
     with tempfile.TemporaryDirectory(prefix="rehab-bench-api-") as tmp:
         data_dir = Path(tmp)
         ids = _seed(data_dir)

@@ -50,6 +50,9 @@ def run(seconds: float, json_path: str | None, *, trials: int | None = None, rps
     n_trials = trials if trials is not None else (1000 if seconds >= 600 else 100)
     if not 0 <= n_trials <= 100_000:
         raise ValueError(f"--trials={n_trials} is outside [0, 100000]")
+    from backend.warmup import compile_kernels
+
+    compile_kernels()  # as in bench_api: the server then starts from the kernel cache
     port, vport = _free_port(), _free_port()
     tmp = tempfile.mkdtemp(prefix="rehab-bench-")
     env = dict(os.environ, REHAB_DATA_DIR=tmp, REHAB_HEARTBEAT_TIMEOUT_S="2.0")

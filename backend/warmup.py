@@ -10,7 +10,8 @@ from __future__ import annotations
 import time
 
 
-def main() -> None:
+def compile_kernels() -> float:
+    """Compile (or load from the cache) every kernel; returns the seconds it took."""
     t0 = time.perf_counter()
     import numpy as np
 
@@ -22,7 +23,11 @@ def main() -> None:
     simulate_session(np.zeros((10, 3)) + [10.0, 0.0, 0.0])
     seq = T.Sequence((T.Hold(5.0, 0.2),), start_deg=2.5)
     run_plan_offline("warmup", seq, PatientLimits(-10.0, 60.0, 60.0, 6.0))
-    print(f"numba kernels compiled and cached in {time.perf_counter() - t0:.1f} s")
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    print(f"numba kernels compiled and cached in {compile_kernels():.1f} s")
 
 
 if __name__ == "__main__":
