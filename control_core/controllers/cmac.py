@@ -136,17 +136,13 @@ def phi_dense(s: tuple[float, float], cfg: CMACConfig) -> np.ndarray:
     return np.outer(g0, g1).ravel()
 
 
-@kernel
-def cmac_active_k(s0: float, s1: float, cv: np.ndarray, idx: np.ndarray, g: np.ndarray) -> int:
-    """Indices and activations of the fields near s; returns how many (≤ ACTIVE_MAX)."""
-    return cmac_active_o(s0, s1, cv, 0, idx, g, 0)
-
-
 @inline_kernel
-def cmac_active_o(
-    s0: float, s1: float, c: np.ndarray, co: int, idx: np.ndarray, g: np.ndarray, io: int
-) -> int:
-    """:func:`cmac_active_k` with the config at ``c[co:]``, writing ``idx[io:]`` and ``g[io:]``."""
+def cmac_window_o(
+    s0: float, s1: float, c: np.ndarray, co: int, cols: np.ndarray
+) -> tuple[int, int, int, int, int, float, float, float]:
+    """The window of active fields at s: writes the column factors to ``cols[0:b1-b0]`` and returns
+    (n1, a0, a1, b0, b1, first row factor, its ratio, the ratio's step): the rows a0..a1-1 and
+    columns b0..b1-1 of the fields within ``WINDOW`` centres."""
     n0 = int(c[co + C_N0])
     n1 = int(c[co + C_N1])
     u0 = (s0 - c[co + C_S0]) / c[co + C_Q0]
@@ -159,49 +155,7 @@ def cmac_active_o(
     b0 = max(0, c1 - WINDOW)
     b1 = min(n1, c1 + WINDOW + 1)
     # Separable, and along each axis the Gaussians at consecutive centres follow a recurrence:
-    # exp(-(d-m)²/σ²) = exp(-d²/σ²) · Π ratios with ratio_m = exp((2d - 2m + 1)/σ²): three exps an axis.
-    d = u1 - b0
-    gv = math.exp(-d * d * inv)
-    r = math.exp((2.0 * d - 1.0) * inv)
-    for b in range(b0, b1):
-        g[io + WINDOW_CELLS + b - b0] = gv  # the column factors, kept after the cells
-        gv *= r
-        r *= dd
-    a0 = max(0, c0 - WINDOW)
-    d = u0 - a0
-    ga = math.exp(-d * d * inv)
-    r = math.exp((2.0 * d - 1.0) * inv)
-    k = 0
-    for a in range(a0, min(n0, c0 + WINDOW + 1)):
-        for b in range(b0, b1):
-            idx[io + k] = a * n1 + b
-            g[io + k] = ga * g[io + WINDOW_CELLS + b - b0]
-            k += 1
-        ga *= r
-        r *= dd
-    return k
-
-
-# --- fused lookups for the control step: the fields are used as they are computed, none stored ------------
-
-
-@inline_kernel
-def cmac_window_o(
-    s0: float, s1: float, c: np.ndarray, co: int, cols: np.ndarray
-) -> tuple[int, int, int, int, int, float, float, float]:
-    """The window of active fields at s: writes the column factors to ``cols[0:b1-b0]`` and returns
-    (n1, a0, a1, b0, b1, first row factor, its ratio, the ratio's step), as :func:`cmac_active_o`."""
-    n0 = int(c[co + C_N0])
-    n1 = int(c[co + C_N1])
-    u0 = (s0 - c[co + C_S0]) / c[co + C_Q0]
-    u1 = (s1 - c[co + C_S1]) / c[co + C_Q1]
-    c0 = int(math.floor(u0 + 0.5))
-    c1 = int(math.floor(u1 + 0.5))
-    sig = c[co + C_SIG]
-    inv = 1.0 / (sig * sig)
-    dd = c[co + C_DD]
-    b0 = max(0, c1 - WINDOW)
-    b1 = min(n1, c1 + WINDOW + 1)
+    # exp(-(d-m)²/σ²) = exp(-d²/σ²) · Π ratios with ratio_m = exp((2d - 2m + 1)/σ²): two exps an axis.
     d = u1 - b0
     gv = math.exp(-d * d * inv)
     r = math.exp((2.0 * d - 1.0) * inv)
@@ -214,6 +168,33 @@ def cmac_window_o(
     ga = math.exp(-d * d * inv)
     r = math.exp((2.0 * d - 1.0) * inv)
     return n1, a0, min(n0, c0 + WINDOW + 1), b0, b1, ga, r, dd
+
+
+@kernel
+def cmac_active_k(s0: float, s1: float, cv: np.ndarray, idx: np.ndarray, g: np.ndarray) -> int:
+    """Indices and activations of the fields near s; returns how many (≤ ACTIVE_MAX)."""
+    return cmac_active_o(s0, s1, cv, 0, idx, g, 0)
+
+
+@inline_kernel
+def cmac_active_o(
+    s0: float, s1: float, c: np.ndarray, co: int, idx: np.ndarray, g: np.ndarray, io: int
+) -> int:
+    """:func:`cmac_active_k` with the config at ``c[co:]``, writing ``idx[io:]`` and ``g[io:]`` (the
+    window's column factors kept after the cells)."""
+    n1, a0, a1, b0, b1, ga, r, dd = cmac_window_o(s0, s1, c, co, g[io + WINDOW_CELLS :])
+    k = 0
+    for a in range(a0, a1):
+        for b in range(b0, b1):
+            idx[io + k] = a * n1 + b
+            g[io + k] = ga * g[io + WINDOW_CELLS + b - b0]
+            k += 1
+        ga *= r
+        r *= dd
+    return k
+
+
+# --- fused lookups for the control step: the fields are used as they are computed, none stored ------------
 
 
 @inline_kernel
