@@ -147,11 +147,13 @@ def cmac_window_o(
     n1 = int(c[co + C_N1])
     u0 = (s0 - c[co + C_S0]) / c[co + C_Q0]
     u1 = (s1 - c[co + C_S1]) / c[co + C_Q1]
+    dd = c[co + C_DD]  # exp(-2 inv), packed once
+    if not (abs(u0) < 1e15 and abs(u1) < 1e15):  # NaN, ±inf or absurd: no field is active (compiled,
+        return n1, 0, 0, 0, 0, 0.0, 0.0, dd  # int() of such a number is undefined; in Python it raises)
     c0 = int(math.floor(u0 + 0.5))
     c1 = int(math.floor(u1 + 0.5))
     sig = c[co + C_SIG]
     inv = 1.0 / (sig * sig)
-    dd = c[co + C_DD]  # exp(-2 inv), packed once
     b0 = max(0, c1 - WINDOW)
     b1 = min(n1, c1 + WINDOW + 1)
     # Separable, and along each axis the Gaussians at consecutive centres follow a recurrence:

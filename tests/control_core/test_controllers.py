@@ -97,6 +97,21 @@ def test_cmac_fused_lookups_give_the_stored_lookups_numbers_exactly() -> None:
         assert np.array_equal(fused_w, stored.w)
 
 
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, 1e300])
+def test_cmac_window_of_a_non_finite_or_absurd_input_is_empty(bad: float) -> None:
+    """No field is active (output 0, no learning) rather than int() of NaN, undefined in compiled code."""
+    from control_core.controllers.cmac import COLS_MAX, cmac_learn_at_o, cmac_output_at_o
+
+    cfg = CMACConfig(s_min=(0.0, -1.0), s_max=(0.05, 1.0), r=(24, 16), eta=0.3)
+    w = np.full(cfg.n_r, 0.25)
+    cv, cols = cfg.packed(), np.zeros(COLS_MAX)
+    for s in ((bad, 0.0), (0.02, bad)):
+        assert cmac_output_at_o(s[0], s[1], cv, 0, w, cols) == 0.0
+        cmac_learn_at_o(s[0], s[1], cv, 0, w, cols, 5.0, 1.0)
+        assert np.all(w == 0.25)
+        assert CMAC(cfg, weights=w).predict(s) == 0.0
+
+
 def test_cmac_eq31_field_value_by_hand() -> None:
     cfg = CMACConfig(s_min=(0.0, 0.0), s_max=(1.0, 1.0), r=(10, 10), sigma_scale=1.0)
     phi = phi_dense((0.05, 0.1), cfg)  # halfway between centres 0 and 1 on s1, on centre 1 of s2
