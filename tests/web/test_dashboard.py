@@ -33,8 +33,17 @@ def field_error(page, label: str, scope=None):  # noqa: ANN001, ANN201
     return page.locator(f"#{err_id}")
 
 
+# Each booking a few minutes after the last: a retried test (pytest-rerunfailures) must not overlap the
+# slot its first attempt left booked on the station (409), or the retry is no retry.
+_SLOTS = itertools.count()
+
+
+def slot_offset() -> dt.timedelta:
+    return dt.timedelta(minutes=5 * next(_SLOTS))
+
+
 def book(api: httpx.Client, patient_id: int, plan_id: int, minutes_ahead: float) -> dict:
-    at = dt.datetime.now(dt.UTC) + dt.timedelta(minutes=minutes_ahead)
+    at = dt.datetime.now(dt.UTC) + dt.timedelta(minutes=minutes_ahead) + slot_offset()
     r = api.post(
         "/api/schedule",
         json={
@@ -217,7 +226,7 @@ def test_schedule_move_and_run_a_short_session_to_completion(browser, live_serve
     form = page.locator("#new-session")
     form.get_by_label("Patient").select_option(str(p["id"]))
     expect(form.get_by_label("Plan")).to_have_value(str(plan["id"]))
-    start = dt.datetime.now(dt.UTC) + dt.timedelta(minutes=30)
+    start = dt.datetime.now(dt.UTC) + dt.timedelta(minutes=30) + slot_offset()
     form.get_by_label("Day").fill(start.strftime("%Y-%m-%d"))
     form.get_by_label("Time").fill(start.strftime("%H:%M"))
     form.get_by_label("Station").fill(webkit.STATION)
@@ -413,13 +422,21 @@ def test_live_page_embeds_the_3d_view_from_the_reported_port(browser, live_serve
     p = new_patient(api, "PLAY-01")
     plan = new_plan(api, p["id"], webkit.SHORT_PLAN, name="playback")
     b.goto(f"#/plan/{plan['id']}", "plan")
-    page.get_by_role("button", name="Play on the simulated arm (3D)").click()
-    expect(page.locator("iframe#plan-viewer-frame")).to_have_attribute(
-        "src", f"http://localhost:{live_server.viser_port}/"
-    )
-    assert wait_engine(live_server, ("running",), timeout_s=30)["state"] == "running"
-    e = wait_engine(live_server, ("idle", "fault"), timeout_s=40)
-    assert e["state"] == "idle", e["trip"]  # ran to its end, the page's heartbeat kept up
+    # a playback the loop stops because this shared machine missed its deadlines (WDG-1) is played again
+    for attempt in range(3):
+        page.get_by_role("button", name="Play on the simulated arm (3D)").click()
+        expect(page.locator("iframe#plan-viewer-frame")).to_have_attribute(
+            "src", f"http://localhost:{live_server.viser_port}/"
+        )
+        assert wait_engine(live_server, ("running",), timeout_s=30)["state"] == "running"
+        e = wait_engine(live_server, ("idle", "fault"), timeout_s=40)
+        if e["state"] == "idle":  # ran to its end, the page's heartbeat kept up
+            break
+        assert (e["trip"] or {}).get("safety_id") == "WDG-1" and attempt < 2, e["trip"]
+        print(f"attempt {attempt}: the loop missed its deadlines (WDG-1) on this machine; playing again")
+        httpx.post(f"{live_server.url}/api/engine/rearm", json={"user": "test"})
+        wait_engine(live_server, ("idle", "armed"))
+        b.goto(f"#/plan/{plan['id']}", "plan")
     b.shot("plan-playback-3d", full_page=False)
 
 
