@@ -103,45 +103,6 @@ def closed_loop_k(
     w2: np.ndarray,
     s: np.ndarray,
     out: np.ndarray,
-) -> None:
-    """Run len(ref) control periods. ref: (n, 3) [rad, rad/s, rad/s²]; tau_ext: (n,) [N·m];
-    s: plant state (modified); w1, w2: CMAC weights (learned in place); out: (n, len(CHANNELS)), angles
-    in degrees (converted here: a pass over the columns afterwards cost ~5 % of a run)."""
-    # the periods' scratch is allocated here so that the loop below only ever holds its arguments,
-    # which it may borrow (control_core._jit.borrow)
-    closed_loop_periods_k(
-        ref,
-        dt,
-        tau_ext,
-        voluntary,
-        pp,
-        cp,
-        w1,
-        w2,
-        s,
-        out,
-        np.zeros((HIST_LEN, 4)),
-        np.zeros(CS_LEN),
-        np.zeros(OUT_LEN),
-        np.zeros(MEAS_LEN),  # kept across periods: the held mocap sample is not recomputed
-        np.zeros(3),
-        np.zeros(COLS_MAX),
-        np.zeros(3),
-    )
-
-
-@kernel
-def closed_loop_periods_k(
-    ref: np.ndarray,
-    dt: float,
-    tau_ext: np.ndarray,
-    voluntary: bool,
-    pp: np.ndarray,
-    cp: np.ndarray,
-    w1: np.ndarray,
-    w2: np.ndarray,
-    s: np.ndarray,
-    out: np.ndarray,
     hist: np.ndarray,
     cs: np.ndarray,
     co: np.ndarray,
@@ -150,7 +111,11 @@ def closed_loop_periods_k(
     cols: np.ndarray,
     ref_i: np.ndarray,
 ) -> None:
-    """:func:`closed_loop_k` with its scratch (zeroed) passed in; every array borrowed."""
+    """Run len(ref) control periods. ref: (n, 3) [rad, rad/s, rad/s²]; tau_ext: (n,) [N·m];
+    s: plant state (modified); w1, w2: CMAC weights (learned in place); out: (n, len(CHANNELS)), angles
+    in degrees (converted here: a pass over the columns afterwards cost ~5 % of a run). hist … ref_i: the
+    periods' scratch, zeroed (:func:`closed_loop_scratch`), passed in so that the loop holds only its
+    arguments, all borrowed (control_core._jit.borrow)."""
     # fmt: off
     ref, tau_ext, pp, cp, w1, w2 = borrow(ref), borrow(tau_ext), borrow(pp), borrow(cp), borrow(w1), borrow(w2)
     s, out, hist, cs, co = borrow(s), borrow(out), borrow(hist), borrow(cs), borrow(co)
@@ -194,6 +159,21 @@ def closed_loop_periods_k(
         head = record_history_k(s, hist, head, pp)
         if count < HIST_LEN:
             count += 1
+
+
+def closed_loop_scratch() -> tuple[np.ndarray, ...]:
+    """:func:`closed_loop_k`'s scratch, zeroed: history ring, controller state and output, sensor output
+    (kept across periods: the held mocap sample is not recomputed), measurement, CMAC column factors,
+    reference row."""
+    return (
+        np.zeros((HIST_LEN, 4)),
+        np.zeros(CS_LEN),
+        np.zeros(OUT_LEN),
+        np.zeros(MEAS_LEN),
+        np.zeros(3),
+        np.zeros(COLS_MAX),
+        np.zeros(3),
+    )
 
 
 @dataclass(frozen=True)
@@ -245,7 +225,9 @@ def simulate_session(
     s = np.zeros(STATE_LEN)
     s[S_TH] = math.radians(rest_angle_deg(plant) if theta0_deg is None else theta0_deg)
     out = np.zeros((n, len(CHANNELS)))
-    closed_loop_k(ref, dt_s, tau, voluntary, pack_plant(plant), jc.packed, w1, w2, s, out)
+    closed_loop_k(
+        ref, dt_s, tau, voluntary, pack_plant(plant), jc.packed, w1, w2, s, out, *closed_loop_scratch()
+    )
     return SimResult(out, np.stack([w1, w2]), s)
 
 
