@@ -12,6 +12,8 @@ share one database, and the start-up migration holds an advisory lock so that th
 from __future__ import annotations
 
 import contextlib
+import sqlite3
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -112,6 +114,13 @@ class Database:
         self._write = sessionmaker(
             self.engine.execution_options(sqlite_immediate=True), expire_on_commit=False
         )
+        self._version_conn: sqlite3.Connection | None = None
+        self._version_lock = threading.Lock()
+        database = make_url(self.url).database if self.dialect == "sqlite" else None
+        # a file, not an in-memory database (each of whose connections is a database of its own)
+        self._version_file = (
+            database if database and database != ":memory:" and "mode=memory" not in self.url else None
+        )
 
     def upgrade(self) -> None:
         upgrade(self.engine)
@@ -128,5 +137,29 @@ class Database:
         with self._write() as session, session.begin():
             yield session
 
+    def data_version(self) -> int | None:
+        """A number that changes whenever any connection or process commits to the database (SQLite's
+        ``PRAGMA data_version`` on a connection of its own that never writes; ~8 µs). None where there
+        is no such number: PostgreSQL (other stations commit without telling this one), in-memory SQLite.
+        What it is for: a cache of reads is valid while this number stays the same."""
+        if self._version_file is None:
+            return None
+        with self._version_lock:
+            if self._version_conn is None:
+                self._version_conn = sqlite3.connect(self._version_file, check_same_thread=False)
+            row = self._version_conn.execute("PRAGMA data_version").fetchone()
+        return int(row[0])
+
+    def ping(self) -> None:
+        """Raise unless the database answers: the data version's query on SQLite (no pool checkout, no
+        transaction), ``SELECT 1`` elsewhere."""
+        if self.data_version() is None:
+            with self.engine.connect() as conn:
+                conn.execute(text("SELECT 1"))
+
     def dispose(self) -> None:
+        with self._version_lock:
+            if self._version_conn is not None:
+                self._version_conn.close()
+                self._version_conn = None
         self.engine.dispose()

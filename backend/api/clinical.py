@@ -24,6 +24,7 @@ from fastapi import FastAPI
 
 from backend.api import clinicians, errors, events, health, login, patients, plans, progress, runs, schedule
 from backend.api.deps import ClinicalState, Clock, system_clock
+from backend.api.read_cache import ReadCache
 from backend.auth import LoginCache, LoginLimiter
 from sessions_db.db import Database
 from sessions_db.outcomes import recover_interrupted
@@ -57,6 +58,7 @@ def start_database(app: FastAPI, settings: Any, *, clock: Clock | None = None) -
         clock=clock or system_clock,
         limiter=LoginLimiter(),
         login_cache=LoginCache(),
+        read_cache=ReadCache(db.data_version, db.read_session),
         inactivity_s=float(settings.inactivity_logout_min) * 60.0,
     )
     state.extras["recovered_runs"] = recovered

@@ -38,6 +38,7 @@ class ClinicalState:
     clock: Clock = system_clock
     limiter: Any = None
     login_cache: Any = None
+    read_cache: Any = None  # backend.api.read_cache.ReadCache
     writer: Any = None
     inactivity_s: float = 900.0
     extras: dict[str, Any] = field(default_factory=dict)

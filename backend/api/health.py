@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Query
-from sqlalchemy import select, text
+from sqlalchemy import select
 
 from backend.api.deps import ClinicalDep, EngineDep, SessionDep
 from backend.api.schemas import AuditPublic, Health
@@ -16,9 +16,9 @@ router = APIRouter(tags=["health"])
 
 
 @router.get("/api/health", response_model=Health)
-async def health(db: SessionDep, clinical: ClinicalDep, engine: EngineDep) -> Health:
+async def health(clinical: ClinicalDep, engine: EngineDep) -> Health:
     try:
-        db.execute(text("SELECT 1"))
+        clinical.db.ping()
         database = "ok"
     except Exception as exc:  # noqa: BLE001 - health reports, it does not fail
         database = f"error: {type(exc).__name__}"

@@ -8,9 +8,12 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Response
+from pydantic import TypeAdapter
+from sqlalchemy.orm import Session
 
 from backend.api.deps import ClinicalDep, NowDep, SessionDep, id_path
+from backend.api.read_cache import Entry, scope
 from backend.api.schemas import PatientCreate, PatientPublic, PatientUpdate, SafetyEventPublic
 from backend.auth import CurrentUser
 from sessions_db import audit
@@ -20,6 +23,7 @@ from sessions_db.models import Clinician, Patient, SafetyEvent
 
 router = APIRouter(prefix="/api/patients", tags=["patients"])
 PatientId = Annotated[int, id_path("patient id")]
+PATIENT_JSON = TypeAdapter(PatientPublic)
 
 
 def audit_refusal(
@@ -62,8 +66,13 @@ def create_patient(
 
 
 @router.get("/{patient_id}", response_model=PatientPublic)
-async def get_patient(patient_id: PatientId, user: CurrentUser, db: SessionDep) -> Patient:
-    return data.get_patient(db, user, patient_id)
+async def get_patient(patient_id: PatientId, user: CurrentUser, clinical: ClinicalDep) -> Response:
+    def build(db: Session) -> Entry:
+        return Entry(
+            PATIENT_JSON.dump_json(PatientPublic.model_validate(data.get_patient(db, user, patient_id)))
+        )
+
+    return clinical.read_cache.read(("patient", patient_id, scope(user)), build).response()
 
 
 @router.patch("/{patient_id}", response_model=PatientPublic)

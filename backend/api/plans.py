@@ -7,9 +7,12 @@ import re
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Response
+from pydantic import TypeAdapter
+from sqlalchemy.orm import Session
 
-from backend.api.deps import SessionDep, id_path
+from backend.api.deps import ClinicalDep, SessionDep, id_path
+from backend.api.read_cache import Entry, scope
 from backend.api.schemas import (
     LimitsSource,
     PlanCreate,
@@ -43,6 +46,7 @@ router = APIRouter(prefix="/api/plans", tags=["plans"])
 PlanId = Annotated[int, id_path("plan id")]
 Version = Annotated[int, id_path("version number")]
 MAX_PREVIEW_POINTS = 20_000
+PLAN_JSON = TypeAdapter(PlanPublic)
 
 
 def _blocks(body_blocks: list[Any]) -> list[dict[str, Any]]:
@@ -86,8 +90,11 @@ def create_plan(body: PlanCreate, user: CurrentUser, db: SessionDep) -> PlanPubl
 
 
 @router.get("/{plan_id}", response_model=PlanPublic)
-async def get_plan(plan_id: PlanId, user: CurrentUser, db: SessionDep) -> PlanPublic:
-    return plan_public(data.get_plan(db, user, plan_id))
+async def get_plan(plan_id: PlanId, user: CurrentUser, clinical: ClinicalDep) -> Response:
+    def build(db: Session) -> Entry:
+        return Entry(PLAN_JSON.dump_json(plan_public(data.get_plan(db, user, plan_id))))
+
+    return clinical.read_cache.read(("plan", plan_id, scope(user)), build).response()
 
 
 @router.patch("/{plan_id}", response_model=PlanPublic)

@@ -8,11 +8,14 @@ from collections.abc import Iterator
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query
+from fastapi import APIRouter, HTTPException, Query, Response
 from fastapi.responses import StreamingResponse
+from pydantic import TypeAdapter
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from backend.api.deps import ClinicalDep, EngineDep, NowDep, SessionDep, id_path
+from backend.api.read_cache import Entry, json_response, scope
 from backend.api.schemas import BlockMetricPublic, RunCreate, RunPublic, RunStop
 from backend.auth import CurrentUser
 from sessions_db import audit
@@ -26,6 +29,7 @@ from sessions_db.telemetry import decode_chunk
 
 router = APIRouter(prefix="/api/runs", tags=["runs"])
 RunId = Annotated[int, id_path("session run id")]
+RUN_JSON = TypeAdapter(RunPublic)
 
 
 def _live(engine: Any, run: SessionRun) -> dict[str, Any] | None:
@@ -102,8 +106,22 @@ def start_run(
 
 
 @router.get("/{run_id}", response_model=RunPublic)
-async def get_run(run_id: RunId, user: CurrentUser, db: SessionDep, engine: EngineDep) -> RunPublic:
-    return run_public(data.get_run(db, user, run_id), engine)
+async def get_run(run_id: RunId, user: CurrentUser, clinical: ClinicalDep, engine: EngineDep) -> Response:
+    def build(db: Session) -> Entry:
+        run = data.get_run(db, user, run_id)
+        public = run_public(run)  # without the engine's live state, which the entry must not keep
+        return Entry(RUN_JSON.dump_json(public), public if run.status == "running" else None)
+
+    entry = clinical.read_cache.read(("run", run_id, scope(user)), build)
+    if entry.model is None:
+        return entry.response()
+    # a running run: the engine's live state as of this request, beside the stored record
+    live = _live(engine, entry.model)
+    return (
+        entry.response()
+        if live is None
+        else json_response(RUN_JSON.dump_json(entry.model.model_copy(update={"live": live})))
+    )
 
 
 @router.post("/{run_id}/stop", response_model=RunPublic, status_code=202)

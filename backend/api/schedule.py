@@ -6,9 +6,12 @@ import datetime as dt
 import math
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Response
+from pydantic import TypeAdapter
+from sqlalchemy.orm import Session
 
-from backend.api.deps import NowDep, SessionDep, id_path
+from backend.api.deps import ClinicalDep, NowDep, SessionDep, id_path
+from backend.api.read_cache import Entry, scope
 from backend.api.schemas import ScheduledCreate, ScheduledPublic
 from backend.auth import CurrentUser
 from sessions_db import plans
@@ -20,10 +23,11 @@ from sessions_db.patients import get_patient
 router = APIRouter(prefix="/api/schedule", tags=["schedule"])
 ScheduledId = Annotated[int, id_path("scheduled session id")]
 MAX_AHEAD = dt.timedelta(days=2 * 365)
+SCHEDULE_JSON = TypeAdapter(list[ScheduledPublic])
 
 
 def scheduled_public(
-    s: ScheduledSession, db: SessionDep, plan_version: tuple[int, int] | None = None
+    s: ScheduledSession, db: Session, plan_version: tuple[int, int] | None = None
 ) -> ScheduledPublic:
     """``plan_version``: (plan id, version number) when the caller has them (a list's join)."""
     if plan_version is None:
@@ -47,16 +51,20 @@ def scheduled_public(
 @router.get("", response_model=list[ScheduledPublic])
 async def list_schedule(
     user: CurrentUser,
-    db: SessionDep,
+    clinical: ClinicalDep,
     day: Annotated[dt.date | None, Query(description="UTC day, YYYY-MM-DD")] = None,
     station: Annotated[str | None, Query(min_length=1, max_length=32)] = None,
     patient_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
     include_cancelled: bool = False,
-) -> list[ScheduledPublic]:
-    rows = data.list_scheduled_rows(
-        db, user, day=day, station=station, patient_id=patient_id, include_cancelled=include_cancelled
-    )
-    return [scheduled_public(s, db, (plan_id, version)) for s, plan_id, version in rows]
+) -> Response:
+    def build(db: Session) -> Entry:
+        rows = data.list_scheduled_rows(
+            db, user, day=day, station=station, patient_id=patient_id, include_cancelled=include_cancelled
+        )
+        return Entry(SCHEDULE_JSON.dump_json([scheduled_public(s, db, (pl, v)) for s, pl, v in rows]))
+
+    key = ("schedule", scope(user), day, station, patient_id, include_cancelled)
+    return clinical.read_cache.read(key, build).response()
 
 
 @router.post("", response_model=ScheduledPublic, status_code=201)
