@@ -20,6 +20,8 @@ with warnings.catch_warnings():  # starlette 1.x deprecates its httpx-based Test
     warnings.filterwarnings("ignore", message="Using `httpx` with")
     from fastapi.testclient import TestClient
 
+from fake_engine import FakeEngine
+
 import backend.auth
 from backend.api.clinical import create_clinical_app
 from backend.settings import Settings
@@ -138,6 +140,27 @@ def new_plan(
     return r.json()
 
 
+def new_scheduled(
+    api: Api, station: str = "st-1", user: str = "alice", **pkw: Any
+) -> tuple[dict[str, Any], dict[str, Any], int]:
+    """A patient of ``user``, a plan for them, and that plan booked on ``station``: (patient, plan, booking id)."""
+    p = new_patient(api, user, **pkw)
+    plan = new_plan(api, p["id"], user)
+    r = api.as_(
+        user,
+        "POST",
+        "/api/schedule",
+        json={
+            "patient_id": p["id"],
+            "plan_id": plan["id"],
+            "station": station,
+            "starts_at": "2026-03-02T09:00:00Z",
+        },
+    )
+    assert r.status_code == 201, r.text
+    return p, plan, r.json()["id"]
+
+
 @pytest.fixture(autouse=True)
 def fast_argon2(monkeypatch: pytest.MonkeyPatch) -> None:
     # Still Argon2id; cheap parameters keep the suite fast (production uses the RFC 9106 defaults).
@@ -160,4 +183,16 @@ def api(settings: Settings, clock: FakeClock) -> Iterator[Api]:
     yield from make_api(settings, clock)
 
 
+@pytest.fixture
+def engine() -> FakeEngine:
+    return FakeEngine()
+
+
+@pytest.fixture
+def eapi(settings: Settings, clock: FakeClock, engine: FakeEngine) -> Iterator[Api]:
+    """The API with the stand-in engine (fake_engine.FakeEngine) as this station's engine."""
+    yield from make_api(settings, clock, engine_factory=lambda: engine)
+
+
 FIXTURES = (api, clock, settings, fast_argon2)
+ENGINE_FIXTURES = (engine, eapi)

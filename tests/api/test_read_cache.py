@@ -4,11 +4,9 @@ user it was built for only (Access), and nothing is cached without a data versio
 from __future__ import annotations
 
 import sqlite3
-from collections.abc import Iterator
 
 import apikit  # noqa: E402
-import pytest
-from apikit import Api, FakeClock, make_api, new_patient, new_plan
+from apikit import Api, new_patient, new_scheduled
 from fake_engine import FakeEngine
 from sqlalchemy.orm import Session
 
@@ -16,42 +14,15 @@ from backend.api.read_cache import Entry, ReadCache
 from sessions_db.db import Database
 
 api, clock, settings, fast_argon2 = apikit.FIXTURES
-
-
-@pytest.fixture
-def engine() -> FakeEngine:
-    return FakeEngine()
-
-
-@pytest.fixture
-def eapi(settings, clock: FakeClock, engine: FakeEngine) -> Iterator[Api]:
-    yield from make_api(settings, clock, engine_factory=lambda: engine)
+engine, eapi = apikit.ENGINE_FIXTURES
 
 
 def _cache(api: Api) -> ReadCache:
     return api.app.state.clinical.read_cache
 
 
-def _booked(api: Api, user: str = "alice") -> tuple[dict, dict, int]:
-    p = new_patient(api, user)
-    plan = new_plan(api, p["id"], user)
-    r = api.as_(
-        user,
-        "POST",
-        "/api/schedule",
-        json={
-            "patient_id": p["id"],
-            "plan_id": plan["id"],
-            "station": "st-1",
-            "starts_at": "2026-03-02T09:00:00Z",
-        },
-    )
-    assert r.status_code == 201, r.text
-    return p, plan, r.json()["id"]
-
-
 def test_a_repeated_read_is_a_hit_with_the_same_answer(api: Api) -> None:
-    p, plan, _ = _booked(api)
+    p, plan, _ = new_scheduled(api)
     urls = (f"/api/patients/{p['id']}", f"/api/plans/{plan['id']}", "/api/schedule?day=2026-03-02")
     first = [api.as_("alice", "GET", u) for u in urls]
     hits = _cache(api).hits
@@ -88,7 +59,7 @@ def test_a_change_by_another_process_is_read_at_once(api: Api, settings) -> None
 
 
 def test_Access_a_cached_read_is_not_served_to_another_clinician(api: Api) -> None:
-    p, plan, _ = _booked(api, "alice")
+    p, plan, _ = new_scheduled(api, user="alice")
     for user in ("bob", "admin"):  # logged in before the reads: a login commits, which moves the version
         api.h(user)
     for url in (f"/api/patients/{p['id']}", f"/api/plans/{plan['id']}"):
@@ -113,7 +84,7 @@ def test_Access_a_cached_read_is_not_served_to_another_clinician(api: Api) -> No
 def test_a_running_runs_live_state_is_the_engines_now_not_the_cached_one(
     eapi: Api, engine: FakeEngine
 ) -> None:
-    _, _, sid = _booked(eapi)
+    _, _, sid = new_scheduled(eapi)
     run = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()
     eapi.h("bob")
     url = f"/api/runs/{run['id']}"

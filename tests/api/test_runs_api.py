@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import csv
 import io
-from collections.abc import Iterator
 
 import apikit  # noqa: E402
 import numpy as np
 import pytest
-from apikit import CONVEX, Api, FakeClock, make_api, new_patient, new_plan
+from apikit import CONVEX, Api, new_scheduled
 from fake_engine import FakeEngine
 from sqlalchemy import func, select
 
@@ -19,34 +18,7 @@ from sessions_db.models import AuditLog, SafetyEvent, SessionRun, TelemetryChunk
 
 # pytest fixtures (see apikit for why they are not in a conftest.py)
 api, clock, settings, fast_argon2 = apikit.FIXTURES
-
-
-@pytest.fixture
-def engine() -> FakeEngine:
-    return FakeEngine()
-
-
-@pytest.fixture
-def eapi(settings, clock: FakeClock, engine: FakeEngine) -> Iterator[Api]:
-    yield from make_api(settings, clock, engine_factory=lambda: engine)
-
-
-def _scheduled(api: Api, station: str = "st-1", user: str = "alice", **pkw) -> tuple[dict, dict, int]:
-    p = new_patient(api, user, **pkw)
-    plan = new_plan(api, p["id"], user)
-    r = api.as_(
-        user,
-        "POST",
-        "/api/schedule",
-        json={
-            "patient_id": p["id"],
-            "plan_id": plan["id"],
-            "station": station,
-            "starts_at": "2026-03-02T09:00:00Z",
-        },
-    )
-    assert r.status_code == 201, r.text
-    return p, plan, r.json()["id"]
+engine, eapi = apikit.ENGINE_FIXTURES
 
 
 def _flush(api: Api) -> None:
@@ -54,7 +26,7 @@ def _flush(api: Api) -> None:
 
 
 def test_start_run_loads_plan_with_patient_limits_and_starts(eapi: Api, engine: FakeEngine) -> None:
-    p, plan, sid = _scheduled(eapi, speed_limit_deg_s=50.0, p_max_bar=3.5)
+    p, plan, sid = new_scheduled(eapi, speed_limit_deg_s=50.0, p_max_bar=3.5)
     r = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid})
     assert r.status_code == 201, r.text
     run = r.json()
@@ -72,7 +44,7 @@ def test_start_run_loads_plan_with_patient_limits_and_starts(eapi: Api, engine: 
 
 
 def test_completed_run_stores_telemetry_metrics_and_outcome(eapi: Api, engine: FakeEngine) -> None:
-    p, plan, sid = _scheduled(eapi)
+    p, plan, sid = new_scheduled(eapi)
     run_id = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
     engine.play()
     engine.finish("completed")
@@ -107,7 +79,7 @@ def test_completed_run_stores_telemetry_metrics_and_outcome(eapi: Api, engine: F
 
 
 def test_telemetry_csv_download(eapi: Api, engine: FakeEngine) -> None:
-    _, _, sid = _scheduled(eapi)
+    _, _, sid = new_scheduled(eapi)
     run_id = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
     engine.play(3.0)
     engine.finish("completed")
@@ -122,7 +94,7 @@ def test_telemetry_csv_download(eapi: Api, engine: FakeEngine) -> None:
 
 
 def test_LOG_2_stop_is_audited_and_run_ends_stopped(eapi: Api, engine: FakeEngine) -> None:
-    _, _, sid = _scheduled(eapi)
+    _, _, sid = new_scheduled(eapi)
     run_id = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
     engine.play(2.0)
     assert eapi.as_("bob", "POST", f"/api/runs/{run_id}/stop", json={}).status_code == 404
@@ -137,7 +109,7 @@ def test_LOG_2_stop_is_audited_and_run_ends_stopped(eapi: Api, engine: FakeEngin
 
 
 def test_safety_stop_records_event_and_post_mortem(eapi: Api, engine: FakeEngine) -> None:
-    p, _, sid = _scheduled(eapi)
+    p, _, sid = new_scheduled(eapi)
     run_id = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
     engine.play(2.0)
     fr = FaultRecord(
@@ -171,7 +143,7 @@ def test_ALM_1_one_safety_trip_stores_one_safety_event(
     with the alarm's time, cause and SAFETY id, naming the run that keeps the fault record."""
     from backend.engine.types import Alarm
 
-    p, _, sid = _scheduled(eapi)
+    p, _, sid = new_scheduled(eapi)
     run_id = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
     engine.play(2.0)
     fr = FaultRecord(
@@ -222,7 +194,7 @@ def test_ALM_1_one_safety_trip_stores_one_safety_event(
 
 
 def test_engine_refusal_aborts_the_run_with_409(eapi: Api, engine: FakeEngine) -> None:
-    _, _, sid = _scheduled(eapi)
+    _, _, sid = new_scheduled(eapi)
     engine.refuse_next = True
     r = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid})
     assert r.status_code == 409 and "arm not ready" in r.text
@@ -231,22 +203,22 @@ def test_engine_refusal_aborts_the_run_with_409(eapi: Api, engine: FakeEngine) -
 
 
 def test_run_on_another_station_or_busy_engine_is_409(eapi: Api, engine: FakeEngine) -> None:
-    _, _, sid = _scheduled(eapi, station="st-9")
+    _, _, sid = new_scheduled(eapi, station="st-9")
     r = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid})
     assert r.status_code == 409 and "st-9" in r.text
     engine.state = "fault"
-    _, _, sid2 = _scheduled(eapi, user="bob")
+    _, _, sid2 = new_scheduled(eapi, user="bob")
     assert eapi.as_("bob", "POST", "/api/runs", json={"scheduled_session_id": sid2}).status_code == 409
 
 
 def test_run_without_engine_is_409(api: Api) -> None:
-    _, _, sid = _scheduled(api)
+    _, _, sid = new_scheduled(api)
     r = api.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid})
     assert r.status_code == 409 and "no engine" in r.text
 
 
 def test_progression_proposes_after_k_good_sessions(eapi: Api, engine: FakeEngine) -> None:
-    p, plan, _ = _scheduled(eapi)
+    p, plan, _ = new_scheduled(eapi)
     for day in (3, 4):
         sid = eapi.as_(
             "alice",
@@ -276,7 +248,7 @@ def test_progression_proposes_after_k_good_sessions(eapi: Api, engine: FakeEngin
 def test_ALM_1_engine_alarms_stored_as_safety_events(eapi: Api, engine: FakeEngine) -> None:
     from backend.engine.types import Alarm
 
-    p, _, sid = _scheduled(eapi)
+    p, _, sid = new_scheduled(eapi)
     run_id = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
     writer = eapi.app.state.clinical.writer
     writer.on_alarm(
