@@ -141,18 +141,25 @@ class Database:
         """A number that changes whenever any connection or process commits to the database (SQLite's
         ``PRAGMA data_version`` on a connection of its own that never writes; ~8 µs). None where there
         is no such number: PostgreSQL (other stations commit without telling this one), in-memory SQLite.
-        What it is for: a cache of reads is valid while this number stays the same."""
+        What it is for: a cache of reads is valid while this number stays the same. A failure to read
+        it is None too (the caller then reads the database itself, which reports the failure), and the
+        next call opens a fresh connection."""
         if self._version_file is None:
             return None
         with self._version_lock:
-            if self._version_conn is None:
-                self._version_conn = sqlite3.connect(self._version_file, check_same_thread=False)
-            row = self._version_conn.execute("PRAGMA data_version").fetchone()
-        return int(row[0])
+            try:
+                if self._version_conn is None:
+                    self._version_conn = sqlite3.connect(self._version_file, check_same_thread=False)
+                return int(self._version_conn.execute("PRAGMA data_version").fetchone()[0])
+            except sqlite3.Error:
+                if self._version_conn is not None:
+                    self._version_conn.close()
+                self._version_conn = None
+                return None
 
     def ping(self) -> None:
         """Raise unless the database answers: the data version's query on SQLite (no pool checkout, no
-        transaction), ``SELECT 1`` elsewhere."""
+        transaction); ``SELECT 1`` elsewhere, and where that query failed."""
         if self.data_version() is None:
             with self.engine.connect() as conn:
                 conn.execute(text("SELECT 1"))

@@ -1,6 +1,6 @@
 """Hot reads answered from memory while the database has not changed.
 
-A read of a patient, a plan, a run or a day's schedule cost ~1.6-2.2 ms of server CPU on the bench machine,
+A read of a patient, a plan, a run or a day's schedule cost 1.6-4.3 ms of server CPU on the bench machine,
 more than half of it in the ORM: a session, its transaction, the query, loading the rows, validating and
 serialising them. The dashboard polls these reads (and ``rehab bench api`` asks for 500 a second while a
 session runs), but the data behind them changes a few times a second at most. So the server keeps each

@@ -135,3 +135,15 @@ def test_a_commit_while_an_entry_is_built_leaves_it_stale_not_served(tmp_path) -
     assert cache.read("x", build).body == b"2" and cache.hits == 0  # rebuilt, not served from the tag
     assert cache.read("x", build).body == b"2" and cache.hits == 1
     db.dispose()
+
+
+def test_a_data_version_that_cannot_be_read_means_no_cache_not_an_error(tmp_path) -> None:
+    db = Database(f"sqlite:///{tmp_path / 'c.db'}")
+    assert isinstance(db.data_version(), int)
+    # no read transaction left open: a snapshot held for the server's life would stop WAL checkpoints
+    assert not db._version_conn.in_transaction  # type: ignore[union-attr]
+    db._version_conn.close()  # type: ignore[union-attr]  # the connection broke under the cache
+    assert db.data_version() is None  # this read goes to the database itself
+    assert isinstance(db.data_version(), int)  # and the next one reconnects
+    db.ping()
+    db.dispose()
