@@ -116,10 +116,8 @@ C_S0, C_Q0, C_N0, C_S1, C_Q1, C_N1, C_SIG, C_ETA, C_KP, C_KD, C_DZ, C_WMAX, C_AC
 )
 CMAC_PACKED_LEN = 16
 WINDOW_CELLS = (2 * WINDOW + 1) ** 2
-# One lookup's scratch: the active fields, then the separable column factors.
-LOOKUP_LEN = WINDOW_CELLS + 2 * WINDOW + 1
-# Scratch for the stored lookups (the CMAC class): a lookup at the input and one at the previewed input.
-ACTIVE_MAX = 2 * LOOKUP_LEN
+# Scratch of a stored lookup (the CMAC class): the active fields, then the separable column factors.
+ACTIVE_MAX = WINDOW_CELLS + 2 * WINDOW + 1
 # Scratch a caller allocates for the control step's fused lookups: one window's column factors.
 COLS_MAX = 2 * WINDOW + 1
 
@@ -174,22 +172,14 @@ def cmac_window_o(
 
 @kernel
 def cmac_active_k(s0: float, s1: float, cv: np.ndarray, idx: np.ndarray, g: np.ndarray) -> int:
-    """Indices and activations of the fields near s; returns how many (≤ ACTIVE_MAX)."""
-    return cmac_active_o(s0, s1, cv, 0, idx, g, 0)
-
-
-@inline_kernel
-def cmac_active_o(
-    s0: float, s1: float, c: np.ndarray, co: int, idx: np.ndarray, g: np.ndarray, io: int
-) -> int:
-    """:func:`cmac_active_k` with the config at ``c[co:]``, writing ``idx[io:]`` and ``g[io:]`` (the
-    window's column factors kept after the cells)."""
-    n1, a0, a1, b0, b1, ga, r, dd = cmac_window_o(s0, s1, c, co, g[io + WINDOW_CELLS :])
+    """Indices and activations of the fields near s, in ``idx`` and ``g`` (``ACTIVE_MAX`` each; the
+    window's column factors are kept after the cells); returns how many."""
+    n1, a0, a1, b0, b1, ga, r, dd = cmac_window_o(s0, s1, cv, 0, g[WINDOW_CELLS:])
     k = 0
     for a in range(a0, a1):
         for b in range(b0, b1):
-            idx[io + k] = a * n1 + b
-            g[io + k] = ga * g[io + WINDOW_CELLS + b - b0]
+            idx[k] = a * n1 + b
+            g[k] = ga * g[WINDOW_CELLS + b - b0]
             k += 1
         ga *= r
         r *= dd
@@ -202,7 +192,7 @@ def cmac_active_o(
 @inline_kernel
 def cmac_output_at_o(s0: float, s1: float, c: np.ndarray, co: int, w: np.ndarray, cols: np.ndarray) -> float:
     """u_c = wᵀφ(s) (eq. 33) with φ computed on the fly: the same products in the same order as
-    :func:`cmac_active_o` then :func:`cmac_predict_o`, so the same number, without storing the fields."""
+    :func:`cmac_active_k` then :func:`cmac_predict_k`, so the same number, without storing the fields."""
     n1, a0, a1, b0, b1, ga, r, dd = cmac_window_o(s0, s1, c, co, cols)
     u = 0.0
     nb = b1 - b0
@@ -220,8 +210,8 @@ def cmac_output_at_o(s0: float, s1: float, c: np.ndarray, co: int, w: np.ndarray
 def cmac_learn_at_o(
     s0: float, s1: float, c: np.ndarray, co: int, w: np.ndarray, cols: np.ndarray, eps: float, fa: float
 ) -> None:
-    """The delta rule (eq. 39) at s with φ computed on the fly: :func:`cmac_update_o` after
-    :func:`cmac_active_o`, the same numbers without storing the fields."""
+    """The delta rule (eq. 39) at s with φ computed on the fly: :func:`cmac_update_k` after
+    :func:`cmac_active_k`, the same numbers without storing the fields."""
     if abs(eps) <= c[co + C_DZ]:
         return
     step = c[co + C_ETA] * eps * fa
@@ -240,14 +230,10 @@ def cmac_learn_at_o(
 
 @kernel
 def cmac_predict_k(w: np.ndarray, idx: np.ndarray, g: np.ndarray, k: int) -> float:
-    return cmac_predict_o(w, idx, g, 0, k)
-
-
-@inline_kernel
-def cmac_predict_o(w: np.ndarray, idx: np.ndarray, g: np.ndarray, io: int, k: int) -> float:
+    """wᵀφ (eq. 33) over a stored lookup's ``k`` active fields."""
     u = 0.0
     for i in range(k):
-        u += w[idx[io + i]] * g[io + i]
+        u += w[idx[i]] * g[i]
     return u
 
 
@@ -256,29 +242,13 @@ def cmac_update_k(
     w: np.ndarray, idx: np.ndarray, g: np.ndarray, k: int, eps: float, fa: float, cv: np.ndarray
 ) -> None:
     """Delta rule of eq. 39 on the active fields, with the dead zone and the weight bound."""
-    cmac_update_o(w, idx, g, 0, k, eps, fa, cv, 0)
-
-
-@inline_kernel
-def cmac_update_o(
-    w: np.ndarray,
-    idx: np.ndarray,
-    g: np.ndarray,
-    io: int,
-    k: int,
-    eps: float,
-    fa: float,
-    c: np.ndarray,
-    co: int,
-) -> None:
-    """:func:`cmac_update_k` on the lookup at ``idx[io:]``/``g[io:]``, config at ``c[co:]``."""
-    if abs(eps) <= c[co + C_DZ]:
+    if abs(eps) <= cv[C_DZ]:
         return
-    step = c[co + C_ETA] * eps * fa
-    wmax = c[co + C_WMAX]
+    step = cv[C_ETA] * eps * fa
+    wmax = cv[C_WMAX]
     for i in range(k):
-        j = idx[io + i]
-        v = w[j] + step * g[io + i]
+        j = idx[i]
+        v = w[j] + step * g[i]
         w[j] = min(max(v, -wmax), wmax)
 
 
