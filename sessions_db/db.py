@@ -16,7 +16,7 @@ import sqlite3
 import threading
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from alembic import command
 from alembic.config import Config
@@ -103,6 +103,18 @@ def head_revision() -> str | None:
     return ScriptDirectory.from_config(alembic_config()).get_current_head()
 
 
+class DataVersion(NamedTuple):
+    """Where a SQLite database stands, for a cache of reads; both numbers are read together.
+
+    ``commits`` (``PRAGMA data_version``) moves on every commit by any other connection or process,
+    telemetry included. ``records`` (``record_generation.n``, migration 0002) moves on every change to a
+    clinical record and not on telemetry, logins or a run's running sample count: a read that shows
+    none of those three stays valid while it stays put."""
+
+    commits: int
+    records: int
+
+
 class Database:
     """The engine and its session factories. ``write_session()`` for transactions that change data."""
 
@@ -115,6 +127,7 @@ class Database:
             self.engine.execution_options(sqlite_immediate=True), expire_on_commit=False
         )
         self._version_conn: sqlite3.Connection | None = None
+        self._version: DataVersion | None = None
         self._version_lock = threading.Lock()
         database = make_url(self.url).database if self.dialect == "sqlite" else None
         # a file, not an in-memory database (each of whose connections is a database of its own)
@@ -137,21 +150,29 @@ class Database:
         with self._write() as session, session.begin():
             yield session
 
-    def data_version(self) -> int | None:
-        """A number that changes whenever any connection or process commits to the database (SQLite's
-        ``PRAGMA data_version`` on a connection of its own that never writes; ~8 µs). None where there
-        is no such number: PostgreSQL (other stations commit without telling this one), in-memory SQLite.
-        What it is for: a cache of reads is valid while this number stays the same. A failure to read
-        it is None too (the caller then reads the database itself, which reports the failure), and the
-        next call opens a fresh connection."""
+    def data_version(self) -> DataVersion | None:
+        """Where the database stands, for a cache of reads (``DataVersion``), read on a connection of its
+        own that never writes (~8 µs while nothing was committed, ~45 µs after a commit). None where
+        there is no such number: PostgreSQL (other stations commit without telling this one), in-memory
+        SQLite. A failure to read it is None too (the caller then reads the database itself, which
+        reports the failure), and the next call opens a fresh connection."""
         if self._version_file is None:
             return None
         with self._version_lock:
             try:
                 if self._version_conn is None:
                     self._version_conn = sqlite3.connect(self._version_file, check_same_thread=False)
-                return int(self._version_conn.execute("PRAGMA data_version").fetchone()[0])
-            except sqlite3.Error:
+                    self._version = None
+                # Each statement runs to its end (fetchall): a statement left open would hold a read
+                # snapshot, and with it every WAL checkpoint.
+                commits = int(self._version_conn.execute("PRAGMA data_version").fetchall()[0][0])
+                if self._version is None or self._version.commits != commits:
+                    # Read after the commit count: a commit in between moves that count again at the
+                    # next call, so a generation is never kept past a change.
+                    rows = self._version_conn.execute("SELECT n FROM record_generation").fetchall()
+                    self._version = DataVersion(commits, int(rows[0][0]))
+                return self._version
+            except (sqlite3.Error, IndexError):
                 if self._version_conn is not None:
                     self._version_conn.close()
                 self._version_conn = None

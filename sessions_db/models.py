@@ -14,6 +14,7 @@ from typing import Any
 from sqlalchemy import (
     JSON,
     Boolean,
+    CheckConstraint,
     DateTime,
     Float,
     ForeignKey,
@@ -262,3 +263,16 @@ class AuditLog(Base):
     entity_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
     old: Mapped[dict[str, Any] | None] = mapped_column(nullable=True)
     new: Mapped[dict[str, Any] | None] = mapped_column(nullable=True)
+
+
+class RecordGeneration(Base):
+    """One row whose ``n`` SQLite triggers move on every change to a clinical record: every table but the
+    telemetry chunks, the logins and the audit log, and every session_runs column but ``samples``
+    (migration 0002). A
+    cached read (backend/api/read_cache.py) stays valid while ``n`` stays put."""
+
+    __tablename__ = "record_generation"
+    __table_args__ = (CheckConstraint("id = 1", name="ck_record_generation_one_row"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    n: Mapped[int] = mapped_column(Integer, nullable=False)
