@@ -112,7 +112,7 @@ async def get_run(run_id: RunId, user: CurrentUser, clinical: ClinicalDep, engin
         public = run_public(run)  # without the engine's live state, which the entry must not keep
         return Entry(RUN_JSON.dump_json(public), public if run.status == "running" else None)
 
-    entry = clinical.read_cache.read(("run", run_id, scope(user)), build)
+    entry = clinical.read_cache.read(("run", run_id, scope(user)), build, shows_telemetry=True)  # samples
     if entry.model is None:
         return entry.response()
     # a running run: the engine's live state as of this request, beside the stored record

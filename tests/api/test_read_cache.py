@@ -6,12 +6,14 @@ from __future__ import annotations
 import sqlite3
 
 import apikit  # noqa: E402
+import numpy as np
 from apikit import Api, new_patient, new_scheduled
 from fake_engine import FakeEngine
 from sqlalchemy.orm import Session
 
 from backend.api.read_cache import Entry, ReadCache
-from sessions_db.db import Database
+from sessions_db import runs
+from sessions_db.db import Database, DataVersion
 
 api, clock, settings, fast_argon2 = apikit.FIXTURES
 engine, eapi = apikit.ENGINE_FIXTURES
@@ -60,7 +62,7 @@ def test_a_change_by_another_process_is_read_at_once(api: Api, settings) -> None
 
 def test_Access_a_cached_read_is_not_served_to_another_clinician(api: Api) -> None:
     p, plan, _ = new_scheduled(api, user="alice")
-    for user in ("bob", "admin"):  # logged in before the reads: a login commits, which moves the version
+    for user in ("bob", "admin"):  # logged in first, so that the reads below are alice's entries
         api.h(user)
     for url in (f"/api/patients/{p['id']}", f"/api/plans/{plan['id']}"):
         assert api.as_("alice", "GET", url).status_code == 200
@@ -115,35 +117,78 @@ def test_without_a_data_version_nothing_is_kept(tmp_path) -> None:
     assert len(builds) == 2 and cache.hits == 0
 
 
+def _migrated(path) -> Database:
+    db = Database(f"sqlite:///{path}")
+    db.upgrade()
+    with db.engine.begin() as c:
+        c.exec_driver_sql(
+            "INSERT INTO clinicians (username, display_name, password_hash, role, active, created_at) "
+            "VALUES ('ann', 'Ann', 'x', 'clinician', 1, '2026-12-16 00:00:00')"
+        )
+    return db
+
+
+def _name(s: Session) -> Entry:
+    return Entry(s.connection().exec_driver_sql("SELECT display_name FROM clinicians").scalar().encode())
+
+
 def test_a_commit_while_an_entry_is_built_leaves_it_stale_not_served(tmp_path) -> None:
     """The version is read before the data: an entry built across a commit is tagged with the older version."""
-    db = Database(f"sqlite:///{tmp_path / 'c.db'}")
-    with db.engine.begin() as c:
-        c.exec_driver_sql("CREATE TABLE t (x INTEGER)")
-        c.exec_driver_sql("INSERT INTO t VALUES (1)")
+    db = _migrated(tmp_path / "c.db")
     cache = ReadCache(db.data_version, db.read_session)
 
     def build_with_commit(s: Session) -> Entry:
         with db.engine.begin() as c:  # another writer commits after the version was read
-            c.exec_driver_sql("UPDATE t SET x = 2")
-        return Entry(str(s.connection().exec_driver_sql("SELECT x FROM t").scalar()).encode())
+            c.exec_driver_sql("UPDATE clinicians SET display_name = 'Ann B'")
+        return _name(s)
 
-    def build(s: Session) -> Entry:
-        return Entry(str(s.connection().exec_driver_sql("SELECT x FROM t").scalar()).encode())
-
-    assert cache.read("x", build_with_commit).body == b"2"
-    assert cache.read("x", build).body == b"2" and cache.hits == 0  # rebuilt, not served from the tag
-    assert cache.read("x", build).body == b"2" and cache.hits == 1
+    assert cache.read("x", build_with_commit).body == b"Ann B"
+    assert cache.read("x", _name).body == b"Ann B" and cache.hits == 0  # rebuilt, not served from the tag
+    assert cache.read("x", _name).body == b"Ann B" and cache.hits == 1
     db.dispose()
 
 
+def test_telemetry_and_logins_leave_record_reads_cached_and_rebuild_the_run_read(eapi: Api) -> None:
+    """The telemetry writer commits every second and a login moves ``last_seen_at``: neither changes a
+    patient, plan or schedule, so those entries stay; a run's read shows its sample count, so it is rebuilt."""
+    p, plan, sid = new_scheduled(eapi)
+    run = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()
+    records = (f"/api/patients/{p['id']}", f"/api/plans/{plan['id']}", "/api/schedule?day=2026-03-02")
+    run_url = f"/api/runs/{run['id']}"
+    for url in (*records, run_url):
+        eapi.as_("alice", "GET", url)
+    assert eapi.as_("alice", "GET", run_url).json()["samples"] == 0
+    with eapi.db.transaction() as s:  # what TelemetryWriter._write commits for one chunk
+        runs.add_telemetry(s, run["id"], 0, 0.0, {"t": np.arange(250) * 1e-3, "theta": np.zeros(250)})
+    eapi.h("bob")  # a login: an auth_sessions row
+    hits, misses = _cache(eapi).hits, _cache(eapi).misses
+    for url in records:
+        assert eapi.as_("alice", "GET", url).status_code == 200
+    assert (_cache(eapi).hits, _cache(eapi).misses) == (hits + 3, misses)
+    assert eapi.as_("alice", "GET", run_url).json()["samples"] == 250
+    assert _cache(eapi).misses == misses + 1
+
+
 def test_a_data_version_that_cannot_be_read_means_no_cache_not_an_error(tmp_path) -> None:
-    db = Database(f"sqlite:///{tmp_path / 'c.db'}")
-    assert isinstance(db.data_version(), int)
-    # no read transaction left open: a snapshot held for the server's life would stop WAL checkpoints
-    assert not db._version_conn.in_transaction  # type: ignore[union-attr]
+    db = _migrated(tmp_path / "c.db")
+    assert isinstance(db.data_version(), DataVersion)
     db._version_conn.close()  # type: ignore[union-attr]  # the connection broke under the cache
     assert db.data_version() is None  # this read goes to the database itself
-    assert isinstance(db.data_version(), int)  # and the next one reconnects
+    assert isinstance(db.data_version(), DataVersion)  # and the next one reconnects
     db.ping()
+    db.dispose()
+
+
+def test_reading_the_data_version_holds_no_snapshot(tmp_path) -> None:
+    """A read snapshot held for the server's life would stop every WAL checkpoint from finishing."""
+    db = _migrated(tmp_path / "c.db")
+    db.data_version()
+    with db.engine.begin() as c:  # a change after the version's read: a held snapshot would pin the WAL
+        c.exec_driver_sql("UPDATE clinicians SET display_name = 'Ann B'")
+    db.data_version()  # the generation is read again (the commit count moved)
+    with db.engine.begin() as c:
+        c.exec_driver_sql("UPDATE clinicians SET display_name = 'Ann C'")
+    with db.engine.connect() as c:
+        busy, log_frames, checkpointed = c.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)").one()
+    assert (busy, log_frames, checkpointed) == (0, 0, 0)  # truncated: no reader held the WAL
     db.dispose()
