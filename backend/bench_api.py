@@ -31,6 +31,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from backend.bench_http import ERRORS, Conn, get_requests
+
 RATE = 500.0
 LOAD_S = 10.0
 TIMEOUT_S = 2.0  # a read slower than this counts as an error (keeps an overloaded run bounded)
@@ -153,41 +155,6 @@ def _db_bytes(db_file: Path) -> int:
         con.close()
 
 
-class _Conn:
-    """One keep-alive HTTP/1.1 connection that sends prepared GETs and reads Content-Length bodies.
-
-    The load generator must cost far less CPU than the server it measures: on this 2-core machine httpx
-    spends ~1-2 ms of CPU per request, as much as the server, so it capped the measured capacity. This
-    client spends a few tens of µs."""
-
-    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        self.reader, self.writer = reader, writer
-
-    @classmethod
-    async def open(cls, host: str, port: int) -> _Conn:
-        return cls(*await asyncio.open_connection(host, port))
-
-    async def get(self, request: bytes) -> int:
-        self.writer.write(request)
-        head = await self.reader.readuntil(b"\r\n\r\n")
-        status = int(head[9:12])
-        length = 0
-        for line in head.split(b"\r\n")[1:]:
-            if line[:15].lower() == b"content-length:":
-                length = int(line[15:])
-        if length:
-            await self.reader.readexactly(length)
-        return status
-
-    def close(self) -> None:
-        self.writer.close()
-
-
-def _requests(host: str, headers: dict[str, str], urls: list[str]) -> list[bytes]:
-    extra = "".join(f"{k}: {v}\r\n" for k, v in headers.items())
-    return [f"GET {u} HTTP/1.1\r\nHost: {host}\r\n{extra}\r\n".encode() for u in urls]
-
-
 async def _load(
     host: str, port: int, headers: dict[str, str], urls: list[str], rate: float, seconds: float
 ) -> tuple[list[float], int, float]:
@@ -195,10 +162,10 @@ async def _load(
     (so queueing in the client or the server is measured, no coordinated omission). At most IN_FLIGHT
     requests are outstanding, one per keep-alive connection; a request that waits for a connection is
     still timed from its due time."""
-    reqs = _requests(f"{host}:{port}", headers, urls)
-    pool: asyncio.Queue[_Conn] = asyncio.Queue()
+    reqs = get_requests(f"{host}:{port}", headers, urls)
+    pool: asyncio.Queue[Conn] = asyncio.Queue()
     for _ in range(IN_FLIGHT):
-        pool.put_nowait(await _Conn.open(host, port))
+        pool.put_nowait(await Conn.open(host, port))
     lat: list[float] = []
     errors = 0
 
@@ -209,10 +176,10 @@ async def _load(
             if await asyncio.wait_for(conn.get(req), TIMEOUT_S) != 200:
                 errors += 1
             pool.put_nowait(conn)
-        except (TimeoutError, OSError, asyncio.IncompleteReadError, ValueError):
+        except ERRORS:
             errors += 1
             conn.close()
-            pool.put_nowait(await _Conn.open(host, port))
+            pool.put_nowait(await Conn.open(host, port))
         lat.append((time.perf_counter() - due) * 1000.0)
 
     for r in reqs:  # warm the server's caches
@@ -237,13 +204,13 @@ async def _load(
 
 async def _capacity(host: str, port: int, headers: dict[str, str], urls: list[str]) -> float:
     """Closed loop: CAPACITY_WORKERS clients back to back for CAPACITY_S; the request rate the server sustains."""
-    reqs = _requests(f"{host}:{port}", headers, urls)
+    reqs = get_requests(f"{host}:{port}", headers, urls)
     done = 0
     stop = time.perf_counter() + CAPACITY_S
 
     async def worker(k: int) -> None:
         nonlocal done
-        conn = await _Conn.open(host, port)
+        conn = await Conn.open(host, port)
         i = k
         try:
             while time.perf_counter() < stop:

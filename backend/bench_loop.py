@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from backend.bench_http import ERRORS, Conn, get_requests
+
 REHAB = "import sys; from backend.cli import main; sys.exit(main(sys.argv[1:]))"
 
 
@@ -188,23 +190,30 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         stop = asyncio.Event()
         counts = {"requests": 0, "errors": 0, "ws_samples": 0}
 
+        (engine_get,) = get_requests(f"127.0.0.1:{port}", {}, ["/api/engine"])
+
         async def load(worker_rate: float) -> None:
+            # bench_http's client, not httpx: httpx's own CPU per request capped the rate offered
             period = 1.0 / worker_rate
             nxt = time.monotonic()
+            conn = await Conn.open("127.0.0.1", port)
             while not stop.is_set():
                 try:
-                    r = await c.get("/api/engine")
+                    status = await asyncio.wait_for(conn.get(engine_get), 5.0)
                     counts["requests"] += 1
-                    if r.status_code != 200:
+                    if status != 200:
                         counts["errors"] += 1
-                except httpx.HTTPError:
+                except ERRORS:
                     counts["errors"] += 1
+                    conn.close()
+                    conn = await Conn.open("127.0.0.1", port)
                 nxt += period
                 delay = nxt - time.monotonic()
                 if delay > 0:
                     await asyncio.sleep(delay)
                 else:
                     nxt = time.monotonic()
+            conn.close()
 
         async def ws_client() -> None:
             async with websockets.connect(f"ws://127.0.0.1:{port}/api/live") as ws:
