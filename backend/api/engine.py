@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import functools
 import inspect
 import json
 import math
@@ -54,9 +55,18 @@ def _err(status: int, field: str, msg: str, typ: str = "value_error") -> JSONRes
     )
 
 
+_PLAIN = (str, int, bool, type(None))
+
+
 def _jsonable(v: Any) -> Any:
-    if dataclasses.is_dataclass(v) and not isinstance(v, type):
-        return {f.name: _jsonable(getattr(v, f.name)) for f in dataclasses.fields(v)}
+    # Most values of a snapshot are plain; they are tested first (this runs for every GET /api/engine).
+    if type(v) in _PLAIN:
+        return v
+    if type(v) is float:
+        return v if math.isfinite(v) else None
+    names = _field_names(type(v))
+    if names is not None:
+        return {name: _jsonable(getattr(v, name)) for name in names}
     if isinstance(v, dict):
         return {str(k): _jsonable(x) for k, x in v.items()}
     if isinstance(v, list | tuple):
@@ -68,6 +78,12 @@ def _jsonable(v: Any) -> Any:
     if isinstance(v, float) and not math.isfinite(v):
         return None
     return v
+
+
+@functools.cache
+def _field_names(cls: type) -> tuple[str, ...] | None:
+    """A dataclass's field names (None for any other class), looked up once per class."""
+    return tuple(f.name for f in dataclasses.fields(cls)) if dataclasses.is_dataclass(cls) else None
 
 
 _CACHE_S = 0.001  # GET /api/engine under load: one snapshot per millisecond (one loop period) at most
