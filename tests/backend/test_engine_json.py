@@ -11,7 +11,7 @@ import numpy as np
 from backend.api.engine import _jsonable
 
 
-class Mode(str, enum.Enum):
+class Mode(enum.StrEnum):
     SIM = "sim"
 
 
