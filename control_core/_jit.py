@@ -12,6 +12,7 @@ source and drop control_core's cache files when the hash moved.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import pathlib
@@ -63,6 +64,23 @@ def inline_kernel(fn: F) -> F:
     passes to a call it does not inline; in the plant's and controller's hot paths that was half of a
     simulated period. Hot helpers therefore take the packed array and an offset, and are inlined."""
     return _compile(fn, {"inline": "always"})
+
+
+def wrapping_kernel(fn: F) -> F:
+    """A kernel whose unsigned integer arithmetic wraps around on purpose (a hash). Compiled code wraps
+    silently, as C does; numpy's scalars warn on it, so the plain-Python path runs it with overflow
+    warnings off (and only it: an overflow anywhere else is still reported there)."""
+    if JIT_ENABLED:
+        return _compile(fn, {})
+    import numpy as np
+
+    @functools.wraps(fn)
+    def wrapped(*args: Any) -> Any:
+        with np.errstate(over="ignore"):
+            return fn(*args)
+
+    wrapped.py_func = wrapped  # type: ignore[attr-defined]
+    return wrapped  # type: ignore[return-value]
 
 
 def _make_borrow() -> Callable[[Any], Any]:

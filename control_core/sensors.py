@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from control_core._jit import kernel
+from control_core._jit import wrapping_kernel
 from control_core.errors import check_range
 
 
@@ -70,7 +70,7 @@ def pack_sensors(s: SensorParams) -> np.ndarray:
     return out
 
 
-@kernel
+@wrapping_kernel
 def _splitmix64(z: np.uint64) -> np.uint64:
     z = z + np.uint64(0x9E3779B97F4A7C15)
     z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
@@ -78,7 +78,7 @@ def _splitmix64(z: np.uint64) -> np.uint64:
     return z ^ (z >> np.uint64(31))
 
 
-@kernel
+@wrapping_kernel
 def normal_k(seed: int, counter: int) -> float:
     """A standard normal deviate that depends only on (seed, counter) (Box-Muller on splitmix64)."""
     base = np.uint64(seed) * np.uint64(0x100000001B3) + np.uint64(counter) * np.uint64(2)

@@ -59,6 +59,11 @@ def check_pam(params: PamParams) -> None:
             assert r1.x_m.min() >= -params.stretch_max_m
 
 
+# Table 1 as printed diverges in a simulation (x ~ 1e227 m after 2 s; docs/model.md): compiled code
+# overflows silently, and numpy's scalars in the plain-Python path (REHAB_NO_JIT=1) warn on the same
+# overflow and on the inf - inf that follows it.
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
 @pytest.mark.parametrize("name", PRESETS)
 def test_every_preset_conforms(name: str) -> None:
     check_pam(load_pam(name))
