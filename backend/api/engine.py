@@ -64,7 +64,7 @@ def _jsonable(v: Any) -> Any:
         return v
     if type(v) is float:
         return v if math.isfinite(v) else None
-    names = _field_names(type(v))
+    names = _field_names(type(v))  # type: ignore[arg-type]  # a class is hashable; typeshed's Hashable says no
     if names is not None:
         return {name: _jsonable(getattr(v, name)) for name in names}
     if isinstance(v, dict):
