@@ -15,8 +15,10 @@ on, no access log) as a child process and, from this process:
 Figures (JSON keys): ``rate_hz``, ``lateness_p50_us``, ``lateness_p99_us``, ``lateness_max_us``,
 ``missed_periods`` (the loop's live statistics over the window, reset at its start), ``safety_trips``
 (with their causes), ``stop_to_vent_ms_p99`` (HTTP request sent -> vented), ``stop_port_to_vent_ms_p99``
-(the same through the e-stop port, ``backend.api.stop_port``; the trials alternate), ``stop_periods_max`` (loop saw
-the command -> vented, in periods), ``api_rps`` (achieved), ``platform_probe``, loop mode and policy.
+(the same through the e-stop port, ``backend.api.stop_port``; the trials alternate), ``stop_periods_max``
+(loop saw the command -> vented, in periods), ``trials_skipped`` (trials that gave no figure, by why:
+``run_refused``, ``not_running_in_5s``, ``no_vent_seen``), ``api_rps`` (achieved), ``platform_probe``,
+loop mode and policy.
 """
 
 from __future__ import annotations
@@ -165,6 +167,7 @@ def _print(fig: dict) -> None:
         "stop_port_to_vent_ms_p50",
         "stop_port_to_vent_ms_p99",
         "stop_port_trials",
+        "trials_skipped",
     )
     for k in keys:
         print(f"{k:22s} {fig.get(k)}")
@@ -309,13 +312,17 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         port_info = (await c.get("/api/engine")).json().get("stop_port") or {}
         sender = _EStopSender(port, port_info.get("port"))
         lat_port_ms: list[float] = []
+        # trials that gave no figure, by why: a stop that never showed as vented must not vanish
+        skipped = {"run_refused": 0, "not_running_in_5s": 0, "no_vent_seen": 0}
         for i in range(n_trials * (2 if sender.stop_port else 1)):
             via_port = bool(sender.stop_port) and i % 2 == 1
             r = await c.post("/api/engine/demo-run", json={"plan": short, "run_id": f"bench-estop-{i}"})
             if r.status_code != 202:
+                skipped["run_refused"] += 1
                 await _recover(c)
                 continue
             if not await _wait_state(c, "running", 5.0, raise_=False):
+                skipped["not_running_in_5s"] += 1
                 await _recover(c)
                 continue
             t_send = await asyncio.to_thread(sender.estop, via_port)
@@ -334,6 +341,8 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
             if ls.get("vented_ns"):
                 (lat_port_ms if via_port else lat_ms).append((ls["vented_ns"] - t_send) / 1e6)
                 periods.append((ls["vented_ns"] - ls["seen_ns"]) / 1e6)  # T = 1 ms
+            else:
+                skipped["no_vent_seen"] += 1
             await c.post("/api/engine/rearm", json={"user": "bench"})
             await _wait_state(c, "idle", 5.0, raise_=False)
         sender.close()
@@ -364,6 +373,7 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         "stop_periods_max": float(np.max(periods)) if periods else None,
         "trials": len(lat_ms),
         "stop_port_trials": len(lat_port_ms),
+        "trials_skipped": skipped,
         "api_rps": round(api_rps, 1),
         "api_errors": counts["errors"],
         "ws_clients": 5,
