@@ -71,7 +71,7 @@ def wrapping_kernel(fn: F) -> F:
     silently, as C does; numpy's scalars warn on it, so the plain-Python path runs it with overflow
     warnings off (and only it: an overflow anywhere else is still reported there)."""
     if JIT_ENABLED:
-        return _compile(fn, {})
+        return kernel(fn)
     import numpy as np
 
     @functools.wraps(fn)
