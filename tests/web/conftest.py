@@ -132,7 +132,7 @@ def browser(
         viewport=viewport,
         accept_downloads=True,
         locale="en-GB",
-        timezone_id="UTC",
+        timezone_id=webkit.BROWSER_TIMEZONE_ID,  # where it is morning now (webkit.LOCAL_TZ)
     )
     context.set_default_timeout(15000)
     page = context.pages[0] if context.pages else context.new_page()

@@ -43,14 +43,14 @@ def slot_offset() -> dt.timedelta:
 
 
 def book(api: httpx.Client, patient_id: int, plan_id: int, minutes_ahead: float) -> dict:
-    at = dt.datetime.now(dt.UTC) + dt.timedelta(minutes=minutes_ahead) + slot_offset()
+    at = webkit.local_now() + dt.timedelta(minutes=minutes_ahead) + slot_offset()  # later today, locally
     r = api.post(
         "/api/schedule",
         json={
             "patient_id": patient_id,
             "plan_id": plan_id,
             "station": webkit.STATION,
-            "starts_at": at.isoformat(),
+            "starts_at": at.astimezone(dt.UTC).isoformat(),
         },
     )
     assert r.status_code == 201, r.text
@@ -226,7 +226,7 @@ def test_schedule_move_and_run_a_short_session_to_completion(browser, live_serve
     form = page.locator("#new-session")
     form.get_by_label("Patient").select_option(str(p["id"]))
     expect(form.get_by_label("Plan")).to_have_value(str(plan["id"]))
-    start = dt.datetime.now(dt.UTC) + dt.timedelta(minutes=30) + slot_offset()
+    start = webkit.local_now() + dt.timedelta(minutes=30) + slot_offset()  # the form takes local times
     form.get_by_label("Day").fill(start.strftime("%Y-%m-%d"))
     form.get_by_label("Time").fill(start.strftime("%H:%M"))
     form.get_by_label("Station").fill(webkit.STATION)
@@ -247,7 +247,7 @@ def test_schedule_move_and_run_a_short_session_to_completion(browser, live_serve
     rows = api.get("/api/schedule", params={"patient_id": p["id"], "include_cancelled": True}).json()
     assert sorted(r["status"] for r in rows) == ["cancelled", "scheduled"]
     sched = next(r for r in rows if r["status"] == "scheduled")
-    assert sched["starts_at"].startswith(later.strftime("%Y-%m-%dT%H:%M"))
+    assert sched["starts_at"].startswith(later.astimezone(dt.UTC).strftime("%Y-%m-%dT%H:%M"))
 
     # run it; a run the loop stops because this shared machine missed its deadlines (WDG-1) is re-booked
     for attempt in range(3):

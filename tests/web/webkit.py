@@ -37,6 +37,26 @@ CHROMIUM_ARGS = [
 ]
 PASSWORD = "correct horse battery staple"
 STATION = "web-test"
+
+
+def _morning_offset_hours(now_utc: dt.datetime) -> int:
+    """A whole-hour UTC offset (-12 … +11) at which it is now about 08:00."""
+    return (8 - now_utc.hour + 12) % 24 - 12
+
+
+# The dashboard works in the browser's local day (today's sessions, the schedule's day view), and the
+# tests book sessions minutes to hours ahead. In UTC, a run of the suite in the evening crossed midnight
+# and the booked session was no longer "today". The browser therefore runs where it is morning now,
+# with the whole day ahead; the tests compute local times with LOCAL_TZ.
+BROWSER_UTC_OFFSET_H = _morning_offset_hours(dt.datetime.now(dt.UTC))
+LOCAL_TZ = dt.timezone(dt.timedelta(hours=BROWSER_UTC_OFFSET_H))
+# IANA's Etc/GMT zones count the other way round (Etc/GMT-10 is UTC+10)
+BROWSER_TIMEZONE_ID = "UTC" if BROWSER_UTC_OFFSET_H == 0 else f"Etc/GMT{-BROWSER_UTC_OFFSET_H:+d}"
+
+
+def local_now() -> dt.datetime:
+    """Now, in the browser's time zone."""
+    return dt.datetime.now(LOCAL_TZ)
 REPO = Path(__file__).resolve().parents[2]
 ARTIFACTS = Path(os.environ.get("REHAB_ARTIFACTS", REPO / "artifacts"))
 
