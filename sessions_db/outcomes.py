@@ -97,9 +97,13 @@ def weights_to_bytes(w: Any) -> bytes | None:
 
 
 def weights_from_bytes(b: bytes | None) -> np.ndarray | None:
+    """Stored weights back as an array; ``ValueError`` when the bytes are not a saved array."""
     if not b:
         return None
-    return np.load(io.BytesIO(b), allow_pickle=False)
+    try:
+        return np.load(io.BytesIO(b), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise ValueError(f"stored CMAC weights are not a saved array ({exc})") from None
 
 
 def jsonable(x: Any) -> Any:

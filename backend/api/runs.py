@@ -86,11 +86,25 @@ def start_run(
     limits = PatientLimits(
         patient.theta_min_deg, patient.theta_max_deg, patient.speed_limit_deg_s, patient.p_max_bar
     )
-    weights = weights_from_bytes(data.last_cmac_weights(db, patient.id))
+    from backend.engine.host import WeightsDoNotFit
+
+    stored = data.last_cmac_weights(db, patient.id)
     run = data.start_run(db, user, scheduled, now=now)
     db.commit()  # the run exists (status running) before the engine sees it: a crash now leaves "interrupted"
     try:
-        engine.submit(LoadPlan(str(run.id), sequence, limits, cmac_weights=weights))
+        weights = weights_from_bytes(stored)
+    except ValueError as exc:
+        weights = None
+        _weights_not_used(db, user.id, run.id, str(exc), now)
+    try:
+        try:
+            engine.submit(LoadPlan(str(run.id), sequence, limits, cmac_weights=weights))
+        except WeightsDoNotFit as exc:
+            # learned under another controller (a software update that changed the CMAC's grid) or
+            # unreadable: they cannot seed this one, and that must not refuse the session. It starts
+            # without learned feedforward, and the audit log says why.
+            _weights_not_used(db, user.id, run.id, str(exc), now)
+            engine.submit(LoadPlan(str(run.id), sequence, limits))
         engine.submit(Start())
     except Exception as exc:  # noqa: BLE001 - refused by the engine: record it, answer 409
         data.finish_run(
@@ -103,6 +117,19 @@ def start_run(
         db.commit()
         raise Conflict("station", f"the engine refused the run: {exc}") from None
     return run_public(run, engine)
+
+
+def _weights_not_used(db: Session, actor_id: int, run_id: int, reason: str, now: Any) -> None:
+    audit.record(
+        db,
+        actor_id=actor_id,
+        action="run.cmac_weights_not_used",
+        entity="session_run",
+        entity_id=run_id,
+        new={"reason": reason[:300]},
+        at=now,
+    )
+    db.commit()
 
 
 @router.get("/{run_id}", response_model=RunPublic)

@@ -148,6 +148,11 @@ POSTMORTEM_S = 5.0
 GAIN_CAP = 1e6
 
 
+class WeightsDoNotFit(ValueError):
+    """A plan's CMAC weights cannot seed the controller (another grid: weights learned before a
+    controller change, or not weights at all)."""
+
+
 class EngineBusy(RuntimeError):
     """The command mailbox is full (the loop is not taking commands)."""
 
@@ -302,6 +307,13 @@ class LoopHost:
             raise ValueError("limits must be a PatientLimits")
         samples = sample_plan(cmd.sequence, self.dt_s)
         validate_plan(cmd.sequence, cmd.limits, samples, self.device_range)
+        weights = None if cmd.cmac_weights is None else np.array(cmd.cmac_weights, dtype=float)
+        if weights is not None and self.controller_factory is not None:
+            # here, not in the loop thread: weights that do not fit would fail the install there
+            try:
+                self.controller_factory(cmd.controller_params).reset(weights)
+            except ValueError as exc:
+                raise WeightsDoNotFit(f"cmac_weights: {exc}") from None
         return PreparedPlan(
             token=next(self._tokens),
             run_id=cmd.run_id,
@@ -309,7 +321,7 @@ class LoopHost:
             limits=cmd.limits,
             samples=samples,
             controller_params=cmd.controller_params,
-            cmac_weights=None if cmd.cmac_weights is None else np.array(cmd.cmac_weights, dtype=float),
+            cmac_weights=weights,
         )
 
     def _post(self, op: int, a0: int = 0) -> None:

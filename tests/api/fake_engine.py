@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from backend.engine.commands import LoadPlan, Start, Stop
+from backend.engine.host import WeightsDoNotFit
 from backend.engine.types import Alarm, FaultRecord, SessionOutcome, TelemetryChunk
 
 
@@ -65,6 +66,7 @@ class FakeEngine:
         self.state, self.run_id, self.plan, self.t = "idle", None, None, 0.0
         self.rate_hz = rate_hz
         self.refuse_next = False
+        self.weights_shape: tuple[int, ...] | None = None  # set: LoadPlan's weights must have this shape
         self.live = FakeLive()
 
     def add_session_listener(self, fn: Any) -> None:
@@ -82,6 +84,12 @@ class FakeEngine:
         if self.refuse_next:
             self.refuse_next = False
             raise ValueError("arm not ready")
+        shape = (
+            None if not isinstance(cmd, LoadPlan) or cmd.cmac_weights is None else np.shape(cmd.cmac_weights)
+        )
+        if shape is not None and self.weights_shape is not None and shape != self.weights_shape:
+            # as the real engine's prepare() refuses weights its controller cannot take
+            raise WeightsDoNotFit(f"cmac_weights: shape {shape}, expected {self.weights_shape}")
         self.commands.append(cmd)
         self.live.publish({"command": type(cmd).__name__})
         if isinstance(cmd, LoadPlan):

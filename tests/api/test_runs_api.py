@@ -78,6 +78,42 @@ def test_completed_run_stores_telemetry_metrics_and_outcome(eapi: Api, engine: F
     assert np.array_equal(engine.commands[-2].cmac_weights, np.arange(6.0))
 
 
+def _next_session(eapi: Api, p: dict, plan: dict, day: int) -> int:
+    body = {
+        "patient_id": p["id"],
+        "plan_id": plan["id"],
+        "station": "st-1",
+        "starts_at": f"2026-03-{day:02d}T09:00:00Z",
+    }
+    return int(eapi.as_("alice", "POST", "/api/schedule", json=body).json()["id"])
+
+
+@pytest.mark.parametrize("stored", ["another grid", "unreadable"])
+def test_stored_weights_that_cannot_seed_the_controller_start_the_run_without_them(
+    eapi: Api, engine: FakeEngine, stored: str
+) -> None:
+    """Weights learned before a controller change (another CMAC grid), or bytes that are no saved array:
+    the session starts without learned feedforward (not refused, no 500), and the audit log says why."""
+    p, plan, sid = new_scheduled(eapi)
+    first = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
+    engine.play()
+    engine.finish("completed")  # stores the fake's weights, shape (6,)
+    _flush(eapi)
+    if stored == "another grid":
+        engine.weights_shape = (2, 169)
+    else:
+        with eapi.db.transaction() as s:
+            s.get(SessionRun, first).cmac_weights = b"\x93NUMPY garbage"
+    r = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": _next_session(eapi, p, plan, 3)})
+    assert r.status_code == 201, r.text
+    load = [c for c in engine.commands if isinstance(c, LoadPlan)][-1]
+    assert load.run_id == str(r.json()["id"]) and load.cmac_weights is None
+    assert isinstance(engine.commands[-1], Start)
+    with eapi.db.read_session() as s:
+        why = s.scalars(select(AuditLog.new).where(AuditLog.action == "run.cmac_weights_not_used")).one()
+    assert ("shape" if stored == "another grid" else "not a saved array") in why["reason"]
+
+
 def test_telemetry_csv_download(eapi: Api, engine: FakeEngine) -> None:
     _, _, sid = new_scheduled(eapi)
     run_id = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]

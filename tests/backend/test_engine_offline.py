@@ -40,6 +40,18 @@ def test_offline_runs_are_deterministic_and_weights_carry_over():
     assert not np.array_equal(c.outcome.cmac_weights, a.outcome.cmac_weights)
 
 
+def test_weights_that_do_not_fit_the_controller_are_refused_when_the_plan_is_loaded():
+    """Refused by submit(LoadPlan) with the shapes named; until the seventh session they reached the loop
+    thread, whose install failed, and the run never started."""
+    from backend.engine.host import WeightsDoNotFit
+
+    with pytest.raises(WeightsDoNotFit, match=r"shape \(2, 100\), expected \(2, \d+\)"):
+        run_plan_offline("r", PLAN, LIMITS, cmac_weights=np.zeros((2, 100)))
+    with pytest.raises(WeightsDoNotFit, match="non-finite"):
+        w = run_plan_offline("r", PLAN, LIMITS).outcome.cmac_weights
+        run_plan_offline("r", PLAN, LIMITS, cmac_weights=np.where(w == w, np.nan, w))
+
+
 def test_compiled_and_python_drivers_run_the_same_period_code():
     fast = run_plan_offline("r", PLAN, LIMITS, compiled=True)
     slow = run_plan_offline("r", PLAN, LIMITS, compiled=False)
