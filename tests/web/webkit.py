@@ -57,6 +57,8 @@ BROWSER_TIMEZONE_ID = "UTC" if BROWSER_UTC_OFFSET_H == 0 else f"Etc/GMT{-BROWSER
 def local_now() -> dt.datetime:
     """Now, in the browser's time zone."""
     return dt.datetime.now(LOCAL_TZ)
+
+
 REPO = Path(__file__).resolve().parents[2]
 ARTIFACTS = Path(os.environ.get("REHAB_ARTIFACTS", REPO / "artifacts"))
 
