@@ -193,8 +193,10 @@ def theta_from_biceps(x1_m: float, e: ElbowParams) -> float:
     E_A,
     E_B,
     E_ALPHA0,
-) = range(19)
-ELBOW_PACKED_LEN = 19
+    E_SG,
+    E_CG,
+) = range(21)
+ELBOW_PACKED_LEN = 21
 
 
 def pack_elbow(e: ElbowParams) -> np.ndarray:
@@ -212,4 +214,7 @@ def pack_elbow(e: ElbowParams) -> np.ndarray:
     v[E_G] = e.gravity_mps2
     v[E_A], v[E_B] = math.hypot(e.d1_m, e.d5_m), math.hypot(e.d2_m, e.d6_m)
     v[E_ALPHA0] = math.pi - math.atan(e.d1_m / e.d5_m) - math.atan(e.d2_m / e.d6_m)
+    # gravity's sin(θ + β) = sin(γ - α) with γ = α0 + β and α = α0 - θ (eq. 5's angle): the simulated
+    # arm takes it from the kinematics' sin α and cos α, two products instead of a third libm call a substep
+    v[E_SG], v[E_CG] = math.sin(v[E_ALPHA0] + v[E_BETA]), math.cos(v[E_ALPHA0] + v[E_BETA])
     return v

@@ -29,14 +29,15 @@ from control_core.elbow import (
     E_A,
     E_ALPHA0,
     E_B,
-    E_BETA,
     E_C,
+    E_CG,
     E_D3,
     E_G,
     E_J,
     E_L10,
     E_LOG,
     E_MS,
+    E_SG,
     E_THMAX,
     E_THMIN,
     E_X10,
@@ -81,7 +82,7 @@ from control_core.sensors import (
     S_RATE,
     SENSOR_PACKED_LEN,
     SensorParams,
-    normal_k,
+    normal_pair_k,
     pack_sensors,
 )
 from control_core.valves import (
@@ -202,13 +203,22 @@ def kinematics_k(th: float, ev: np.ndarray) -> tuple[float, float, float, float]
 @inline_kernel
 def kinematics_o(th: float, v: np.ndarray, o: int) -> tuple[float, float, float, float]:
     """:func:`kinematics_k` with the packed elbow at ``v[o:]`` (no view: see ``inline_kernel``)."""
+    x1, x2, m1, m2, _ = kinematics_sc_o(th, v, o)
+    return x1, x2, m1, m2
+
+
+@inline_kernel
+def kinematics_sc_o(th: float, v: np.ndarray, o: int) -> tuple[float, float, float, float, float]:
+    """:func:`kinematics_o` and the sine of gravity's angle, sin(θ + β), from the same sin α, cos α."""
     a = v[o + E_A]
     b = v[o + E_B]
     al = v[o + E_ALPHA0] - th
-    l1 = math.sqrt(a * a + b * b - 2.0 * a * b * math.cos(al))
+    ca = math.cos(al)
+    sa = math.sin(al)
+    l1 = math.sqrt(a * a + b * b - 2.0 * a * b * ca)
     x1 = v[o + E_X10] + v[o + E_L10] - l1
     x2 = v[o + E_X20] - v[o + E_D3] * th
-    return x1, x2, a * b * math.sin(al) / l1, -v[o + E_D3]
+    return x1, x2, a * b * sa / l1, -v[o + E_D3], v[o + E_SG] * ca - v[o + E_CG] * sa
 
 
 @kernel
@@ -252,7 +262,7 @@ def patient_torque_o(th: float, om: float, target: float, a: np.ndarray, o: int)
     excess = abs(om) - a[o + PT_WTH]
     if excess > 0.0:
         tau -= a[o + PT_B] * excess * (1.0 if om > 0.0 else -1.0)
-    if not math.isnan(target):
+    if not math.isnan(target) and a[o + PT_VOL] != 0.0:  # no effort (the default patient): no tanh
         tau += a[o + PT_VOL] * math.tanh((target - th) / a[o + PT_VSCALE])
     return tau
 
@@ -264,13 +274,13 @@ def _substep_o(
     """One substep in place; parameters and factor cache read from ``pp`` by offset (no views)."""
     th = s[S_TH]
     om = s[S_OM]
-    x1, x2, m1, m2 = kinematics_o(th, pp, PO_ELBOW)
+    x1, x2, m1, m2, s_grav = kinematics_sc_o(th, pp, PO_ELBOW)
     t1 = tension_o(x1, s[S_P1], s, S_XH1, pp, PO_BIC)
     t2 = tension_o(x2, s[S_P2], s, S_XH2, pp, PO_TRI)
     weight = (pp[PO_ELBOW + E_MS] * pp[PO_ELBOW + E_LOG] + pp[PO_PAT + PT_M] * pp[PO_PAT + PT_COM]) * pp[
         PO_ELBOW + E_G
     ]
-    tau = t1 * m1 + t2 * m2 - weight * math.sin(th + pp[PO_ELBOW + E_BETA]) - pp[PO_ELBOW + E_C] * om
+    tau = t1 * m1 + t2 * m2 - weight * s_grav - pp[PO_ELBOW + E_C] * om
     tau += patient_torque_o(th, om, target, pp, PO_PAT) + tau_ext
     j = pp[PO_ELBOW + E_J] + pp[PO_PAT + PT_J] + pp[PO_BIC + P_M] * m1 * m1 + pp[PO_TRI + P_M] * m2 * m2
     fric = pp[PO_BIC + P_ZETA] * abs(m1) + pp[PO_TRI + P_ZETA] * abs(m2)
@@ -327,7 +337,9 @@ def plant_step_kernel(
 def record_history_k(s: np.ndarray, hist: np.ndarray, head: int, pp: np.ndarray) -> int:
     """Store the true (t, θ, x1, x2) after a step in the ring; returns the new head index."""
     x1, x2, _, _ = kinematics_o(s[S_TH], pp, PO_ELBOW)
-    head = (head + 1) % hist.shape[0]
+    head += 1  # a ring: a compare, not an integer division (% by a run-time length) every period
+    if head == hist.shape[0]:
+        head = 0
     hist[head, H_T] = s[S_T]
     hist[head, H_TH] = s[S_TH]
     hist[head, H_X1] = x1
@@ -352,8 +364,9 @@ def measure_kernel(
     t = s[S_T]
     k = math.floor(t * pp[so + S_RATE] + 1e-9)
     kp = math.floor(t * pp[so + S_PRATE] + 1e-9)
-    out[3] = s[S_P1] + pp[so + S_NP] * normal_k(seed + 1, 2 * kp)
-    out[4] = s[S_P2] + pp[so + S_NP] * normal_k(seed + 1, 2 * kp + 1)
+    n1, n2 = normal_pair_k(seed + 1, kp)
+    out[3] = s[S_P1] + pp[so + S_NP] * n1
+    out[4] = s[S_P2] + pp[so + S_NP] * n2
     if out[6] == 1.0 and out[5] == k:
         return
     tq = k / pp[so + S_RATE] - pp[so + S_LAT]
@@ -362,17 +375,19 @@ def measure_kernel(
     i = head
     j = 0
     while j < count - 1 and hist[i, H_T] > tq:
-        i = (i - 1) % n
+        i = i - 1 if i > 0 else n - 1
         j += 1
-    nxt = (i + 1) % n
+    nxt = i + 1 if i < n - 1 else 0
     if hist[i, H_T] <= tq and j > 0 and hist[nxt, H_T] > hist[i, H_T]:
         w = (tq - hist[i, H_T]) / (hist[nxt, H_T] - hist[i, H_T])
     else:
         w = 0.0
+    z0, z1 = normal_pair_k(seed, 2 * k)  # θ and x1; x2 takes one of the next pair's
+    z2, _ = normal_pair_k(seed, 2 * k + 1)
     for c in range(3):
         val = hist[i, 1 + c] + w * (hist[nxt, 1 + c] - hist[i, 1 + c])
         sigma = pp[so + S_NTH] if c == 0 else pp[so + S_NX]
-        out[c] = val + sigma * normal_k(seed, 8 * k + c)
+        out[c] = val + sigma * (z0 if c == 0 else (z1 if c == 1 else z2))
     out[5] = k
     out[6] = 1.0
 

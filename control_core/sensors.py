@@ -79,9 +79,12 @@ def _splitmix64(z: np.uint64) -> np.uint64:
 
 
 @wrapping_kernel
-def normal_k(seed: int, counter: int) -> float:
-    """A standard normal deviate that depends only on (seed, counter) (Box-Muller on splitmix64)."""
+def normal_pair_k(seed: int, counter: int) -> tuple[float, float]:
+    """Two independent standard normal deviates that depend only on (seed, counter): both halves of one
+    Box-Muller transform on splitmix64 (one log and one square root for two deviates)."""
     base = np.uint64(seed) * np.uint64(0x100000001B3) + np.uint64(counter) * np.uint64(2)
     u1 = (float(_splitmix64(base) >> np.uint64(11)) + 0.5) / 9007199254740992.0
     u2 = (float(_splitmix64(base + np.uint64(1)) >> np.uint64(11)) + 0.5) / 9007199254740992.0
-    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+    radius = math.sqrt(-2.0 * math.log(u1))
+    angle = 2.0 * math.pi * u2
+    return radius * math.cos(angle), radius * math.sin(angle)

@@ -1,6 +1,7 @@
 """Tuning the arm's CMAC + PID against issue 2's accuracy targets (how ``ARM_CMAC``/``ARM_PID`` were found).
 
-:func:`evaluate` runs the target studies for one setting (≈ 0.6 s of compute) and returns their figures;
+:func:`evaluate` runs the target studies for one setting (≈ 2 s of compute: fig. 15 on six noise seeds, 1,000
+cycles at 2 Hz) and returns their figures;
 :func:`violation` sums how far each figure misses its target, relative to the target (0: all met);
 :func:`search` samples settings log-uniformly over :data:`SPACE`, or around a start setting, on several
 processes. ``rehab tune`` is the command line. docs/results.md ("Tuning") has the run that chose the
@@ -21,7 +22,7 @@ from control_core import metrics as M
 from control_core import studies as S
 from control_core import trajectories as T
 from control_core.controllers import ControllerParams
-from control_core.controllers.joint import ARM_CMAC, ARM_PID, default_cmac
+from control_core.controllers.joint import ARM_CMAC, ARM_CMAC_R, ARM_PID, default_cmac
 from control_core.errors import check_int, check_range
 from control_core.plant import PlantParams, rest_angle_deg
 from control_core.simulate import simulate_session
@@ -30,7 +31,7 @@ from control_core.simulate import simulate_session
 SPACE: dict[str, tuple[float, float, bool]] = {
     "cmac_eta": (1e-5, 8e-5, True),
     "cmac_r": (10, 32, False),
-    "cmac_sigma_scale": (0.6, 1.0, False),
+    "cmac_sigma_scale": (0.6, 0.83, False),  # above 0.833 q a lookup visits 7×7 fields, not 5×5 (window_of)
     "cmac_preview_s": (0.0, 0.035, False),
     "cmac_kp_eps": (100.0, 2000.0, True),
     "cmac_kd_eps": (5.0, 120.0, True),
@@ -41,7 +42,7 @@ SPACE: dict[str, tuple[float, float, bool]] = {
 }
 DEFAULTS: dict[str, float] = {
     **{f"cmac_{k}": v for k, v in ARM_CMAC.items()},
-    "cmac_r": 12,
+    "cmac_r": ARM_CMAC_R,
     **{f"pid_{k}": v for k, v in ARM_PID.items()},
     "filter_hz": ControllerParams().filter_hz,
 }
@@ -55,6 +56,7 @@ TARGETS: dict[str, tuple[float, str]] = {
     "trapezoid_lag_ms": (20.0, "max"),
     "fig15_peak_deg": (1.0, "max"),
     "fig15_recovery_s": (0.5, "max"),
+    "sine_2hz_last_100_of_1000_cycles_rmse_deg": (1.0, "max"),  # no divergence (the 2 Hz one drifts)
 }
 
 
@@ -92,6 +94,9 @@ def evaluate(setting: Mapping[str, float]) -> dict[str, float]:
         )
         err = S.run_arm(seq, None, ctrl).error_deg[-int(round(5 / f_hz / S.DT)) :]
         fig[f"sine_{f_hz:g}hz_rmse_deg"] = float(np.sqrt(np.mean(err**2)))
+    seq = T.Sequence((T.Sinusoid(25.0, 10.0, 2.0, cycles=1000, speed_limit_deg_s=600.0),), start_deg=2.5)
+    last = _cycle_rmse(simulate_session(S.sampled_ref(seq), controller=ctrl).error_deg, 2.0)[-100:]
+    fig["sine_2hz_last_100_of_1000_cycles_rmse_deg"] = max(last)
     r = S.run_arm(T.paper_trajectories()["fig17a_trapezoid"], None, ctrl, passes=2)
     w = slice(S.RUN_IN_PERIODS, None)
     t, ref, th = r["t_s"][w], r["theta_d_deg"][w], r["theta_deg"][w]
@@ -99,15 +104,27 @@ def evaluate(setting: Mapping[str, float]) -> dict[str, float]:
     fig["trapezoid_overshoot_max_deg"] = float(over.max()) if over.size else math.inf
     fig["trapezoid_overshoot_median_deg"] = float(np.median(over)) if over.size else math.inf
     fig["trapezoid_lag_ms"] = 1000.0 * M.lag_s(t, ref, th)
-    seq15 = T.Sequence(S.fig15_sequence().blocks, start_deg=rest_angle_deg(PlantParams()))
+    recs = [fig15_disturbance(ctrl, seed) for seed in FIG15_SEEDS]
+    fig["fig15_peak_deg"] = max(r["disturbance_peak_error_deg"] for r in recs)
+    fig["fig15_recovery_s"] = max(r["recovery_s"] for r in recs)
+    return fig
+
+
+# The fig. 15 disturbance deviates from the undisturbed run by about the 0.2° band of its recovery
+# target, so whether it leaves the band depends on the sensor noise; the worst of several noise seeds
+# counts (docs/results.md "Tuning").
+FIG15_SEEDS = (0, 1, 2, 3, 4, 5)
+
+
+def fig15_disturbance(ctrl: ControllerParams, seed: int) -> dict[str, float]:
+    """Peak deviation and recovery of fig. 15's input disturbance with the sensor noise of ``seed``."""
+    plant = replace(PlantParams(), seed=seed)
+    seq15 = T.Sequence(S.fig15_sequence().blocks, start_deg=rest_angle_deg(plant))
     n = S.sampled_ref(seq15).shape[0]
     tau = np.where(np.arange(n) * S.DT >= S.DISTURBANCE_AT_S, S.DISTURBANCE_NM, 0.0)
-    rec = S.disturbance_recovery(
-        S.run_arm(seq15, None, ctrl, tau_ext=tau), S.run_arm(seq15, None, ctrl), S.DISTURBANCE_AT_S
+    return S.disturbance_recovery(
+        S.run_arm(seq15, plant, ctrl, tau_ext=tau), S.run_arm(seq15, plant, ctrl), S.DISTURBANCE_AT_S
     )
-    fig["fig15_peak_deg"] = rec["disturbance_peak_error_deg"]
-    fig["fig15_recovery_s"] = rec["recovery_s"]
-    return fig
 
 
 def violation(fig: Mapping[str, float]) -> float:

@@ -3,7 +3,7 @@
     rehab tune [--samples N] [--seed S] [--around FILE|default] [--spread F] [--workers W] [--out FILE]
     rehab tune --check [--around FILE|default]
 
-Each trial runs the target studies (≈ 0.6 s); the best settings are printed with their figures and all
+Each trial runs the target studies (≈ 2 s); the best settings are printed with their figures and all
 trials are written to ``--out`` (JSON). ``--check`` evaluates one setting and the sensitivity of each of
 its values to ±15 %. See control_core/tuning.py and docs/results.md ("Tuning").
 """

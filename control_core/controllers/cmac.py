@@ -7,9 +7,10 @@ The feature map (eqs. 29-32) is kept apart from the weights and the learning rul
 - G_j(s) = exp(-Σ_i (s_i - μ_ij)²/σ_i²) (eq. 31), φ = [G_1 … G_nr] with n_r = n_1 n_2 (eq. 32);
 - u_c = wᵀφ (eq. 33); w ← w + η ε f_a(x) φ (eq. 39), ε = ë + k_d ė + k_p e (eq. 34).
 
-Truly local: only the fields within ``WINDOW`` centres of the input in each dimension are evaluated
-(the rest are below 1e-6 of the peak for σ_scale ≤ 1), which is the CMAC's point and what makes a step
-cost O(window²) rather than O(n_r). ``phi_dense`` is the plain reference. Two robustness guards
+Truly local: only the fields within a window of the input's nearest centre are evaluated, the window
+chosen from σ so that every field left out is below exp(-3²) ≈ 1.2e-4 of its peak (:func:`window_of`:
+±2 centres at the arm's σ = 0.8 q, ±3 at σ = q). That is the CMAC's point and what makes a step cost
+O(window²) rather than O(n_r). ``phi_dense`` is the plain reference the lookups are tested against. Two robustness guards
 (documented in docs/model.md): a dead zone on |ε| (no learning from noise) and weight bounds ±w_max
 (projection), standard in adaptive control to rule out parameter drift.
 """
@@ -24,9 +25,15 @@ import numpy as np
 from control_core._jit import inline_kernel, kernel
 from control_core.errors import check_int, check_range
 
-WINDOW = (
-    3  # centres each side of the nearest one: beyond, a field is below exp(-3.5²) ≈ 5e-6 of its peak at σ = q
-)
+# A field is active when it can exceed exp(-TRUNCATION_SIGMAS²) ≈ 1.2e-4 of its peak: the window holds the
+# centres within window_of(σ) of the nearest one (a dropped centre is at least window + ½ cells away).
+TRUNCATION_SIGMAS = 3.0
+WINDOW = 3  # the widest window, at the largest σ allowed (σ = q: dropped fields below exp(-3.5²) ≈ 5e-6)
+
+
+def window_of(sigma_scale: float) -> int:
+    """Centres each side of the nearest one that a lookup visits at σ = sigma_scale · q."""
+    return max(0, min(WINDOW, math.ceil(TRUNCATION_SIGMAS * sigma_scale - 0.5)))
 
 
 @dataclass(frozen=True)
@@ -86,7 +93,8 @@ class CMACConfig:
 
     def packed(self) -> np.ndarray:
         """[s0_min, q0, n0, s1_min, q1, n1, sigma_scale, eta, kp_eps, kd_eps, deadzone, w_max, acc_weight,
-        preview_s, eps_filter_hz, exp(-2/σ²)]."""
+        preview_s, eps_filter_hz, exp(-2/σ²), window, 1/q0, 1/q1, 1/σ²] (the last three so that a lookup
+        multiplies instead of dividing)."""
         q0 = (self.s_max[0] - self.s_min[0]) / self.r[0]
         q1 = (self.s_max[1] - self.s_min[1]) / self.r[1]
         return np.array(
@@ -107,14 +115,37 @@ class CMACConfig:
                 self.preview_s,
                 self.eps_filter_hz,
                 math.exp(-2.0 / (self.sigma_scale * self.sigma_scale)),  # the recurrence's step, once
+                window_of(self.sigma_scale),
+                1.0 / q0,
+                1.0 / q1,
+                1.0 / (self.sigma_scale * self.sigma_scale),
             ]
         )
 
 
-C_S0, C_Q0, C_N0, C_S1, C_Q1, C_N1, C_SIG, C_ETA, C_KP, C_KD, C_DZ, C_WMAX, C_ACC, C_PREV, C_EPSF, C_DD = (
-    range(16)
-)
-CMAC_PACKED_LEN = 16
+(
+    C_S0,
+    C_Q0,
+    C_N0,
+    C_S1,
+    C_Q1,
+    C_N1,
+    C_SIG,
+    C_ETA,
+    C_KP,
+    C_KD,
+    C_DZ,
+    C_WMAX,
+    C_ACC,
+    C_PREV,
+    C_EPSF,
+    C_DD,
+    C_W,
+    C_IQ0,
+    C_IQ1,
+    C_INV,
+) = range(20)
+CMAC_PACKED_LEN = 20
 WINDOW_CELLS = (2 * WINDOW + 1) ** 2
 # Scratch of a stored lookup (the CMAC class): the active fields, then the separable column factors.
 ACTIVE_MAX = WINDOW_CELLS + 2 * WINDOW + 1
@@ -140,34 +171,35 @@ def cmac_window_o(
 ) -> tuple[int, int, int, int, int, float, float, float]:
     """The window of active fields at s: writes the column factors to ``cols[0:b1-b0]`` and returns
     (n1, a0, a1, b0, b1, first row factor, its ratio, the ratio's step): the rows a0..a1-1 and
-    columns b0..b1-1 of the fields within ``WINDOW`` centres."""
+    columns b0..b1-1 of the fields within the config's window (:func:`window_of`) of the nearest."""
     n0 = int(c[co + C_N0])
     n1 = int(c[co + C_N1])
-    u0 = (s0 - c[co + C_S0]) / c[co + C_Q0]
-    u1 = (s1 - c[co + C_S1]) / c[co + C_Q1]
+    u0 = (s0 - c[co + C_S0]) * c[co + C_IQ0]
+    u1 = (s1 - c[co + C_S1]) * c[co + C_IQ1]
     dd = c[co + C_DD]  # exp(-2 inv), packed once
     if not (abs(u0) < 1e15 and abs(u1) < 1e15):  # NaN, ±inf or absurd: no field is active (compiled,
         return n1, 0, 0, 0, 0, 0.0, 0.0, dd  # int() of such a number is undefined; in Python it raises)
     c0 = int(math.floor(u0 + 0.5))
     c1 = int(math.floor(u1 + 0.5))
-    sig = c[co + C_SIG]
-    inv = 1.0 / (sig * sig)
-    b0 = max(0, c1 - WINDOW)
-    b1 = min(n1, c1 + WINDOW + 1)
+    inv = c[co + C_INV]
+    win = int(c[co + C_W])
+    b0 = max(0, c1 - win)
+    b1 = min(n1, c1 + win + 1)
     # Separable, and along each axis the Gaussians at consecutive centres follow a recurrence:
-    # exp(-(d-m)²/σ²) = exp(-d²/σ²) · Π ratios with ratio_m = exp((2d - 2m + 1)/σ²): two exps an axis.
-    d = u1 - b0
-    gv = math.exp(-d * d * inv)
-    r = math.exp((2.0 * d - 1.0) * inv)
+    # exp(-(d-m)²/σ²) = exp(-d²/σ²) · Π ratios with ratio_m = exp((2d - 2m + 1)/σ²). The two axes' first
+    # factors share one exp (their product is all a field needs): three exps a lookup.
+    d1 = u1 - b0
+    r = math.exp((2.0 * d1 - 1.0) * inv)
+    gv = 1.0
     for b in range(b1 - b0):
         cols[b] = gv
         gv *= r
         r *= dd
-    a0 = max(0, c0 - WINDOW)
-    d = u0 - a0
-    ga = math.exp(-d * d * inv)
-    r = math.exp((2.0 * d - 1.0) * inv)
-    return n1, a0, min(n0, c0 + WINDOW + 1), b0, b1, ga, r, dd
+    a0 = max(0, c0 - win)
+    d0 = u0 - a0
+    ga = math.exp(-(d0 * d0 + d1 * d1) * inv)
+    r = math.exp((2.0 * d0 - 1.0) * inv)
+    return n1, a0, min(n0, c0 + win + 1), b0, b1, ga, r, dd
 
 
 @kernel
@@ -186,21 +218,52 @@ def cmac_active_k(s0: float, s1: float, cv: np.ndarray, idx: np.ndarray, g: np.n
     return k
 
 
-# --- fused lookups for the control step: the fields are used as they are computed, none stored ------------
+# --- the lookups of the control step (and of the CMAC class): each field is used as it is computed ---------
+
+
+@inline_kernel
+def _row_sum(wr: np.ndarray, cols: np.ndarray, nb: int) -> float:
+    """Σ_{b<nb} wr[b]·cols[b], in order. An interior window's row (5 or 7 columns) gets a loop of
+    constant length, which the compiler unrolls (a loop of unknown length ran its remainder code, one
+    field at a time: ~20 % of a lookup)."""
+    row = 0.0
+    if nb == 5:
+        for b in range(5):
+            row += wr[b] * cols[b]
+    elif nb == 7:
+        for b in range(7):
+            row += wr[b] * cols[b]
+    else:
+        for b in range(nb):
+            row += wr[b] * cols[b]
+    return row
+
+
+@inline_kernel
+def _row_learn(wr: np.ndarray, cols: np.ndarray, nb: int, step: float, wmax: float) -> None:
+    """wr[b] += step·cols[b] within ±wmax for b < nb (constant-length loops as in :func:`_row_sum`)."""
+    if nb == 5:
+        for b in range(5):
+            wr[b] = min(max(wr[b] + step * cols[b], -wmax), wmax)
+    elif nb == 7:
+        for b in range(7):
+            wr[b] = min(max(wr[b] + step * cols[b], -wmax), wmax)
+    else:
+        for b in range(nb):
+            wr[b] = min(max(wr[b] + step * cols[b], -wmax), wmax)
 
 
 @inline_kernel
 def cmac_output_at_o(s0: float, s1: float, c: np.ndarray, co: int, w: np.ndarray, cols: np.ndarray) -> float:
-    """u_c = wᵀφ(s) (eq. 33) with φ computed on the fly: the same products in the same order as
-    :func:`cmac_active_k` then :func:`cmac_predict_k`, so the same number, without storing the fields."""
+    """u_c = wᵀφ(s) (eq. 33) over the window, with φ computed where it is used (nothing stored)."""
     n1, a0, a1, b0, b1, ga, r, dd = cmac_window_o(s0, s1, c, co, cols)
     u = 0.0
     nb = b1 - b0
     for a in range(a0, a1):
-        wr = w[a * n1 + b0 :]  # a row's view, so that the inner index is a range's (no wrap-around test)
-        for b in range(nb):
-            gk = ga * cols[b]
-            u += wr[b] * gk
+        # φ is separable: a row's sum of w·column factor, times the row's factor. Each row is its own
+        # chain of additions, so the processor overlaps the rows instead of waiting on one long chain.
+        # A row's view keeps the inner index a range's (no wrap-around test).
+        u += ga * _row_sum(w[a * n1 + b0 :], cols, nb)
         ga *= r
         r *= dd
     return u
@@ -210,8 +273,7 @@ def cmac_output_at_o(s0: float, s1: float, c: np.ndarray, co: int, w: np.ndarray
 def cmac_learn_at_o(
     s0: float, s1: float, c: np.ndarray, co: int, w: np.ndarray, cols: np.ndarray, eps: float, fa: float
 ) -> None:
-    """The delta rule (eq. 39) at s with φ computed on the fly: :func:`cmac_update_k` after
-    :func:`cmac_active_k`, the same numbers without storing the fields."""
+    """The delta rule (eq. 39) at s, with the dead zone and the weight bound, φ computed on the fly."""
     if abs(eps) <= c[co + C_DZ]:
         return
     step = c[co + C_ETA] * eps * fa
@@ -219,37 +281,9 @@ def cmac_learn_at_o(
     n1, a0, a1, b0, b1, ga, r, dd = cmac_window_o(s0, s1, c, co, cols)
     nb = b1 - b0
     for a in range(a0, a1):
-        wr = w[a * n1 + b0 :]
-        for b in range(nb):
-            gk = ga * cols[b]
-            v = wr[b] + step * gk
-            wr[b] = min(max(v, -wmax), wmax)
+        _row_learn(w[a * n1 + b0 :], cols, nb, step * ga, wmax)
         ga *= r
         r *= dd
-
-
-@kernel
-def cmac_predict_k(w: np.ndarray, idx: np.ndarray, g: np.ndarray, k: int) -> float:
-    """wᵀφ (eq. 33) over a stored lookup's ``k`` active fields."""
-    u = 0.0
-    for i in range(k):
-        u += w[idx[i]] * g[i]
-    return u
-
-
-@kernel
-def cmac_update_k(
-    w: np.ndarray, idx: np.ndarray, g: np.ndarray, k: int, eps: float, fa: float, cv: np.ndarray
-) -> None:
-    """Delta rule of eq. 39 on the active fields, with the dead zone and the weight bound."""
-    if abs(eps) <= cv[C_DZ]:
-        return
-    step = cv[C_ETA] * eps * fa
-    wmax = cv[C_WMAX]
-    for i in range(k):
-        j = idx[i]
-        v = w[j] + step * g[i]
-        w[j] = min(max(v, -wmax), wmax)
 
 
 class CMAC:
@@ -269,6 +303,7 @@ class CMAC:
         self.w = np.zeros(cfg.n_r) if weights is None else self._checked(weights)
         self._idx = np.zeros(ACTIVE_MAX, dtype=np.int64)
         self._g = np.zeros(ACTIVE_MAX)
+        self._cols = np.zeros(COLS_MAX)
 
     def _checked(self, w: np.ndarray) -> np.ndarray:
         w = np.asarray(w, dtype=float)
@@ -286,9 +321,7 @@ class CMAC:
         return out
 
     def predict(self, s: tuple[float, float]) -> float:
-        k = cmac_active_k(s[0], s[1], self._cv, self._idx, self._g)
-        return float(cmac_predict_k(self.w, self._idx, self._g, k))
+        return float(cmac_output_at_o(s[0], s[1], self._cv, 0, self.w, self._cols))
 
     def update(self, s: tuple[float, float], eps: float, fa: float) -> None:
-        k = cmac_active_k(s[0], s[1], self._cv, self._idx, self._g)
-        cmac_update_k(self.w, self._idx, self._g, k, eps, fa, self._cv)
+        cmac_learn_at_o(s[0], s[1], self._cv, 0, self.w, self._cols, eps, fa)

@@ -66,23 +66,25 @@ CMAC_INPUTS = ("reference", "paper")
 
 
 # The arm's CMAC and PID settings, from a random search with local refinement over the issue's accuracy
-# targets (control_core.tuning; docs/results.md "Tuning"). Every target is met here; ±15 % on one setting
-# keeps most of them, but can lift the trapezoid's worst overshoot to 1.1° and the fig. 15 recovery to 0.8 s.
+# targets (control_core.tuning; docs/results.md "Tuning"). Every target is met here, fig. 15 for each of six
+# noise seeds; the margins are thin (5 % on fig. 15's band, 9 % on the 10-cycle ratio), and ±15 % on most
+# single settings misses one of those two.
 ARM_CMAC: dict[str, float] = {
-    "eta": 5e-5,
-    "sigma_scale": 0.8,
-    "kp_eps": 150.0,
-    "kd_eps": 8.5,
-    "preview_s": 0.015,
+    "eta": 3.6e-5,
+    "sigma_scale": 0.82,
+    "kp_eps": 183.0,
+    "kd_eps": 11.6,
+    "preview_s": 0.0153,
 }
-ARM_PID = {"kp": 200.0, "ki": 800.0, "kd": 19.0}
+ARM_PID = {"kp": 258.0, "ki": 1060.0, "kd": 20.5}
+ARM_CMAC_R = 14  # intervals per input: 15 × 15 weights per muscle
 
 
 def default_cmac(
     elbow: ElbowParams,
     muscle: int,
     inputs: str = "reference",
-    r: int = 12,
+    r: int = ARM_CMAC_R,
     margin: float = 0.15,
     speed_deg_s: float = 450.0,
     **kw: Any,
@@ -126,7 +128,7 @@ class ControllerParams:
     cmac2: CMACConfig | None = None
     base_bar: tuple[float, float] = (2.0, 2.0)
     p_max_bar: float = 6.0
-    filter_hz: float = 80.0
+    filter_hz: float = 83.0
     speed_limit_deg_s: float = 0.0
     cascade_gain_per_s: float = 20.0
     accel_limit_deg_s2: float = 2000.0

@@ -79,23 +79,47 @@ def test_cmac_local_phi_equals_dense_reference() -> None:
         np.testing.assert_allclose(c.phi(s), phi_dense(s, cfg), atol=1e-5)  # window truncation < 5e-6
 
 
-def test_cmac_fused_lookups_give_the_stored_lookups_numbers_exactly() -> None:
-    """The control step's lookups compute the fields where they use them (cmac_output_at_o,
-    cmac_learn_at_o); the same products in the same order as a stored lookup, so bit-identical."""
-    from control_core.controllers.cmac import COLS_MAX, cmac_learn_at_o, cmac_output_at_o
+def test_cmac_lookups_equal_the_dense_reference_within_the_window_truncation() -> None:
+    """The control step's lookups (cmac_output_at_o, cmac_learn_at_o: windowed, separable, row sums)
+    against eqs. 33 and 39 over all n_r fields (phi_dense), inside, at and beyond the input ranges, with
+    the weight bound acting. What the window leaves out is below exp(-3²) of a field's peak."""
+    from control_core.controllers.cmac import COLS_MAX, TRUNCATION_SIGMAS, cmac_learn_at_o, cmac_output_at_o
 
-    cfg = CMACConfig(s_min=(0.0, -1.0), s_max=(0.05, 1.0), r=(24, 16), eta=0.3, w_max=0.5, deadzone=0.01)
-    rng = np.random.default_rng(7)
-    stored = CMAC(cfg, weights=rng.uniform(-0.6, 0.6, cfg.n_r))  # some beyond ±w_max: the clamp acts
-    fused_w = stored.w.copy()
-    cv, cols = cfg.packed(), np.zeros(COLS_MAX)
-    for _ in range(300):  # inside, at and beyond the edges of the input ranges
-        s = (float(rng.uniform(-0.01, 0.06)), float(rng.uniform(-1.2, 1.2)))
-        assert cmac_output_at_o(s[0], s[1], cv, 0, fused_w, cols) == stored.predict(s)
-        eps, fa = float(rng.choice([0.005, -2.0, 3.0])), float(rng.uniform(0.5, 2.0))  # 0.005: dead zone
-        stored.update(s, eps=eps, fa=fa)
-        cmac_learn_at_o(s[0], s[1], cv, 0, fused_w, cols, eps, fa)
-        assert np.array_equal(fused_w, stored.w)
+    for sigma in (0.8, 1.0, 0.45):
+        cfg = CMACConfig(
+            s_min=(0.0, -1.0),
+            s_max=(0.05, 1.0),
+            r=(24, 16),
+            sigma_scale=sigma,
+            eta=0.3,
+            w_max=0.5,
+            deadzone=0.01,
+        )
+        rng = np.random.default_rng(7)
+        w = rng.uniform(-0.5, 0.5, cfg.n_r)  # within ±w_max; the large steps below push fields onto the bound
+        ref_w = w.copy()
+        cv, cols = cfg.packed(), np.zeros(COLS_MAX)
+        left_out = 25 * math.exp(-(TRUNCATION_SIGMAS**2))  # a bound on Σ of the fields left out, per unit |w|
+        for _ in range(300):
+            s = (float(rng.uniform(-0.01, 0.06)), float(rng.uniform(-1.2, 1.2)))
+            phi = phi_dense(s, cfg)
+            assert abs(cmac_output_at_o(s[0], s[1], cv, 0, w, cols) - ref_w @ phi) <= 0.5 * left_out + 1e-12
+            eps, fa = float(rng.choice([0.005, -2.0, 3.0])), float(rng.uniform(0.5, 2.0))  # 0.005: dead zone
+            cmac_learn_at_o(s[0], s[1], cv, 0, w, cols, eps, fa)
+            if abs(eps) <= cfg.deadzone:
+                np.testing.assert_array_equal(w, ref_w)
+            else:  # the same step as the dense rule, on every field, within what the window leaves out
+                dense = np.clip(ref_w + cfg.eta * eps * fa * phi, -cfg.w_max, cfg.w_max)
+                bound = cfg.eta * abs(eps) * fa * math.exp(-(TRUNCATION_SIGMAS**2)) + 1e-12
+                np.testing.assert_allclose(w, dense, rtol=0, atol=bound)
+            ref_w = w.copy()
+        assert np.any(np.abs(w) == cfg.w_max)  # the bound acted
+
+
+def test_cmac_window_follows_sigma() -> None:
+    from control_core.controllers.cmac import window_of
+
+    assert [window_of(s) for s in (0.1, 0.5, 0.8, 1.0)] == [0, 1, 2, 3]
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, 1e300])

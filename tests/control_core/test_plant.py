@@ -124,6 +124,18 @@ def test_sensor_latency_and_hold() -> None:
     assert sorted(set(seen)) == list(range(11))  # 250 Hz over t = 1..40 ms: a new sample every 4 periods
 
 
+def test_sensor_noise_pairs_are_standard_normal_independent_and_reproducible() -> None:
+    """Both halves of each Box-Muller transform are used (normal_pair_k): each half is N(0, 1), the two
+    are uncorrelated, and a (seed, counter) gives the same pair on every call."""
+    from control_core.sensors import normal_pair_k
+
+    z = np.array([normal_pair_k(7, k) for k in range(20_000)])
+    assert np.all(np.abs(z.mean(axis=0)) < 0.03) and np.all(np.abs(z.std(axis=0) - 1.0) < 0.03)
+    assert abs(np.corrcoef(z[:, 0], z[:, 1])[0, 1]) < 0.03
+    assert abs(np.corrcoef(z[:-1, 0], z[1:, 0])[0, 1]) < 0.03  # neighbouring counters too
+    assert normal_pair_k(7, 123) == normal_pair_k(7, 123) != normal_pair_k(8, 123)
+
+
 def test_bad_plant_input_names_the_field() -> None:
     with pytest.raises(ValueError, match="substep_s"):
         PlantParams(substep_s=-1.0)

@@ -73,8 +73,20 @@ def test_trapezoid_2_6hz_lag_and_overshoot() -> None:
 
 def test_fig15_disturbance_peak_and_recovery() -> None:
     m = S.STUDIES["fig15"]().metrics
-    assert m["disturbance_disturbance_peak_error_deg"] <= 1.0  # measured 0.19 deg
+    assert m["disturbance_disturbance_peak_error_deg"] <= 1.0
     assert m["disturbance_recovery_s"] <= 0.5
+
+
+def test_fig15_recovery_holds_whatever_the_sensor_noise() -> None:
+    """The disturbance deviates by about the 0.2° band, so one noise seed passing could be luck: the
+    target must hold for each of the tuning's seeds (until the seventh session only seed 0 was checked,
+    and 6 of 8 seeds took 0.55 s)."""
+    from control_core.tuning import FIG15_SEEDS, fig15_disturbance
+
+    for seed in FIG15_SEEDS:
+        rec = fig15_disturbance(ControllerParams(), seed)
+        assert rec["disturbance_peak_error_deg"] <= 1.0, seed
+        assert rec["recovery_s"] <= 0.5, (seed, rec)
 
 
 @pytest.mark.parametrize(("f_hz", "cycles", "bound"), [(0.5, 1000, 0.3), (2.0, 1000, 1.0)])
