@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from backend.bench_http import ERRORS, Conn, get_requests
+from backend.bench_http import ERRORS, Conn, get_requests, measuring_switch_interval
 
 RATE = 500.0
 LOAD_S = 10.0
@@ -327,7 +327,8 @@ def measure(rate: float = RATE) -> dict[str, Any]:
                     "/api/health",
                 ]
 
-                lat, errors, elapsed = asyncio.run(_load("127.0.0.1", port, headers, urls, rate, LOAD_S))
+                with measuring_switch_interval():  # the heartbeat thread must not delay reading replies
+                    lat, errors, elapsed = asyncio.run(_load("127.0.0.1", port, headers, urls, rate, LOAD_S))
                 status_after_load = c.get(f"/api/runs/{run_id}").json()["status"]
                 capacity = asyncio.run(_capacity("127.0.0.1", port, headers, urls))
                 report = []

@@ -9,9 +9,27 @@ few tens of µs per request.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import sys
+from collections.abc import Iterator
 
 ERRORS = (TimeoutError, OSError, asyncio.IncompleteReadError, asyncio.LimitOverrunError, ValueError)
 """What a request on a :class:`Conn` can raise when the server is slow, gone or answers garbage."""
+
+
+@contextlib.contextmanager
+def measuring_switch_interval(seconds: float = 1e-3) -> Iterator[None]:
+    """The bench process's GIL switch interval while it measures. Its other threads (the dashboard's
+    heartbeat, the e-stop sender) otherwise hold the GIL for up to CPython's 5 ms before the load's
+    event loop may read a response, and that wait lands in the measured latency: ``rehab bench api``'s
+    read p99 was 52-167 ms with 5 ms and 15-40 ms with 1 ms against the same server (seventh session).
+    The server sets its own (backend.app, the lifespan)."""
+    before = sys.getswitchinterval()
+    sys.setswitchinterval(min(before, seconds))
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(before)
 
 
 def get_requests(host: str, headers: dict[str, str], urls: list[str]) -> list[bytes]:

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from backend.bench_http import ERRORS, Conn, get_requests
+from backend.bench_http import ERRORS, Conn, get_requests, measuring_switch_interval
 
 REHAB = "import sys; from backend.cli import main; sys.exit(main(sys.argv[1:]))"
 
@@ -79,13 +79,11 @@ def run(seconds: float, json_path: str | None, *, trials: int | None = None, rps
         env=env,
     )
     probe = platform_probe(min(10.0, seconds))
-    switch = sys.getswitchinterval()
-    sys.setswitchinterval(1e-3)  # the e-stop sender thread must not wait 5 ms for this process's GIL
     try:
-        figures = asyncio.run(_bench(port, vport, seconds, n_trials, rps))
+        with measuring_switch_interval():  # the e-stop sender must not wait 5 ms for this process's GIL
+            figures = asyncio.run(_bench(port, vport, seconds, n_trials, rps))
         figures["platform_probe"] = probe
     finally:
-        sys.setswitchinterval(switch)
         server.terminate()
         try:
             server.wait(15)

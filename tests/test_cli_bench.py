@@ -23,3 +23,22 @@ def test_bench_refuses_bad_options(argv: list[str], needle: str, capsys: pytest.
     err = capsys.readouterr().err.strip()
     assert "Traceback" not in err and len(err.splitlines()) == 1, err
     assert needle in err, err
+
+
+def test_benches_measure_with_a_1_ms_switch_interval_and_restore_it() -> None:
+    """The load's event loop must not wait up to 5 ms for the bench's own threads (bench_http)."""
+    import sys
+
+    from backend.bench_http import measuring_switch_interval
+
+    before = sys.getswitchinterval()
+    sys.setswitchinterval(5e-3)
+    try:
+        with measuring_switch_interval():
+            assert sys.getswitchinterval() == pytest.approx(1e-3)
+        assert sys.getswitchinterval() == pytest.approx(5e-3)
+        with pytest.raises(RuntimeError), measuring_switch_interval():
+            raise RuntimeError("a bench that fails still restores it")
+        assert sys.getswitchinterval() == pytest.approx(5e-3)
+    finally:
+        sys.setswitchinterval(before)
