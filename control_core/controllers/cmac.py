@@ -9,9 +9,9 @@ The feature map (eqs. 29-32) is kept apart from the weights and the learning rul
 
 Truly local: only the fields within a window of the input's nearest centre are evaluated, the window
 chosen from σ so that every field left out is below exp(-3²) ≈ 1.2e-4 of its peak (:func:`window_of`:
-±2 centres at the arm's σ = 0.8 q, ±3 at σ = q). That is the CMAC's point and what makes a step cost
-O(window²) rather than O(n_r). ``phi_dense`` is the plain reference the lookups are tested against. Two robustness guards
-(documented in docs/model.md): a dead zone on |ε| (no learning from noise) and weight bounds ±w_max
+±2 centres at the arm's σ = 0.82 q, ±3 at σ = q). That is the CMAC's point and what makes a step cost
+O(window²) rather than O(n_r). ``phi_dense`` is the plain reference the lookups are tested against.
+Two robustness guards (documented in docs/model.md): a dead zone on |ε| (no learning from noise) and weight bounds ±w_max
 (projection), standard in adaptive control to rule out parameter drift.
 """
 
@@ -92,20 +92,20 @@ class CMACConfig:
         return self.n[0] * self.n[1]
 
     def packed(self) -> np.ndarray:
-        """[s0_min, q0, n0, s1_min, q1, n1, sigma_scale, eta, kp_eps, kd_eps, deadzone, w_max, acc_weight,
-        preview_s, eps_filter_hz, exp(-2/σ²), window, 1/q0, 1/q1, 1/σ²] (the last three so that a lookup
+        """[s0_min, 1/q0, n0, s1_min, 1/q1, n1, 1/σ², eta, kp_eps, kd_eps, deadzone, w_max, acc_weight,
+        preview_s, eps_filter_hz, exp(-2/σ²), window] (σ in units of q; reciprocals, so that a lookup
         multiplies instead of dividing)."""
         q0 = (self.s_max[0] - self.s_min[0]) / self.r[0]
         q1 = (self.s_max[1] - self.s_min[1]) / self.r[1]
         return np.array(
             [
                 self.s_min[0],
-                q0,
+                1.0 / q0,
                 self.n[0],
                 self.s_min[1],
-                q1,
+                1.0 / q1,
                 self.n[1],
-                self.sigma_scale,
+                1.0 / (self.sigma_scale * self.sigma_scale),
                 self.eta,
                 self.kp_eps,
                 self.kd_eps,
@@ -116,21 +116,18 @@ class CMACConfig:
                 self.eps_filter_hz,
                 math.exp(-2.0 / (self.sigma_scale * self.sigma_scale)),  # the recurrence's step, once
                 window_of(self.sigma_scale),
-                1.0 / q0,
-                1.0 / q1,
-                1.0 / (self.sigma_scale * self.sigma_scale),
             ]
         )
 
 
 (
     C_S0,
-    C_Q0,
+    C_IQ0,
     C_N0,
     C_S1,
-    C_Q1,
+    C_IQ1,
     C_N1,
-    C_SIG,
+    C_INV,
     C_ETA,
     C_KP,
     C_KD,
@@ -141,11 +138,8 @@ class CMACConfig:
     C_EPSF,
     C_DD,
     C_W,
-    C_IQ0,
-    C_IQ1,
-    C_INV,
-) = range(20)
-CMAC_PACKED_LEN = 20
+) = range(17)
+CMAC_PACKED_LEN = 17
 WINDOW_CELLS = (2 * WINDOW + 1) ** 2
 # Scratch of a stored lookup (the CMAC class): the active fields, then the separable column factors.
 ACTIVE_MAX = WINDOW_CELLS + 2 * WINDOW + 1
