@@ -116,7 +116,12 @@ STATE_LEN = S_XH2 + MAX_ORDER
 F_TRI = 2 * MAX_ORDER
 F_VALVE = 4 * MAX_ORDER
 F_LEN = F_VALVE + 1
-PLANT_PACKED_LEN = PO_FCACHE + F_LEN
+# A cache of the kinematics at the last angle they were computed for (kinematics_cached_o): the end of a
+# period's last substep is where the history records the pose and where the next period's first substep
+# starts, so one of every three evaluations (a sin, a cos and a square root) is a lookup.
+PO_KCACHE = PO_FCACHE + F_LEN
+KC_TH, KC_X1, KC_X2, KC_M1, KC_M2, KC_SG = range(6)
+PLANT_PACKED_LEN = PO_KCACHE + 6
 
 # Sensor history (true θ, x1, x2 at the end of each step) for latency.
 HIST_LEN = 256
@@ -188,6 +193,7 @@ def pack_plant(p: PlantParams) -> np.ndarray:
     v[PO_PAT:PO_SUBDT] = pack_patient(p.patient)
     v[PO_SUBDT] = p.substep_s
     v[PO_SEED] = p.seed
+    v[PO_KCACHE + KC_TH] = math.nan  # nothing cached: NaN equals no angle
     return v
 
 
@@ -219,6 +225,23 @@ def kinematics_sc_o(th: float, v: np.ndarray, o: int) -> tuple[float, float, flo
     x1 = v[o + E_X10] + v[o + E_L10] - l1
     x2 = v[o + E_X20] - v[o + E_D3] * th
     return x1, x2, a * b * sa / l1, -v[o + E_D3], v[o + E_SG] * ca - v[o + E_CG] * sa
+
+
+@inline_kernel
+def kinematics_cached_o(th: float, pp: np.ndarray) -> tuple[float, float, float, float, float]:
+    """:func:`kinematics_sc_o` of the packed plant's elbow, from its cache when θ is the angle cached (an
+    exact comparison: a hit returns the very numbers a computation would)."""
+    kc = PO_KCACHE
+    if pp[kc + KC_TH] == th:
+        return pp[kc + KC_X1], pp[kc + KC_X2], pp[kc + KC_M1], pp[kc + KC_M2], pp[kc + KC_SG]
+    x1, x2, m1, m2, sg = kinematics_sc_o(th, pp, PO_ELBOW)
+    pp[kc + KC_TH] = th
+    pp[kc + KC_X1] = x1
+    pp[kc + KC_X2] = x2
+    pp[kc + KC_M1] = m1
+    pp[kc + KC_M2] = m2
+    pp[kc + KC_SG] = sg
+    return x1, x2, m1, m2, sg
 
 
 @kernel
@@ -274,7 +297,7 @@ def _substep_o(
     """One substep in place; parameters and factor cache read from ``pp`` by offset (no views)."""
     th = s[S_TH]
     om = s[S_OM]
-    x1, x2, m1, m2, s_grav = kinematics_sc_o(th, pp, PO_ELBOW)
+    x1, x2, m1, m2, s_grav = kinematics_cached_o(th, pp)
     t1 = tension_o(x1, s[S_P1], s, S_XH1, pp, PO_BIC)
     t2 = tension_o(x2, s[S_P2], s, S_XH2, pp, PO_TRI)
     weight = (pp[PO_ELBOW + E_MS] * pp[PO_ELBOW + E_LOG] + pp[PO_PAT + PT_M] * pp[PO_PAT + PT_COM]) * pp[
@@ -324,7 +347,7 @@ def plant_step_kernel(
     h = dt / n
     # exact-update factors depend only on h: once per period, not per substep
     if pp[PO_FCACHE_H] != h:
-        f = pp[PO_FCACHE:PLANT_PACKED_LEN]
+        f = pp[PO_FCACHE : PO_FCACHE + F_LEN]
         maxwell_factors_k(h, pp[PO_BIC:PO_TRI], f[0:F_TRI])
         maxwell_factors_k(h, pp[PO_TRI:PO_VALVE], f[F_TRI:F_VALVE])
         f[F_VALVE] = math.exp(-h / pp[PO_VALVE + V_TAU])
@@ -335,8 +358,9 @@ def plant_step_kernel(
 
 @inline_kernel
 def record_history_k(s: np.ndarray, hist: np.ndarray, head: int, pp: np.ndarray) -> int:
-    """Store the true (t, θ, x1, x2) after a step in the ring; returns the new head index."""
-    x1, x2, _, _ = kinematics_o(s[S_TH], pp, PO_ELBOW)
+    """Store the true (t, θ, x1, x2) after a step in the ring; returns the new head index. (The pose's
+    kinematics stay cached for the next step's first substep, which starts from it.)"""
+    x1, x2, _, _, _ = kinematics_cached_o(s[S_TH], pp)
     head += 1  # a ring: a compare, not an integer division (% by a run-time length) every period
     if head == hist.shape[0]:
         head = 0

@@ -89,6 +89,26 @@ def test_compiled_kernel_equals_plain_python() -> None:
     np.testing.assert_allclose(s1, s2, rtol=1e-12, atol=1e-15)
 
 
+def test_the_kinematics_cache_returns_what_a_computation_would() -> None:
+    """The packed plant caches the kinematics of the last angle (the pose recorded after a step is where
+    the next step starts). A hit must give the computed numbers; any other angle, e.g. after a reset or
+    a state written from outside, is computed afresh."""
+    arm = ArmPlant(PlantParams())
+    ev = arm.packed[P.PO_ELBOW : P.PO_BIC]
+    for i in range(120):
+        if i == 40:
+            arm.reset(30.0)
+        if i == 80:
+            arm.state[P.S_TH] = math.radians(12.0)  # behind the plant's back: not the angle cached
+        arm.step(2.0 + (i % 9) * 0.4, 1.5, 1e-3)
+        x1, x2, _, _ = P.kinematics_k(arm.state[P.S_TH], ev)
+        assert (arm.hist[arm.head, P.H_X1], arm.hist[arm.head, P.H_X2]) == (x1, x2)
+        cached = arm.packed[P.PO_KCACHE : P.PO_KCACHE + 6]
+        assert cached[P.KC_TH] == arm.state[P.S_TH] and tuple(cached[1:]) == P.kinematics_sc_o(
+            arm.state[P.S_TH], arm.packed, P.PO_ELBOW
+        )
+
+
 def test_kernel_matches_solve_ivp_reference_without_friction() -> None:
     """With friction and stops out of the way, the substep integrator agrees with RK45 on dynamics()."""
     e = PlantParams().elbow
