@@ -38,18 +38,33 @@ def control_step_us() -> float:
     return float(np.median(samples) / 1e3)
 
 
-def realtime_factor(seconds: float) -> float:
+# Timed repeats of each single-run figure. A simulation is deterministic, so the only noise in its time
+# is other load on a shared machine, which only ever adds time: the best of the repeats is the estimate of
+# the code's own cost (as ``timeit`` reports its minimum), and the median is printed beside it.
+REPEATS = 3
+
+
+def realtime_factor(seconds: float, repeats: int = REPEATS) -> tuple[float, float]:
+    """(best, median) simulated seconds per CPU second of one closed-loop run, over ``repeats`` runs."""
     from control_core.simulate import simulate_session
 
     simulate_session(_sine_ref(1.0))  # compile
     ref = _sine_ref(seconds)
-    t0 = time.thread_time()  # CPU time of this thread: robust to other load on a shared machine
-    simulate_session(ref)
-    return seconds / (time.thread_time() - t0)
+    times = []
+    for _ in range(repeats):
+        t0 = time.thread_time()  # CPU time of this thread: robust to other load on a shared machine
+        simulate_session(ref)
+        times.append(time.thread_time() - t0)
+    return seconds / min(times), seconds / float(np.median(times))
 
 
-def solve_ivp_rate(sim_seconds: float = 1.0) -> float:
-    """Simulated seconds per wall second of the same plant + controller with solve_ivp per period."""
+def solve_ivp_rate(sim_seconds: float = 1.0, repeats: int = REPEATS) -> float:
+    """Simulated seconds per CPU second of the same plant + controller with solve_ivp per period, the
+    best of ``repeats`` runs (compared with the best of the fast path's)."""
+    return max(_solve_ivp_run(sim_seconds) for _ in range(repeats))
+
+
+def _solve_ivp_run(sim_seconds: float) -> float:
     from scipy.integrate import solve_ivp
 
     from control_core.controllers import JointController
@@ -123,7 +138,7 @@ def study_all_s() -> float:
 def run(json_path: str | None = None, full: bool = False) -> dict[str, Any]:
     workers = os.cpu_count() or 1
     step = control_step_us()
-    rt = realtime_factor(600.0 if full else 120.0)
+    rt, rt_median = realtime_factor(600.0 if full else 120.0)
     ivp = solve_ivp_rate(1.0)
     n = 1000 if full else 100
     batch = batch_rate(n, 60.0, workers)
@@ -131,6 +146,8 @@ def run(json_path: str | None = None, full: bool = False) -> dict[str, Any]:
     res = {
         "control_step_us_median": step,
         "realtime_factor": rt,
+        "realtime_factor_median": rt_median,
+        "repeats": REPEATS,
         "solve_ivp_speedup": rt / ivp,
         "batch_sim_s_per_s": batch,
         "study_all_s": studies,
@@ -140,7 +157,12 @@ def run(json_path: str | None = None, full: bool = False) -> dict[str, Any]:
     load = os.getloadavg()[0]
     rows = [
         ("control step (both muscles), median", f"{step:.2f} µs", "target ≤ 10 µs"),
-        ("closed-loop sim, real-time factor (thread CPU time)", f"{rt:,.0f}×", "target ≥ 1,000×"),
+        (
+            f"closed-loop sim, real-time factor (CPU time, best of {REPEATS})",
+            f"{rt:,.0f}×",
+            "target ≥ 1,000×",
+        ),
+        (f"  median of the {REPEATS}", f"{rt_median:,.0f}×", ""),
         ("  vs solve_ivp per period (same run)", f"{rt / ivp:,.0f}× faster", "target ≥ 20×"),
         (
             f"Monte-Carlo batch ({n} plants × 60 s, {workers} threads)",

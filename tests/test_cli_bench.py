@@ -42,3 +42,11 @@ def test_benches_measure_with_a_1_ms_switch_interval_and_restore_it() -> None:
         assert sys.getswitchinterval() == pytest.approx(5e-3)
     finally:
         sys.setswitchinterval(before)
+
+
+def test_bench_core_reports_the_best_and_the_median_of_its_repeats() -> None:
+    """The single-run figure is the best of the repeats (other load only adds time), the median beside it."""
+    from backend.bench_core import realtime_factor
+
+    best, median = realtime_factor(0.5, repeats=3)
+    assert best >= median > 0.0
