@@ -145,16 +145,23 @@ def create_app(
     return app
 
 
-def _stop_port_audit(app: FastAPI, clinical: bool) -> Callable[[str, str | None], None] | None:
-    """LOG-2 for e-stops on the stop port, written after the stop was submitted and answered."""
+def _stop_port_audit(app: FastAPI, clinical: bool) -> Callable[[str, dict[str, Any]], None] | None:
+    """LOG-2 for stops and e-stops on the stop port, written after the stop was submitted and answered."""
     if not clinical:
         return None
     from backend.api.clinical import audit_engine_command
     from backend.api.engine import estop_detail
 
-    def audit(source: str, given: str | None) -> None:
-        detail = estop_detail(source, given, via="stop-port", authenticated=False)
-        audit_engine_command(app, "estop", detail=detail)
+    def audit(action: str, answer: dict[str, Any]) -> None:
+        if action == "estop":
+            detail = estop_detail(
+                answer["source"], answer["source_given"], via="stop-port", authenticated=False
+            )
+        else:  # the same detail as the API route's stop, and how it came
+            detail = {"reason": answer["reason"], "via": "stop-port", "authenticated": False}
+            if answer["reason_given"] is not None:
+                detail["reason_given"] = answer["reason_given"]
+        audit_engine_command(app, action, detail=detail)
 
     return audit
 

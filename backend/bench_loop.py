@@ -8,14 +8,16 @@ on, no access log) as a child process and, from this process:
    600 requests/s over keep-alive connections), 5 WebSocket clients read ``/api/live`` (sending the
    dashboard heartbeat) and one client holds the viser view open; a safety trip is counted, re-armed and
    a new session started, so the whole window is measured;
-2. then ``--trials`` e-stops under the same load: start a plan, wait until it runs, ``POST
-   /api/engine/estop``, read back when the loop vented (``last_stop``: CLOCK_MONOTONIC, the same clock
-   in both processes), re-arm.
+2. then ``--trials`` stops on each of three paths under the same load (:data:`TRIAL_PATHS`, in turn): start
+   a plan, wait until it runs, ``POST /api/engine/estop`` on the API port or on the stop port, or ``POST
+   /api/engine/stop`` on the stop port, read back when the loop vented (``last_stop``: CLOCK_MONOTONIC,
+   the same clock in both processes), re-arm after an e-stop.
 
 Figures (JSON keys): ``rate_hz``, ``lateness_p50_us``, ``lateness_p99_us``, ``lateness_max_us``,
 ``missed_periods`` (the loop's live statistics over the window, reset at its start), ``safety_trips``
 (with their causes), ``stop_to_vent_ms_p99`` (HTTP request sent -> vented), ``stop_port_to_vent_ms_p99``
-(the same through the e-stop port, ``backend.api.stop_port``; the trials alternate), ``stop_periods_max``
+(the same through the stop port, ``backend.api.stop_port``), ``stop_port_stop_to_vent_ms_p99`` (a stop,
+not an e-stop, through the stop port), ``stop_periods_max``
 (loop saw the command -> vented, in periods), ``trials_skipped`` (trials that gave no figure, by why:
 ``run_refused``, ``not_running_in_5s``, ``no_vent_seen``), ``api_rps`` (achieved), ``platform_probe``,
 loop mode and policy.
@@ -165,10 +167,13 @@ def _print(fig: dict) -> None:
         "stop_port_to_vent_ms_p50",
         "stop_port_to_vent_ms_p99",
         "stop_port_trials",
+        "stop_port_stop_to_vent_ms_p50",
+        "stop_port_stop_to_vent_ms_p99",
+        "stop_port_stop_trials",
         "trials_skipped",
     )
     for k in keys:
-        print(f"{k:22s} {fig.get(k)}")
+        print(f"{k:30s} {fig.get(k)}")
 
 
 async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: float) -> dict:
@@ -290,8 +295,7 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         window = final_window["timing"]
         longest = max(sessions, key=lambda x: x.get("periods", 0)) if sessions else {}
 
-        # -- 2. e-stop trials under load -------------------------------------------------------------------
-        lat_ms: list[float] = []
+        # -- 2. stop and e-stop trials under load ----------------------------------------------------------
         periods: list[float] = []
         short = {
             "blocks": [
@@ -305,16 +309,20 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
             ],
             "start_deg": None,
         }
-        # each trial is an e-stop on the API port and one on the e-stop port (outside the event loop),
-        # sent from a thread of their own so that this process's busy event loop is not in the figure
+        # the trials rotate over three paths: an e-stop on the API port, an e-stop on the stop port
+        # (outside the event loop) and a stop on the stop port, each sent from a thread of its own so
+        # that this process's busy event loop is not in the figure
         port_info = (await c.get("/api/engine")).json().get("stop_port") or {}
-        sender = _EStopSender(port, port_info.get("port"))
-        lat_port_ms: list[float] = []
+        sender = _StopSender(port, port_info.get("port"))
+        paths = TRIAL_PATHS if sender.stop_port else TRIAL_PATHS[:1]
+        lat_by: dict[str, list[float]] = {p: [] for p in TRIAL_PATHS}
+        lat_ms, lat_port_ms, lat_port_stop_ms = (lat_by[p] for p in TRIAL_PATHS)
         # trials that gave no figure, by why: a stop that never showed as vented must not vanish
         skipped = {"run_refused": 0, "not_running_in_5s": 0, "no_vent_seen": 0}
-        for i in range(n_trials * (2 if sender.stop_port else 1)):
-            via_port = bool(sender.stop_port) and i % 2 == 1
-            r = await c.post("/api/engine/demo-run", json={"plan": short, "run_id": f"bench-estop-{i}"})
+        for i in range(n_trials * len(paths)):
+            path = paths[i % len(paths)]
+            estop = path != "port_stop"
+            r = await c.post("/api/engine/demo-run", json={"plan": short, "run_id": f"bench-stop-{i}"})
             if r.status_code != 202:
                 skipped["run_refused"] += 1
                 await _recover(c)
@@ -323,25 +331,23 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
                 skipped["not_running_in_5s"] += 1
                 await _recover(c)
                 continue
-            t_send = await asyncio.to_thread(sender.estop, via_port)
+            t_send = await asyncio.to_thread(sender.send, path)
+            ended = ("fault",) if estop else ("stopping", "idle")
             s = None
             for _ in range(500):
                 s = (await c.get("/api/engine")).json()
                 ls = s.get("last_stop") or {}
-                if (
-                    s["state"] == "fault"
-                    and ls.get("submitted_ns", 0) >= t_send - 1
-                    and ls.get("vented_ns", 0)
-                ):
+                if s["state"] in ended and ls.get("submitted_ns", 0) >= t_send - 1 and ls.get("vented_ns", 0):
                     break
                 await asyncio.sleep(0.005)
             ls = (s or {}).get("last_stop") or {}
-            if ls.get("vented_ns"):
-                (lat_port_ms if via_port else lat_ms).append((ls["vented_ns"] - t_send) / 1e6)
+            if ls.get("vented_ns") and ls.get("submitted_ns", 0) >= t_send - 1:
+                lat_by[path].append((ls["vented_ns"] - t_send) / 1e6)
                 periods.append((ls["vented_ns"] - ls["seen_ns"]) / 1e6)  # T = 1 ms
             else:
                 skipped["no_vent_seen"] += 1
-            await c.post("/api/engine/rearm", json={"user": "bench"})
+            if estop:
+                await c.post("/api/engine/rearm", json={"user": "bench"})
             await _wait_state(c, "idle", 5.0, raise_=False)
         sender.close()
         stop.set()
@@ -368,9 +374,17 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         "stop_port_to_vent_ms_p50": float(np.percentile(lat_port_ms, 50)) if lat_port_ms else None,
         "stop_port_to_vent_ms_p99": float(np.percentile(lat_port_ms, 99)) if lat_port_ms else None,
         "stop_port_to_vent_ms_max": float(np.max(lat_port_ms)) if lat_port_ms else None,
+        "stop_port_stop_to_vent_ms_p50": float(np.percentile(lat_port_stop_ms, 50))
+        if lat_port_stop_ms
+        else None,
+        "stop_port_stop_to_vent_ms_p99": float(np.percentile(lat_port_stop_ms, 99))
+        if lat_port_stop_ms
+        else None,
+        "stop_port_stop_to_vent_ms_max": float(np.max(lat_port_stop_ms)) if lat_port_stop_ms else None,
         "stop_periods_max": float(np.max(periods)) if periods else None,
         "trials": len(lat_ms),
         "stop_port_trials": len(lat_port_ms),
+        "stop_port_stop_trials": len(lat_port_stop_ms),
         "trials_skipped": skipped,
         "api_rps": round(api_rps, 1),
         "api_errors": counts["errors"],
@@ -384,8 +398,17 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
     }
 
 
-class _EStopSender:
-    """Blocking keep-alive connections to the API port and the e-stop port (stdlib http.client)."""
+# The trials' paths: (port, request path, body) by name, in the order the trials rotate through them.
+TRIAL_PATHS = ("api_estop", "port_estop", "port_stop")
+_REQUESTS = {
+    "api_estop": (False, "/api/engine/estop", b'{"source": "test"}'),
+    "port_estop": (True, "/api/engine/estop", b'{"source": "test"}'),
+    "port_stop": (True, "/api/engine/stop", b'{"reason": "api"}'),
+}
+
+
+class _StopSender:
+    """Blocking keep-alive connections to the API port and the stop port (stdlib http.client)."""
 
     def __init__(self, api_port: int, stop_port: int | None) -> None:
         import http.client
@@ -396,20 +419,16 @@ class _EStopSender:
             True: http.client.HTTPConnection("127.0.0.1", stop_port or api_port, timeout=10.0),
         }
 
-    def estop(self, via_port: bool) -> int:
-        """POST the e-stop; the CLOCK_MONOTONIC time just before it was sent [ns]."""
+    def send(self, path_name: str) -> int:
+        """POST the trial's stop or e-stop; the CLOCK_MONOTONIC time just before it was sent [ns]."""
         import http.client
 
+        via_port, path, body = _REQUESTS[path_name]
         conn = self._conns[via_port]
         for attempt in (1, 2):  # a dropped keep-alive: once more, on a new connection
             t_send = time.monotonic_ns()
             try:
-                conn.request(
-                    "POST",
-                    "/api/engine/estop",
-                    body=b'{"source": "test"}',
-                    headers={"Content-Type": "application/json"},
-                )
+                conn.request("POST", path, body=body, headers={"Content-Type": "application/json"})
                 conn.getresponse().read()
                 break
             except (OSError, http.client.HTTPException):

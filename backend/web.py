@@ -42,7 +42,7 @@ def content_security_policy(request: Request) -> str:
         return [f"http://{n}:{port}" for n in sorted(names)]
 
     frames = ["'self'", *origins(getattr(request.app.state, "viewer", None))]
-    # the dashboard's e-stop also goes to the e-stop port (backend.api.stop_port)
+    # the dashboard's stop and e-stop also go to the stop port (backend.api.stop_port)
     stops = origins(getattr(request.app.state, "stop_port", None))
     return "; ".join(
         (

@@ -208,6 +208,22 @@ def estop_source(raw: bytes | None, default: str = "api") -> tuple[str, str | No
 
     Never raises: an e-stop is never refused for its body (STOP-1). ``raw`` None: longer than
     ``ESTOP_BODY_MAX``."""
+    return lenient_field(raw, "source", ESTOP_SOURCE_NAMES, default)
+
+
+def stop_reason(raw: bytes | None) -> tuple[str, str | None]:
+    """:func:`estop_source` for a stop's ``reason`` (the e-stop port's ``POST /api/engine/stop``): a missing
+    reason is ``clinician``, as on the API route; anything else than a listed one stops as ``other``."""
+    from backend.engine.layout import STOP_REASONS
+
+    return lenient_field(raw, "reason", STOP_REASONS, "clinician")
+
+
+def lenient_field(
+    raw: bytes | None, key: str, names: tuple[str, ...], default: str
+) -> tuple[str, str | None]:
+    """(the body's ``key`` if it is one of ``names``, else ``other``; what was sent instead, or None).
+    Never raises."""
     if raw is None:
         return "other", f"<body over {ESTOP_BODY_MAX} bytes>"
     if not raw.strip():
@@ -216,7 +232,7 @@ def estop_source(raw: bytes | None, default: str = "api") -> tuple[str, str | No
         msg = json.loads(raw)
     except (ValueError, RecursionError):
         return "other", "<not JSON>"
-    return source_of(msg, default)
+    return field_of(msg, key, names, default)
 
 
 def estop_detail(source: str, given: str | None, **extra: Any) -> dict[str, Any]:
@@ -229,14 +245,19 @@ def estop_detail(source: str, given: str | None, **extra: Any) -> dict[str, Any]
 
 def source_of(msg: Any, default: str) -> tuple[str, str | None]:
     """:func:`estop_source` of a parsed message (the WebSocket's ``{"type": "estop", "source"?}`` too)."""
+    return field_of(msg, "source", ESTOP_SOURCE_NAMES, default)
+
+
+def field_of(msg: Any, key: str, names: tuple[str, ...], default: str) -> tuple[str, str | None]:
+    """:func:`lenient_field` of a parsed message."""
     if not isinstance(msg, dict):
         return "other", "<not a JSON object>"
-    if msg.get("source") is None:
+    if msg.get(key) is None:
         return default, None
-    src = msg["source"]
-    if isinstance(src, str) and src in ESTOP_SOURCE_NAMES:
-        return src, None
-    return "other", _given(src)
+    value = msg[key]
+    if isinstance(value, str) and value in names:
+        return value, None
+    return "other", _given(value)
 
 
 async def _estop_body(request: Request) -> bytes | None:

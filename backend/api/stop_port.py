@@ -1,12 +1,14 @@
-"""The e-stop on a port of its own: ``POST /api/engine/estop`` served by threads that never wait for the
-web server's event loop.
+"""Stops on a port of their own: ``POST /api/engine/estop`` and ``POST /api/engine/stop`` served by threads
+that never wait for the web server's event loop.
 
-On the API port an e-stop queues behind every request the event loop already holds (under the issue's
-load, tens of ms at p99). Here a stdlib ``ThreadingHTTPServer`` accepts in its own thread (blocking in
+On the API port a stop queues behind every request the event loop already holds (under the issue's load,
+tens of ms at p99). Here a stdlib ``ThreadingHTTPServer`` accepts in its own thread (blocking in
 ``accept``/``recv`` without the GIL), reads at most ``ESTOP_BODY_MAX`` bytes, submits the stop to the
-engine's mailbox, answers, and only then writes the audit row. Same contract as the API route: never
-refused (STOP-1), the body is read leniently, every stop is audited (LOG-2) with ``"via": "stop-port"``.
-Nothing else is served here (404), no other method (405). The host is the API's (loopback by default).
+engine's mailbox, answers, and only then writes the audit row. Never refused (STOP-1), the body read
+leniently (an e-stop's ``source``, a stop's ``reason``: an unknown one stops as ``other``), every stop
+audited (LOG-2) with ``"via": "stop-port"``. A stop here ends the run as ``stopped`` like the API's; it
+needs no login, as on the API (a stop is never refused for want of one). Nothing else is served here
+(404), no other method (405). The host is the API's (loopback by default).
 """
 
 from __future__ import annotations
@@ -20,17 +22,20 @@ from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
-from backend.api.engine import ESTOP_BODY_MAX, estop_accepted, estop_source
+from backend.api.engine import ESTOP_BODY_MAX, estop_accepted, estop_source, stop_reason
 
 log = logging.getLogger("rehab.stop_port")
-PATHS = ("/api/engine/estop", "/estop")
+ESTOP_PATHS = ("/api/engine/estop", "/estop")
+STOP_PATHS = ("/api/engine/stop", "/stop")
 # A kept-alive client (a button box, the dashboard) reuses its connection: no TCP set-up before a stop.
 # An idle or silent connection holds only its own thread, and only this long.
 READ_TIMEOUT_S = 30.0
 
 CHUNKED = b"<chunked>"  # _body's answer for a chunked upload (not read; the stop is still applied)
-#: ``(source, source_given)`` -> None, called after the answer (the audit row)
-AuditFn = Callable[[str, str | None], None]
+NOT_READ = "<chunked body, not read>"
+SERVED = f"POST {ESTOP_PATHS[0]} and POST {STOP_PATHS[0]}"
+#: ``(action, answer)`` -> None, called after the answer (the audit row): action ``estop`` or ``stop``
+AuditFn = Callable[[str, dict[str, Any]], None]
 
 
 def _cannot_listen(host: str, port: int, exc: OSError) -> str:
@@ -89,11 +94,27 @@ class StopPort:
         """Submit the e-stop first; the answer's body."""
         from backend.engine.commands import EStop
 
-        source, given = estop_source(raw) if raw is not CHUNKED else ("other", "<chunked body, not read>")
+        source, given = estop_source(raw) if raw is not CHUNKED else ("other", NOT_READ)
         t = time.monotonic_ns()
         self.engine.submit(EStop(source))  # stops are never refused by the mailbox (a sticky counter)
         self.stops += 1
         return estop_accepted(t, source, given)
+
+    def stop_run(self, raw: bytes | None) -> dict[str, Any]:
+        """Submit the stop first (the run ends as ``stopped``); the answer's body."""
+        from backend.engine.commands import Stop
+
+        reason, given = stop_reason(raw) if raw is not CHUNKED else ("other", NOT_READ)
+        t = time.monotonic_ns()
+        self.engine.submit(Stop(reason))  # a stop the mailbox cannot take escalates to an e-stop
+        self.stops += 1
+        return {
+            "accepted": True,
+            "command": "stop",
+            "submitted_ns": t,
+            "reason": reason,
+            "reason_given": given,
+        }
 
 
 class _Server(ThreadingHTTPServer):
@@ -113,25 +134,27 @@ class _Handler(BaseHTTPRequestHandler):
     sys_version = ""
 
     def do_POST(self) -> None:  # noqa: N802 - http.server's name
-        if self.path.split("?", 1)[0] not in PATHS:
-            self._answer(404, {"detail": f"only POST {PATHS[0]} is served on this port"})
+        path = self.path.split("?", 1)[0]
+        owner = self.server.owner
+        submit = owner.estop if path in ESTOP_PATHS else owner.stop_run if path in STOP_PATHS else None
+        if submit is None:
+            self._answer(404, {"detail": f"only {SERVED} are served on this port"})
             return
         raw = self._body()
-        owner = self.server.owner
         try:
-            answer = owner.estop(raw)
+            answer = submit(raw)
         except Exception as exc:  # noqa: BLE001 - no engine (shutting down): say so, do not crash
             self._answer(503, {"detail": f"the engine did not take the stop: {exc}"})
             return
         self._answer(202, answer)
         if owner.audit is not None:
             try:
-                owner.audit(answer["source"], answer["source_given"])
+                owner.audit(answer["command"], answer)
             except Exception as exc:  # noqa: BLE001 - the stop is in; a failed audit row is logged
-                log.error("stop port: the e-stop was applied but not audited: %s", exc)
+                log.error("stop port: the %s was applied but not audited: %s", answer["command"], exc)
 
     def do_GET(self) -> None:  # noqa: N802
-        self._answer(405, {"detail": f"use POST {PATHS[0]}"}, allow="POST")
+        self._answer(405, {"detail": f"use {SERVED}"}, allow="POST")
 
     do_PUT = do_DELETE = do_PATCH = do_HEAD = do_GET  # noqa: N815
 

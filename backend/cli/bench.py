@@ -27,7 +27,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
         "a lower rate compares two builds on a machine too slow to serve the target)",
     )
     p.add_argument(
-        "--trials", type=int, default=None, help="loop: e-stop trials (default 1000 for >= 600 s, else 100)"
+        "--trials",
+        type=int,
+        default=None,
+        help="loop: trials per stop path (default 1000 for >= 600 s, else 100)",
     )
     p.set_defaults(handler=run)
 

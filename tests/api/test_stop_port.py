@@ -1,5 +1,5 @@
-"""The e-stop port (backend.api.stop_port): e-stops served outside the event loop, with the API route's
-contract (STOP-1 never refused, LOG-2 audited)."""
+"""The stop port (backend.api.stop_port): e-stops and stops served outside the event loop, with the API
+routes' contract (STOP-1 never refused, LOG-2 audited)."""
 
 from __future__ import annotations
 
@@ -44,6 +44,14 @@ def _wait_state(client, state: str) -> dict:
     raise AssertionError(f"engine never reached {state}: {e['state']}")
 
 
+def _audited(app, action: str) -> AuditLog:
+    """The one audit row of ``action`` (LOG-2)."""
+    with app.state.clinical.db.transaction() as s:
+        row = s.scalars(select(AuditLog).where(AuditLog.action == action)).one()
+        s.expunge(row)
+        return row
+
+
 def test_STOP_1_LOG_2_an_estop_on_the_stop_port_latches_a_fault_and_is_audited(served) -> None:
     client, app = served
     info = client.get("/api/engine").json()["stop_port"]
@@ -52,10 +60,9 @@ def test_STOP_1_LOG_2_an_estop_on_the_stop_port_latches_a_fault_and_is_audited(s
     assert status == 202 and answer["command"] == "estop" and answer["source"] == "hardware"
     e = _wait_state(client, "fault")
     assert e["last_stop"]["submitted_ns"] >= answer["submitted_ns"]  # this very stop reached the loop
-    with app.state.clinical.db.transaction() as s:
-        row = s.scalars(select(AuditLog).where(AuditLog.action == "engine.estop")).one()
-        assert row.actor_id is None
-        assert row.new == {"source": "hardware", "via": "stop-port", "authenticated": False}
+    row = _audited(app, "engine.estop")
+    assert row.actor_id is None
+    assert row.new == {"source": "hardware", "via": "stop-port", "authenticated": False}
 
 
 @pytest.mark.parametrize(
@@ -92,11 +99,64 @@ def test_STOP_1_a_chunked_body_still_stops(served) -> None:
     _wait_state(client, "fault")
 
 
+def test_STOP_2_LOG_2_a_stop_on_the_stop_port_ends_the_run_as_stopped_and_is_audited(served) -> None:
+    from backend.engine import PatientLimits
+    from backend.engine.commands import LoadPlan, Start
+    from control_core.trajectories import Hold, Sequence
+
+    client, app = served
+    engine = app.state.engine
+    ended = []
+    engine.add_session_listener(ended.append)
+    engine.submit(LoadPlan("port-stop-1", Sequence([Hold(5.0, 30.0)]), PatientLimits(-5.0, 40.0, 200.0, 6.0)))
+    engine.submit(Start())
+    _wait_state(client, "running")
+    port = client.get("/api/engine").json()["stop_port"]["port"]
+    status, answer = _post(port, "/api/engine/stop", body=b'{"reason": "clinician"}')
+    assert status == 202 and answer["command"] == "stop"
+    assert (answer["reason"], answer["reason_given"]) == ("clinician", None)
+    for _ in range(2000):  # the outcome comes from the loop's thread at the run's end (no sleeps)
+        e = client.get("/api/engine").json()
+        if ended and e["state"] in ("stopping", "idle"):
+            break
+    assert [o.status for o in ended] == ["stopped"]  # a stop, not a fault: nothing to re-arm
+    assert e["state"] in ("stopping", "idle") and e["last_stop"]["submitted_ns"] >= answer["submitted_ns"]
+    assert e["last_stop"]["vented_ns"] >= e["last_stop"]["seen_ns"] > 0
+    row = _audited(app, "engine.stop")
+    assert row.actor_id is None
+    assert row.new == {"reason": "clinician", "via": "stop-port", "authenticated": False}
+
+
+@pytest.mark.parametrize(
+    ("body", "reason", "given"),
+    [
+        (b"", "clinician", None),
+        (b'{"reason": "plan_replaced"}', "plan_replaced", None),
+        (b"not json", "other", "<not JSON>"),
+        (b'{"reason": 7}', "other", "7"),
+        (b"[1]", "other", "<not a JSON object>"),
+        (b"x" * 2000, "other", "<body over 1024 bytes>"),
+    ],
+)
+def test_STOP_1_a_stop_on_the_stop_port_is_never_refused_for_its_body(served, body, reason, given) -> None:
+    client, app = served
+    port = client.get("/api/engine").json()["stop_port"]["port"]
+    status, answer = _post(port, "/stop", body=body)
+    assert status == 202 and (answer["reason"], answer["reason_given"]) == (reason, given)
+    for _ in range(2000):  # the engine saw it (an idle engine has nothing to stop, and stays idle)
+        last = client.get("/api/engine").json()["last_stop"]
+        if last and last["submitted_ns"] >= answer["submitted_ns"]:
+            break
+    assert last["submitted_ns"] >= answer["submitted_ns"]
+    row = _audited(app, "engine.stop")
+    assert row.new["reason"] == reason and row.new.get("reason_given") == given
+
+
 def test_the_stop_port_serves_nothing_else(served) -> None:
     client, _ = served
     port = client.get("/api/engine").json()["stop_port"]["port"]
     status, answer = _post(port, "/api/patients")
-    assert status == 404 and "POST /api/engine/estop" in answer["detail"]
+    assert status == 404 and "POST /api/engine/estop and POST /api/engine/stop" in answer["detail"]
     status, answer = _post(port, method="GET")
     assert status == 405
     assert client.get("/api/engine").json()["state"] == "idle"  # neither stopped anything

@@ -291,19 +291,25 @@ def test_schedule_move_and_run_a_short_session_to_completion(browser, live_serve
     assert text.count("\n") > 5000  # ~7 s at 1 kHz
 
 
-def test_estop_during_a_session_latches_vented_shows_the_alarm_then_rearm(browser, live_server) -> None:
-    b, page = browser, browser.page
+def start_a_session(b, live_server, code: str, minutes_ahead: float) -> tuple[httpx.Client, dict]:  # noqa: ANN001
+    """A new patient ``code`` with a 32 s convex plan, booked later today, started from the live page."""
     api = live_server.api("alice")
-    p = new_patient(api, "ESTOP-01")
+    p = new_patient(api, code)
     plan = new_plan(
         api, p["id"], [{"kind": "convex", "low_deg": 2.5, "high_deg": 14.0, "period_s": 8.0, "cycles": 4}]
     )
-    sched = book(api, p["id"], plan["id"], minutes_ahead=200)
+    sched = book(api, p["id"], plan["id"], minutes_ahead=minutes_ahead)
     b.login()
     b.wait_page("today")
     b.goto(f"#/live?scheduled={sched['id']}", "live")
-    page.get_by_role("button", name="Start").click()
-    expect(page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=10000)
+    b.page.get_by_role("button", name="Start").click()
+    expect(b.page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=10000)
+    return api, p
+
+
+def test_estop_during_a_session_latches_vented_shows_the_alarm_then_rearm(browser, live_server) -> None:
+    b, page = browser, browser.page
+    api, p = start_a_session(b, live_server, "ESTOP-01", minutes_ahead=200)
     webkit.wait_js(page, "() => window.__rehab.liveStats.drawn > 30")
     page.get_by_role("button", name="Pause").click()
     expect(page.locator("#live-state")).to_have_attribute("data-state", "paused", timeout=5000)
@@ -337,6 +343,36 @@ def test_estop_during_a_session_latches_vented_shows_the_alarm_then_rearm(browse
     expect(page.locator("#alarms [data-kind='engine']")).to_have_count(0)
     assert httpx.get(f"{live_server.url}/api/engine").json()["state"] in ("idle", "armed")
     b.shot("live-rearmed")
+
+
+def test_stop_during_a_session_goes_through_the_stop_port_and_ends_the_run_as_stopped(
+    browser, live_server
+) -> None:
+    """The Stop button sends its stop to the stop port too (outside the API's event loop, STOP-2 under
+    load), then the acknowledged REST stop; whichever reaches the loop first, the run ends as stopped
+    with no error on the page, and both are audited, the REST one with who stopped (LOG-2)."""
+    import json
+    import sqlite3
+
+    b, page = browser, browser.page
+    api, p = start_a_session(b, live_server, "STOP-01", minutes_ahead=250)
+    state = page.locator("#live-state")
+    page.get_by_role("button", name="Stop", exact=True).click()
+    expect(state).to_have_attribute("data-state", re.compile("stopping|idle"), timeout=5000)
+    expect(page.locator("#live-msg")).to_have_text("")
+    for _ in range(200):  # the outcome is stored by the telemetry writer after the run ends
+        run = api.get("/api/runs", params={"patient_id": p["id"]}).json()[0]
+        if run["status"] != "running":
+            break
+        time.sleep(0.05)
+    assert run["status"] == "stopped", run["status"]
+    path = live_server.database_url.removeprefix("sqlite:///")
+    with sqlite3.connect(path) as db:
+        rows = [
+            json.loads(r[0]) for r in db.execute("SELECT new FROM audit_log WHERE action = 'engine.stop'")
+        ]
+    assert {"reason": "clinician", "via": "stop-port", "authenticated": False} in rows, rows
+    assert {"reason": "clinician", "authenticated": True} in rows, rows
 
 
 def test_progress_report_charts_csv_and_print(browser, ids) -> None:

@@ -152,21 +152,28 @@ class EngineLink {
   pageTime(t_s) { return this.offsetMs === null ? null : t_s * 1000 + this.offsetMs; }
 
   async estop(source = 'dashboard') {
-    // three paths: the WebSocket (already open, no request set-up), the e-stop port (served outside the
-    // API's event loop, so it does not queue behind other requests; fire and forget: its answer is
-    // opaque to this page) and the REST endpoint (acknowledged)
+    // three paths: the WebSocket (already open, no request set-up), the stop port (served outside the
+    // API's event loop, so it does not queue behind other requests) and the REST endpoint (acknowledged)
     if (this.ws && this.wsUp) { try { this.ws.send('{"type":"estop"}'); } catch { /* REST below */ } }
-    const sp = this.engine && this.engine.stop_port;
-    if (sp && sp.port && location.protocol === 'http:') {
-      fetch(`http://${location.hostname}:${sp.port}/api/engine/estop`, {
-        method: 'POST', mode: 'no-cors', keepalive: true, body: JSON.stringify({ source }),
-      }).catch(() => { /* the other two paths still stop */ });
-    }
+    this.toStopPort('/api/engine/estop', { source });
     try {
       await call('POST /api/engine/estop', { body: { source } });
     } finally {
       this.poll();
     }
+  }
+
+  // A stop's fast path: the stop port, which serves stops outside the API's event loop. Fire and forget
+  // (its answer is opaque to this page): the caller still sends the acknowledged REST stop. True if sent.
+  stopFast(reason = 'clinician') { return this.toStopPort('/api/engine/stop', { reason }); }
+
+  toStopPort(path, body) {
+    const sp = this.engine && this.engine.stop_port;
+    if (!(sp && sp.port && location.protocol === 'http:')) return false;
+    fetch(`http://${location.hostname}:${sp.port}${path}`, {
+      method: 'POST', mode: 'no-cors', keepalive: true, body: JSON.stringify(body),
+    }).catch(() => { /* the other paths still stop */ });
+    return true;
   }
 
   on(fn) { this.listeners.add(fn); return () => this.listeners.delete(fn); }

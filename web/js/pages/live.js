@@ -57,9 +57,14 @@ export async function render(main, _params, ctx) {
   }, 'Session started.'));
   pauseBtn.addEventListener('click', () => act(() => call('POST /api/engine/pause'), 'Paused.'));
   resumeBtn.addEventListener('click', () => act(() => call('POST /api/engine/resume'), 'Resumed.'));
-  stopBtn.addEventListener('click', () => act(() => (run && run.status === 'running'
-    ? call('POST /api/runs/{run_id}/stop', { path: { run_id: run.id }, body: { reason: 'clinician' } })
-    : call('POST /api/engine/stop', { body: { reason: 'clinician' } })), 'Stopping: both muscles vent.'));
+  stopBtn.addEventListener('click', () => act(() => {
+    // the stop port's stop (outside the API's event loop) may end the run before the REST stop arrives:
+    // then the acknowledged stop is the engine's, which a finished run does not refuse, and records who
+    if (link.stopFast('clinician') || !(run && run.status === 'running')) {
+      return call('POST /api/engine/stop', { body: { reason: 'clinician' } });
+    }
+    return call('POST /api/runs/{run_id}/stop', { path: { run_id: run.id }, body: { reason: 'clinician' } });
+  }, 'Stopping: both muscles vent.'));
   rearmBtn.addEventListener('click', () => act(() => call('POST /api/engine/rearm', { body: { user: ctx.user.username } }), 'Re-armed: still vented; start a new session to move.'));
   estopBtn.addEventListener('click', () => act(() => link.estop('dashboard'), 'E-STOP sent: both muscles vent.'));
 
