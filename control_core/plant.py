@@ -220,7 +220,9 @@ def kinematics_sc_o(th: float, v: np.ndarray, o: int) -> tuple[float, float, flo
     b = v[o + E_B]
     al = v[o + E_ALPHA0] - th
     ca = math.cos(al)
-    sa = math.sin(al)
+    # sin α from cos α where sin α > 0 (the arm's whole range: α = 62-132° at the defaults): a square root
+    # instead of a second libm call, within a few ulp while α stays clear of 0 and π
+    sa = math.sqrt(1.0 - ca * ca) if 0.1 < al < math.pi - 0.1 else math.sin(al)
     l1 = math.sqrt(a * a + b * b - 2.0 * a * b * ca)
     x1 = v[o + E_X10] + v[o + E_L10] - l1
     x2 = v[o + E_X20] - v[o + E_D3] * th

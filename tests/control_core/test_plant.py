@@ -156,6 +156,31 @@ def test_sensor_noise_pairs_are_standard_normal_independent_and_reproducible() -
     assert normal_pair_k(7, 123) == normal_pair_k(7, 123) != normal_pair_k(8, 123)
 
 
+def test_the_square_roots_that_replace_a_sine_agree_with_the_sine() -> None:
+    """Two sines come from their cosines (a square root is cheaper than a second libm call): the second
+    Box-Muller deviate, and the kinematics' sin α (eq. 5's moment arm). Both against math.sin."""
+    from control_core.elbow import E_A, E_ALPHA0, E_B
+    from control_core.sensors import _splitmix64, normal_pair_k
+
+    mix = getattr(_splitmix64, "py_func", _splitmix64)
+    with np.errstate(over="ignore"):
+        for k in list(range(2000)) + [2**40 + 3]:
+            base = np.uint64(7) * np.uint64(0x100000001B3) + np.uint64(k) * np.uint64(2)
+            u1 = (float(mix(base) >> np.uint64(11)) + 0.5) / 9007199254740992.0
+            u2 = (float(mix(base + np.uint64(1)) >> np.uint64(11)) + 0.5) / 9007199254740992.0
+            r = math.sqrt(-2.0 * math.log(u1))
+            z0, z1 = normal_pair_k(7, k)
+            assert z0 == pytest.approx(r * math.cos(2 * math.pi * u2), rel=1e-15, abs=1e-15)
+            assert z1 == pytest.approx(r * math.sin(2 * math.pi * u2), abs=1e-7)
+    ev = P.pack_elbow(PlantParams().elbow)
+    a, b = ev[E_A], ev[E_B]
+    for th in np.radians(np.linspace(-10.0, 60.0, 141)):
+        al = ev[E_ALPHA0] - th
+        l1 = math.sqrt(a * a + b * b - 2 * a * b * math.cos(al))
+        _, _, m1, _ = P.kinematics_k(th, ev)
+        assert m1 == pytest.approx(a * b * math.sin(al) / l1, rel=1e-14)
+
+
 def test_bad_plant_input_names_the_field() -> None:
     with pytest.raises(ValueError, match="substep_s"):
         PlantParams(substep_s=-1.0)
