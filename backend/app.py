@@ -150,17 +150,14 @@ def _stop_port_audit(app: FastAPI, clinical: bool) -> Callable[[str, dict[str, A
     if not clinical:
         return None
     from backend.api.clinical import audit_engine_command
-    from backend.api.engine import estop_detail
+    from backend.api.engine import estop_detail, stop_detail
 
     def audit(action: str, answer: dict[str, Any]) -> None:
+        via = {"via": "stop-port", "authenticated": False}
         if action == "estop":
-            detail = estop_detail(
-                answer["source"], answer["source_given"], via="stop-port", authenticated=False
-            )
-        else:  # the same detail as the API route's stop, and how it came
-            detail = {"reason": answer["reason"], "via": "stop-port", "authenticated": False}
-            if answer["reason_given"] is not None:
-                detail["reason_given"] = answer["reason_given"]
+            detail = estop_detail(answer["source"], answer["source_given"], **via)
+        else:  # a stop: the API route's detail, and how it came
+            detail = stop_detail(answer["reason"], answer["reason_given"], **via)
         audit_engine_command(app, action, detail=detail)
 
     return audit

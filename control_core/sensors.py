@@ -88,6 +88,6 @@ def normal_pair_k(seed: int, counter: int) -> tuple[float, float]:
     radius = math.sqrt(-2.0 * math.log(u1))
     c = math.cos(2.0 * math.pi * u2)
     # sin from cos: a square root (~5 ns) instead of a second libm call (~15 ns); the sign is the half
-    # turn's, and the absolute error, at most ~1e-8 where |cos| is near 1, is far below any sensor's noise
+    # turn's. Its error, at most ~1.5e-8 where |cos| is near 1 (1e-7 of a deviate), is no sensor's noise
     s = math.sqrt(max(0.0, 1.0 - c * c))
     return radius * c, radius * (s if u2 < 0.5 else -s)

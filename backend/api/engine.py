@@ -237,9 +237,18 @@ def lenient_field(
 
 def estop_detail(source: str, given: str | None, **extra: Any) -> dict[str, Any]:
     """The audit detail of an e-stop (LOG-2): its source, what was sent instead of a listed one, ``extra``."""
-    detail: dict[str, Any] = {"source": source, **extra}
+    return _detail("source", source, given, extra)
+
+
+def stop_detail(reason: str, given: str | None, **extra: Any) -> dict[str, Any]:
+    """:func:`estop_detail` for a stop and its reason (the API route's detail, plus what was sent)."""
+    return _detail("reason", reason, given, extra)
+
+
+def _detail(key: str, value: str, given: str | None, extra: dict[str, Any]) -> dict[str, Any]:
+    detail: dict[str, Any] = {key: value, **extra}
     if given is not None:
-        detail["source_given"] = given
+        detail[f"{key}_given"] = given
     return detail
 
 
@@ -301,6 +310,11 @@ def _accepted(name: str, t_ns: int) -> dict[str, Any]:
 def estop_accepted(t_ns: int, source: str, given: str | None) -> dict[str, Any]:
     """The answer to an e-stop (``EStopAccepted``), on the API port and on the e-stop port."""
     return {**_accepted("estop", t_ns), "source": source, "source_given": given}
+
+
+def stop_accepted(t_ns: int, reason: str, given: str | None) -> dict[str, Any]:
+    """The stop port's answer to a stop: :func:`estop_accepted`'s, with the reason."""
+    return {**_accepted("stop", t_ns), "reason": reason, "reason_given": given}
 
 
 # -- routes ----------------------------------------------------------------------------------------------

@@ -22,7 +22,7 @@ from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
-from backend.api.engine import ESTOP_BODY_MAX, estop_accepted, estop_source, stop_reason
+from backend.api.engine import ESTOP_BODY_MAX, estop_accepted, estop_source, stop_accepted, stop_reason
 
 log = logging.getLogger("rehab.stop_port")
 ESTOP_PATHS = ("/api/engine/estop", "/estop")
@@ -108,13 +108,7 @@ class StopPort:
         t = time.monotonic_ns()
         self.engine.submit(Stop(reason))  # a stop the mailbox cannot take escalates to an e-stop
         self.stops += 1
-        return {
-            "accepted": True,
-            "command": "stop",
-            "submitted_ns": t,
-            "reason": reason,
-            "reason_given": given,
-        }
+        return stop_accepted(t, reason, given)
 
 
 class _Server(ThreadingHTTPServer):
