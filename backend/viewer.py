@@ -4,6 +4,10 @@
   actually bound is read back (``Viewer.port``) and reported by ``GET /api/engine`` and ``rehab serve``.
 - Updated at ~30 Hz by its own thread from the engine's live stream (a latest-wins subscription): it never
   touches the loop thread or its arrays.
+- A frame is pushed only when what it shows moved by more than ``DEADBAND`` (or the state changed).
+  viser's client renders on demand; at rest the sensors' noise (σ 0.01°, 0.005 bar, 20 µm) would
+  otherwise make every open view re-render its scene 30 times a second, which on a machine without a GPU
+  costs a browser most of a core for a picture that does not change.
 - GUI callbacks run on viser's thread pool: they only post commands (the e-stop button) or start a preview.
 - With no session running, "Preview" plays a plan back on the simulated arm: an offline run of the same
   engine code (``run_plan_offline``), shown in real time.
@@ -31,6 +35,26 @@ log = logging.getLogger("rehab.viewer")
 FOREARM_M = 0.30
 UPPER_ARM_M = 0.30
 P_FULL_BAR = 6.0
+
+# What the view shows, and by how much each value must move before a new frame is worth pushing: 5 σ of
+# the simulated sensors' noise, below what the picture resolves (0.05° moves the hand 0.3 mm; 0.02 bar is
+# about one step of the pressure colour, 6 bar / 215 levels).
+SHOWN = ("theta_deg", "theta_d_deg", "p1_bar", "p2_bar", "x1_m", "x2_m")
+DEADBAND = (0.05, 0.05, 0.02, 0.02, 1e-4, 1e-4)
+
+
+def moved(new: tuple[Any, ...], old: tuple[Any, ...] | None) -> bool:
+    """Whether a frame showing ``new`` (the ``SHOWN`` values, then state and run) differs visibly from the
+    last one pushed, ``old``. A value that becomes or stops being NaN counts as a change."""
+    if old is None or new[len(SHOWN) :] != old[len(SHOWN) :]:
+        return True
+    for a, b, band in zip(new, old, DEADBAND, strict=False):
+        if math.isnan(a) or math.isnan(b):
+            if math.isnan(a) != math.isnan(b):
+                return True
+        elif abs(a - b) > band:
+            return True
+    return False
 
 
 def pressure_rgb(p_bar: float | None) -> tuple[int, int, int]:
@@ -92,7 +116,9 @@ class Viewer:
         self._stop = threading.Event()
         self._preview: list[dict[str, float]] | None = None
         self._preview_t0 = 0.0
-        self.frames = 0
+        self.frames = 0  # pushed to the clients
+        self.unchanged = 0  # samples not pushed: nothing visible had moved (DEADBAND)
+        self._shown: tuple[Any, ...] | None = None
         self.h: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ lifecycle
@@ -235,17 +261,20 @@ class Viewer:
                 s = dict(self._preview[i], state="preview")
         if s is None:
             return
-        num = lambda k: s.get(k) if isinstance(s.get(k), float) else float("nan")  # noqa: E731
-        th, thd = num("theta_deg"), num("theta_d_deg")
+        values = tuple(s.get(k) if isinstance(s.get(k), float) else math.nan for k in SHOWN)
+        th, thd, p1, p2, x1, x2 = values
         if not math.isfinite(th):
             return
+        shown = (*values, s.get("state"), s.get("run_id"))
+        if not moved(shown, self._shown):
+            self.unchanged += 1
+            return
         with self.server.atomic():
-            self.pose(
-                th, thd if math.isfinite(thd) else th, num("p1_bar"), num("p2_bar"), num("x1_m"), num("x2_m")
-            )
+            self.pose(th, thd if math.isfinite(thd) else th, p1, p2, x1, x2)
             self.h["state"].content = f"**state**: {s.get('state')}" + (
                 f" · run {s['run_id']}" if s.get("run_id") else ""
             )
             self.h["angle"].content = f"θ {th:6.2f}° · θd {thd:6.2f}°"
-            self.h["press"].content = f"p1 {num('p1_bar'):4.2f} bar · p2 {num('p2_bar'):4.2f} bar"
+            self.h["press"].content = f"p1 {p1:4.2f} bar · p2 {p2:4.2f} bar"
+        self._shown = shown
         self.frames += 1

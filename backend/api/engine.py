@@ -326,7 +326,9 @@ async def get_engine(request: Request) -> dict[str, Any]:
     out = dict(snapshot_json(_engine(request)))
     view = getattr(request.app.state, "viewer", None)
     out["viewer"] = (
-        {"host": view.host, "port": view.port, "frames": view.frames} if view is not None else None
+        {"host": view.host, "port": view.port, "frames": view.frames, "unchanged": view.unchanged}
+        if view is not None
+        else None
     )
     stop_port = getattr(request.app.state, "stop_port", None)
     out["stop_port"] = stop_port.describe() if stop_port is not None else None

@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from backend.engine.telemetry import LiveHub
-from backend.viewer import ArmGeometry, Viewer, pressure_rgb, quat_z_to
+from backend.viewer import DEADBAND, SHOWN, ArmGeometry, Viewer, moved, pressure_rgb, quat_z_to
 
 
 def test_pressure_colour_and_tube_orientation():
@@ -33,6 +33,26 @@ def test_geometry_forearm_hangs_at_zero_and_rotates_forward():
     p0, p30 = g.points(0.0), g.points(30.0)
     # flexing shortens the biceps path (it contracts) and the triceps wraps more
     assert np.linalg.norm(p30["n2"] - p30["n1"]) < np.linalg.norm(p0["n2"] - p0["n1"])
+
+
+def test_a_frame_is_pushed_only_when_what_it_shows_moved_past_the_deadband():
+    """At rest the sensors' noise must not re-render every open 3D view (viser's client renders on demand):
+    a frame is worth pushing when a shown value moves past its band, a value turns NaN or back, or the
+    state or run changes."""
+    rest = (2.5, 2.5, 0.0, 0.0, 0.005, 0.026, "idle", None)
+    assert moved(rest, None)  # the first frame
+    noise = (2.5 + 0.02, 2.5 - 0.02, 0.01, -0.01, 0.005 + 4e-5, 0.026 - 4e-5, "idle", None)  # 2-4 σ
+    assert not moved(noise, rest)
+    for i, band in enumerate(DEADBAND):
+        for step, visible in ((0.9 * band, False), (1.1 * band, True), (-1.1 * band, True)):
+            new = list(rest)
+            new[i] += step
+            assert moved(tuple(new), rest) is visible, (SHOWN[i], step)
+        nan = list(rest)
+        nan[i] = float("nan")
+        assert moved(tuple(nan), rest) and moved(rest, tuple(nan)) and not moved(tuple(nan), tuple(nan))
+    assert moved((*rest[:6], "running", None), rest)
+    assert moved((*rest[:6], "idle", "run-2"), rest)
 
 
 class FakeEngine:
@@ -67,11 +87,19 @@ def test_viewer_binds_loopback_reports_the_bound_port_and_follows_the_live_strea
             "run_id": "r",
         }
         deadline = time.monotonic() + 5
-        while v.frames < 3 and time.monotonic() < deadline:
+        while v.frames < 3 and time.monotonic() < deadline:  # a moving arm: every frame is pushed
+            sample["theta_deg"] += 0.5
             eng.live.publish(sample)
             time.sleep(0.02)
         assert v.frames >= 3
         assert v.h["bic"].color == pressure_rgb(3.0)
+        # an arm at rest: the same sample again and again is pushed once at most (the last move's)
+        pushed, seen = v.frames, v.unchanged
+        deadline = time.monotonic() + 5
+        while v.unchanged < seen + 5 and time.monotonic() < deadline:
+            eng.live.publish(dict(sample))
+            time.sleep(0.02)
+        assert v.unchanged >= seen + 5 and v.frames <= pushed + 1
         v._estop()  # the GUI button only posts a command
         assert type(eng.submitted[-1]).__name__ == "EStop" and eng.submitted[-1].source == "viewer"
         v._make_preview()  # what the "preview" button runs (in a thread): an offline run of the plan
