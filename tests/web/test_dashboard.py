@@ -345,6 +345,36 @@ def test_estop_during_a_session_latches_vented_shows_the_alarm_then_rearm(browse
     b.shot("live-rearmed")
 
 
+def test_stop_during_a_session_goes_through_the_stop_port_and_ends_the_run_as_stopped(
+    browser, live_server
+) -> None:
+    """The Stop button sends its stop to the stop port too (outside the API's event loop, STOP-2 under
+    load), then the acknowledged REST stop; whichever reaches the loop first, the run ends as stopped
+    with no error on the page, and both are audited, the REST one with who stopped (LOG-2)."""
+    import json
+    import sqlite3
+
+    b, page = browser, browser.page
+    api, p = start_a_session(b, live_server, "STOP-01", minutes_ahead=250)
+    state = page.locator("#live-state")
+    page.get_by_role("button", name="Stop", exact=True).click()
+    expect(state).to_have_attribute("data-state", re.compile("stopping|idle"), timeout=5000)
+    expect(page.locator("#live-msg")).to_have_text("")
+    for _ in range(200):  # the outcome is stored by the telemetry writer after the run ends
+        run = api.get("/api/runs", params={"patient_id": p["id"]}).json()[0]
+        if run["status"] != "running":
+            break
+        time.sleep(0.05)
+    assert run["status"] == "stopped", run["status"]
+    path = live_server.database_url.removeprefix("sqlite:///")
+    with sqlite3.connect(path) as db:
+        rows = [
+            json.loads(r[0]) for r in db.execute("SELECT new FROM audit_log WHERE action = 'engine.stop'")
+        ]
+    assert {"reason": "clinician", "via": "stop-port", "authenticated": False} in rows, rows
+    assert {"reason": "clinician", "authenticated": True} in rows, rows
+
+
 def test_progress_report_charts_csv_and_print(browser, ids) -> None:
     b, page = browser, browser.page
     b.login()
