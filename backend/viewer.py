@@ -63,6 +63,15 @@ def pressure_rgb(p_bar: float | None) -> tuple[int, int, int]:
     return (int(40 + 215 * s), int(90 * (1 - s) + 40), int(255 * (1 - s)))
 
 
+def readout(v: float, digits: int, floor: float | None = None) -> str:
+    """A readout's number: "–" when not finite, at least ``floor`` (a pressure sensor's noise around a
+    vented muscle reads below 0 bar, as the dashboard shows it), never "-0.00"."""
+    if not math.isfinite(v):
+        return "–"
+    text = f"{v if floor is None else max(v, floor):.{digits}f}"
+    return text.lstrip("-") if float(text) == 0.0 else text
+
+
 def quat_z_to(v: np.ndarray) -> tuple[float, float, float, float]:
     """wxyz quaternion turning +z onto the direction ``v``."""
     v = v / (np.linalg.norm(v) + 1e-12)
@@ -274,7 +283,7 @@ class Viewer:
             self.h["state"].content = f"**state**: {s.get('state')}" + (
                 f" · run {s['run_id']}" if s.get("run_id") else ""
             )
-            self.h["angle"].content = f"θ {th:6.2f}° · θd {thd:6.2f}°"
-            self.h["press"].content = f"p1 {p1:4.2f} bar · p2 {p2:4.2f} bar"
+            self.h["angle"].content = f"θ {readout(th, 2)}° · θd {readout(thd, 2)}°"
+            self.h["press"].content = f"p1 {readout(p1, 2, 0.0)} bar · p2 {readout(p2, 2, 0.0)} bar"
         self._shown = shown
         self.frames += 1

@@ -10,7 +10,16 @@ import time
 import numpy as np
 
 from backend.engine.telemetry import LiveHub
-from backend.viewer import DEADBAND, SHOWN, ArmGeometry, Viewer, moved, pressure_rgb, quat_z_to
+from backend.viewer import (
+    DEADBAND,
+    SHOWN,
+    ArmGeometry,
+    Viewer,
+    moved,
+    pressure_rgb,
+    quat_z_to,
+    readout,
+)
 
 
 def test_pressure_colour_and_tube_orientation():
@@ -33,6 +42,12 @@ def test_geometry_forearm_hangs_at_zero_and_rotates_forward():
     p0, p30 = g.points(0.0), g.points(30.0)
     # flexing shortens the biceps path (it contracts) and the triceps wraps more
     assert np.linalg.norm(p30["n2"] - p30["n1"]) < np.linalg.norm(p0["n2"] - p0["n1"])
+
+
+def test_readouts_show_no_negative_zero_and_pressures_from_zero_up():
+    assert readout(-0.004, 2) == "0.00" and readout(-0.006, 2) == "-0.01" and readout(12.345, 2) == "12.35"
+    assert readout(-0.012, 2, 0.0) == "0.00" and readout(3.0, 2, 0.0) == "3.00"  # a vented muscle's noise
+    assert readout(float("nan"), 2, 0.0) == "–" and readout(float("inf"), 1) == "–"
 
 
 def test_a_frame_is_pushed_only_when_what_it_shows_moved_past_the_deadband():

@@ -117,6 +117,12 @@ def test_log_in_wrong_credentials_expiry_and_log_out(browser, live_server) -> No
     page.keyboard.press("Tab")
     expect(page.get_by_role("button", name="Log in")).to_be_focused()
     b.shot("login")
+    # the readouts' number format: a dash for no value, never a negative zero from a noisy sensor
+    got = page.evaluate(
+        "async () => { const { fmt } = await import('./js/dom.js');"
+        " return [fmt(-0.004, 2), fmt(-0.006, 2), fmt(-0.04, 1, 'bar'), fmt(null), fmt(2.345, 1)]; }"
+    )
+    assert got == ["0.00", "-0.01", "0.0 bar", "–", "2.3"], got
     b.login("alice", "not the password")
     expect(page.locator("#login-msg")).to_have_text("Wrong user name or password.")
     expect(page.get_by_label("Password")).to_have_value("")

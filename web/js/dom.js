@@ -48,7 +48,8 @@ export function field(label, input, { hint = '', cls = 'field' } = {}) {
 
 export function fmt(x, digits = 1, unit = '') {
   if (x === null || x === undefined || Number.isNaN(x)) return '–';
-  const s = typeof x === 'number' ? x.toFixed(digits) : String(x);
+  let s = typeof x === 'number' ? x.toFixed(digits) : String(x);
+  if (typeof x === 'number' && Number(s) === 0) s = (0).toFixed(digits); // never "-0.00"
   return unit ? `${s} ${unit}` : s;
 }
 
