@@ -8,7 +8,9 @@ on, no access log) as a child process and, from this process:
    600 requests/s over keep-alive connections), 5 WebSocket clients read ``/api/live`` (sending the
    dashboard heartbeat) and one client holds the viser view open; a safety trip is counted, re-armed and
    a new session started, so the whole window is measured;
-2. then ``--trials`` stops on each of three paths under the same load (:data:`TRIAL_PATHS`, in turn): start
+2. then ``--trials`` stops on each of three paths under the same load (:data:`TRIAL_PATHS`, in turn; a trial
+   that gave no figure is tried again, within :data:`MAX_ATTEMPTS_PER_TRIAL`, so each path gets ``--trials``
+   figures where the machine allows): start
    a plan, wait until it runs, ``POST /api/engine/estop`` on the API port or on the stop port, or ``POST
    /api/engine/stop`` on the stop port, read back when the loop vented (``last_stop``: CLOCK_MONOTONIC,
    the same clock in both processes), re-arm after an e-stop.
@@ -319,10 +321,15 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         lat_ms, lat_port_ms, lat_port_stop_ms = (lat_by[p] for p in TRIAL_PATHS)
         # trials that gave no figure, by why: a stop that never showed as vented must not vanish
         skipped = {"run_refused": 0, "not_running_in_5s": 0, "no_vent_seen": 0}
-        for i in range(n_trials * len(paths)):
-            path = paths[i % len(paths)]
+        attempts = {p: 0 for p in paths}
+        while (
+            path := next_trial_path(paths, {p: len(lat_by[p]) for p in paths}, attempts, n_trials)
+        ) is not None:
+            attempts[path] += 1
             estop = path != "port_stop"
-            r = await c.post("/api/engine/demo-run", json={"plan": short, "run_id": f"bench-stop-{i}"})
+            r = await c.post(
+                "/api/engine/demo-run", json={"plan": short, "run_id": f"bench-stop-{sum(attempts.values())}"}
+            )
             if r.status_code != 202:
                 skipped["run_refused"] += 1
                 await _recover(c)
@@ -400,6 +407,20 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
 
 # The trials' paths: (port, request path, body) by name, in the order the trials rotate through them.
 TRIAL_PATHS = ("api_estop", "port_estop", "port_stop")
+# A trial that gave no figure (a run the loaded machine tripped before it ran, ...) is tried again, up to
+# this many attempts per figure asked for: --trials is the number of figures per path, not of attempts.
+MAX_ATTEMPTS_PER_TRIAL = 2
+
+
+def next_trial_path(
+    paths: tuple[str, ...], figures: dict[str, int], attempts: dict[str, int], wanted: int
+) -> str | None:
+    """The path the next trial takes: the one with the fewest figures (the first of them in ``paths``)
+    among those still short of ``wanted`` and within their attempts; None when every path is done."""
+    open_ = [p for p in paths if figures[p] < wanted and attempts[p] < MAX_ATTEMPTS_PER_TRIAL * wanted]
+    return min(open_, key=lambda p: (figures[p], paths.index(p))) if open_ else None
+
+
 _REQUESTS = {
     "api_estop": (False, "/api/engine/estop", b'{"source": "test"}'),
     "port_estop": (True, "/api/engine/estop", b'{"source": "test"}'),

@@ -50,3 +50,32 @@ def test_bench_core_reports_the_best_and_the_median_of_its_repeats() -> None:
 
     best, median = realtime_factor(0.5, repeats=3)
     assert best >= median > 0.0
+
+
+def test_bench_loop_tries_again_until_each_stop_path_has_its_figures() -> None:
+    """--trials counts figures per path: a trial the loaded machine spoiled (a run tripped before it ran)
+    is tried again on its path, within the attempts allowed, and the paths stay in turn."""
+    from backend.bench_loop import MAX_ATTEMPTS_PER_TRIAL, TRIAL_PATHS, next_trial_path
+
+    figures = {p: 0 for p in TRIAL_PATHS}
+    attempts = {p: 0 for p in TRIAL_PATHS}
+    order = []
+    spoiled = {1, 4, 5}  # the 2nd, 5th and 6th trials give no figure
+    while (path := next_trial_path(TRIAL_PATHS, figures, attempts, 2)) is not None:
+        attempts[path] += 1
+        if len(order) not in spoiled:
+            figures[path] += 1
+        order.append(path)
+    assert figures == {p: 2 for p in TRIAL_PATHS}
+    assert order == [
+        *("api_estop", "port_estop", "port_estop", "port_stop"),  # the 2nd trial spoiled: port_estop again
+        *("api_estop", "api_estop", "api_estop", "port_estop", "port_stop"),  # the 5th and 6th: api again
+    ]
+    # a path that never gives a figure stops after its attempts; the others are not held up
+    figures = {p: 0 for p in TRIAL_PATHS}
+    attempts = {p: 0 for p in TRIAL_PATHS}
+    while (path := next_trial_path(TRIAL_PATHS, figures, attempts, 3)) is not None:
+        attempts[path] += 1
+        figures[path] += path != "port_stop"
+    assert figures == {"api_estop": 3, "port_estop": 3, "port_stop": 0}
+    assert attempts["port_stop"] == MAX_ATTEMPTS_PER_TRIAL * 3

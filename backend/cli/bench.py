@@ -30,7 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
         "--trials",
         type=int,
         default=None,
-        help="loop: trials per stop path (default 1000 for >= 600 s, else 100)",
+        help="loop: stop figures per stop path; a trial that gives none is tried again, up to 2 attempts "
+        "per figure (default 1000 for >= 600 s, else 100)",
     )
     p.set_defaults(handler=run)
 
