@@ -31,6 +31,7 @@ from backend.arms.network import NetworkArm
 from backend.engine import PatientLimits, run_plan_offline
 from backend.engine.commands import EStop, LoadPlan, Start
 from backend.engine.engine import Engine
+from backend.engine.layout import K_PERIODS
 from backend.settings import load_settings
 from control_core.trajectories import Hold, Sequence, Sinusoid
 
@@ -167,17 +168,20 @@ def test_websocket_origin_is_checked():
 
 
 def test_slow_and_stalled_consumers_never_delay_the_loop(client):
-    app = client.app
-    engine = app.state.engine
+    """The loop only writes its ring; the publisher thread fans out with latest-wins queues. A consumer that
+    never reads must cost nothing: were it to block the fan-out (or the loop), its 4-deep queue would fill in
+    80 ms and the loop would stop. The loop's own rate on a loaded VM is ``rehab bench loop``'s business, so
+    the bound is half the nominal rate: far above a blocked loop, far below a slow one (CI saw 940 Hz)."""
+    engine = client.app.state.engine
     stalled = engine.live.subscribe(maxlen=4)  # never read
     with client.websocket_connect("/api/live"):  # a client that never reads either
-        k0 = engine.host.K[9 - 4]  # K_PERIODS
+        k0 = engine.host.K[K_PERIODS]
         t0 = time.monotonic()
-        time.sleep(1.0)
-        periods = engine.host.K[9 - 4] - k0
+        assert wait_for(lambda: stalled.dropped > 50, 10.0), stalled.dropped  # one second of 50 Hz samples
+        periods = engine.host.K[K_PERIODS] - k0
         elapsed = time.monotonic() - t0
-    assert periods >= 0.95 * elapsed * 1000
-    assert stalled.dropped > 20 and len(stalled.q) == 4
+    assert periods >= 0.5 * elapsed * 1000, (periods, elapsed)
+    assert len(stalled.q) == 4
     stalled.close()
 
 
