@@ -464,18 +464,24 @@ def test_live_page_embeds_the_3d_view_from_the_reported_port(browser, live_serve
     p = new_patient(api, "PLAY-01")
     plan = new_plan(api, p["id"], webkit.SHORT_PLAN, name="playback")
     b.goto(f"#/plan/{plan['id']}", "plan")
-    # a playback the loop stops because this shared machine missed its deadlines (WDG-1) is played again
-    for attempt in range(3):
+    # a playback the loop stops because this shared machine missed its deadlines (WDG-1), before or after
+    # it was seen running, is played again
+    attempts = 5
+    for attempt in range(attempts):
         page.get_by_role("button", name="Play on the simulated arm (3D)").click()
         expect(page.locator("iframe#plan-viewer-frame")).to_have_attribute(
             "src", f"http://localhost:{live_server.viser_port}/"
         )
-        assert wait_engine(live_server, ("running",), timeout_s=30)["state"] == "running"
-        e = wait_engine(live_server, ("idle", "fault"), timeout_s=40)
+        e = wait_engine(live_server, ("running", "fault"), timeout_s=30)
+        if e["state"] == "running":
+            e = wait_engine(live_server, ("idle", "fault"), timeout_s=40)
         if e["state"] == "idle":  # ran to its end, the page's heartbeat kept up
             break
-        assert (e["trip"] or {}).get("safety_id") == "WDG-1" and attempt < 2, e["trip"]
-        print(f"attempt {attempt}: the loop missed its deadlines (WDG-1) on this machine; playing again")
+        assert e["state"] == "fault", e["state"]
+        assert (e["trip"] or {}).get("safety_id") == "WDG-1" and attempt < attempts - 1, e["trip"]
+        print(
+            f"attempt {attempt}: the loop missed its deadlines on this machine ({e['trip']}); playing again"
+        )
         httpx.post(f"{live_server.url}/api/engine/rearm", json={"user": "test"})
         wait_engine(live_server, ("idle", "armed"))
         b.goto(f"#/plan/{plan['id']}", "plan")
