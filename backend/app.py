@@ -54,11 +54,12 @@ def create_app(
     """Build the app. ``engine_factory`` replaces the engine (tests); ``clinical=False`` leaves out the
     database and the clinical routers; ``viewer`` overrides whether viser starts (default: viser_port > 0)."""
     from backend.api import engine as engine_api
+    from backend.api.early_estop import SUBMITTER_KEY
 
     want_viewer = settings.viser_port > 0 if viewer is None else viewer
 
     @contextlib.asynccontextmanager
-    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    async def lifespan(app: FastAPI) -> AsyncIterator[dict[str, Any]]:
         stack = contextlib.ExitStack()
         frozen = False
         # Threads beside the event loop (telemetry publisher and writer, viser, threadpool) hold the GIL
@@ -121,7 +122,8 @@ def create_app(
             gc.collect()
             gc.freeze()
             frozen = True
-            yield
+            # lifespan state, which uvicorn hands its protocols: the API port's early e-stop
+            yield {SUBMITTER_KEY: engine_api.early_estop_submitter(engine)}
         finally:
             if frozen:
                 gc.unfreeze()  # the next app in this process (tests) must not inherit our objects
@@ -167,3 +169,13 @@ def _default_engine(settings: Settings) -> Any:
     from backend.engine.engine import Engine
 
     return Engine(settings, make_arm_factory(settings))
+
+
+def run_server(app: FastAPI, host: str, port: int, **uvicorn_options: Any) -> None:
+    """Serve ``app`` with uvicorn until interrupted, the API port's e-stop submitted as its request is
+    parsed (:class:`~backend.api.early_estop.EarlyEStopProtocol`). Every server of the product starts here."""
+    import uvicorn
+
+    from backend.api.early_estop import EarlyEStopProtocol
+
+    uvicorn.run(app, host=host, port=port, http=EarlyEStopProtocol, **uvicorn_options)

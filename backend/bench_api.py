@@ -42,12 +42,12 @@ IN_FLIGHT = 32
 REPORT_SESSIONS = 200
 PASSWORD = "bench password 123"
 SERVER = (
-    "import sys, uvicorn\n"
+    "import sys\n"
     "from backend.settings import Settings\n"
-    "from backend.app import create_app\n"
+    "from backend.app import create_app, run_server\n"
     "s = Settings(data_dir=sys.argv[1], port=int(sys.argv[2]), viser_port=0, station='bench', "
     "missed_deadline_limit=20)\n"
-    "uvicorn.run(create_app(s), host='127.0.0.1', port=s.port, log_level='warning', access_log=False)\n"
+    "run_server(create_app(s), '127.0.0.1', s.port, log_level='warning', access_log=False)\n"
 )
 
 

@@ -35,6 +35,8 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
+from backend.api.early_estop import EarlySubmission, Submitter, mark_submitted, submitted_early
+
 router = APIRouter(prefix="/api", tags=["engine"])
 
 MAX_RUN_ID = 64
@@ -211,6 +213,20 @@ def estop_source(raw: bytes | None, default: str = "api") -> tuple[str, str | No
     return lenient_field(raw, "source", ESTOP_SOURCE_NAMES, default)
 
 
+def early_estop_submitter(engine: Any) -> Submitter:
+    """The lifespan's submitter for :class:`~backend.api.early_estop.EarlyEStopProtocol`: the route's
+    body reading and submission, from the protocol (raises ``EngineBusy`` as ``engine.submit`` does)."""
+    from backend.engine.commands import EStop
+
+    def submit(raw: bytes | None) -> EarlySubmission:
+        source, given = estop_source(raw if raw is None or len(raw) <= ESTOP_BODY_MAX else None)
+        t = time.monotonic_ns()
+        engine.submit(EStop(source))
+        return EarlySubmission(t, source, given)
+
+    return submit
+
+
 def stop_reason(raw: bytes | None) -> tuple[str, str | None]:
     """:func:`estop_source` for a stop's ``reason`` (the e-stop port's ``POST /api/engine/stop``): a missing
     reason is ``clinician``, as on the API route; anything else than a listed one stops as ``other``."""
@@ -355,9 +371,18 @@ async def estop(request: Request) -> Any:
     from backend.engine.commands import EStop
 
     engine = _engine(request)
-    source, given = estop_source(await _estop_body(request))
-    t = time.monotonic_ns()
-    _submit(engine, EStop(source))
+    raw = await _estop_body(request)
+    # on a served app the HTTP protocol submitted it as the request's last byte was parsed, before the
+    # read above returned (backend.api.early_estop); else (also when the read gave up past ESTOP_BODY_MAX
+    # before the last byte came) it is submitted here
+    early = submitted_early(request.scope)
+    if early is None:
+        source, given = estop_source(raw)
+        t = time.monotonic_ns()
+        _submit(engine, EStop(source))
+        mark_submitted(request.scope, EarlySubmission(t, source, given))
+    else:
+        t, source, given = early
     sender = await stop_sender(request)
     await _audit(request, "estop", sender, estop_detail(source, given))
     return estop_accepted(t, source, given)

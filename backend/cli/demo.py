@@ -74,9 +74,7 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.seed_only:
         return 0
-    import uvicorn
+    from backend.app import create_app, run_server
 
-    from backend.app import create_app
-
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    run_server(create_app(settings), settings.host, settings.port, log_level="info")
     return 0

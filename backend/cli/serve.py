@@ -45,15 +45,11 @@ def run(args: argparse.Namespace) -> int:
         stop_port=args.stop_port,
         data_dir=args.data_dir,
     )
-    import uvicorn
-
     from backend.api.stop_port import check_port_free
-    from backend.app import create_app
+    from backend.app import create_app, run_server
 
     check_port_free(settings.host, settings.stop_port)
 
     app = create_app(settings, clinical=not args.no_clinical)
-    uvicorn.run(
-        app, host=settings.host, port=settings.port, log_level="info", access_log=not args.no_access_log
-    )
+    run_server(app, settings.host, settings.port, log_level="info", access_log=not args.no_access_log)
     return 0

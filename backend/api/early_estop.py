@@ -1,0 +1,73 @@
+"""The API port's e-stop, submitted while its request is parsed, before it queues for the event loop.
+
+uvicorn parses a request in the protocol's ``data_received`` (an I/O callback) and only then creates the
+task that runs the ASGI app; that task's first step waits behind every callback the loop already holds.
+Under the issue's load (≥ 500 requests/s) that wait, not the control loop, was the API e-stop's p99
+(docs/engine.md, "The e-stop on the API port"). :class:`EarlyEStopProtocol` submits the e-stop from the
+parser's message-complete callback instead, with the source read from the body exactly as the route reads
+it; the route, once it has the body (so after that callback, whichever packet the body came in), finds
+the submission in the request's state and only audits and answers. When the route submits itself, it
+marks the request so, and the protocol does not submit it again: one e-stop per request either way. Any other
+request, and this one when the app has no early submitter (tests' ``TestClient``, engine-less apps) or it
+fails, goes the ordinary way: the route submits.
+
+Semantics do not change: the route never refuses an e-stop (STOP-1) — no login, no CSRF, no validation
+before the stop — so submitting it before the app runs only removes the queue. A request for another
+path, method or a WebSocket upgrade is untouched.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping, MutableMapping
+from typing import Any, NamedTuple
+
+from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+log = logging.getLogger("rehab.early_estop")
+
+ESTOP_PATH = "/api/engine/estop"
+#: lifespan-state key of the app's submitter: ``(body or None) -> EarlySubmission``
+SUBMITTER_KEY = "rehab.estop_submitter"
+#: request-state key of an e-stop already submitted by the protocol
+SUBMITTED_KEY = "rehab.estop_submitted"
+
+
+class EarlySubmission(NamedTuple):
+    submitted_ns: int  # CLOCK_MONOTONIC time the command was queued [ns]
+    source: str
+    source_given: str | None
+
+
+Submitter = Callable[[bytes | None], EarlySubmission]
+
+
+class EarlyEStopProtocol(HttpToolsProtocol):
+    """uvicorn's httptools protocol, with the e-stop submitted as soon as its request is complete."""
+
+    def on_message_complete(self) -> None:
+        super().on_message_complete()
+        scope = self.scope
+        if scope.get("method") != "POST" or scope.get("path") != ESTOP_PATH:
+            return
+        submit = self.app_state.get(SUBMITTER_KEY)
+        cycle = self.cycle
+        if submit is None or cycle is None or cycle.response_complete or submitted_early(scope) is not None:
+            return  # (the route submitted it already: it stopped reading a body over ESTOP_BODY_MAX)
+        try:
+            scope["state"][SUBMITTED_KEY] = submit(bytes(cycle.body))
+        except Exception as exc:  # noqa: BLE001 - never break the connection: the route submits it itself
+            log.warning("early e-stop not submitted (%s: %s); the route submits it", type(exc).__name__, exc)
+
+
+def submitted_early(scope: Mapping[str, object]) -> EarlySubmission | None:
+    """The e-stop already submitted for this request (by the protocol, or by the route), if it was."""
+    state = scope.get("state")
+    return state.get(SUBMITTED_KEY) if isinstance(state, dict) else None
+
+
+def mark_submitted(scope: MutableMapping[str, Any], submission: EarlySubmission) -> None:
+    """The route submitted this request's e-stop itself: the protocol must not submit it again."""
+    state = scope.setdefault("state", {})
+    if isinstance(state, dict):
+        state[SUBMITTED_KEY] = submission
