@@ -1,18 +1,17 @@
-"""The API port's e-stop, submitted while its request is parsed, before it queues for the event loop.
+"""The API port's e-stop, submitted as its request is parsed, before the app's task runs.
 
 uvicorn parses a request in the protocol's ``data_received`` (an I/O callback) and only then creates the
-task that runs the ASGI app; that task's first step waits behind every callback the loop already holds.
-Under the issue's load (≥ 500 requests/s) that wait, not the control loop, was the API e-stop's p99
-(docs/engine.md, "The e-stop on the API port"). :class:`EarlyEStopProtocol` submits the e-stop from the
-parser's message-complete callback instead, with the source read from the body exactly as the route reads
-it; the route, once it has the body (so after that callback, whichever packet the body came in), finds
-the submission in the request's state and only audits and answers. When the route submits itself, it
-marks the request so, and the protocol does not submit it again: one e-stop per request either way. Any other
-request, and this one when the app has no early submitter (tests' ``TestClient``, engine-less apps) or it
-fails, goes the ordinary way: the route submits.
+task that runs the ASGI app; that task's first step waits behind every callback the loop already holds
+(under the issue's load, p50 2.9 ms and p99 24.5 ms: docs/engine.md, "Tenth session").
+:class:`EarlyEStopProtocol` submits the e-stop from the parser's message-complete callback instead, with
+the source read from the body exactly as the route reads it. The route, once it has the body (so after
+that callback, whichever packet the body came in), finds the submission in the request's state and only
+audits and answers. When the route submits itself, it marks the request so, and the protocol does not
+submit it again: one e-stop per request either way. Any other request, and this one when the app has no
+submitter (tests' ``TestClient``) or the submitter fails, goes the ordinary way: the route submits.
 
 Semantics do not change: the route never refuses an e-stop (STOP-1) — no login, no CSRF, no validation
-before the stop — so submitting it before the app runs only removes the queue. A request for another
+before the stop — so submitting it before the app runs only removes that wait. A request for another
 path, method or a WebSocket upgrade is untouched.
 """
 
