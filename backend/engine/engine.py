@@ -243,9 +243,17 @@ class Engine:
     def _publish_main(self) -> None:
         pub = self.publisher
         assert pub is not None
+        # Absolute deadlines: the stream keeps its rate however long a poll takes (a fixed wait after each
+        # poll ran at 1/(publish_s + poll time)); after a stall it starts afresh, without a burst of
+        # catch-up polls.
+        deadline = time.monotonic()
         while not self._stop.is_set():
             pub.poll()
-            self._stop.wait(self.publish_s)
+            deadline += self.publish_s
+            wait = deadline - time.monotonic()
+            if wait < 0.0:
+                deadline, wait = time.monotonic(), 0.0
+            self._stop.wait(wait)
         pub.poll()
         pub.flush()
 

@@ -156,7 +156,7 @@ def test_live_websocket_streams_at_least_50_hz_and_takes_heartbeats(client):
             n += len(msg["samples"])
         last = msg["samples"][-1]
     rate = n / (time.monotonic() - t0)
-    assert rate >= 45.0, rate  # nominal 1/publish_s = 50 Hz; allow scheduling slack on a 2-core box
+    assert rate >= 50.0, rate  # the 50 Hz; nominal 1/publish_s ≈ 67 Hz on absolute deadlines
     assert {"t_s", "theta_deg", "theta_d_deg", "p1_bar", "p2_bar", "state"} <= set(last)
 
 
