@@ -177,7 +177,7 @@ def test_slow_and_stalled_consumers_never_delay_the_loop(client):
     with client.websocket_connect("/api/live"):  # a client that never reads either
         k0 = engine.host.K[K_PERIODS]
         t0 = time.monotonic()
-        assert wait_for(lambda: stalled.dropped > 50, 10.0), stalled.dropped  # one second of 50 Hz samples
+        assert wait_for(lambda: stalled.dropped > 50, 10.0), stalled.dropped  # ~0.8 s of the 67 Hz stream
         periods = engine.host.K[K_PERIODS] - k0
         elapsed = time.monotonic() - t0
     assert periods >= 0.5 * elapsed * 1000, (periods, elapsed)
