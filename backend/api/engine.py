@@ -26,6 +26,7 @@ import inspect
 import json
 import math
 import time
+from collections.abc import Callable
 from typing import Any, Literal, get_args
 from urllib.parse import urlsplit
 
@@ -213,18 +214,21 @@ def estop_source(raw: bytes | None, default: str = "api") -> tuple[str, str | No
     return lenient_field(raw, "source", ESTOP_SOURCE_NAMES, default)
 
 
-def early_estop_submitter(engine: Any) -> Submitter:
-    """The lifespan's submitter for :class:`~backend.api.early_estop.EarlyEStopProtocol`: the route's
-    body reading and submission, from the protocol (raises ``EngineBusy`` as ``engine.submit`` does)."""
+def submit_estop(submit: Callable[[Any], None], raw: bytes | None) -> EarlySubmission:
+    """Queue an e-stop through ``submit`` with its source read leniently from the body ``raw`` (None, or
+    longer than ``ESTOP_BODY_MAX``: not read). The route's and the HTTP protocol's one way to do it."""
     from backend.engine.commands import EStop
 
-    def submit(raw: bytes | None) -> EarlySubmission:
-        source, given = estop_source(raw if raw is None or len(raw) <= ESTOP_BODY_MAX else None)
-        t = time.monotonic_ns()
-        engine.submit(EStop(source))
-        return EarlySubmission(t, source, given)
+    source, given = estop_source(raw if raw is None or len(raw) <= ESTOP_BODY_MAX else None)
+    t = time.monotonic_ns()
+    submit(EStop(source))
+    return EarlySubmission(t, source, given)
 
-    return submit
+
+def early_estop_submitter(engine: Any) -> Submitter:
+    """The lifespan's submitter for :class:`~backend.api.early_estop.EarlyEStopProtocol` (raises
+    ``EngineBusy`` as ``engine.submit`` does; the protocol then leaves the e-stop to the route)."""
+    return functools.partial(submit_estop, engine.submit)
 
 
 def stop_reason(raw: bytes | None) -> tuple[str, str | None]:
@@ -368,8 +372,6 @@ async def estop(request: Request) -> Any:
     ``EStopIn``); an unknown source stops as ``other`` and is audited with what was sent (LOG-2).
     The command is queued before the sender is looked up: a login-cache miss (a database read in the
     threadpool) must not delay a stop."""
-    from backend.engine.commands import EStop
-
     engine = _engine(request)
     raw = await _estop_body(request)
     # on a served app the HTTP protocol submitted it as the request's last byte was parsed, before the
@@ -377,12 +379,9 @@ async def estop(request: Request) -> Any:
     # before the last byte came) it is submitted here
     early = submitted_early(request.scope)
     if early is None:
-        source, given = estop_source(raw)
-        t = time.monotonic_ns()
-        _submit(engine, EStop(source))
-        mark_submitted(request.scope, EarlySubmission(t, source, given))
-    else:
-        t, source, given = early
+        early = submit_estop(functools.partial(_submit, engine), raw)
+        mark_submitted(request.scope, early)
+    t, source, given = early
     sender = await stop_sender(request)
     await _audit(request, "estop", sender, estop_detail(source, given))
     return estop_accepted(t, source, given)
