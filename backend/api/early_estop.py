@@ -18,8 +18,8 @@ path, method or a WebSocket upgrade is untouched.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Mapping, MutableMapping
-from typing import Any, NamedTuple
+from collections.abc import Callable, Mapping
+from typing import NamedTuple
 
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
@@ -28,7 +28,7 @@ log = logging.getLogger("rehab.early_estop")
 ESTOP_PATH = "/api/engine/estop"
 #: lifespan-state key of the app's submitter: ``(body or None) -> EarlySubmission``
 SUBMITTER_KEY = "rehab.estop_submitter"
-#: request-state key of an e-stop already submitted by the protocol
+#: request-state key of an e-stop already submitted (by the protocol or the route)
 SUBMITTED_KEY = "rehab.estop_submitted"
 
 
@@ -54,7 +54,7 @@ class EarlyEStopProtocol(HttpToolsProtocol):
         if submit is None or cycle is None or cycle.response_complete or submitted_early(scope) is not None:
             return  # (the route submitted it already: it stopped reading a body over ESTOP_BODY_MAX)
         try:
-            scope["state"][SUBMITTED_KEY] = submit(bytes(cycle.body))
+            mark_submitted(scope, submit(bytes(cycle.body)))
         except Exception as exc:  # noqa: BLE001 - never break the connection: the route submits it itself
             log.warning("early e-stop not submitted (%s: %s); the route submits it", type(exc).__name__, exc)
 
@@ -65,8 +65,9 @@ def submitted_early(scope: Mapping[str, object]) -> EarlySubmission | None:
     return state.get(SUBMITTED_KEY) if isinstance(state, dict) else None
 
 
-def mark_submitted(scope: MutableMapping[str, Any], submission: EarlySubmission) -> None:
-    """The route submitted this request's e-stop itself: the protocol must not submit it again."""
-    state = scope.setdefault("state", {})
+def mark_submitted(scope: Mapping[str, object], submission: EarlySubmission) -> None:
+    """This request's e-stop is submitted (by the protocol: the route finds it; by the route: the protocol
+    must not submit it again)."""
+    state = scope.get("state")  # every ASGI server that supports lifespan state gives each request one
     if isinstance(state, dict):
         state[SUBMITTED_KEY] = submission
