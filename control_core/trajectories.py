@@ -17,6 +17,7 @@ so all shapes share one vectorised evaluator and one analytic peak-speed formula
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -818,9 +819,19 @@ class Sequence:
         return block.astype(np.int64), rep
 
     def segment_at(self, t_s: float) -> tuple[int, int]:
-        """(block_index, repetition) playing at ``t_s`` for the live display; ramps count as the next block."""
-        b, r = self._locate(np.array([float(t_s)]))
-        return int(b[0]), int(r[0])
+        """(block_index, repetition) playing at ``t_s`` for the live display; ramps count as the next block.
+
+        :meth:`_locate`'s rule for one time, in plain Python: the live status reads call this, and numpy's
+        per-call overhead on one value cost ~50 µs of a read (tested against ``_locate``)."""
+        t = float(t_s)
+        if not math.isfinite(t):
+            raise ValueError(f"t_s must be a finite time in seconds, got {t_s!r}")
+        starts = self._starts_s
+        k = min(max(bisect.bisect_right(starts, t) - 1, 0), len(self._items) - 1)
+        it = self._items[k]
+        reps = 0 if it.is_ramp else it.repetitions - 1
+        rep = min(max(math.floor((t - float(starts[k])) / it.tab.rep_duration_s), 0), reps)
+        return int(it.block_index), int(rep)
 
     def sample(self, dt_s: float) -> SampledTrajectory:
         """Sample the whole plan on a uniform grid t = 0, dt_s, ... <= duration_s (dt_s in (0, 10] s)."""

@@ -111,7 +111,7 @@ async def engine_operator(request: Request) -> Any:
         return None
     from backend.auth import get_auth
 
-    return (await get_auth(request, clinical, clinical.clock())).user
+    return (await get_auth(request)).user
 
 
 async def stop_sender(request: Request) -> Any:
@@ -412,7 +412,7 @@ async def rearm(request: Request, body: RearmIn | None = None, user: Any = Opera
     who = user.username if user is not None else (body.user if body is not None else None)
     if who is None:
         return _err(422, "user", "say who re-arms (STOP-3: an explicit, logged clinician re-arm)")
-    state = engine.snapshot().state
+    state = engine.progress().state
     if state != "fault":
         return _err(409, "state", f"the engine is {state}: only a fault is re-armed", "conflict")
     t = time.monotonic_ns()
@@ -436,7 +436,7 @@ async def pause(request: Request, user: Any = Operator) -> Any:
     from backend.engine.commands import Pause
 
     engine = _engine(request)
-    if engine.snapshot().state != "running":
+    if engine.progress().state != "running":
         return _err(409, "state", "only a running session is paused", "conflict")
     t = time.monotonic_ns()
     _submit(engine, Pause())
@@ -448,7 +448,7 @@ async def resume(request: Request, user: Any = Operator) -> Any:
     from backend.engine.commands import Resume
 
     engine = _engine(request)
-    if engine.snapshot().state != "paused":
+    if engine.progress().state != "paused":
         return _err(409, "state", "only a paused session is resumed", "conflict")
     t = time.monotonic_ns()
     _submit(engine, Resume())
@@ -500,7 +500,7 @@ def demo_run(request: Request, body: DemoRunIn, user: Any = Operator) -> Any:
         limits = PatientLimits(**body.limits.model_dump())
     except ValueError as exc:
         return _err(422, "limits", str(exc))
-    state = engine.snapshot().state
+    state = engine.progress().state
     if state not in ("idle", "armed"):
         return _err(409, "state", f"the engine is {state}: stop or re-arm it first", "conflict")
     run_id = body.run_id or f"demo-{time.strftime('%Y%m%dT%H%M%S')}-{time.monotonic_ns() % 10_000:04d}"
@@ -576,10 +576,10 @@ async def _ws_login(ws: WebSocket) -> tuple[bool, Any]:
     clinical = getattr(ws.app.state, "clinical", None)
     if clinical is None:
         return True, None
-    from backend.auth import get_auth
+    from backend.auth import authenticate
 
     try:
-        auth = await get_auth(_Handshake(ws), clinical, clinical.clock())  # type: ignore[arg-type]
+        auth = await authenticate(_Handshake(ws), clinical, clinical.clock())  # type: ignore[arg-type]
     except HTTPException:
         return False, None
     return True, auth.user

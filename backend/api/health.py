@@ -25,7 +25,7 @@ async def health(clinical: ClinicalDep, engine: EngineDep) -> Health:
     state = None
     if engine is not None:
         try:
-            state = str(engine.snapshot().state)
+            state = str(engine.progress().state)
         except Exception:  # noqa: BLE001
             state = "unknown"
     w = clinical.writer

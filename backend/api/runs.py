@@ -36,12 +36,12 @@ def _live(engine: Any, run: SessionRun) -> dict[str, Any] | None:
     if engine is None or run.status != "running":
         return None
     try:
-        snap = engine.snapshot()
+        now = engine.progress()
     except Exception:  # noqa: BLE001 - a status read must not fail because the engine is busy or gone
         return None
-    if str(getattr(snap, "run_id", None)) != str(run.id):
+    if str(getattr(now, "run_id", None)) != str(run.id):
         return None
-    return {k: getattr(snap, k, None) for k in ("state", "t_s", "plan_t_s", "block_index", "repetition")}
+    return {k: getattr(now, k, None) for k in ("state", "t_s", "plan_t_s", "block_index", "repetition")}
 
 
 def run_public(run: SessionRun, engine: Any = None) -> RunPublic:
@@ -74,7 +74,7 @@ def start_run(
             f"the session is scheduled on station {scheduled.station!r}; "
             f"this server is station {clinical.station!r}",
         )
-    state = getattr(engine.snapshot(), "state", "idle")
+    state = getattr(engine.progress(), "state", "idle")
     if state not in ("idle", "armed"):
         raise Conflict("station", f"the engine is {state}: stop or re-arm it first")
     version = db.get(PlanVersion, scheduled.plan_version_id)

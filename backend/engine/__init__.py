@@ -1,7 +1,7 @@
 """The live session engine (docs/engine.md): loop, state machine, safety supervisor, telemetry.
 
 Stable names (docs/architecture.md, "The engine contract"): :class:`Engine`, :class:`PatientLimits`,
-:class:`EngineSnapshot`, :class:`TelemetryChunk`, :class:`SessionOutcome`, :func:`run_plan_offline`,
+:class:`EngineSnapshot`, :class:`EngineProgress`, :class:`TelemetryChunk`, :class:`SessionOutcome`, :func:`run_plan_offline`,
 :class:`OfflineRun`; commands in :mod:`backend.engine.commands`.
 """
 
@@ -12,6 +12,7 @@ _jitcache.ensure_fresh()
 from backend.engine.host import EngineBusy  # noqa: E402
 from backend.engine.types import (  # noqa: E402
     Alarm,
+    EngineProgress,
     EngineSnapshot,
     FaultRecord,
     PatientLimits,
@@ -36,6 +37,7 @@ __all__ = [
     "Alarm",
     "Engine",
     "EngineBusy",
+    "EngineProgress",
     "EngineSnapshot",
     "FaultRecord",
     "OfflineRun",

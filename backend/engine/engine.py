@@ -42,7 +42,7 @@ from backend.engine.layout import (
     STATE_NAMES,
 )
 from backend.engine.telemetry import LiveHub, Publisher, live_sample
-from backend.engine.types import Alarm, EngineSnapshot, SessionOutcome
+from backend.engine.types import Alarm, EngineProgress, EngineSnapshot, SessionOutcome
 
 log = logging.getLogger("rehab.engine")
 
@@ -319,6 +319,31 @@ class Engine:
             raise EngineBusy("the engine is not running")
         self.host.submit(command)
 
+    def progress(self) -> EngineProgress:
+        """State, run and position in the plan now (what a status read needs; :meth:`snapshot` has it all)."""
+        host = self.host
+        if host is None:
+            return EngineProgress("idle", None, 0.0, None, None, None)
+        S = host.S
+        state = STATE_NAMES[int(host.K[K_STATE])]
+        run = host.run
+        plan_t = None
+        block = rep = None
+        if run is not None and state in ("running", "paused"):
+            plan_t = max(0.0, (S[S_TRAJ_I] - 1) * host.dt_s)
+            seg = getattr(run.sequence, "segment_at", None)
+            if seg is not None:
+                with contextlib.suppress(Exception):
+                    block, rep = _segment(seg(plan_t))
+        return EngineProgress(
+            state=state,
+            run_id=run.run_id if run is not None else None,
+            t_s=(host.clock.now_ns() - S[S_T0_NS]) * 1e-9,
+            plan_t_s=plan_t,
+            block_index=block,
+            repetition=rep,
+        )
+
     def snapshot(self) -> EngineSnapshot:
         host = self.host
         if host is None:
@@ -338,26 +363,15 @@ class Engine:
                 None,
                 {},
             )
+        now = self.progress()
         S = host.S.copy()
         K = host.K.copy()
-        state = STATE_NAMES[int(K[K_STATE])]
-        run = host.run
-        run_id = run.run_id if run is not None else None
         pub = self.publisher
         w = int(K[K_RING_W])
         row = host.RING[(w - 1) % host.RING.shape[0]].copy() if w else None  # the newest complete row
-        last = live_sample(row, run_id) if row is not None else {}
-        plan_t = None
-        block = rep = None
-        if run is not None and state in ("running", "paused"):
-            plan_t = max(0.0, (S[S_TRAJ_I] - 1) * host.dt_s)
-            seg = getattr(run.sequence, "segment_at", None)
-            if seg is not None:
-                with contextlib.suppress(Exception):
-                    b, r = _segment(seg(plan_t))
-                    block, rep = b, r
+        last = live_sample(row, now.run_id) if row is not None else {}
         timing: dict[str, Any] = dict(host.timing_summary(session=False))
-        timing["session"] = host.timing_summary(session=True) if state in ("running", "paused") else None
+        timing["session"] = host.timing_summary(session=True) if now.state in ("running", "paused") else None
         last_stop = None
         if S[S_LAST_CMD_NS]:
             last_stop = {
@@ -381,12 +395,12 @@ class Engine:
         }
         counters.update({f"arm_{k}": v for k, v in getattr(host.arm, "stats", {}).items()})
         return EngineSnapshot(
-            state=state,
-            run_id=run_id,
-            t_s=(host.clock.now_ns() - S[S_T0_NS]) * 1e-9,
-            plan_t_s=plan_t,
-            block_index=block,
-            repetition=rep,
+            state=now.state,
+            run_id=now.run_id,
+            t_s=now.t_s,
+            plan_t_s=now.plan_t_s,
+            block_index=now.block_index,
+            repetition=now.repetition,
             last_sample=last,
             timing=timing,
             alarms=tuple(list(host.alarms)[-20:]),  # the newest; the data layer keeps them all

@@ -96,8 +96,9 @@ class Alarm:
 
 
 @dataclass(frozen=True)
-class EngineSnapshot:
-    """An immutable view of the engine at one moment (safe to hand to any thread)."""
+class EngineProgress:
+    """Where the engine is in its run at one moment: what a run's status shows. A snapshot's first fields,
+    without its timing statistics, counters and alarms: 15-19 µs against 93-106 µs, running."""
 
     state: str
     run_id: str | None
@@ -105,6 +106,13 @@ class EngineSnapshot:
     plan_t_s: float | None
     block_index: int | None
     repetition: int | None
+
+
+@dataclass(frozen=True)
+class EngineSnapshot(EngineProgress):
+    """An immutable view of the engine at one moment (safe to hand to any thread): its progress, and
+    everything else the engine reports."""
+
     last_sample: dict[str, float]
     timing: dict[str, float]
     alarms: tuple[Alarm, ...]

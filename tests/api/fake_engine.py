@@ -76,6 +76,9 @@ class FakeEngine:
         self.alarm_listeners.append(fn)
 
     def snapshot(self) -> Any:
+        return self.progress()
+
+    def progress(self) -> Any:
         return SimpleNamespace(
             state=self.state, run_id=self.run_id, t_s=self.t, plan_t_s=self.t, block_index=0, repetition=0
         )

@@ -209,6 +209,24 @@ def test_sequence_start_deg_ramp_and_segment_at() -> None:
     assert s.evaluate(-1.0)[0] == -40.0 and s.evaluate(1e3)[0] == 10.0
 
 
+def test_segment_at_is_the_sampled_plans_block_and_repetition_at_every_time() -> None:
+    # segment_at (one time, plain Python, for the live status) against _locate (arrays, for sample())
+    s = Sequence(
+        (
+            Sinusoid(20.0, 10.0, 0.5, repetitions=3),
+            Hold(10.0, 1.0),
+            Convex(0.2, 16.0, 9.0, repetitions=2),
+            SteppedSquare(2.0, (4.0, 8.0), 1.5, repetitions=2),
+        ),
+        start_deg=-40.0,
+    )
+    t = np.concatenate((np.linspace(-1.0, s.duration_s + 1.0, 4001), s._starts_s, s._starts_s - 1e-12))
+    blocks, reps = s._locate(t)
+    assert [s.segment_at(x) for x in t] == list(zip(blocks.tolist(), reps.tolist(), strict=True))
+    with pytest.raises(ValueError, match="t_s must be a finite time"):
+        s.segment_at(float("nan"))
+
+
 def test_sequence_is_continuous_at_joins() -> None:
     s = Sequence(
         (
