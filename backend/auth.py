@@ -36,7 +36,7 @@ from argon2.exceptions import InvalidHashError, VerificationError
 from fastapi import Depends, HTTPException, Request, status
 from starlette.concurrency import run_in_threadpool
 
-from backend.api.deps import UNSAFE_METHODS, ClinicalDep, NowDep
+from backend.api.deps import UNSAFE_METHODS, ClinicalState
 from sessions_db import audit
 from sessions_db.clinicians import lookup_login, revoke_auth_session, touch_auth_session
 from sessions_db.models import Clinician
@@ -46,6 +46,7 @@ SESSION_COOKIE = "rehab_session"
 CSRF_COOKIE = "rehab_csrf"
 CSRF_HEADER = "X-CSRF-Token"
 TOUCH_EVERY_S = 30.0
+_AUTH_SCOPE_KEY = "rehab.auth"  # the request's AuthContext, once authenticated
 
 HASHER = PasswordHasher()  # Argon2id, t=3, m=64 MiB, p=4 (argon2-cffi defaults, RFC 9106)
 _DUMMY_HASH: str | None = None
@@ -257,7 +258,7 @@ def request_token(request: Request) -> tuple[str, str]:
     return request.cookies.get(SESSION_COOKIE, ""), "cookie"
 
 
-async def get_auth(request: Request, clinical: ClinicalDep, now: NowDep) -> AuthContext:
+async def authenticate(request: Request, clinical: ClinicalState, now: dt.datetime) -> AuthContext:
     """Authenticate the request (bearer token or session cookie); async so that a cached login costs
     no threadpool hop, database work runs in the threadpool."""
     token, kind = request_token(request)
@@ -295,17 +296,29 @@ async def get_auth(request: Request, clinical: ClinicalDep, now: NowDep) -> Auth
     return AuthContext(user=user, auth_session_id=sid, kind=kind, token_sha256=digest)
 
 
+async def get_auth(request: Request) -> AuthContext:
+    """The request's login, authenticated once per request. The auth dependencies take only the request:
+    FastAPI spends tens of µs resolving each dependency of a request, and the chain user -> login ->
+    clinical state, clock was a third of a cached read's CPU."""
+    done = request.scope.get(_AUTH_SCOPE_KEY)
+    if done is None:
+        clinical = request.app.state.clinical
+        done = request.scope[_AUTH_SCOPE_KEY] = await authenticate(request, clinical, clinical.clock())
+    return done
+
+
 AuthDep = Annotated[AuthContext, Depends(get_auth)]
 
 
-async def get_current_user(auth: AuthDep) -> Clinician:
-    return auth.user
+async def get_current_user(request: Request) -> Clinician:
+    return (await get_auth(request)).user
 
 
 CurrentUser = Annotated[Clinician, Depends(get_current_user)]
 
 
-async def get_admin(user: CurrentUser) -> Clinician:
+async def get_admin(request: Request) -> Clinician:
+    user = await get_current_user(request)
     if user.role != "admin":
         raise HTTPException(status.HTTP_403_FORBIDDEN, detail="this needs the admin role")
     return user

@@ -25,13 +25,14 @@ from fastapi import FastAPI
 from backend.api import clinicians, errors, events, health, login, patients, plans, progress, runs, schedule
 from backend.api.deps import ClinicalState, Clock, system_clock
 from backend.api.read_cache import ReadCache
+from backend.api.routing import add_routes
 from backend.auth import LoginCache, LoginLimiter
 from sessions_db.db import Database
 from sessions_db.outcomes import recover_interrupted
 from sessions_db.writer import TelemetryWriter
 
 log = logging.getLogger("rehab.clinical")
-# Most-read first: FastAPI matches the included routers in order, ~20 µs of CPU each per request.
+# Most-read first: routes match in the order they were added.
 ROUTERS = (health, runs, patients, progress, schedule, plans, events, login, clinicians)
 
 
@@ -39,7 +40,7 @@ def install(app: FastAPI) -> None:
     """Add the clinical routers and the 4xx error handlers to ``app``."""
     errors.install(app)
     for module in ROUTERS:
-        app.include_router(module.router)
+        add_routes(app, module.router)
 
 
 def start_database(app: FastAPI, settings: Any, *, clock: Clock | None = None) -> ClinicalState:
