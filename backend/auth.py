@@ -298,8 +298,8 @@ async def authenticate(request: Request, clinical: ClinicalState, now: dt.dateti
 
 async def get_auth(request: Request) -> AuthContext:
     """The request's login, authenticated once per request. The auth dependencies take only the request:
-    FastAPI spends tens of µs resolving each dependency of a request, and the chain user -> login ->
-    clinical state, clock was a third of a cached read's CPU."""
+    FastAPI spends tens of µs resolving each dependency, and the chain user -> login -> clinical state,
+    clock cost ~0.2 ms of a cached read's 1.1-1.6 ms of CPU here (docs/data.md)."""
     done = request.scope.get(_AUTH_SCOPE_KEY)
     if done is None:
         clinical = request.app.state.clinical
