@@ -8,7 +8,9 @@ the engine, health and runs routers. Routes on the app's own router cost one com
 Our routers are included with nothing of the include call's own (no prefix, tags, dependencies or
 responses): each route already carries its router's prefix and tags, so the effective route *is* the
 router's ``APIRoute``. :func:`add_routes` puts those on the app's router in order, which is what
-``include_router`` did before 0.137.
+``include_router`` did before 0.137. One difference: the routes keep their router's (empty) dependency
+overrides, so ``app.dependency_overrides`` does not reach them. Nothing here uses it; tests pass fakes
+through the app factory instead.
 """
 
 from __future__ import annotations
