@@ -2,8 +2,9 @@
 
 FastAPI 0.137 and later include a router as a wrapper that is searched route by route on every request,
 with some microseconds of bookkeeping for each route it passes (fastapi/fastapi PR #16159). Measured on
-this 2-core machine: ~15 µs of CPU per router passed, so the patient read paid ~0.2 ms to be found after
-the engine, health and runs routers. Routes on the app's own router cost one compiled regex each.
+this 2-core machine: a route behind 20 included one-route routers cost 0.29 ms more CPU than the same
+route on the app, and the patient read passed 19 routes in three routers before its own. Routes on the
+app's own router cost one compiled regex each.
 
 Our routers are included with nothing of the include call's own (no prefix, tags, dependencies or
 responses): each route already carries its router's prefix and tags, so the effective route *is* the

@@ -15,6 +15,7 @@ Threads:
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import os
 import queue
@@ -346,32 +347,29 @@ class Engine:
 
     def snapshot(self) -> EngineSnapshot:
         host = self.host
+        now = dataclasses.asdict(self.progress())
         if host is None:
             return EngineSnapshot(
-                "idle",
-                None,
-                0.0,
-                None,
-                None,
-                None,
-                {},
-                {},
-                (),
-                self.arm_name,
-                self.rate_hz,
-                dict(self.realtime, running=False),
-                None,
-                {},
+                **now,
+                last_sample={},
+                timing={},
+                alarms=(),
+                arm=self.arm_name,
+                rate_hz=self.rate_hz,
+                loop=dict(self.realtime, running=False),
+                trip=None,
+                counters={},
             )
-        now = self.progress()
         S = host.S.copy()
         K = host.K.copy()
         pub = self.publisher
         w = int(K[K_RING_W])
         row = host.RING[(w - 1) % host.RING.shape[0]].copy() if w else None  # the newest complete row
-        last = live_sample(row, now.run_id) if row is not None else {}
+        last = live_sample(row, now["run_id"]) if row is not None else {}
         timing: dict[str, Any] = dict(host.timing_summary(session=False))
-        timing["session"] = host.timing_summary(session=True) if now.state in ("running", "paused") else None
+        timing["session"] = (
+            host.timing_summary(session=True) if now["state"] in ("running", "paused") else None
+        )
         last_stop = None
         if S[S_LAST_CMD_NS]:
             last_stop = {
@@ -395,12 +393,7 @@ class Engine:
         }
         counters.update({f"arm_{k}": v for k, v in getattr(host.arm, "stats", {}).items()})
         return EngineSnapshot(
-            state=now.state,
-            run_id=now.run_id,
-            t_s=now.t_s,
-            plan_t_s=now.plan_t_s,
-            block_index=now.block_index,
-            repetition=now.repetition,
+            **now,
             last_sample=last,
             timing=timing,
             alarms=tuple(list(host.alarms)[-20:]),  # the newest; the data layer keeps them all
