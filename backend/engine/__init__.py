@@ -1,8 +1,8 @@
 """The live session engine (docs/engine.md): loop, state machine, safety supervisor, telemetry.
 
 Stable names (docs/architecture.md, "The engine contract"): :class:`Engine`, :class:`PatientLimits`,
-:class:`EngineSnapshot`, :class:`EngineProgress`, :class:`TelemetryChunk`, :class:`SessionOutcome`, :func:`run_plan_offline`,
-:class:`OfflineRun`; commands in :mod:`backend.engine.commands`.
+:class:`EngineSnapshot`, :class:`EngineProgress`, :class:`TelemetryChunk`, :class:`SessionOutcome`,
+:func:`run_plan_offline`, :class:`OfflineRun`; commands in :mod:`backend.engine.commands`.
 """
 
 from backend.engine import _jitcache

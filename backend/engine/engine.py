@@ -322,7 +322,9 @@ class Engine:
 
     def progress(self) -> EngineProgress:
         """State, run and position in the plan now (what a status read needs; :meth:`snapshot` has it all)."""
-        host = self.host
+        return self._progress(self.host)
+
+    def _progress(self, host: LoopHost | None) -> EngineProgress:
         if host is None:
             return EngineProgress("idle", None, 0.0, None, None, None)
         S = host.S
@@ -346,8 +348,8 @@ class Engine:
         )
 
     def snapshot(self) -> EngineSnapshot:
-        host = self.host
-        now = dataclasses.asdict(self.progress())
+        host = self.host  # read once: the progress and the rest describe the same host
+        now = dataclasses.asdict(self._progress(host))
         if host is None:
             return EngineSnapshot(
                 **now,
