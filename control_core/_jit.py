@@ -121,6 +121,41 @@ and only while it does not escape the call (stored or returned). In the plain-Py
 is the identity."""
 
 
+_libm_bound = False
+
+
+def _bind_libm() -> None:
+    """Point compiled code's libm calls at the C library this process resolves them to.
+
+    numba binds ``exp``, ``cos``, ``log``, … to addresses inside its own helper extension, which was
+    linked against an old glibc: each call then goes through that extension's PLT stub, and ``exp``,
+    ``log`` and ``pow`` also through glibc's compatibility wrappers (their pre-2.29 versions, which
+    check the result for errno and then call the same routine). Measured in one process, alternated:
+    16.5 → 15.6 ns an exp, 21.1 → 19.9 ns a cos (docs/results.md, "Speed"). The routines are the same, so
+    the numbers are too (tested). Done once, after numba has made its own bindings (it makes them when
+    its CPU target starts) and before any kernel is linked."""
+    global _libm_bound
+    if _libm_bound:
+        return
+    _libm_bound = True
+    import ctypes
+
+    import llvmlite.binding as ll
+
+    try:  # numba's internals: a version that moved them keeps its own bindings (slower, same numbers)
+        from numba.core import intrinsics
+        from numba.core.registry import cpu_target
+
+        cpu_target.target_context  # noqa: B018 -- starting the target is what makes numba's bindings
+    except (ImportError, AttributeError):
+        return
+    process = ctypes.CDLL(None)  # the symbols as this process's dynamic linker resolves them
+    for fname in sorted(intrinsics.INTR_MATH):
+        fn = getattr(process, fname, None)
+        if fn is not None:
+            ll.add_symbol(fname, ctypes.cast(fn, ctypes.c_void_p).value)
+
+
 def _compile(fn: F, options: dict[str, Any]) -> F:
     if not JIT_ENABLED:
         fn.py_func = fn  # type: ignore[attr-defined]
@@ -128,4 +163,5 @@ def _compile(fn: F, options: dict[str, Any]) -> F:
     import numba
 
     _drop_stale_caches()
+    _bind_libm()
     return numba.njit(cache=True, nogil=True, fastmath=False, **options)(fn)  # type: ignore[no-any-return,unused-ignore]

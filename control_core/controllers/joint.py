@@ -42,7 +42,7 @@ from control_core.controllers.pid import G_HI, G_LO, PIDGains, pid_step_o
 from control_core.elbow import ELBOW_PACKED_LEN, ElbowParams, contractions, moment_arm_biceps, pack_elbow
 from control_core.errors import check_range
 from control_core.pam import PACKED_LEN, fa_o
-from control_core.plant import Measurement, kinematics_o, moment_arm_rate_o
+from control_core.plant import Measurement, kinematics_rate_o
 
 MODES = ("pid", "cmac", "ff-fb")
 
@@ -325,8 +325,7 @@ def controller_step_kernel(
         th_r, om_r, al_r = cs[CS_THR], om, al
     else:
         th_r, om_r, al_r = th_d, om_d, al_d
-    x1d, x2d, m1, m2 = kinematics_o(th_r, cp, CP_ELBOW)
-    dm1 = moment_arm_rate_o(th_r, m1, cp, CP_ELBOW)
+    x1d, x2d, m1, m2, dm1 = kinematics_rate_o(th_r, cp, CP_ELBOW)
     x1d_dot = m1 * om_r
     x1d_ddot = m1 * al_r + dm1 * om_r * om_r
     x2d_dot = m2 * om_r

@@ -72,3 +72,17 @@ def test_moment_arm_rate_matches_finite_difference(e: ElbowParams) -> None:
         th, h = math.radians(deg), 1e-6
         numeric = (moment_arm_biceps(th + h, e) - moment_arm_biceps(th - h, e)) / (2 * h)
         assert moment_arm_rate_k(th, moment_arm_biceps(th, e), ev) == pytest.approx(numeric, rel=1e-5)
+
+
+def test_kinematics_rate_is_the_kinematics_and_the_moment_arm_rate(e: ElbowParams) -> None:
+    """The controller's one-cos mapping (kinematics_rate_o) gives kinematics_o's contractions and moment
+    arms exactly, and moment_arm_rate_o's d l_F/dθ, over the device range and beyond it."""
+    from control_core.elbow import pack_elbow
+    from control_core.plant import kinematics_o, kinematics_rate_o, moment_arm_rate_o
+
+    ev = pack_elbow(e)
+    for deg in np.linspace(-20.0, 80.0, 401):
+        th = math.radians(float(deg))
+        x1, x2, m1, m2, dm1 = kinematics_rate_o(th, ev, 0)
+        assert (x1, x2, m1, m2) == kinematics_o(th, ev, 0)
+        assert dm1 == moment_arm_rate_o(th, m1, ev, 0)
