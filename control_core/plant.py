@@ -214,8 +214,8 @@ def kinematics_o(th: float, v: np.ndarray, o: int) -> tuple[float, float, float,
 
 
 @inline_kernel
-def _biceps_angle_o(th: float, v: np.ndarray, o: int) -> tuple[float, float, float]:
-    """(cos α, sin α, L1) of the biceps' triangle at θ (eqs. 2, 5), the packed elbow at ``v[o:]``."""
+def _pose_o(th: float, v: np.ndarray, o: int) -> tuple[float, float, float, float, float, float, float]:
+    """(x1, x2, dx1/dθ, dx2/dθ, cos α, sin α, L1) at θ (eqs. 2-5, 21), the packed elbow at ``v[o:]``."""
     a = v[o + E_A]
     b = v[o + E_B]
     al = v[o + E_ALPHA0] - th
@@ -223,28 +223,31 @@ def _biceps_angle_o(th: float, v: np.ndarray, o: int) -> tuple[float, float, flo
     # sin α from cos α where sin α > 0 (the arm's whole range: α = 62-132° at the defaults): a square root
     # instead of a second libm call, within a few ulp while α stays clear of 0 and π
     sa = math.sqrt(1.0 - ca * ca) if 0.1 < al < math.pi - 0.1 else math.sin(al)
-    return ca, sa, math.sqrt(a * a + b * b - 2.0 * a * b * ca)
+    l1 = math.sqrt(a * a + b * b - 2.0 * a * b * ca)
+    x1 = v[o + E_X10] + v[o + E_L10] - l1
+    x2 = v[o + E_X20] - v[o + E_D3] * th
+    return x1, x2, a * b * sa / l1, -v[o + E_D3], ca, sa, l1
+
+
+@inline_kernel
+def _arm_rate_o(ca: float, sa: float, l1: float, l_f: float, v: np.ndarray, o: int) -> float:
+    """d l_F/dθ from the pose's cos α, sin α and L1 (eq. 5 with dα/dθ = -1 and dL1/dθ = -l_F)."""
+    return v[o + E_A] * v[o + E_B] * (-ca * l1 + sa * l_f) / (l1 * l1)
 
 
 @inline_kernel
 def kinematics_sc_o(th: float, v: np.ndarray, o: int) -> tuple[float, float, float, float, float]:
     """:func:`kinematics_o` and the sine of gravity's angle, sin(θ + β), from the same sin α, cos α."""
-    ca, sa, l1 = _biceps_angle_o(th, v, o)
-    x1 = v[o + E_X10] + v[o + E_L10] - l1
-    x2 = v[o + E_X20] - v[o + E_D3] * th
-    return x1, x2, v[o + E_A] * v[o + E_B] * sa / l1, -v[o + E_D3], v[o + E_SG] * ca - v[o + E_CG] * sa
+    x1, x2, m1, m2, ca, sa, _ = _pose_o(th, v, o)
+    return x1, x2, m1, m2, v[o + E_SG] * ca - v[o + E_CG] * sa
 
 
 @inline_kernel
 def kinematics_rate_o(th: float, v: np.ndarray, o: int) -> tuple[float, float, float, float, float]:
     """:func:`kinematics_o` and d l_F/dθ (:func:`moment_arm_rate_o`) from one cos α: the joint
     controller's mapping of a desired angle needs both."""
-    ca, sa, l1 = _biceps_angle_o(th, v, o)
-    ab = v[o + E_A] * v[o + E_B]
-    m1 = ab * sa / l1
-    x1 = v[o + E_X10] + v[o + E_L10] - l1
-    x2 = v[o + E_X20] - v[o + E_D3] * th
-    return x1, x2, m1, -v[o + E_D3], ab * (-ca * l1 + sa * m1) / (l1 * l1)
+    x1, x2, m1, m2, ca, sa, l1 = _pose_o(th, v, o)
+    return x1, x2, m1, m2, _arm_rate_o(ca, sa, l1, m1, v, o)
 
 
 @inline_kernel
@@ -273,8 +276,8 @@ def moment_arm_rate_k(th: float, l_f: float, ev: np.ndarray) -> float:
 @inline_kernel
 def moment_arm_rate_o(th: float, l_f: float, v: np.ndarray, o: int) -> float:
     """:func:`moment_arm_rate_k` with the packed elbow at ``v[o:]``."""
-    ca, sa, l1 = _biceps_angle_o(th, v, o)
-    return v[o + E_A] * v[o + E_B] * (-ca * l1 + sa * l_f) / (l1 * l1)
+    _, _, _, _, ca, sa, l1 = _pose_o(th, v, o)
+    return _arm_rate_o(ca, sa, l1, l_f, v, o)
 
 
 @kernel
