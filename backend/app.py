@@ -54,7 +54,7 @@ def create_app(
     """Build the app. ``engine_factory`` replaces the engine (tests); ``clinical=False`` leaves out the
     database and the clinical routers; ``viewer`` overrides whether viser starts (default: viser_port > 0)."""
     from backend.api import engine as engine_api
-    from backend.api.early_estop import SUBMITTER_KEY
+    from backend.api.early_estop import SUBMITTER_KEY, WATCHER_KEY
     from backend.api.routing import add_routes
 
     want_viewer = settings.viser_port > 0 if viewer is None else viewer
@@ -97,6 +97,17 @@ def create_app(
                 await run_in_threadpool(stop_port.start)
                 app.state.stop_port = stop_port
                 stack.callback(stop_port.stop)
+            # ---- 4b. the API port's e-stop, seen on the socket by a compiled thread ----------------
+            app.state.estop_watcher = None
+            counters = getattr(engine, "sticky_estop_counters", None)
+            counters = counters() if counters is not None and settings.api_estop_watch else None
+            if counters is not None:
+                from backend.api.estop_watch import EStopWatcher
+
+                watcher = EStopWatcher(counters)
+                watcher.start()
+                app.state.estop_watcher = watcher
+                stack.callback(watcher.stop)
             # ---- 5. the viser view -----------------------------------------------------------------
             app.state.viewer = None
             if want_viewer:
@@ -114,7 +125,8 @@ def create_app(
             stop_url = f"http://{sp.host}:{sp.port}/api/engine/estop" if sp else "off"
             print(  # one start-up line for the operator (not on any hot path)
                 f"rehab: engine {loop.get('loop_mode', '?')} at {settings.control_rate_hz} Hz, "
-                f"{loop.get('policy', '?')}{why}; 3D view {url}; e-stop port {stop_url}",
+                f"{loop.get('policy', '?')}{why}; 3D view {url}; e-stop port {stop_url}; "
+                f"API e-stop watch {'on' if app.state.estop_watcher is not None else 'off'}",
                 flush=True,
             )
             # Everything built so far lives as long as the server: freezing it keeps the collector's
@@ -124,7 +136,10 @@ def create_app(
             gc.freeze()
             frozen = True
             # lifespan state, which uvicorn hands its protocols: the API port's early e-stop
-            yield {SUBMITTER_KEY: engine_api.early_estop_submitter(engine)}
+            state: dict[str, Any] = {SUBMITTER_KEY: engine_api.early_estop_submitter(engine)}
+            if app.state.estop_watcher is not None:
+                state[WATCHER_KEY] = app.state.estop_watcher
+            yield state
         finally:
             if frozen:
                 gc.unfreeze()  # the next app in this process (tests) must not inherit our objects

@@ -173,6 +173,8 @@ def _print(fig: dict) -> None:
         "stop_port_stop_to_vent_ms_p99",
         "stop_port_stop_trials",
         "trials_skipped",
+        "stop_split_ms",
+        "api_estop_watch",
     )
     for k in keys:
         print(f"{k:30s} {fig.get(k)}")
@@ -319,6 +321,8 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         paths = TRIAL_PATHS if sender.stop_port else TRIAL_PATHS[:1]
         lat_by: dict[str, list[float]] = {p: [] for p in TRIAL_PATHS}
         lat_ms, lat_port_ms, lat_port_stop_ms = (lat_by[p] for p in TRIAL_PATHS)
+        # where each trial's time went: request -> submitted (server side), submitted -> vented (the loop)
+        split_by: dict[str, list[tuple[float, float]]] = {p: [] for p in TRIAL_PATHS}
         # trials that gave no figure, by why: a stop that never showed as vented must not vanish
         skipped = {"run_refused": 0, "not_running_in_5s": 0, "no_vent_seen": 0}
         attempts = {p: 0 for p in paths}
@@ -350,6 +354,9 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
             ls = (s or {}).get("last_stop") or {}
             if ls.get("vented_ns") and ls.get("submitted_ns", 0) >= t_send - 1:
                 lat_by[path].append((ls["vented_ns"] - t_send) / 1e6)
+                split_by[path].append(
+                    ((ls["submitted_ns"] - t_send) / 1e6, (ls["vented_ns"] - ls["submitted_ns"]) / 1e6)
+                )
                 periods.append((ls["vented_ns"] - ls["seen_ns"]) / 1e6)  # T = 1 ms
             else:
                 skipped["no_vent_seen"] += 1
@@ -389,6 +396,8 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         else None,
         "stop_port_stop_to_vent_ms_max": float(np.max(lat_port_stop_ms)) if lat_port_stop_ms else None,
         "stop_periods_max": float(np.max(periods)) if periods else None,
+        "stop_split_ms": {p: _split(v) for p, v in split_by.items() if v},
+        "api_estop_watch": final.get("api_estop_watch"),
         "trials": len(lat_ms),
         "stop_port_trials": len(lat_port_ms),
         "stop_port_stop_trials": len(lat_port_stop_ms),
@@ -402,6 +411,17 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         "realtime_policy": loop.get("policy"),
         "realtime_reason": loop.get("reason"),
         "session_s": seconds,
+    }
+
+
+def _split(pairs: list[tuple[float, float]]) -> dict[str, float]:
+    """p50/p99 of a path's two parts: the request until the server submitted the stop, then until vented."""
+    a = np.array(pairs)
+    return {
+        "to_submit_p50": round(float(np.percentile(a[:, 0], 50)), 3),
+        "to_submit_p99": round(float(np.percentile(a[:, 0], 99)), 3),
+        "submit_to_vent_p50": round(float(np.percentile(a[:, 1], 50)), 3),
+        "submit_to_vent_p99": round(float(np.percentile(a[:, 1], 99)), 3),
     }
 
 

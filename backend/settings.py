@@ -49,6 +49,10 @@ class Settings(BaseSettings):
         "station-1", pattern=r"^[A-Za-z0-9_.\-]{1,32}$", description="This server's station name"
     )
     realtime_priority: bool = Field(True, description="Try SCHED_FIFO for the loop (falls back cleanly)")
+    api_estop_watch: bool = Field(
+        True,
+        description="See the API port's e-stops on the socket, from a compiled thread, before the event loop",
+    )
 
     @field_validator("arm")
     @classmethod

@@ -10,6 +10,12 @@ audits and answers. When the route submits itself, it marks the request so, and 
 submit it again: one e-stop per request either way. Any other request, and this one when the app has no
 submitter (tests' ``TestClient``) or the submitter fails, goes the ordinary way: the route submits.
 
+Earlier still, when the app runs an :class:`~backend.api.estop_watch.EStopWatcher`, each connection
+registers with it (``connection_made``; let go on ``connection_lost`` and on a WebSocket upgrade) and
+numbers its requests (``on_message_begin``/``on_message_complete``). The watcher requests the e-stop from the
+socket while the event loop is busy; at the request's completion the protocol takes the watcher's
+submission for that request, if there is one, instead of submitting again.
+
 Semantics do not change: the route never refuses an e-stop (STOP-1) — no login, no CSRF, no validation
 before the stop — so submitting it before the app runs only removes that wait. A request for another
 path, method or a WebSocket upgrade is untouched.
@@ -17,9 +23,10 @@ path, method or a WebSocket upgrade is untouched.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections.abc import Callable, Mapping
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
@@ -30,6 +37,8 @@ ESTOP_PATH = "/api/engine/estop"
 SUBMITTER_KEY = "rehab.estop_submitter"
 #: request-state key of an e-stop already submitted (by the protocol or the route)
 SUBMITTED_KEY = "rehab.estop_submitted"
+#: lifespan-state key of the app's :class:`~backend.api.estop_watch.EStopWatcher`, if it runs one
+WATCHER_KEY = "rehab.estop_watcher"
 
 
 class EarlySubmission(NamedTuple):
@@ -42,12 +51,43 @@ Submitter = Callable[[bytes | None], EarlySubmission]
 
 
 class EarlyEStopProtocol(HttpToolsProtocol):
-    """uvicorn's httptools protocol, with the e-stop submitted as soon as its request is complete."""
+    """uvicorn's httptools protocol, with the e-stop submitted as soon as its request is complete, or
+    earlier, from the socket, by the app's e-stop watcher (each connection registers with it)."""
+
+    _watched: Any = None
+
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        watcher = self.app_state.get(WATCHER_KEY)
+        if watcher is not None:
+            self._watched = watcher.register(transport)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._unwatch()
+        super().connection_lost(exc)
+
+    def handle_websocket_upgrade(self) -> None:
+        self._unwatch()  # the WebSocket protocol takes the connection over: no HTTP requests on it now
+        super().handle_websocket_upgrade()
+
+    def _unwatch(self) -> None:
+        watched, self._watched = self._watched, None
+        if watched is not None:
+            watched.close()
+
+    def on_message_begin(self) -> None:
+        super().on_message_begin()
+        if self._watched is not None:
+            self._watched.begin()
 
     def on_message_complete(self) -> None:
         super().on_message_complete()
+        watched = self._watched.complete() if self._watched is not None else None
         scope = self.scope
         if scope.get("method") != "POST" or scope.get("path") != ESTOP_PATH:
+            return
+        if watched is not None and submitted_early(scope) is None:
+            mark_submitted(scope, watched)  # the watcher submitted it from the socket: the route answers
             return
         submit = self.app_state.get(SUBMITTER_KEY)
         cycle = self.cycle

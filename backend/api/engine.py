@@ -352,6 +352,8 @@ async def get_engine(request: Request) -> dict[str, Any]:
     )
     stop_port = getattr(request.app.state, "stop_port", None)
     out["stop_port"] = stop_port.describe() if stop_port is not None else None
+    watcher = getattr(request.app.state, "estop_watcher", None)
+    out["api_estop_watch"] = watcher.describe() if watcher is not None else None
     return out
 
 

@@ -17,10 +17,13 @@ set, and every such hand-over happens with the muscles vented.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import cast
 
 import numba as nb
 import numpy as np
 from numba.core import types
+from numba.extending import intrinsic
 
 from backend.engine.layout import (
     ACT_FAULT,
@@ -51,6 +54,7 @@ from backend.engine.layout import (
     C_THETA,
     C_X1,
     C_X2,
+    ESTOP_SOURCES,
     F_APPROACH,
     F_ENERGISED,
     F_MISSED,
@@ -62,6 +66,8 @@ from backend.engine.layout import (
     HIST_BINS,
     IDLE,
     K_ESTOP_REQ,
+    K_ESTOP_SRC,
+    K_ESTOP_T,
     K_MB_R,
     K_MB_W,
     K_OUTCOME_SEQ,
@@ -204,9 +210,24 @@ _clock_nanosleep = types.ExternalFunction(
     "clock_nanosleep", types.int32(types.int32, types.int32, types.intp, types.intp)
 )
 CLOCK_MONOTONIC = 1
+N_ESTOP_SOURCES = len(ESTOP_SOURCES)
 TIMER_ABSTIME = 1
 
 jit = nb.njit(nogil=True, cache=True)
+
+
+@intrinsic
+def _fence(typingctx):  # noqa: ANN001, ANN202
+    def codegen(context, builder, signature, args):  # noqa: ANN001, ANN202
+        builder.fence("seq_cst")
+        return context.get_dummy_value()
+
+    return types.void(), codegen
+
+
+#: A sequentially consistent memory fence, in compiled code: neither the compiler nor the CPU moves loads or
+#: stores of arrays shared with another thread across it (a writer publishes its counter after the record).
+fence = cast(Callable[[], None], _fence)
 
 
 @jit
@@ -433,12 +454,17 @@ def take_commands(
         if act & ACT_LOAD:
             break
     K[K_MB_R] = r
-    # e-stop requested while the mailbox was full (sticky counter, never lost)
+    # the sticky e-stop (never lost): a stop that found the mailbox full, or the API port's watcher
+    # (backend.api.estop_watch), which writes its source and time before bumping the counter
     if K[K_ESTOP_REQ] != S[S_ESTOP_SEEN]:
+        fence()
         S[S_ESTOP_SEEN] = K[K_ESTOP_REQ]
-        S[S_LAST_CMD_NS] = S[S_NOW_NS]
+        t = K[K_ESTOP_T]
+        S[S_LAST_CMD_NS] = t if 0 < t <= S[S_NOW_NS] else S[S_NOW_NS]
         S[S_STOP_SEEN_NS] = S[S_NOW_NS]
-        act |= _apply(OP_ESTOP, 0, S, K, M, L, plan, HS, G, GSTAGE)
+        S[S_STOP_LAT_NS] = S[S_NOW_NS] - S[S_LAST_CMD_NS]
+        src = K[K_ESTOP_SRC]
+        act |= _apply(OP_ESTOP, src if 0 <= src < N_ESTOP_SOURCES else 0, S, K, M, L, plan, HS, G, GSTAGE)
     return act
 
 

@@ -25,6 +25,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from backend.engine.clock import RealClock
 from backend.engine.controllers import default_controller_factory
 from backend.engine.host import EngineBusy, LoopHost
@@ -313,6 +315,13 @@ class Engine:
 
     def add_alarm_listener(self, fn: Callable[[Alarm], None]) -> None:
         self._alarm_listeners.append(fn)
+
+    def sticky_estop_counters(self) -> np.ndarray | None:
+        """The loop's shared counters, for the API port's e-stop watcher (``backend.api.estop_watch``): it
+        writes ``K_ESTOP_SRC`` and ``K_ESTOP_T``, then bumps ``K_ESTOP_REQ``, the sticky e-stop the loop
+        takes at its next period boundary. None when the engine is not running."""
+        host = self.host
+        return host.K if host is not None and self.running else None
 
     def submit(self, command: Any) -> None:
         """Queue a command for the next period boundary (``ValueError`` naming what is wrong; ``EngineBusy``)."""

@@ -55,6 +55,8 @@ from backend.engine.layout import (
     HIST_BINS,
     IDLE,
     K_ESTOP_REQ,
+    K_ESTOP_SRC,
+    K_ESTOP_T,
     K_MB_R,
     K_MB_W,
     K_STATE,
@@ -333,7 +335,10 @@ class LoopHost:
         w = int(K[K_MB_W])
         if w - int(K[K_MB_R]) >= MB_N:
             if op in (OP_ESTOP, OP_STOP, OP_SHUTDOWN):
-                K[K_ESTOP_REQ] += 1  # never lost: a stop that cannot queue escalates to an e-stop
+                # never lost: a stop that cannot queue escalates to an e-stop (source and time first)
+                K[K_ESTOP_SRC] = a0 if op == OP_ESTOP else 0
+                K[K_ESTOP_T] = self.clock.now_ns()
+                K[K_ESTOP_REQ] += 1
                 return
             raise EngineBusy("the engine is not taking commands (mailbox full)")
         row = self.MB[w % MB_N]

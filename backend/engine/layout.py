@@ -196,7 +196,19 @@ NS = S_SPD_BUF + NS_HIST
 APPROACH, PLAN = 0.0, 1.0
 
 # -- counters K (shared) --------------------------------------------------------------------------
-K_MB_W, K_MB_R, K_RING_W, K_SHUTDOWN, K_ESTOP_REQ, K_PERIODS, K_STATE, K_SESSION, K_OUTCOME_SEQ = range(9)
+(
+    K_MB_W,
+    K_MB_R,
+    K_RING_W,
+    K_SHUTDOWN,
+    K_ESTOP_REQ,  # the sticky e-stop: bumped without the mailbox (mailbox full; the API port's watcher)
+    K_PERIODS,
+    K_STATE,
+    K_SESSION,
+    K_OUTCOME_SEQ,
+    K_ESTOP_SRC,  # the sticky e-stop's source (an ESTOP_SOURCES index), written before K_ESTOP_REQ
+    K_ESTOP_T,  # when it was requested (CLOCK_MONOTONIC ns), written before K_ESTOP_REQ
+) = range(11)
 NK = 16
 
 # -- timing histogram -------------------------------------------------------------------------------

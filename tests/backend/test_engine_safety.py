@@ -31,7 +31,19 @@ from backend.engine.commands import (
 )
 from backend.engine.controllers import HoldController
 from backend.engine.host import LoopHost
-from backend.engine.layout import F_VENTED, S_DISCARDED, S_THD
+from backend.engine.layout import (
+    ESTOP_SOURCES,
+    F_VENTED,
+    K_ESTOP_REQ,
+    K_ESTOP_SRC,
+    K_ESTOP_T,
+    S_DISCARDED,
+    S_ESTOPS,
+    S_LAST_CMD_NS,
+    S_STOP_LAT_NS,
+    S_STOP_SEEN_NS,
+    S_THD,
+)
 from backend.engine.types import PatientLimits
 
 LIMITS = PatientLimits(theta_min_deg=0.0, theta_max_deg=40.0, speed_limit_deg_s=60.0, p_max_bar=4.0)
@@ -554,3 +566,25 @@ def test_reset_stats_restarts_live_timing_at_a_boundary_not_the_session_figures(
     live = host.timing_summary(session=False)
     assert live["lateness_max_us"] == 0.0 and live["periods"] == 10
     assert host.timing_summary(session=True)["lateness_max_us"] == pytest.approx(500.0)
+
+
+def test_STOP_1_the_sticky_estop_vents_with_the_source_and_time_it_was_requested_with():
+    """The API port's watcher (backend.api.estop_watch) and a full mailbox request the e-stop through
+    K_ESTOP_SRC, K_ESTOP_T and then K_ESTOP_REQ: the loop vents at its next boundary and records both."""
+    host, arm = make_host()
+    start_running(host)
+    k = arm.k
+    t = host.clock.now_ns()
+    dashboard = ESTOP_SOURCES.index("dashboard")
+    host.K[K_ESTOP_SRC] = dashboard
+    host.K[K_ESTOP_T] = t
+    host.K[K_ESTOP_REQ] += 1
+    assert_trip_vents(host, arm, k + 1, "estop")
+    assert host.trip_info()["value"] == dashboard
+    assert host.S[S_LAST_CMD_NS] == t and host.S[S_STOP_LAT_NS] == host.S[S_STOP_SEEN_NS] - t
+    host.K[K_ESTOP_SRC] = 99  # not a source: recorded as the first one ("api"), still an e-stop
+    host.K[K_ESTOP_T] = 0  # no time: the period that saw it
+    host.K[K_ESTOP_REQ] += 1
+    estops = host.S[S_ESTOPS]
+    host.run_periods(2)
+    assert host.S[S_ESTOPS] == estops + 1 and host.state_name == "fault"
