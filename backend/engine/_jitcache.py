@@ -4,10 +4,12 @@ numba's on-disk cache is keyed by the source file of the cached function only: a
 kernel in another module (``rtloop.run_sim`` calls ``core`` and ``control_core``), or freezes another
 module's constants (``core`` and ``layout``), keeps running the *old* code after that module changes.
 Before the first compiled call we hash every source the loop kernels depend on and, when the hash moved,
-drop the numba cache files of the engine *and* of ``control_core`` (a cached ``control_core`` kernel is
-exposed the same way: ``joint.py``'s kernels freeze ``cmac.py``'s layout constants). Seen in practice: a
-``control_core`` change left the compiled loop computing with a stale packed-parameter layout while the
-Python path was right. The price is one recompile (~30-60 s) after a ``control_core`` change.
+drop the numba cache files of the engine, of the backend modules whose kernels use it (``KERNEL_USERS``:
+the API port's e-stop watcher freezes ``layout``'s counter indices), *and* of ``control_core`` (a cached
+``control_core`` kernel is exposed the same way: ``joint.py``'s kernels freeze ``cmac.py``'s layout
+constants). Seen in practice: a ``control_core`` change left the compiled loop computing with a stale
+packed-parameter layout while the Python path was right. The price is one recompile (~30-60 s) after a
+``control_core`` change.
 """
 
 from __future__ import annotations
@@ -18,9 +20,15 @@ import pathlib
 _DONE = False
 
 
+#: backend modules outside the engine whose kernels call the engine's (``core.clock_ns``, ``core.fence``) or
+#: freeze its layout constants: their caches go stale the same way
+KERNEL_USERS = ("api/estop_watch.py", "bench_loop.py")
+
+
 def _sources() -> list[pathlib.Path]:
     here = pathlib.Path(__file__).resolve().parent
     files = [here / "layout.py", here / "core.py", here / "rtloop.py"]
+    files += [here.parent / f for f in KERNEL_USERS]
     try:
         import control_core
 
@@ -34,6 +42,7 @@ def _sources() -> list[pathlib.Path]:
 def _cache_dirs() -> list[pathlib.Path]:
     here = pathlib.Path(__file__).resolve().parent
     dirs = [here / "__pycache__"]
+    dirs += sorted({(here.parent / f).parent / "__pycache__" for f in KERNEL_USERS})
     try:
         import control_core
 
