@@ -123,9 +123,11 @@ def create_app(
             url = f"http://{view.host}:{view.port}" if view else "off"
             sp = app.state.stop_port
             stop_url = f"http://{sp.host}:{sp.port}/api/engine/estop" if sp else "off"
+            awake = loop.get("keep_awake") or {}
+            awake_text = f"CPU {awake['cpu']} kept awake" if awake.get("on") else "CPU not kept awake"
             print(  # one start-up line for the operator (not on any hot path)
                 f"rehab: engine {loop.get('loop_mode', '?')} at {settings.control_rate_hz} Hz, "
-                f"{loop.get('policy', '?')}{why}; 3D view {url}; e-stop port {stop_url}; "
+                f"{loop.get('policy', '?')}{why}, {awake_text}; 3D view {url}; e-stop port {stop_url}; "
                 f"API e-stop watch {'on' if app.state.estop_watcher is not None else 'off'}",
                 flush=True,
             )

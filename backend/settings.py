@@ -9,7 +9,7 @@ import json
 import re
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -49,6 +49,10 @@ class Settings(BaseSettings):
         "station-1", pattern=r"^[A-Za-z0-9_.\-]{1,32}$", description="This server's station name"
     )
     realtime_priority: bool = Field(True, description="Try SCHED_FIFO for the loop (falls back cleanly)")
+    loop_keep_awake: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="Keep the loop's CPU from halting (a SCHED_IDLE spinner); auto: on a virtual machine",
+    )
     api_estop_watch: bool = Field(
         True,
         description="See the API port's e-stops on the socket, from a compiled thread, before the event loop",

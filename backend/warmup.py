@@ -26,6 +26,9 @@ def compile_kernels() -> float:
     from backend.api.estop_watch import compile_watcher
 
     compile_watcher()
+    from backend.engine.keep_awake import spin_until_set
+
+    spin_until_set(np.ones(1, dtype=np.int64))
     return time.perf_counter() - t0
 
 

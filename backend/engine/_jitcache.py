@@ -27,7 +27,7 @@ KERNEL_USERS = ("api/estop_watch.py", "bench_loop.py")
 
 def _sources() -> list[pathlib.Path]:
     here = pathlib.Path(__file__).resolve().parent
-    files = [here / "layout.py", here / "core.py", here / "rtloop.py"]
+    files = [here / "layout.py", here / "core.py", here / "rtloop.py", here / "keep_awake.py"]
     files += [here.parent / f for f in KERNEL_USERS]
     try:
         import control_core

@@ -30,6 +30,7 @@ import numpy as np
 from backend.engine.clock import RealClock
 from backend.engine.controllers import default_controller_factory
 from backend.engine.host import EngineBusy, LoopHost
+from backend.engine.keep_awake import KeepAwake, decide, under_hypervisor
 from backend.engine.layout import (
     K_RING_W,
     K_STATE,
@@ -123,6 +124,7 @@ class Engine:
         self._error: BaseException | None = None
         self.arm_name = "?"
         self.outcomes: list[SessionOutcome] = []
+        self._keep_awake: KeepAwake | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, timeout_s: float = 60.0) -> None:
@@ -142,6 +144,8 @@ class Engine:
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
+        if self._keep_awake is not None:
+            self._keep_awake.start()  # from this thread: the spinner must not inherit the loop's priority
 
     def stop(self, timeout_s: float = 10.0) -> None:
         """Vent, stop every thread and join them; the arm's resources (sockets) are released."""
@@ -155,6 +159,9 @@ class Engine:
         for t in self._threads:
             t.join(timeout_s)
         self._threads = []
+        if self._keep_awake is not None:
+            self._keep_awake.stop()
+            self._keep_awake = None
         self._notify_drain()
 
     def __enter__(self) -> Engine:
@@ -212,6 +219,7 @@ class Engine:
                 "realtime": False,
                 "reason": "disabled by REHAB_REALTIME_PRIORITY=false",
             }
+        self._keep_awake = self._pin_and_keep_awake(s)
         self.realtime["loop_mode"] = self.host.loop_mode
         self.realtime["self_test"] = "passed" if self_test is None else self_test
         if not self.host.compiled:
@@ -242,6 +250,22 @@ class Engine:
         finally:
             with contextlib.suppress(Exception):
                 host.finish()
+
+    def _pin_and_keep_awake(self, s: Any) -> KeepAwake | None:
+        """On the loop thread: pin it to the CPU the keep-awake spinner will use (backend.engine.keep_awake)."""
+        mode = getattr(s, "loop_keep_awake", "off")
+        cpu, why = decide(
+            mode, bool(self.realtime.get("realtime")), os.sched_getaffinity(0), under_hypervisor()
+        )
+        awake = None
+        if cpu is not None:
+            try:
+                awake = KeepAwake(cpu)
+                awake.pin_caller()
+            except OSError as exc:
+                awake, cpu, why = None, None, f"off: cannot pin the loop to CPU {cpu} ({exc.strerror})"
+        self.realtime["keep_awake"] = {"on": awake is not None, "cpu": cpu, "reason": why}
+        return awake
 
     def _publish_main(self) -> None:
         pub = self.publisher
