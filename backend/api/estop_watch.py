@@ -37,6 +37,7 @@ import numpy as np
 from numba.core import types
 
 from backend.api.early_estop import EarlySubmission
+from backend.api.engine import ESTOP_BODY_MAX
 from backend.engine.core import clock_ns, fence, jit
 from backend.engine.layout import ESTOP_SOURCES, K_ESTOP_REQ, K_ESTOP_SRC, K_ESTOP_T
 
@@ -56,13 +57,13 @@ NC = 8
 MAX_EVENTS = 64
 POLL_MS = 250  # the stop flag is also checked on every wake-up (stop() writes to a pipe)
 PEEK_BYTES = 2048
-ESTOP_BODY_MAX = 1024  # as the route: a longer body is not read for its source (left to the route)
 # struct epoll_event is packed on x86-64 (12 bytes, data at 4), naturally aligned elsewhere (16, data at 8)
 EV_SIZE, EV_DATA = (12, 4) if platform.machine().lower() in ("x86_64", "amd64") else (16, 8)
 
 NOT_ESTOP, LEFT_TO_ROUTE = -1, -2
 _PREFIX = np.frombuffer(b"POST /api/engine/estop", dtype=np.uint8)
 _SOURCE_KEY = np.frombuffer(b'"source"', dtype=np.uint8)
+_VERSION = np.frombuffer(b" HTTP/1.", dtype=np.uint8)  # then 1 or 0
 _CL = np.frombuffer(b"content-length", dtype=np.uint8)
 _TE = np.frombuffer(b"transfer-encoding", dtype=np.uint8)
 _UP = np.frombuffer(b"upgrade", dtype=np.uint8)
@@ -83,6 +84,15 @@ def _lower(c: int) -> int:
 @jit
 def _is_ws(c: int) -> bool:
     return c == 32 or c == 9 or c == 10 or c == 13
+
+
+@jit
+def _equals(buf: np.ndarray, a: int, ref: np.ndarray, n: int) -> bool:
+    """buf[a:a + n] equals ref[:n] (the caller has checked that buf holds them)."""
+    for k in range(n):
+        if buf[a + k] != ref[k]:
+            return False
+    return True
 
 
 @jit
@@ -123,11 +133,8 @@ def body_source(buf: np.ndarray, a: int, b: int, names: np.ndarray, lens: np.nda
     i = _skip_ws(buf, i + 1, b)
     src = API
     if i < b and buf[i] == 34:  # "source"
-        if b - i < _SOURCE_KEY.size:
+        if b - i < _SOURCE_KEY.size or not _equals(buf, i, _SOURCE_KEY, _SOURCE_KEY.size):
             return LEFT_TO_ROUTE
-        for k in range(_SOURCE_KEY.size):
-            if buf[i + k] != _SOURCE_KEY[k]:
-                return LEFT_TO_ROUTE
         i = _skip_ws(buf, i + _SOURCE_KEY.size, b)
         if i >= b or buf[i] != 58:  # :
             return LEFT_TO_ROUTE
@@ -141,14 +148,8 @@ def body_source(buf: np.ndarray, a: int, b: int, names: np.ndarray, lens: np.nda
             return LEFT_TO_ROUTE
         src = LEFT_TO_ROUTE
         for n in range(lens.size):
-            if j - i - 1 == lens[n]:
-                same = True
-                for k in range(lens[n]):
-                    if buf[i + 1 + k] != names[n, k]:
-                        same = False
-                        break
-                if same:
-                    src = n
+            if j - i - 1 == lens[n] and _equals(buf, i + 1, names[n], lens[n]):
+                src = n
         if src < 0:
             return LEFT_TO_ROUTE
         i = _skip_ws(buf, j + 1, b)
@@ -166,9 +167,8 @@ def match_estop(buf: np.ndarray, n: int, names: np.ndarray, lens: np.ndarray) ->
     (``LEFT_TO_ROUTE``: incomplete, chunked, an upgrade, ``Expect``, a body the route must read)."""
     if n < _PREFIX.size + 1:
         return LEFT_TO_ROUTE if n > 0 and buf[0] == 80 else NOT_ESTOP  # 'P': too short to tell
-    for k in range(_PREFIX.size):
-        if buf[k] != _PREFIX[k]:
-            return NOT_ESTOP
+    if not _equals(buf, 0, _PREFIX, _PREFIX.size):
+        return NOT_ESTOP
     c = buf[_PREFIX.size]
     if c != 32 and c != 63:  # ' ' or '?': the path is exactly /api/engine/estop
         return NOT_ESTOP
@@ -186,17 +186,7 @@ def match_estop(buf: np.ndarray, n: int, names: np.ndarray, lens: np.ndarray) ->
             return LEFT_TO_ROUTE
     if c == 32 and v != _PREFIX.size:
         return LEFT_TO_ROUTE
-    if not (
-        buf[v] == 32
-        and buf[v + 1] == 72
-        and buf[v + 2] == 84
-        and buf[v + 3] == 84
-        and buf[v + 4] == 80
-        and buf[v + 5] == 47
-        and buf[v + 6] == 49
-        and buf[v + 7] == 46
-        and (buf[v + 8] == 49 or buf[v + 8] == 48)
-    ):
+    if not _equals(buf, v, _VERSION, _VERSION.size) or (buf[v + 8] != 49 and buf[v + 8] != 48):
         return LEFT_TO_ROUTE
     # headers, up to the empty line
     content_length = 0
@@ -464,4 +454,5 @@ class EStopWatcher:
             "connections": len(self._open),
             "estops": int(self.CT[C_EARLY]),
             "peeks": int(self.CT[C_PEEKS]),
+            "wakes": int(self.CT[C_WAKES]),
         }

@@ -111,6 +111,15 @@ def pair() -> Iterator[tuple[socket.socket, socket.socket]]:
     b.close()
 
 
+def tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A watcher's slots, the engine's counters and the watcher's own counters, all zero."""
+    return (
+        np.zeros((W.SLOTS, W.NF), dtype=np.int64),
+        np.zeros(NK, dtype=np.int64),
+        np.zeros(W.NC, dtype=np.int64),
+    )
+
+
 def peek(fd: int, SL: np.ndarray, K: np.ndarray, CT: np.ndarray) -> int:
     buf = np.zeros(W.PEEK_BYTES, dtype=np.uint8)
     return int(W.peek_once(fd, SL, K, CT, buf, W.NAMES, W.NAME_LENS, np.zeros(2, dtype=np.int64)))
@@ -119,9 +128,7 @@ def peek(fd: int, SL: np.ndarray, K: np.ndarray, CT: np.ndarray) -> int:
 def test_an_estop_waiting_on_the_socket_is_requested_and_its_request_marked_not_consumed(pair) -> None:  # noqa: ANN001
     server, client = pair
     fd = server.fileno()
-    SL = np.zeros((W.SLOTS, W.NF), dtype=np.int64)
-    K = np.zeros(NK, dtype=np.int64)
-    CT = np.zeros(W.NC, dtype=np.int64)
+    SL, K, CT = tables()
     SL[fd, [W.F_LIVE, W.F_BEGUN, W.F_DONE]] = (1, 5, 5)
     request = http(body=b'{"source": "dashboard"}')
     client.sendall(request)
@@ -136,9 +143,7 @@ def test_an_estop_waiting_on_the_socket_is_requested_and_its_request_marked_not_
 def test_the_watcher_leaves_alone_a_request_in_progress_a_dead_slot_and_other_requests(pair) -> None:  # noqa: ANN001
     server, client = pair
     fd = server.fileno()
-    SL = np.zeros((W.SLOTS, W.NF), dtype=np.int64)
-    K = np.zeros(NK, dtype=np.int64)
-    CT = np.zeros(W.NC, dtype=np.int64)
+    SL, K, CT = tables()
     client.sendall(http())
     assert peek(fd, SL, K, CT) < 0  # not a watched connection
     SL[fd, [W.F_LIVE, W.F_BEGUN, W.F_DONE]] = (1, 2, 1)
