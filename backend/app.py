@@ -99,8 +99,8 @@ def create_app(
                 stack.callback(stop_port.stop)
             # ---- 4b. the API port's e-stop, seen on the socket by a compiled thread ----------------
             app.state.estop_watcher = None
-            counters = getattr(engine, "sticky_estop_counters", None)
-            counters = counters() if counters is not None and settings.api_estop_watch else None
+            sticky_counters = getattr(engine, "sticky_estop_counters", None)
+            counters = sticky_counters() if sticky_counters is not None and settings.api_estop_watch else None
             if counters is not None:
                 from backend.api.estop_watch import EStopWatcher
 

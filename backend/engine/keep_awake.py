@@ -16,14 +16,15 @@ force it. On real hardware the same job is done by the kernel (``idle=poll``, is
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
-from typing import Any
 
 import numpy as np
 
 from backend.engine.core import fence, jit
 
+log = logging.getLogger("rehab.keep_awake")
 MODES = ("auto", "on", "off")
 
 
@@ -41,7 +42,7 @@ def under_hypervisor(cpuinfo: str = "/proc/cpuinfo") -> bool:
     """The CPU says it runs under a hypervisor (x86's ``hypervisor`` flag)."""
     try:
         with open(cpuinfo) as f:
-            return any(line.startswith("flags") and " hypervisor" in line for line in f)
+            return any(line.startswith("flags") and "hypervisor" in line.split() for line in f)
     except OSError:
         return False
 
@@ -88,6 +89,7 @@ class KeepAwake:
             os.sched_setaffinity(0, {self.cpu})
         except (OSError, AttributeError) as exc:  # never spin at any other priority
             self.error = f"{type(exc).__name__}: {exc}"
+            log.warning("keep-awake spinner not started on CPU %d (%s)", self.cpu, self.error)
             return
         spin_until_set(self._flag)
 
@@ -100,6 +102,3 @@ class KeepAwake:
         if self._thread is not None:
             self._thread.join(5.0)
             self._thread = None
-
-    def describe(self) -> dict[str, Any]:
-        return {"cpu": self.cpu, "spinning": self.spinning, "error": self.error}
