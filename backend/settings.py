@@ -36,8 +36,12 @@ class Settings(BaseSettings):
     database_url: str | None = Field(None, description="SQLAlchemy URL; default: SQLite file in data_dir")
     demo: bool = Field(False, description="Demo mode (seeded data, simulated arm)")
     heartbeat_timeout_s: float = Field(2.0, ge=0.2, le=30.0, description="Dashboard heartbeat bound (WDG-4)")
-    missed_deadline_limit: int = Field(
-        3, ge=1, le=20, description="Consecutive missed deadlines before a trip (WDG-1)"
+    outage_budget_ms: float = Field(
+        20.0,
+        ge=2.0,
+        le=45.0,
+        description="Cap on the loop-outage budget [ms] (WDG-1): a run's budget is the largest outage its "
+        "arm and limits keep within 1 deg (docs/safety.md), at most this",
     )
     sensor_freshness_periods: int = Field(
         3, ge=1, le=50, description="k: no fresh sample for k*T trips (WDG-3)"
@@ -52,10 +56,6 @@ class Settings(BaseSettings):
     loop_keep_awake: Literal["auto", "on", "off"] = Field(
         "auto",
         description="Keep the loop's CPU from halting (a SCHED_IDLE spinner); auto: on a virtual machine",
-    )
-    api_estop_watch: bool = Field(
-        True,
-        description="See the API port's e-stops on the socket, from a compiled thread, before the event loop",
     )
 
     @field_validator("arm")

@@ -91,10 +91,32 @@ class InjectFault:
 
 
 @dataclass(frozen=True)
+class InjectStall:
+    """Fault injection (tests, benchmarks): the next period starts ``ms`` late, a loop outage (WDG-1)."""
+
+    ms: float
+
+    def __post_init__(self) -> None:
+        if isinstance(self.ms, bool) or not isinstance(self.ms, int | float) or not 0.0 < self.ms <= 1000.0:
+            raise ValueError(f"ms={self.ms!r} is outside the allowed range (0, 1000] ms")
+
+
+@dataclass(frozen=True)
 class ResetStats:
     """Restart the live timing statistics (benchmarks, diagnostics); session statistics are untouched."""
 
 
 Command = (
-    LoadPlan | Start | Pause | Resume | Stop | EStop | Rearm | Heartbeat | SetGains | InjectFault | ResetStats
+    LoadPlan
+    | Start
+    | Pause
+    | Resume
+    | Stop
+    | EStop
+    | Rearm
+    | Heartbeat
+    | SetGains
+    | InjectFault
+    | InjectStall
+    | ResetStats
 )

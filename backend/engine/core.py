@@ -79,7 +79,7 @@ from backend.engine.layout import (
     L_DEV_MAX,
     L_DEV_MIN,
     L_HB_TIMEOUT,
-    L_MISS_LIMIT,
+    L_OUTAGE_NS,
     L_P_HW_CAP,
     L_PMAX,
     L_RAMP_S,
@@ -109,6 +109,7 @@ from backend.engine.layout import (
     OP_GAINS,
     OP_HEARTBEAT,
     OP_INJECT_FAULT,
+    OP_INJECT_STALL,
     OP_LOAD,
     OP_PAUSE,
     OP_REARM,
@@ -131,6 +132,7 @@ from backend.engine.layout import (
     S_DDTHD,
     S_DISCARDED,
     S_DTHD,
+    S_ELAPSED,
     S_ENV_MAX,
     S_ENV_MIN,
     S_ESTOP_SEEN,
@@ -144,15 +146,19 @@ from backend.engine.layout import (
     S_LAST_OP,
     S_LAST_VENT_NS,
     S_MAX_LAT_NS,
-    S_MISS_CONSEC,
     S_MISSES,
     S_NOW_NS,
+    S_OUT_MAX_NS,
+    S_OUT_N,
+    S_OUT_SUM_NS,
+    S_OUTAGE_NS,
     S_OUTCOME,
     S_P1C,
     S_P2C,
     S_PENDING_TOKEN,
     S_PERIOD_NS,
     S_PHASE,
+    S_PREV_NOW_NS,
     S_PREV_THETA,
     S_REJECTED,
     S_RESET_REQ,
@@ -160,10 +166,15 @@ from backend.engine.layout import (
     S_SESS_MAX_LAT,
     S_SESS_MISSES,
     S_SESS_N,
+    S_SESS_OUT_MAX_NS,
+    S_SESS_OUT_N,
+    S_SESS_OUT_SUM_NS,
     S_SESSION,
     S_SPD_BUF,
     S_SPD_I,
+    S_SPD_TICKS,
     S_SPEED,
+    S_STALL_NS,
     S_STATE,
     S_STATE_ENTER_K,
     S_STOP_LAT_NS,
@@ -171,6 +182,7 @@ from backend.engine.layout import (
     S_STUCK_N,
     S_T0_NS,
     S_THD,
+    S_TICKS,
     S_TRAJ_I,
     S_TRAJ_N,
     S_TRIP,
@@ -323,6 +335,9 @@ def _start_session(
     S[S_SESS_MISSES] = 0
     S[S_SESS_MAX_LAT] = 0
     S[S_SESS_N] = 0
+    S[S_SESS_OUT_N] = 0
+    S[S_SESS_OUT_MAX_NS] = 0
+    S[S_SESS_OUT_SUM_NS] = 0
     S[S_OUTCOME] = 0
     S[S_STUCK_N] = 0
     HS[:] = 0
@@ -386,7 +401,7 @@ def _apply(
             S[S_TRIP] = TRIP_NONE
             S[S_TRIP_VAL] = 0.0
             S[S_TRAJ_N] = 0
-            S[S_MISS_CONSEC] = 0
+            S[S_OUTAGE_NS] = 0
             _set_state(S, K, IDLE)
             return ACT_NONE
     elif op == OP_GAINS:
@@ -398,6 +413,10 @@ def _apply(
     elif op == OP_INJECT_FAULT:
         S[S_INJECT] = 1.0
         return ACT_NONE
+    elif op == OP_INJECT_STALL:  # the next period starts this late (fault injection: WDG-1 tests, benches)
+        if 0 < arg <= 1_000_000_000:
+            S[S_STALL_NS] = arg
+            return ACT_NONE
     elif op == OP_RESET_STATS:  # the live timing figures restart (benchmarks); session figures untouched
         S[S_RESET_REQ] = 1.0
         return ACT_NONE
@@ -454,8 +473,8 @@ def take_commands(
         if act & ACT_LOAD:
             break
     K[K_MB_R] = r
-    # the sticky e-stop (never lost): a stop that found the mailbox full, or the API port's watcher
-    # (backend.api.estop_watch), which writes its source and time before bumping the counter
+    # the sticky e-stop (never lost): a stop that found the mailbox full (request_estop writes its source
+    # and time before bumping the counter)
     if K[K_ESTOP_REQ] != S[S_ESTOP_SEEN]:
         fence()
         S[S_ESTOP_SEEN] = K[K_ESTOP_REQ]
@@ -466,6 +485,17 @@ def take_commands(
         src = K[K_ESTOP_SRC]
         act |= _apply(OP_ESTOP, src if 0 <= src < N_ESTOP_SOURCES else 0, S, K, M, L, plan, HS, G, GSTAGE)
     return act
+
+
+@jit
+def request_estop(K: np.ndarray, source: int, t_ns: int) -> None:
+    """The sticky e-stop request (never full, never lost): its source (an ``ESTOP_SOURCES`` index) and time
+    first, then the counter the loop compares at its next boundary. ``LoopHost.request_estop`` calls it
+    when the mailbox is full; compiled code calls it directly."""
+    K[K_ESTOP_SRC] = source
+    K[K_ESTOP_T] = t_ns
+    fence()
+    K[K_ESTOP_REQ] += 1
 
 
 @jit
@@ -490,13 +520,18 @@ def begin_period(
         _set_state(S, K, IDLE)
         state = IDLE
     theta = M[M_THETA]
-    # speed estimate over a short window of samples (deg/s)
+    n_el = S[S_ELAPSED] if S[S_ELAPSED] >= 1.0 else 1.0  # the periods this one stands for (WDG-1)
+    ticks = S[S_TICKS] + n_el
+    S[S_TICKS] = ticks
+    # speed estimate over a short window of samples (deg/s), over the periods the window really spans
     i = int(S[S_SPD_I])
     old = S[S_SPD_BUF + (i % NS_HIST)]
+    old_ticks = S[S_SPD_TICKS + (i % NS_HIST)]
     S[S_SPD_BUF + (i % NS_HIST)] = theta
+    S[S_SPD_TICKS + (i % NS_HIST)] = ticks
     S[S_SPD_I] = i + 1
     if i >= NS_HIST and math.isfinite(old) and math.isfinite(theta):
-        S[S_SPEED] = (theta - old) / (NS_HIST * T)
+        S[S_SPEED] = (theta - old) / ((ticks - old_ticks) * T)
     else:
         S[S_SPEED] = 0.0
     # -- sensor validity: every state --------------------------------------------------------------
@@ -533,8 +568,8 @@ def begin_period(
             act |= trip(S, K, TRIP_PRESSURE, max(M[M_P1], M[M_P2]))
         elif S[S_HB_ON] > 0 and (now_ns - S[S_HB_NS]) * 1e-9 > L[L_HB_TIMEOUT]:
             act |= trip(S, K, TRIP_HEARTBEAT, (now_ns - S[S_HB_NS]) * 1e-9)
-        elif S[S_MISS_CONSEC] >= L[L_MISS_LIMIT]:
-            act |= trip(S, K, TRIP_DEADLINE, S[S_MISS_CONSEC])
+        elif S[S_OUTAGE_NS] > L[L_OUTAGE_NS]:  # WDG-1: the last command held longer than the budget
+            act |= trip(S, K, TRIP_DEADLINE, S[S_OUTAGE_NS] * 1e-6)
         else:
             if abs(S[S_DTHD]) > 5.0 and theta == S[S_PREV_THETA]:
                 S[S_STUCK_N] += 1
@@ -544,11 +579,15 @@ def begin_period(
                 act |= trip(S, K, TRIP_SENSOR_STUCK, theta)
     S[S_PREV_THETA] = theta
     # -- reference -----------------------------------------------------------------------------------
+    # after an outage the reference is where the path is now: it skips the periods that did not run
+    skipped = int(n_el) - 1
     state = S[S_STATE]
     if state == RUNNING:
         if S[S_PHASE] == APPROACH:
             dur = S[S_APP_DUR]
             tau = S[S_APP_T]
+            if skipped > 0:
+                tau = min(tau + skipped * T, dur)
             d = S[S_APP_TO] - S[S_APP_FROM]
             w = math.pi / dur
             S[S_THD] = S[S_APP_FROM] + d * 0.5 * (1.0 - math.cos(w * tau))
@@ -558,7 +597,7 @@ def begin_period(
             if S[S_APP_T] >= dur - 0.5 * T:
                 S[S_PHASE] = PLAN
         else:
-            j = int(S[S_TRAJ_I])
+            j = int(S[S_TRAJ_I]) + skipped
             if j >= int(S[S_TRAJ_N]):
                 S[S_OUTCOME] = OUT_COMPLETED
                 _set_state(S, K, STOPPING)
@@ -630,6 +669,9 @@ def end_period(
         H[:] = 0
         S[S_MAX_LAT_NS] = 0.0
         S[S_MISSES] = 0.0
+        S[S_OUT_N] = 0.0
+        S[S_OUT_MAX_NS] = 0.0
+        S[S_OUT_SUM_NS] = 0.0
     lat_us = lateness_ns // 1000
     b_ = min(max(lat_us, 0), HIST_BINS - 1)
     H[b_] += 1
@@ -700,18 +742,47 @@ def end_period(
 
 
 @jit
-def record_lateness(S: np.ndarray, lateness_ns: int) -> int:
-    """Deadline accounting before ``begin_period``: returns how many whole periods were missed (WDG-1)."""
+def record_lateness(S: np.ndarray, now_ns: int, lateness_ns: int) -> int:
+    """Deadline accounting before ``begin_period``: returns how many whole periods were skipped.
+
+    A period that starts one or more whole periods after its deadline ends a loop *outage*: the last
+    command held from the previous period's start until now (``S_OUTAGE_NS``, checked against the outage
+    budget in ``begin_period``, WDG-1). The outage is counted (count, longest, total: live and for the
+    session), and this period stands for ``1 + skipped`` periods (``S_ELAPSED``): the controller is stepped
+    with that elapsed time and the reference skips ahead to where the path is now. Without an outage the
+    period is exactly one nominal period."""
     T = S[S_PERIOD_NS]
     missed = int(lateness_ns // T) if lateness_ns >= T else 0
+    prev = S[S_PREV_NOW_NS]
+    S[S_PREV_NOW_NS] = now_ns
+    S[S_ELAPSED] = missed + 1
     if missed > 0:
-        S[S_MISS_CONSEC] += missed
         S[S_MISSES] += missed
+        # the time the last command held: since the previous period began (after a hand-over, which
+        # restarts the schedule, from the deadline one period after it)
+        gap = now_ns - prev if prev > 0 else lateness_ns + T
+        S[S_OUTAGE_NS] = gap
+        S[S_OUT_N] += 1
+        S[S_OUT_SUM_NS] += gap
+        if gap > S[S_OUT_MAX_NS]:
+            S[S_OUT_MAX_NS] = gap
         if _energised(S[S_STATE]):
             S[S_SESS_MISSES] += missed
+            S[S_SESS_OUT_N] += 1
+            S[S_SESS_OUT_SUM_NS] += gap
+            if gap > S[S_SESS_OUT_MAX_NS]:
+                S[S_SESS_OUT_MAX_NS] = gap
     else:
-        S[S_MISS_CONSEC] = 0
+        S[S_OUTAGE_NS] = 0
     return missed
+
+
+@jit
+def take_stall(S: np.ndarray) -> int:
+    """An injected stall for this period [ns] (0: none), consumed (``OP_INJECT_STALL``)."""
+    stall = int(S[S_STALL_NS])
+    S[S_STALL_NS] = 0
+    return stall
 
 
 @jit

@@ -58,7 +58,6 @@ def kernel_self_test(rate_hz: int = 1000) -> str | None:
     """Run a short plan through the compiled and the Python driver (same period code, virtual clock): they
     must agree to the last bit. Guards against stale compiled code (numba caches) reaching the valves.
     Returns None when they agree, else what differs."""
-    import numpy as np
 
     from backend.engine.offline import run_plan_offline
     from backend.engine.types import PatientLimits
@@ -197,7 +196,7 @@ class Engine:
                 controller_factory=self.controller_factory,
                 heartbeat_timeout_s=float(s.heartbeat_timeout_s),
                 heartbeat_required=self.heartbeat_required,
-                missed_deadline_limit=int(s.missed_deadline_limit),
+                outage_cap_ms=float(getattr(s, "outage_budget_ms", 20.0)),
                 sensor_freshness_periods=int(s.sensor_freshness_periods),
                 on_outcome=self._on_outcome,
                 on_alarm=self._on_alarm,
@@ -340,15 +339,19 @@ class Engine:
     def add_alarm_listener(self, fn: Callable[[Alarm], None]) -> None:
         self._alarm_listeners.append(fn)
 
-    def sticky_estop_counters(self) -> np.ndarray | None:
-        """The loop's shared counters, for the API port's e-stop watcher (``backend.api.estop_watch``): it
-        writes ``K_ESTOP_SRC`` and ``K_ESTOP_T``, then bumps ``K_ESTOP_REQ``, the sticky e-stop the loop
-        takes at its next period boundary. None when the engine is not running."""
+    def request_estop(self, source: str = "api") -> int:
+        """The e-stop, from any thread: every stop path (REST, WebSocket, viewer, stop port, a stop the
+        mailbox cannot take) ends here, and only here is the latch requested (``LoopHost.request_estop``;
+        its compiled twin ``core.request_estop``). Never refused while the loop runs; ``source`` one of
+        ``ESTOP_SOURCES`` (``ValueError`` otherwise). Returns the CLOCK_MONOTONIC time of the request [ns]."""
         host = self.host
-        return host.K if host is not None and self.running else None
+        if host is None or not self.running:
+            raise EngineBusy("the engine is not running")
+        return host.request_estop(source)
 
     def submit(self, command: Any) -> None:
-        """Queue a command for the next period boundary (``ValueError`` naming what is wrong; ``EngineBusy``)."""
+        """Queue a command for the next period boundary (``ValueError`` naming what is wrong; ``EngineBusy``).
+        An ``EStop`` goes to :meth:`request_estop`."""
         if self.host is None or not self.running:
             raise EngineBusy("the engine is not running")
         self.host.submit(command)
@@ -405,6 +408,10 @@ class Engine:
         timing["session"] = (
             host.timing_summary(session=True) if now["state"] in ("running", "paused") else None
         )
+        # the last run that ended, as it ended: a run with outages says so after it ended
+        timing["last_session"] = host.last_session_timing
+        budget = host.outage_budget
+        timing["outage_budget"] = budget.as_dict() if budget is not None else None
         last_stop = None
         if S[S_LAST_CMD_NS]:
             last_stop = {

@@ -34,6 +34,7 @@ from backend.engine.commands import (
     EStop,
     Heartbeat,
     InjectFault,
+    InjectStall,
     LoadPlan,
     Pause,
     Rearm,
@@ -54,9 +55,6 @@ from backend.engine.layout import (
     F_VENTED,
     HIST_BINS,
     IDLE,
-    K_ESTOP_REQ,
-    K_ESTOP_SRC,
-    K_ESTOP_T,
     K_MB_R,
     K_MB_W,
     K_STATE,
@@ -64,7 +62,7 @@ from backend.engine.layout import (
     L_DEV_MAX,
     L_DEV_MIN,
     L_HB_TIMEOUT,
-    L_MISS_LIMIT,
+    L_OUTAGE_NS,
     L_P_HW_CAP,
     L_PMAX,
     L_RAMP_S,
@@ -99,6 +97,7 @@ from backend.engine.layout import (
     OP_GAINS,
     OP_HEARTBEAT,
     OP_INJECT_FAULT,
+    OP_INJECT_STALL,
     OP_LOAD,
     OP_PAUSE,
     OP_REARM,
@@ -110,19 +109,27 @@ from backend.engine.layout import (
     OUTCOME_NAMES,
     S_DDTHD,
     S_DTHD,
+    S_ELAPSED,
     S_GAINS_N,
     S_HB_ON,
     S_INJECT,
     S_MAX_LAT_NS,
     S_MISSES,
+    S_OUT_MAX_NS,
+    S_OUT_N,
+    S_OUT_SUM_NS,
     S_OUTCOME,
     S_P1C,
     S_P2C,
     S_PENDING_TOKEN,
     S_PERIOD_NS,
+    S_PREV_NOW_NS,
     S_SESS_MAX_LAT,
     S_SESS_MISSES,
     S_SESS_N,
+    S_SESS_OUT_MAX_NS,
+    S_SESS_OUT_N,
+    S_SESS_OUT_SUM_NS,
     S_SESSION,
     S_STATE,
     S_T0_NS,
@@ -135,10 +142,19 @@ from backend.engine.layout import (
     S_VENT,
     STATE_NAMES,
     STOP_REASONS,
+    TRIP_DEADLINE,
     TRIP_EXCEPTION,
     TRIP_LINK,
     TRIP_NAMES,
     TRIP_SAFETY_IDS,
+)
+from backend.engine.outage import (
+    OUTAGE_CAP_DEFAULT_MS,
+    OUTAGE_CAP_MAX_MS,
+    OUTAGE_CAP_MIN_MS,
+    OutageBudget,
+    budget_for,
+    plain_words,
 )
 from backend.engine.plans import PreparedPlan, sample_plan, validate_plan
 from backend.engine.types import P_HW_CAP_BAR, Alarm, FaultRecord, PatientLimits, SessionOutcome
@@ -173,7 +189,7 @@ class LoopHost:
         controller_factory: Callable[[Any], Any] | None = None,
         heartbeat_timeout_s: float = 2.0,
         heartbeat_required: bool = True,
-        missed_deadline_limit: int = 3,
+        outage_cap_ms: float = OUTAGE_CAP_DEFAULT_MS,
         sensor_freshness_periods: int = 3,
         ring_seconds: float = 16.0,
         on_outcome: Callable[[SessionOutcome], None] | None = None,
@@ -184,6 +200,15 @@ class LoopHost:
         self.energise_ramp_s = energise_ramp_s
         if not 100 <= rate_hz <= 2000:
             raise ValueError(f"rate_hz={rate_hz!r} is outside the allowed range [100, 2000]")
+        if isinstance(outage_cap_ms, bool) or not (OUTAGE_CAP_MIN_MS <= outage_cap_ms <= OUTAGE_CAP_MAX_MS):
+            raise ValueError(
+                f"outage_cap_ms={outage_cap_ms!r} is outside the allowed range "
+                f"[{OUTAGE_CAP_MIN_MS:g}, {OUTAGE_CAP_MAX_MS:g}] ms"
+            )
+        self.outage_cap_s = float(outage_cap_ms) * 1e-3
+        #: the plant model the outage budget is derived from (the simulated arm's own; else the default)
+        self.plant_params = getattr(arm, "params", None)
+        self.outage_budget: OutageBudget | None = None
         self.arm = arm
         self.rate_hz = int(rate_hz)
         self.period_ns = 1_000_000_000 // self.rate_hz
@@ -212,9 +237,7 @@ class LoopHost:
         self.S[S_PERIOD_NS] = self.period_ns
         self.S[S_VENT] = 1.0
         self.S[S_HB_ON] = 1.0 if heartbeat_required else 0.0
-        self._defaults = dict(
-            hb=heartbeat_timeout_s, miss=missed_deadline_limit, stale=sensor_freshness_periods
-        )
+        self._defaults = dict(hb=heartbeat_timeout_s, stale=sensor_freshness_periods)
         self._set_limits(None)
         # -- thread-safe command side ------------------------------------------------------------
         self._lock = threading.Lock()
@@ -227,6 +250,8 @@ class LoopHost:
         self._alarm_ids = itertools.count(1)
         self.events: deque[tuple[str, str, str]] = deque(maxlen=500)  # (utc, what, who)
         self.last_exception: str | None = None
+        #: the timing summary of the last run that ended (loop health after a run)
+        self.last_session_timing: dict[str, Any] | None = None
         self.read_errors = 0
         self.output_errors = 0
         self.shutdown = False
@@ -239,6 +264,8 @@ class LoopHost:
             compiled if compiled is not None else bool(getattr(arm, "supports_compiled_loop", False))
         )
         self.compiled = use_compiled
+        # an arm that is a simulation stepped one period per command (it has no clock of its own)
+        self._replays_outages = bool(getattr(arm, "supports_compiled_loop", False))
         self.loop_mode = "compiled-nogil" if self.compiled else "python"
 
     # ------------------------------------------------------------------ limits
@@ -257,17 +284,38 @@ class LoopHost:
         # under a 2 kHz loop would otherwise look stale every other period)
         sample_s = float(getattr(self.arm, "sample_period_s", 0.0) or 0.0)
         L[L_STALE_PERIODS] = max(self._defaults["stale"], math.ceil(1.5 * sample_s / self.dt_s - 1e-9))
-        L[L_MISS_LIMIT] = self._defaults["miss"]
         L[L_P_HW_CAP] = P_HW_CAP_BAR
+        # WDG-1: the outage budget from the arm's physics and the patient's limits (backend.engine.outage);
+        # while nothing is loaded the muscles are vented and the cap applies
+        if limits is None:
+            L[L_OUTAGE_NS] = round(self.outage_cap_s * 1e9)
+        else:
+            budget = self.outage_budget_for(limits)
+            self.outage_budget = budget
+            L[L_OUTAGE_NS] = round(budget.budget_s * 1e9)
         L[L_STUCK_S] = 0.5
         L[L_STOP_HOLD_S] = 0.2
         L[L_RAMP_S] = self.energise_ramp_s
+
+    def outage_budget_for(self, limits: PatientLimits) -> OutageBudget:
+        """WDG-1's budget for a run with ``limits`` (the speed margin as ``_set_limits`` sets it)."""
+        plant = self.plant_params
+        if plant is not None and not hasattr(plant, "valves"):
+            plant = None
+        return budget_for(
+            plant,
+            speed_limit_deg_s=limits.speed_limit_deg_s,
+            speed_margin_deg_s=max(20.0, 0.25 * limits.speed_limit_deg_s),
+            p_max_bar=min(limits.p_max_bar, P_HW_CAP_BAR),
+            angle_margin_deg=3.0,
+            cap_s=self.outage_cap_s,
+        )
 
     # ------------------------------------------------------------------ commands (any thread)
     def submit(self, cmd: Any) -> None:
         """Queue a command for the next period boundary. Raises ``ValueError`` naming what is wrong."""
         if isinstance(cmd, EStop):
-            self._post(OP_ESTOP, ESTOP_SOURCES.index(cmd.source))
+            self.request_estop(cmd.source)
         elif isinstance(cmd, Stop):
             self._post(OP_STOP, STOP_REASONS.index(cmd.reason))
         elif isinstance(cmd, Heartbeat):
@@ -297,6 +345,8 @@ class LoopHost:
                 self._post_locked(OP_GAINS, slot)
         elif isinstance(cmd, InjectFault):
             self._post(OP_INJECT_FAULT)
+        elif isinstance(cmd, InjectStall):
+            self._post(OP_INJECT_STALL, round(cmd.ms * 1e6))
         elif isinstance(cmd, ResetStats):
             self._post(OP_RESET_STATS)
         else:
@@ -326,6 +376,24 @@ class LoopHost:
             cmac_weights=weights,
         )
 
+    def request_estop(self, source: str = "api") -> int:
+        """The one writer of the e-stop request (STOP-1, STOP-4), from any thread: queued in order in the
+        mailbox (commands queued before it are discarded at the boundary), or, when the mailbox is full,
+        on the sticky latch (``core.request_estop``, its compiled twin), which is never full. Returns the
+        request's CLOCK_MONOTONIC time [ns]."""
+        if source not in ESTOP_SOURCES:
+            raise ValueError(f"source={source!r} is not one of {', '.join(ESTOP_SOURCES)}")
+        src = ESTOP_SOURCES.index(source)
+        with self._lock:
+            t = self.clock.now_ns()
+            K = self.K
+            w = int(K[K_MB_W])
+            if w - int(K[K_MB_R]) >= MB_N:
+                core.request_estop(K, src, t)
+            else:
+                self._write_locked(w, OP_ESTOP, src, t)
+        return t
+
     def _post(self, op: int, a0: int = 0) -> None:
         with self._lock:
             self._post_locked(op, a0)
@@ -334,17 +402,19 @@ class LoopHost:
         K = self.K
         w = int(K[K_MB_W])
         if w - int(K[K_MB_R]) >= MB_N:
-            if op in (OP_ESTOP, OP_STOP, OP_SHUTDOWN):
-                # never lost: a stop that cannot queue escalates to an e-stop (source and time first)
-                K[K_ESTOP_SRC] = a0 if op == OP_ESTOP else 0
-                K[K_ESTOP_T] = self.clock.now_ns()
-                K[K_ESTOP_REQ] += 1
+            if op in (OP_STOP, OP_SHUTDOWN):
+                # never lost: a stop that cannot queue escalates to an e-stop on the sticky latch
+                core.request_estop(K, 0, self.clock.now_ns())
                 return
             raise EngineBusy("the engine is not taking commands (mailbox full)")
+        self._write_locked(w, op, a0, self.clock.now_ns())
+
+    def _write_locked(self, w: int, op: int, a0: int, t_ns: int) -> None:
+        K = self.K
         row = self.MB[w % MB_N]
         row[MB_OP] = op
         row[MB_A0] = a0
-        row[MB_T] = self.clock.now_ns()
+        row[MB_T] = t_ns
         K[K_MB_W] = w + 1  # published last
 
     # ------------------------------------------------------------------ running periods (loop thread)
@@ -407,14 +477,23 @@ class LoopHost:
         if self._reanchor:
             self._next_ns = clock.now_ns() + T
             self._reanchor = False
+            S[S_PREV_NOW_NS] = 0
         deadline = self._next_ns
-        clock.sleep_until(deadline)
+        clock.sleep_until(deadline + core.take_stall(S))
         now = clock.now_ns()
         lat = now - deadline
         act = 0
         try:
-            missed = core.record_lateness(S, lat)
+            missed = core.record_lateness(S, now, lat)
             self._next_ns = deadline + (missed + 1) * T
+            if missed > 0 and self._replays_outages:
+                # a simulated arm advances one period per command: it lives through the skipped periods
+                # with the last output held, as a device would
+                for _ in range(missed):
+                    if S[S_VENT]:
+                        self.arm.vent()
+                    else:
+                        self.arm.command(S[S_P1C], S[S_P2C])
             try:
                 r = self.arm.read()
                 M[M_T], M[M_THETA], M[M_X1], M[M_X2] = r.t_s, r.theta_deg, r.x1_m, r.x2_m
@@ -436,7 +515,9 @@ class LoopHost:
                     if S[S_INJECT]:
                         S[S_INJECT] = 0.0
                         raise RuntimeError("injected fault")
-                    self.controller.step(M, S[S_THD], S[S_DTHD], S[S_DDTHD], self.dt_s, U)
+                    # the elapsed time: one period, or after an outage the periods it stood for (WDG-1)
+                    dt = self.dt_s if S[S_ELAPSED] <= 1.0 else self.dt_s * S[S_ELAPSED]
+                    self.controller.step(M, S[S_THD], S[S_DTHD], S[S_DDTHD], dt, U)
                 except Exception as exc:  # WDG-5: any exception in a control step -> safe state
                     self.last_exception = "".join(traceback.format_exception_only(exc)).strip()
                     act |= core.trip(S, self.K, TRIP_EXCEPTION, 0.0)
@@ -519,6 +600,8 @@ class LoopHost:
             return
         started = self.session_runs.get(int(S[S_SESSION])) == run.run_id
         timing = self.timing_summary(session=True) if started else {}
+        if started:
+            self.last_session_timing = {"run_id": run.run_id, "status": status, **timing}
         weights = None
         if started and self.controller is not None:
             weights = self.controller.get_weights()
@@ -546,6 +629,8 @@ class LoopHost:
         if run_id is None:
             run_id = self.session_runs.get(int(self.S[S_SESSION])) if self.S[S_SESSION] else None
         msg = f"{name} (value {self.S[S_TRIP_VAL]:.4g})"
+        if code == TRIP_DEADLINE:
+            msg = plain_words(float(self.S[S_TRIP_VAL]), float(self.L[L_OUTAGE_NS]) * 1e-6)
         if code == TRIP_EXCEPTION and self.last_exception:
             msg += f": {self.last_exception}"
         return Alarm(
@@ -559,8 +644,14 @@ class LoopHost:
 
     # ------------------------------------------------------------------ records
     def timing_summary(self, session: bool) -> dict[str, float]:
+        """The loop's timing: lateness, missed periods and outages (WDG-1), of the session or live."""
         H = self.HS if session else self.H
         S = self.S
+        n, longest, total = (
+            (S[S_SESS_OUT_N], S[S_SESS_OUT_MAX_NS], S[S_SESS_OUT_SUM_NS])
+            if session
+            else (S[S_OUT_N], S[S_OUT_MAX_NS], S[S_OUT_SUM_NS])
+        )
         return {
             "periods": int(S[S_SESS_N]) if session else int(H.sum()),
             "rate_hz": float(self.rate_hz),
@@ -568,6 +659,10 @@ class LoopHost:
             "lateness_p99_us": core.hist_percentile_us(H, 99.0),
             "lateness_max_us": float(S[S_SESS_MAX_LAT] if session else S[S_MAX_LAT_NS]) * 1e-3,
             "missed_periods": int(S[S_SESS_MISSES] if session else S[S_MISSES]),
+            "outages": int(n),
+            "longest_outage_ms": float(longest) * 1e-6,
+            "outage_total_ms": float(total) * 1e-6,
+            "outage_budget_ms": float(self.L[L_OUTAGE_NS]) * 1e-6,
         }
 
     def ring_tail(self, seconds: float) -> dict[str, np.ndarray]:

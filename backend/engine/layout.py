@@ -32,7 +32,7 @@ OP_LOAD, OP_START, OP_PAUSE, OP_RESUME, OP_STOP, OP_ESTOP, OP_REARM, OP_HEARTBEA
     8,
     9,
 )
-OP_INJECT_FAULT, OP_SHUTDOWN, OP_RESET_STATS = 10, 11, 12
+OP_INJECT_FAULT, OP_SHUTDOWN, OP_RESET_STATS, OP_INJECT_STALL = 10, 11, 12, 13
 OP_NAMES = {
     1: "load_plan",
     2: "start",
@@ -46,6 +46,7 @@ OP_NAMES = {
     10: "inject_fault",
     11: "shutdown",
     12: "reset_stats",
+    13: "inject_stall",
 }
 MB_N = 1024
 MB_W = 6  # opcode, a0, a1, a2, a3, t_submit_ns
@@ -64,7 +65,7 @@ TRIP_SPEED = 4  # LIM-3
 TRIP_PRESSURE = 5  # measured pressure outside [0, cap]
 TRIP_TRACKING = 6  # tracking error bound
 TRIP_STALE = 7  # WDG-3 sensor freshness
-TRIP_DEADLINE = 8  # WDG-1 consecutive missed deadlines
+TRIP_DEADLINE = 8  # WDG-1 a loop outage longer than the outage budget
 TRIP_HEARTBEAT = 9  # WDG-4 supervising client heartbeat
 TRIP_NONFINITE_MEAS = 10  # non-finite measurement
 TRIP_NONFINITE_CMD = 11  # LIM-1 non-finite controller output
@@ -82,7 +83,7 @@ TRIP_NAMES = {
     5: "pressure_out_of_range",
     6: "tracking_error",
     7: "sensor_stale",
-    8: "missed_deadlines",
+    8: "loop_outage",
     9: "heartbeat_lost",
     10: "nonfinite_measurement",
     11: "nonfinite_command",
@@ -127,7 +128,7 @@ NU = 6
 
 # -- limits vector L (per run, installed with the plan) ----------------------------------------------
 L_THETA_MIN, L_THETA_MAX, L_SPEED, L_PMAX, L_TRACK, L_DEV_MIN, L_DEV_MAX = 0, 1, 2, 3, 4, 5, 6
-L_ANGLE_MARGIN, L_SPEED_MARGIN, L_HB_TIMEOUT, L_STALE_PERIODS, L_MISS_LIMIT, L_P_HW_CAP = 7, 8, 9, 10, 11, 12
+L_ANGLE_MARGIN, L_SPEED_MARGIN, L_HB_TIMEOUT, L_STALE_PERIODS, L_OUTAGE_NS, L_P_HW_CAP = 7, 8, 9, 10, 11, 12
 L_STUCK_S, L_STOP_HOLD_S, L_RAMP_S = 13, 14, 15
 NL = 16
 
@@ -154,7 +155,7 @@ NL = 16
     S_TRIP,
     S_TRIP_VAL,
     S_TRIP_K,
-    S_MISS_CONSEC,
+    S_OUTAGE_NS,
     S_SPEED,
     S_STUCK_N,
     S_PREV_THETA,
@@ -188,10 +189,25 @@ NL = 16
     S_GAINS_N,
     S_STOP_SEEN_NS,
     S_RESET_REQ,
-) = range(55)
+    S_PREV_NOW_NS,
+    S_ELAPSED,
+    S_TICKS,
+    S_OUT_N,
+    S_OUT_MAX_NS,
+    S_OUT_SUM_NS,
+    S_SESS_OUT_N,
+    S_SESS_OUT_MAX_NS,
+    S_SESS_OUT_SUM_NS,
+    S_STALL_NS,
+) = range(65)
+# S_OUTAGE_NS: this period's outage (the time since the previous period began, when at least one whole
+# period was skipped; else 0); S_ELAPSED: the periods this one stands for (1 + skipped); S_TICKS: their sum
+# since start-up; S_OUT_* / S_SESS_OUT_*: count, longest and total outage, live and of the session;
+# S_STALL_NS: a stall injected before the next period (fault injection: tests and benchmarks).
 NS_HIST = 8  # speed estimate window (samples)
-S_SPD_BUF = 55
-NS = S_SPD_BUF + NS_HIST
+S_SPD_BUF = 65
+S_SPD_TICKS = S_SPD_BUF + NS_HIST  # the S_TICKS of each sample in the window
+NS = S_SPD_TICKS + NS_HIST
 
 APPROACH, PLAN = 0.0, 1.0
 

@@ -22,6 +22,7 @@ from backend.engine.core import (
     jit,
     record_lateness,
     sleep_until_ns,
+    take_stall,
 )
 from backend.engine.layout import (
     M_AGE,
@@ -34,11 +35,13 @@ from backend.engine.layout import (
     M_X2,
     S_DDTHD,
     S_DTHD,
+    S_ELAPSED,
     S_GAINS_N,
     S_INJECT,
     S_P1C,
     S_P2C,
     S_PERIOD_NS,
+    S_PREV_NOW_NS,
     S_THD,
     S_VENT,
     U_CMAC1,
@@ -116,21 +119,37 @@ def run_sim(
         if not virtual:
             IR[IR_NEXT] = clock_ns(ts) + T
         IR[IR_REANCHOR] = 0
+        S[S_PREV_NOW_NS] = 0
+    target = math.nan
     for i in range(n_max):
         deadline = IR[IR_NEXT]
+        wake = deadline + take_stall(S)
         if virtual:
-            now = deadline
+            now = wake
         else:
             spin = IR[IR_SPIN]
             now = clock_ns(ts)
-            if deadline - now > spin:
-                sleep_until_ns(ts, deadline - spin)
+            if wake - now > spin:
+                sleep_until_ns(ts, wake - spin)
             now = clock_ns(ts)
-            while now < deadline:
+            while now < wake:
                 now = clock_ns(ts)
         lat = now - deadline
-        missed = record_lateness(S, lat)
+        missed = record_lateness(S, now, lat)
         IR[IR_NEXT] = deadline + (missed + 1) * T
+        # -- an outage: the simulated arm lived through the skipped periods with the last output held -----
+        if missed > 0:
+            if S[S_VENT] != 0.0:
+                p1 = 0.0
+                p2 = 0.0
+            else:
+                p1 = S[S_P1C]
+                p2 = S[S_P2C]
+            for _ in range(missed):
+                plant_step_kernel(ps, p1, p2, dt, 0.0, target, pp)
+                IR[IR_HEAD] = record_history_k(ps, hist, IR[IR_HEAD], pp)
+                if IR[IR_COUNT] < hist.shape[0]:
+                    IR[IR_COUNT] += 1
         # -- sensors ------------------------------------------------------------------------------
         measure_kernel(ps, hist, IR[IR_HEAD], IR[IR_COUNT], pp, m6)
         M[M_T] = ps[S_T]
@@ -159,7 +178,9 @@ def run_sim(
             cref[0] = math.radians(S[S_THD])
             cref[1] = math.radians(S[S_DTHD])
             cref[2] = math.radians(S[S_DDTHD])
-            controller_step_kernel(cs, w1, w2, cp, cmeas, cref, dt, cols, cout)
+            # the elapsed time: one period, or after an outage the periods it stood for (WDG-1)
+            dt_k = dt if S[S_ELAPSED] <= 1.0 else dt * S[S_ELAPSED]
+            controller_step_kernel(cs, w1, w2, cp, cmeas, cref, dt_k, cols, cout)
             U[U_P1] = cout[O_P1]
             U[U_P2] = cout[O_P2]
             U[U_CMAC1] = cout[O_UC1]

@@ -268,24 +268,140 @@ def test_plan_completes_and_returns_weights_and_timing():
 # -- watchdogs -------------------------------------------------------------------------------------------
 
 
-def test_WDG_1_consecutive_missed_deadlines_trip():
-    host, arm = make_host(missed_deadline_limit=3)
+class DtRecorder(HoldController):
+    """HoldController that records the dt and the reference of every step."""
+
+    def __init__(self):
+        super().__init__(1.0, 1.0)
+        self.dts: list[float] = []
+        self.refs: list[float] = []
+
+    def step(self, M, thd, dthd, ddthd, dt_s, U):
+        self.dts.append(dt_s)
+        self.refs.append(thd)
+        super().step(M, thd, dthd, ddthd, dt_s, U)
+
+
+def test_WDG_1_an_outage_beyond_the_budget_trips_and_tells_the_therapist_what_to_do():
+    host, arm = make_host()
     start_running(host)
+    budget_ms = host.timing_summary(session=True)["outage_budget_ms"]
+    assert 5.0 < budget_ms < 12.0  # LIMITS: 60 deg/s, 4 bar on the default arm model (docs/safety.md)
     host.clock._k = 0
-    host.clock.jitter_ns = {3: 3_200_000}  # one stall of 3.2 periods
+    host.clock.jitter_ns = {3: int((budget_ms + 1.0) * 1e6)}  # the last command holds ~budget + 2 ms
     k0 = arm.k + 3
-    assert_trip_vents(host, arm, k0, "missed_deadlines")
-    assert host.outcomes[-1].timing_summary["missed_periods"] == 3
+    assert_trip_vents(host, arm, k0, "loop_outage")
+    alarm = host.alarm_list[-1]
+    assert alarm.safety_id == "WDG-1"
+    held_ms = host.trip_info()["value"]
+    assert held_ms == pytest.approx(budget_ms + 2.0, abs=0.01)
+    assert f"paused the control loop for {held_ms:.0f} ms" in alarm.message
+    assert "the arm was made safe" in alarm.message and "re-arm to continue" in alarm.message
+    timing = host.outcomes[-1].timing_summary
+    assert timing["outages"] == 1 and timing["longest_outage_ms"] == pytest.approx(held_ms)
 
 
-def test_WDG_1_a_single_missed_deadline_is_counted_not_tripped():
-    host, arm = make_host(missed_deadline_limit=3)
+def test_WDG_1_an_outage_within_the_budget_is_recorded_and_the_run_goes_on():
+    host, arm = make_host()
+    start_running(host)
+    budget_ms = host.timing_summary(session=True)["outage_budget_ms"]
+    host.clock._k = 0
+    host.clock.jitter_ns = {3: 4_000_000, 10: 1_100_000}  # 4 and 1 periods skipped
+    host.run_periods(30)
+    assert host.state_name == "running" and budget_ms > 5.0
+    t = host.timing_summary(session=True)
+    assert t["outages"] == 2 and t["missed_periods"] == 5
+    assert t["longest_outage_ms"] == pytest.approx(5.0) and t["outage_total_ms"] == pytest.approx(7.1)
+    live = host.timing_summary(session=False)
+    assert live["outages"] == 2 and live["longest_outage_ms"] == pytest.approx(5.0)
+
+
+def test_WDG_1_lateness_within_a_period_is_no_outage():
+    host, arm = make_host()
     start_running(host)
     host.clock._k = 0
-    host.clock.jitter_ns = {3: 1_100_000}
-    host.run_periods(20)
-    assert host.state_name == "running"
-    assert host.timing_summary(session=True)["missed_periods"] == 1
+    host.clock.jitter_ns = {3: 900_000}
+    host.run_periods(10)
+    t = host.timing_summary(session=True)
+    assert t["outages"] == 0 and t["missed_periods"] == 0 and t["longest_outage_ms"] == 0.0
+
+
+def test_WDG_1_after_an_outage_the_controller_and_the_reference_use_the_elapsed_time():
+    ctl = DtRecorder()
+    host, arm = make_host(controller=ctl)
+    plan = ArrayPlan(10.0 + 0.001 * np.arange(2000))  # 1 deg/s: one plan sample per ms, 0.001 deg apart
+    start_running(host, plan=plan, periods=50)
+    assert set(ctl.dts) == {host.dt_s}  # no outage: exactly the nominal period, every step
+    n = len(ctl.refs)
+    host.clock._k = 0
+    host.clock.jitter_ns = {2: 3_000_000}  # the second period from here starts 3 periods late
+    host.run_periods(5)
+    dts = ctl.dts[n:]
+    assert dts[0] == host.dt_s and dts[1] == pytest.approx(4 * host.dt_s) and dts[2] == host.dt_s
+    refs = ctl.refs[n - 1 :]
+    steps = np.round(np.diff(refs) / 0.001).astype(int)
+    assert list(steps[:3]) == [1, 4, 1]  # the reference skipped to where the path is now
+
+
+def test_WDG_1_the_outage_budget_follows_the_arm_and_the_patients_limits():
+    from backend.engine.outage import OUTAGE_BOUND_DEG, budget_for, excursion_deg
+    from control_core.plant import PlantParams
+
+    plant = PlantParams()
+
+    def budget(speed=60.0, p_max=6.0, cap=0.045):
+        return budget_for(
+            plant,
+            speed_limit_deg_s=speed,
+            speed_margin_deg_s=max(20.0, 0.25 * speed),
+            p_max_bar=p_max,
+            angle_margin_deg=3.0,
+            cap_s=cap,
+        )
+
+    b = budget()
+    # the worst case at the budget is the bound (bisection), and just past it beyond the bound
+    assert b.excursion_deg == pytest.approx(OUTAGE_BOUND_DEG, abs=1e-6)
+    assert excursion_deg(b.budget_s * 1.01, b.v_max_deg_s, b.a_max_deg_s2, b.tau_s) > OUTAGE_BOUND_DEG
+    assert b.tau_s == plant.valves.tau_s and b.v_max_deg_s == 80.0
+    # faster patients and higher pressures move the arm farther: a shorter budget
+    assert budget(speed=200.0).budget_s < b.budget_s < budget(speed=30.0).budget_s
+    assert b.budget_s < budget(p_max=3.0).budget_s
+    assert budget(cap=0.005).budget_s == 0.005  # the configured cap bounds it
+    # the speed term alone: v t; the valve lag makes the pressure term grow as t^3 at first
+    assert excursion_deg(1e-3, 80.0, 0.0, 0.012) == pytest.approx(0.08)
+    assert excursion_deg(1e-4, 0.0, 6e4, 0.012) == pytest.approx(6e4 * 1e-12 / (6 * 0.012), rel=5e-3)
+
+
+def test_WDG_1_the_outage_cap_is_bounded():
+    with pytest.raises(ValueError, match="outage_cap_ms"):
+        make_host(outage_cap_ms=50.0)
+    with pytest.raises(ValueError, match="outage_cap_ms"):
+        make_host(outage_cap_ms=1.0)
+    host, _ = make_host(outage_cap_ms=3.0)
+    start_running(host)
+    assert host.timing_summary(session=True)["outage_budget_ms"] == pytest.approx(3.0)
+    from backend.settings import load_settings
+
+    with pytest.raises(ValueError, match="REHAB_OUTAGE_BUDGET_MS"):
+        load_settings(outage_budget_ms=60.0)
+
+
+def test_WDG_1_an_injected_stall_is_an_outage():
+    from backend.engine.commands import InjectStall
+
+    host, arm = make_host()
+    start_running(host)
+    host.submit(InjectStall(3.0))
+    host.run_periods(5)
+    t = host.timing_summary(session=True)
+    assert host.state_name == "running" and t["outages"] == 1
+    assert t["longest_outage_ms"] == pytest.approx(4.0)
+    host.submit(InjectStall(40.0))
+    host.run_periods(5)
+    assert host.state_name == "fault" and host.trip_info()["cause"] == "loop_outage"
+    with pytest.raises(ValueError, match="ms="):
+        InjectStall(0.0)
 
 
 def test_WDG_3_stale_sensor_trips():
