@@ -54,7 +54,6 @@ def create_app(
     """Build the app. ``engine_factory`` replaces the engine (tests); ``clinical=False`` leaves out the
     database and the clinical routers; ``viewer`` overrides whether viser starts (default: viser_port > 0)."""
     from backend.api import engine as engine_api
-    from backend.api.early_estop import SUBMITTER_KEY, WATCHER_KEY
     from backend.api.routing import add_routes
 
     want_viewer = settings.viser_port > 0 if viewer is None else viewer
@@ -97,17 +96,6 @@ def create_app(
                 await run_in_threadpool(stop_port.start)
                 app.state.stop_port = stop_port
                 stack.callback(stop_port.stop)
-            # ---- 4b. the API port's e-stop, seen on the socket by a compiled thread ----------------
-            app.state.estop_watcher = None
-            sticky_counters = getattr(engine, "sticky_estop_counters", None)
-            counters = sticky_counters() if sticky_counters is not None and settings.api_estop_watch else None
-            if counters is not None:
-                from backend.api.estop_watch import EStopWatcher
-
-                watcher = EStopWatcher(counters)
-                watcher.start()
-                app.state.estop_watcher = watcher
-                stack.callback(watcher.stop)
             # ---- 5. the viser view -----------------------------------------------------------------
             app.state.viewer = None
             if want_viewer:
@@ -127,8 +115,7 @@ def create_app(
             awake_text = f"CPU {awake['cpu']} kept awake" if awake.get("on") else "CPU not kept awake"
             print(  # one start-up line for the operator (not on any hot path)
                 f"rehab: engine {loop.get('loop_mode', '?')} at {settings.control_rate_hz} Hz, "
-                f"{loop.get('policy', '?')}{why}, {awake_text}; 3D view {url}; e-stop port {stop_url}; "
-                f"API e-stop watch {'on' if app.state.estop_watcher is not None else 'off'}",
+                f"{loop.get('policy', '?')}{why}, {awake_text}; 3D view {url}; e-stop port {stop_url}",
                 flush=True,
             )
             # Everything built so far lives as long as the server: freezing it keeps the collector's
@@ -137,11 +124,7 @@ def create_app(
             gc.collect()
             gc.freeze()
             frozen = True
-            # lifespan state, which uvicorn hands its protocols: the API port's early e-stop
-            state: dict[str, Any] = {SUBMITTER_KEY: engine_api.early_estop_submitter(engine)}
-            if app.state.estop_watcher is not None:
-                state[WATCHER_KEY] = app.state.estop_watcher
-            yield state
+            yield {}
         finally:
             if frozen:
                 gc.unfreeze()  # the next app in this process (tests) must not inherit our objects
@@ -198,10 +181,7 @@ def _default_engine(settings: Settings) -> Any:
 
 
 def run_server(app: FastAPI, host: str, port: int, **uvicorn_options: Any) -> None:
-    """Serve ``app`` with uvicorn until interrupted, the API port's e-stop submitted as its request is
-    parsed (:class:`~backend.api.early_estop.EarlyEStopProtocol`). Every server of the product starts here."""
+    """Serve ``app`` with uvicorn until interrupted. Every server of the product starts here."""
     import uvicorn
 
-    from backend.api.early_estop import EarlyEStopProtocol
-
-    uvicorn.run(app, host=host, port=port, http=EarlyEStopProtocol, **uvicorn_options)
+    uvicorn.run(app, host=host, port=port, **uvicorn_options)

@@ -45,8 +45,7 @@ SERVER = (
     "import sys\n"
     "from backend.settings import Settings\n"
     "from backend.app import create_app, run_server\n"
-    "s = Settings(data_dir=sys.argv[1], port=int(sys.argv[2]), viser_port=0, station='bench', "
-    "missed_deadline_limit=20)\n"
+    "s = Settings(data_dir=sys.argv[1], port=int(sys.argv[2]), viser_port=0, station='bench')\n"
     "run_server(create_app(s), '127.0.0.1', s.port, log_level='warning', access_log=False)\n"
 )
 

@@ -174,7 +174,6 @@ def _print(fig: dict) -> None:
         "stop_port_stop_trials",
         "trials_skipped",
         "stop_split_ms",
-        "api_estop_watch",
     )
     for k in keys:
         print(f"{k:30s} {fig.get(k)}")
@@ -397,7 +396,6 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         "stop_port_stop_to_vent_ms_max": float(np.max(lat_port_stop_ms)) if lat_port_stop_ms else None,
         "stop_periods_max": float(np.max(periods)) if periods else None,
         "stop_split_ms": {p: _split(v) for p, v in split_by.items() if v},
-        "api_estop_watch": final.get("api_estop_watch"),
         "trials": len(lat_ms),
         "stop_port_trials": len(lat_port_ms),
         "stop_port_stop_trials": len(lat_port_stop_ms),

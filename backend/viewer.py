@@ -196,11 +196,9 @@ class Viewer:
             )
         self.pose(10.0, 10.0, 0.0, 0.0, 0.005, 0.02)
 
-    def _estop(self) -> None:  # a GUI callback only posts a command
-        from backend.engine.commands import EStop
-
+    def _estop(self) -> None:  # a GUI callback only requests it: the engine's one e-stop call
         with contextlib.suppress(Exception):
-            self.engine.submit(EStop("viewer"))
+            self.engine.request_estop("viewer")
 
     def _make_preview(self) -> None:
         from backend.engine import PatientLimits, run_plan_offline

@@ -23,9 +23,6 @@ def compile_kernels() -> float:
     simulate_session(np.zeros((10, 3)) + [10.0, 0.0, 0.0])
     seq = T.Sequence((T.Hold(5.0, 0.2),), start_deg=2.5)
     run_plan_offline("warmup", seq, PatientLimits(-10.0, 60.0, 60.0, 6.0))
-    from backend.api.estop_watch import compile_watcher
-
-    compile_watcher()
     from backend.engine.keep_awake import spin_until_set
 
     spin_until_set(np.ones(1, dtype=np.int64))

@@ -26,7 +26,6 @@ import inspect
 import json
 import math
 import time
-from collections.abc import Callable
 from typing import Any, Literal, get_args
 from urllib.parse import urlsplit
 
@@ -35,8 +34,6 @@ from fastapi import APIRouter, Depends, HTTPException, Request, WebSocket, WebSo
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
-
-from backend.api.early_estop import EarlySubmission, Submitter, mark_submitted, submitted_early
 
 router = APIRouter(prefix="/api", tags=["engine"])
 
@@ -214,21 +211,10 @@ def estop_source(raw: bytes | None, default: str = "api") -> tuple[str, str | No
     return lenient_field(raw, "source", ESTOP_SOURCE_NAMES, default)
 
 
-def submit_estop(submit: Callable[[Any], None], raw: bytes | None) -> EarlySubmission:
-    """Queue an e-stop through ``submit`` with its source read leniently from the body ``raw`` (None, or
-    longer than ``ESTOP_BODY_MAX``: not read). The route's and the HTTP protocol's one way to do it."""
-    from backend.engine.commands import EStop
-
-    source, given = estop_source(raw if raw is None or len(raw) <= ESTOP_BODY_MAX else None)
-    t = time.monotonic_ns()
-    submit(EStop(source))
-    return EarlySubmission(t, source, given)
-
-
-def early_estop_submitter(engine: Any) -> Submitter:
-    """The lifespan's submitter for :class:`~backend.api.early_estop.EarlyEStopProtocol` (raises
-    ``EngineBusy`` as ``engine.submit`` does; the protocol then leaves the e-stop to the route)."""
-    return functools.partial(submit_estop, engine.submit)
+def request_estop(engine: Any, source: str) -> int:
+    """Every e-stop path's one call: the engine's :meth:`~backend.engine.engine.Engine.request_estop`, the
+    only writer of the e-stop request; its CLOCK_MONOTONIC time [ns]. ``EngineBusy`` when no loop runs."""
+    return int(engine.request_estop(source))
 
 
 def stop_reason(raw: bytes | None) -> tuple[str, str | None]:
@@ -352,8 +338,6 @@ async def get_engine(request: Request) -> dict[str, Any]:
     )
     stop_port = getattr(request.app.state, "stop_port", None)
     out["stop_port"] = stop_port.describe() if stop_port is not None else None
-    watcher = getattr(request.app.state, "estop_watcher", None)
-    out["api_estop_watch"] = watcher.describe() if watcher is not None else None
     return out
 
 
@@ -374,16 +358,15 @@ async def estop(request: Request) -> Any:
     ``EStopIn``); an unknown source stops as ``other`` and is audited with what was sent (LOG-2).
     The command is queued before the sender is looked up: a login-cache miss (a database read in the
     threadpool) must not delay a stop."""
+    from backend.engine import EngineBusy
+
     engine = _engine(request)
     raw = await _estop_body(request)
-    # on a served app the HTTP protocol submitted it as the request's last byte was parsed, before the
-    # read above returned (backend.api.early_estop); else (also when the read gave up past ESTOP_BODY_MAX
-    # before the last byte came) it is submitted here
-    early = submitted_early(request.scope)
-    if early is None:
-        early = submit_estop(functools.partial(_submit, engine), raw)
-        mark_submitted(request.scope, early)
-    t, source, given = early
+    source, given = estop_source(raw)
+    try:
+        t = request_estop(engine, source)
+    except EngineBusy as exc:
+        raise HTTPException(503, detail=[{"loc": ["engine"], "msg": str(exc), "type": "busy"}]) from None
     sender = await stop_sender(request)
     await _audit(request, "estop", sender, estop_detail(source, given))
     return estop_accepted(t, source, given)
@@ -588,7 +571,7 @@ async def _ws_login(ws: WebSocket) -> tuple[bool, Any]:
 
 
 async def _receive(ws: WebSocket, engine: Any, user: Any = None) -> None:
-    from backend.engine.commands import EStop, Heartbeat
+    from backend.engine.commands import Heartbeat
 
     while True:
         try:
@@ -605,7 +588,7 @@ async def _receive(ws: WebSocket, engine: Any, user: Any = None) -> None:
                 engine.submit(Heartbeat())
             elif kind == "estop":  # {"type": "estop", "source"?}: never refused, like the REST e-stop
                 source, given = source_of(msg, "dashboard")
-                engine.submit(EStop(source))
+                request_estop(engine, source)
                 await _ws_audit(ws, user, estop_detail(source, given, via="websocket"))
         except Exception:  # noqa: BLE001 - a client message never ends the stream
             pass

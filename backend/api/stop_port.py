@@ -22,7 +22,14 @@ from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
-from backend.api.engine import ESTOP_BODY_MAX, estop_accepted, estop_source, stop_accepted, stop_reason
+from backend.api.engine import (
+    ESTOP_BODY_MAX,
+    estop_accepted,
+    estop_source,
+    request_estop,
+    stop_accepted,
+    stop_reason,
+)
 
 log = logging.getLogger("rehab.stop_port")
 ESTOP_PATHS = ("/api/engine/estop", "/estop")
@@ -91,12 +98,10 @@ class StopPort:
         return None if self.port is None else {"host": self.host, "port": self.port, "stops": self.stops}
 
     def estop(self, raw: bytes | None) -> dict[str, Any]:
-        """Submit the e-stop first; the answer's body."""
-        from backend.engine.commands import EStop
-
+        """Request the e-stop first (the engine's one e-stop call, never refused by a full mailbox); the
+        answer's body."""
         source, given = estop_source(raw) if raw is not CHUNKED else ("other", NOT_READ)
-        t = time.monotonic_ns()
-        self.engine.submit(EStop(source))  # stops are never refused by the mailbox (a sticky counter)
+        t = request_estop(self.engine, source)
         self.stops += 1
         return estop_accepted(t, source, given)
 

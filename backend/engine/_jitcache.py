@@ -5,7 +5,7 @@ kernel in another module (``rtloop.run_sim`` calls ``core`` and ``control_core``
 module's constants (``core`` and ``layout``), keeps running the *old* code after that module changes.
 Before the first compiled call we hash every source the loop kernels depend on and, when the hash moved,
 drop the numba cache files of the engine, of the backend modules whose kernels use it (``KERNEL_USERS``:
-the API port's e-stop watcher freezes ``layout``'s counter indices), *and* of ``control_core`` (a cached
+the loop benchmark's probe calls ``core``'s clock), *and* of ``control_core`` (a cached
 ``control_core`` kernel is exposed the same way: ``joint.py``'s kernels freeze ``cmac.py``'s layout
 constants). Seen in practice: a ``control_core`` change left the compiled loop computing with a stale
 packed-parameter layout while the Python path was right. The price is one recompile (~30-60 s) after a
@@ -22,7 +22,7 @@ _DONE = False
 
 #: backend modules outside the engine whose kernels call the engine's (``core.clock_ns``, ``core.fence``) or
 #: freeze its layout constants: their caches go stale the same way
-KERNEL_USERS = ("api/estop_watch.py", "bench_loop.py")
+KERNEL_USERS = ("bench_loop.py",)
 
 
 def _sources() -> list[pathlib.Path]:

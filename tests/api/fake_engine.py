@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import queue
+import time
 from types import SimpleNamespace
 from typing import Any
 
@@ -82,6 +83,13 @@ class FakeEngine:
         return SimpleNamespace(
             state=self.state, run_id=self.run_id, t_s=self.t, plan_t_s=self.t, block_index=0, repetition=0
         )
+
+    def request_estop(self, source: str = "api") -> int:
+        """As the engine's: every e-stop path's one call (recorded as an ``EStop`` command)."""
+        from backend.engine.commands import EStop
+
+        self.submit(EStop(source))
+        return time.monotonic_ns()
 
     def submit(self, cmd: Any) -> None:
         if self.refuse_next:

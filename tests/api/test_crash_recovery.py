@@ -36,8 +36,7 @@ SERVER = (
     "import sys, uvicorn\n"
     "from backend.settings import Settings\n"
     "from backend.app import create_app\n"
-    "s = Settings(data_dir=sys.argv[1], port=int(sys.argv[2]), viser_port=0, station='st-1', "
-    "missed_deadline_limit=20)\n"
+    "s = Settings(data_dir=sys.argv[1], port=int(sys.argv[2]), viser_port=0, station='st-1')\n"
     "uvicorn.run(create_app(s), host='127.0.0.1', port=s.port, log_level='warning')\n"
 )
 

@@ -34,7 +34,7 @@ def _alice(client, app):  # noqa: ANN001, ANN202
 def served(tmp_path):
     from backend.app import create_app
 
-    app = create_app(Settings(data_dir=tmp_path, viser_port=0, missed_deadline_limit=20), viewer=False)
+    app = create_app(Settings(data_dir=tmp_path, viser_port=0), viewer=False)
     with TestClient(app) as client:
         alice_id, tok = _alice(client, app)
         yield client, app, {"Authorization": f"Bearer {tok['access_token']}"}, alice_id

@@ -22,7 +22,7 @@ fast_argon2 = apikit.fast_argon2  # pytest fixture (see apikit)
 def test_run_through_the_real_engine_completes_with_metrics(tmp_path) -> None:
     from backend.app import create_app
 
-    settings = Settings(data_dir=tmp_path, station="st-1", viser_port=0, missed_deadline_limit=20)
+    settings = Settings(data_dir=tmp_path, station="st-1", viser_port=0)
     app = create_app(settings, viewer=False)
     with TestClient(app) as client:
         api = Api(client, app, FakeClock())

@@ -21,7 +21,7 @@ from sessions_db.models import AuditLog
 def served(tmp_path):
     from backend.app import create_app
 
-    app = create_app(Settings(data_dir=tmp_path, viser_port=0, missed_deadline_limit=20), viewer=False)
+    app = create_app(Settings(data_dir=tmp_path, viser_port=0), viewer=False)
     with TestClient(app) as client:
         yield client, app
 

@@ -67,7 +67,7 @@ LIMITS = PatientLimits(0.0, 40.0, 200.0, 6.0)  # the energising kick of the sim 
 
 @pytest.fixture(scope="module")
 def client():
-    settings = load_settings(viser_port=free_port(), heartbeat_timeout_s=30.0, missed_deadline_limit=20)
+    settings = load_settings(viser_port=free_port(), heartbeat_timeout_s=30.0)
     app = create_app(settings, clinical=False)
     with TestClient(app) as c:
         yield c
@@ -186,7 +186,7 @@ def test_slow_and_stalled_consumers_never_delay_the_loop(client):
 
 
 def test_full_telemetry_queue_drops_chunks_and_never_blocks_the_loop():
-    settings = load_settings(viser_port=0, heartbeat_timeout_s=30.0, missed_deadline_limit=20)
+    settings = load_settings(viser_port=0, heartbeat_timeout_s=30.0)
     from backend.app import make_arm_factory
 
     eng = Engine(settings, make_arm_factory(settings), telemetry_maxsize=1, heartbeat_required=False)
@@ -231,7 +231,7 @@ def test_live_run_on_the_simulated_arm_matches_the_offline_run():
     They cannot be identical: the live arm has rested for a while (the plant time, hence the sensor noise
     draws, differ) and the live loop's timing jitters; the physics, controller and loop code are the same.
     """
-    settings = load_settings(viser_port=0, heartbeat_timeout_s=30.0, missed_deadline_limit=20)
+    settings = load_settings(viser_port=0, heartbeat_timeout_s=30.0)
     from backend.app import make_arm_factory
 
     eng = Engine(settings, make_arm_factory(settings), heartbeat_required=False)
@@ -263,9 +263,7 @@ def test_WDG_3_emulator_killed_mid_session_trips_within_the_freshness_bound():
     try:
         # k = 50 (the maximum): a Python emulator process and a Python-driven loop on a saturated 2-core box
         # stall by 10+ ms now and then; a firmware board would not
-        settings = load_settings(
-            arm=f"udp://127.0.0.1:{port}", viser_port=0, missed_deadline_limit=20, sensor_freshness_periods=50
-        )
+        settings = load_settings(arm=f"udp://127.0.0.1:{port}", viser_port=0, sensor_freshness_periods=50)
         eng = Engine(settings, lambda: NetworkArm("127.0.0.1", port), heartbeat_required=False)
         got: list = []
         with eng:

@@ -684,23 +684,40 @@ def test_reset_stats_restarts_live_timing_at_a_boundary_not_the_session_figures(
     assert host.timing_summary(session=True)["lateness_max_us"] == pytest.approx(500.0)
 
 
-def test_STOP_1_the_sticky_estop_vents_with_the_source_and_time_it_was_requested_with():
-    """The API port's watcher (backend.api.estop_watch) and a full mailbox request the e-stop through
-    K_ESTOP_SRC, K_ESTOP_T and then K_ESTOP_REQ: the loop vents at its next boundary and records both."""
+def test_STOP_1_the_compiled_estop_request_vents_with_the_source_and_time_it_was_requested_with():
+    """``core.request_estop`` (the twin of ``LoopHost.request_estop`` for a full mailbox and for compiled
+    callers) writes the source and time, then the counter: the loop vents at its next boundary."""
+    from backend.engine import core
+
     host, arm = make_host()
     start_running(host)
     k = arm.k
     t = host.clock.now_ns()
     dashboard = ESTOP_SOURCES.index("dashboard")
-    host.K[K_ESTOP_SRC] = dashboard
-    host.K[K_ESTOP_T] = t
-    host.K[K_ESTOP_REQ] += 1
+    core.request_estop(host.K, dashboard, t)
+    assert host.K[K_ESTOP_SRC] == dashboard and host.K[K_ESTOP_T] == t and host.K[K_ESTOP_REQ] == 1
     assert_trip_vents(host, arm, k + 1, "estop")
     assert host.trip_info()["value"] == dashboard
     assert host.S[S_LAST_CMD_NS] == t and host.S[S_STOP_LAT_NS] == host.S[S_STOP_SEEN_NS] - t
-    host.K[K_ESTOP_SRC] = 99  # not a source: recorded as the first one ("api"), still an e-stop
-    host.K[K_ESTOP_T] = 0  # no time: the period that saw it
-    host.K[K_ESTOP_REQ] += 1
+    core.request_estop(host.K, 99, 0)  # not a source: recorded as the first one ("api"); no time: now
     estops = host.S[S_ESTOPS]
     host.run_periods(2)
     assert host.S[S_ESTOPS] == estops + 1 and host.state_name == "fault"
+
+
+def test_STOP_1_request_estop_is_never_refused_by_a_full_mailbox_and_names_a_bad_source():
+    from backend.engine.layout import K_MB_R, K_MB_W, MB_N
+
+    host, arm = make_host()
+    start_running(host)
+    with pytest.raises(ValueError, match="source='nobody'"):
+        host.request_estop("nobody")
+    host.K[K_MB_W] = int(host.K[K_MB_R]) + MB_N  # the loop has not taken a command for a while
+    before = int(host.K[K_ESTOP_REQ])
+    t = host.request_estop("hardware")
+    assert host.K[K_ESTOP_REQ] == before + 1 and host.K[K_ESTOP_T] == t
+    assert host.K[K_ESTOP_SRC] == ESTOP_SOURCES.index("hardware")
+    host.K[K_MB_W] = host.K[K_MB_R]  # (the test's filled mailbox holds nothing real)
+    k = arm.k
+    assert_trip_vents(host, arm, k + 1, "estop")
+    assert host.trip_info()["value"] == ESTOP_SOURCES.index("hardware")

@@ -74,9 +74,14 @@ class FakeEngine:
     def __init__(self):
         self.live = LiveHub()
         self.submitted = []
+        self.estops = []
 
     def submit(self, cmd):
         self.submitted.append(cmd)
+
+    def request_estop(self, source="api"):
+        self.estops.append(source)
+        return 0
 
 
 def test_viewer_binds_loopback_reports_the_bound_port_and_follows_the_live_stream():
@@ -115,8 +120,8 @@ def test_viewer_binds_loopback_reports_the_bound_port_and_follows_the_live_strea
             eng.live.publish(dict(sample))
             time.sleep(0.02)
         assert v.unchanged >= seen + 5 and v.frames <= pushed + 1
-        v._estop()  # the GUI button only posts a command
-        assert type(eng.submitted[-1]).__name__ == "EStop" and eng.submitted[-1].source == "viewer"
+        v._estop()  # the GUI button only requests it, through the engine's one e-stop call
+        assert eng.estops == ["viewer"]
         v._make_preview()  # what the "preview" button runs (in a thread): an offline run of the plan
         assert "failed" not in v.h["state"].content
         assert len(v._preview) > 100 and {"theta_deg", "theta_d_deg", "p1_bar"} <= set(v._preview[0])

@@ -268,9 +268,6 @@ class LiveServer:
             REHAB_PORT=str(self.port),
             REHAB_VISER_PORT=str(self.viser_port),
             REHAB_STATION=STATION,
-            # the browser, the server and other work share this machine's CPUs: allow the longest run of
-            # missed deadlines the settings allow (WDG-1 still trips, at 20 consecutive periods)
-            REHAB_MISSED_DEADLINE_LIMIT=os.environ.get("REHAB_MISSED_DEADLINE_LIMIT", "20"),
             PYTHONUNBUFFERED="1",
         )
         env.pop("REHAB_DATABASE_URL", None)

@@ -154,7 +154,7 @@ class EngineLink {
   async estop(source = 'dashboard') {
     // three paths: the WebSocket (already open, no request set-up), the stop port (served outside the
     // API's event loop, so it does not queue behind other requests) and the REST endpoint (acknowledged)
-    if (this.ws && this.wsUp) { try { this.ws.send('{"type":"estop"}'); } catch { /* REST below */ } }
+    if (this.ws && this.wsUp) { try { this.ws.send(JSON.stringify({ type: 'estop', source })); } catch { /* REST below */ } }
     this.toStopPort('/api/engine/estop', { source });
     try {
       await call('POST /api/engine/estop', { body: { source } });
