@@ -50,9 +50,12 @@ def create_app(
     engine_factory: Callable[[Settings], Any] | None = None,
     clinical: bool = True,
     viewer: bool | None = None,
+    host_locks: tuple[Any, ...] = (),
 ) -> FastAPI:
     """Build the app. ``engine_factory`` replaces the engine (tests); ``clinical=False`` leaves out the
-    database and the clinical routers; ``viewer`` overrides whether viser starts (default: viser_port > 0)."""
+    database and the clinical routers; ``viewer`` overrides whether viser starts (default: viser_port > 0);
+    ``host_locks``: the data-directory lock and station claim the caller already holds (``rehab serve``
+    takes them before anything else); otherwise the lifespan takes them first."""
     from backend.api import engine as engine_api
     from backend.api.routing import add_routes
 
@@ -68,6 +71,14 @@ def create_app(
         switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(min(switch_interval, SERVER_SWITCH_INTERVAL_S))
         try:
+            # ---- 0. one server per data directory and per station (FLT-4), before anything else ----------
+            if clinical and not host_locks:
+                from backend.host_lock import DataDirLock, StationClaim
+
+                data_lock = DataDirLock(settings.data_dir).acquire()
+                stack.callback(data_lock.release)
+                claim = StationClaim(settings.sqlalchemy_url(), settings.station).acquire()
+                stack.callback(claim.release)
             # ---- 1. database (clinical data layer, issue 4) -------------------------------------------
             if clinical:
                 from backend.api import clinical as clinical_wiring

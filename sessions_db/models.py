@@ -25,6 +25,7 @@ from sqlalchemy import (
     Text,
     TypeDecorator,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
@@ -191,6 +192,17 @@ class SessionRun(Base):
     steady_state_error_deg: Mapped[float | None] = mapped_column(Float, nullable=True)
     assistance_share: Mapped[float | None] = mapped_column(Float, nullable=True)
     peak_pressure_bar: Mapped[float | None] = mapped_column(Float, nullable=True)
+
+    # one running run per station, enforced by the database (two servers on one PostgreSQL database)
+    __table_args__ = (
+        Index(
+            "ux_session_runs_station_running",
+            "station",
+            unique=True,
+            sqlite_where=text("status = 'running'"),
+            postgresql_where=text("status = 'running'"),
+        ),
+    )
 
 
 class BlockMetric(Base):

@@ -6,6 +6,7 @@ import datetime as dt
 from typing import Any
 
 from sqlalchemy import bindparam, delete, func, select, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from sessions_db import audit
@@ -87,8 +88,15 @@ def start_run(
         started_by=actor.id if actor else None,
         samples=0,
     )
-    session.add(run)
-    session.flush()
+    try:
+        with session.begin_nested():  # a savepoint: a refused insert leaves the transaction usable
+            session.add(run)
+            session.flush()
+    except IntegrityError:
+        # another server on this database started a run on the station between the check and the insert
+        # (the partial unique index of migration 0003_engine)
+        scheduled.status = "scheduled"
+        raise Conflict("station", f"station {scheduled.station!r} is running another session run") from None
     audit.record(
         session,
         actor_id=actor.id if actor else None,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 from pathlib import Path
 
 
@@ -45,11 +46,23 @@ def run(args: argparse.Namespace) -> int:
         stop_port=args.stop_port,
         data_dir=args.data_dir,
     )
-    from backend.api.stop_port import check_port_free
-    from backend.app import create_app, run_server
+    from backend.host_lock import DataDirLock, StationClaim
 
-    check_port_free(settings.host, settings.stop_port)
+    clinical = not args.no_clinical
+    # one server per data directory, taken before anything else (crash recovery included): a second
+    # server is refused here, in one line, without touching the first one's runs (FLT-4)
+    with contextlib.ExitStack() as locks:
+        held: tuple[object, ...] = ()
+        if clinical:
+            data_lock = locks.enter_context(DataDirLock(settings.data_dir))
+            claim = StationClaim(settings.sqlalchemy_url(), settings.station).acquire()
+            locks.callback(claim.release)
+            held = (data_lock, claim)
+        from backend.api.stop_port import check_port_free
+        from backend.app import create_app, run_server
 
-    app = create_app(settings, clinical=not args.no_clinical)
-    run_server(app, settings.host, settings.port, log_level="info", access_log=not args.no_access_log)
+        check_port_free(settings.host, settings.stop_port)
+
+        app = create_app(settings, clinical=clinical, host_locks=held)
+        run_server(app, settings.host, settings.port, log_level="info", access_log=not args.no_access_log)
     return 0
