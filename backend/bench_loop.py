@@ -16,7 +16,8 @@ on, no access log) as a child process and, from this process:
    the same clock in both processes), re-arm after an e-stop.
 
 Figures (JSON keys): ``rate_hz``, ``lateness_p50_us``, ``lateness_p99_us``, ``lateness_max_us``,
-``missed_periods`` (the loop's live statistics over the window, reset at its start), ``safety_trips``
+``missed_periods``, ``outages``, ``longest_outage_ms`` (the loop's live statistics over the window, reset
+at its start), ``outage_budget_ms`` (WDG-1's budget for the runs' limits, ``LIMITS``), ``safety_trips``
 (with their causes), ``stop_to_vent_ms_p99`` (HTTP request sent -> vented), ``stop_port_to_vent_ms_p99``
 (the same through the stop port, ``backend.api.stop_port``), ``stop_port_stop_to_vent_ms_p99`` (a stop,
 not an e-stop, through the stop port), ``stop_periods_max``
@@ -44,6 +45,9 @@ import numpy as np
 from backend.bench_http import ERRORS, Conn, get_requests, measuring_switch_interval
 
 REHAB = "import sys; from backend.cli import main; sys.exit(main(sys.argv[1:]))"
+#: a patient's limits for the benchmark's runs: 60 deg/s, the hardware's 6 bar (docs/safety.md: a 7.9 ms
+#: outage budget on the simulated arm)
+LIMITS = {"theta_min_deg": 0.0, "theta_max_deg": 40.0, "speed_limit_deg_s": 60.0, "p_max_bar": 6.0}
 
 
 def _free_port() -> int:
@@ -155,6 +159,9 @@ def _print(fig: dict) -> None:
         "lateness_p99_us",
         "lateness_max_us",
         "missed_periods",
+        "outages",
+        "longest_outage_ms",
+        "outage_budget_ms",
         "safety_trips",
         "stop_to_vent_ms_p50",
         "stop_to_vent_ms_p99",
@@ -259,7 +266,7 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
                     "frequency_hz": 0.5,
                     "cycles": cycles,
                     "repetitions": 1,
-                    "speed_limit_deg_s": 120.0,
+                    "speed_limit_deg_s": 60.0,
                 }
             ],
             "start_deg": None,
@@ -274,7 +281,8 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         t_end = t0 + seconds
         while time.monotonic() < t_end:
             r = await c.post(
-                "/api/engine/demo-run", json={"plan": plan, "run_id": f"bench-session-{len(sessions)}"}
+                "/api/engine/demo-run",
+                json={"plan": plan, "limits": LIMITS, "run_id": f"bench-session-{len(sessions)}"},
             )
             if r.status_code != 202:
                 raise RuntimeError(f"demo-run refused: {r.text}")
@@ -331,7 +339,8 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
             attempts[path] += 1
             estop = path != "port_stop"
             r = await c.post(
-                "/api/engine/demo-run", json={"plan": short, "run_id": f"bench-stop-{sum(attempts.values())}"}
+                "/api/engine/demo-run",
+                json={"plan": short, "limits": LIMITS, "run_id": f"bench-stop-{sum(attempts.values())}"},
             )
             if r.status_code != 202:
                 skipped["run_refused"] += 1
@@ -377,6 +386,10 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         "lateness_p99_us": window.get("lateness_p99_us"),
         "lateness_max_us": window.get("lateness_max_us"),
         "missed_periods": window.get("missed_periods"),
+        "outages": window.get("outages"),
+        "longest_outage_ms": window.get("longest_outage_ms"),
+        "outage_total_ms": window.get("outage_total_ms"),
+        "outage_budget_ms": (final_window["timing"].get("last_session") or {}).get("outage_budget_ms"),
         "safety_trips": len(trips),
         "trips": trips[:20],
         "sessions": len(sessions),
