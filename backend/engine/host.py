@@ -269,7 +269,7 @@ class LoopHost:
         self.loop_mode = "compiled-nogil" if self.compiled else "python"
 
     # ------------------------------------------------------------------ limits
-    def _set_limits(self, limits: PatientLimits | None) -> None:
+    def _set_limits(self, limits: PatientLimits | None, budget: OutageBudget | None = None) -> None:
         L = self.L
         lo, hi = self.device_range
         L[L_DEV_MIN], L[L_DEV_MAX] = lo, hi
@@ -290,7 +290,7 @@ class LoopHost:
         if limits is None:
             L[L_OUTAGE_NS] = round(self.outage_cap_s * 1e9)
         else:
-            budget = self.outage_budget_for(limits)
+            budget = budget if budget is not None else self.outage_budget_for(limits)
             self.outage_budget = budget
             L[L_OUTAGE_NS] = round(budget.budget_s * 1e9)
         L[L_STUCK_S] = 0.5
@@ -374,6 +374,7 @@ class LoopHost:
             samples=samples,
             controller_params=cmd.controller_params,
             cmac_weights=weights,
+            outage_budget=self.outage_budget_for(cmd.limits),  # here, not on the loop thread
         )
 
     def request_estop(self, source: str = "api") -> int:
@@ -578,7 +579,7 @@ class LoopHost:
             return
         if self.run is not None and S[S_STATE] == ARMED:
             self._emit(self.run, "aborted", {}, self.run.cmac_weights, None)
-        self._set_limits(prepared.limits)
+        self._set_limits(prepared.limits, prepared.outage_budget)
         self.plan = prepared.samples
         S[S_TRAJ_N] = prepared.samples.shape[0]
         if self.controller_factory is not None:

@@ -24,6 +24,8 @@ class PreparedPlan:
     samples: np.ndarray  # (n, 3) float64: theta_deg, dtheta_deg_s, ddtheta_deg_s2 at t = k*dt
     controller_params: Any
     cmac_weights: np.ndarray | None
+    #: WDG-1's outage budget for this run (``backend.engine.outage.OutageBudget``), derived at plan load
+    outage_budget: Any = None
 
     @property
     def duration_s(self) -> float:

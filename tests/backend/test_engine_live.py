@@ -251,7 +251,12 @@ def test_live_run_on_the_simulated_arm_matches_the_offline_run():
     assert got[0].cmac_weights is not None
     off = run_plan_offline("off-1", SHORT, LIMITS)
     e_live, e_off = plan_errors(chunks), plan_errors(off.chunks)
-    assert abs(e_live.size - e_off.size) <= 2
+    # after an outage the reference skips the plan rows of the periods that did not run (WDG-1)
+    plan_t = np.concatenate([c.channels["plan_t_s"] for c in chunks])
+    plan_t = plan_t[plan_t >= 0]
+    skipped = int(np.maximum(np.round(np.diff(plan_t) / 1e-3) - 1, 0).sum())
+    assert skipped <= got[0].timing_summary["missed_periods"]
+    assert abs(e_live.size + skipped - e_off.size) <= 2, (e_live.size, skipped, e_off.size)
     rms_live, rms_off = np.sqrt(np.mean(e_live**2)), np.sqrt(np.mean(e_off**2))
     assert abs(rms_live - rms_off) <= 0.10 * rms_off + 0.05, (rms_live, rms_off)
     assert abs(np.abs(e_live).max() - np.abs(e_off).max()) <= 0.2 * np.abs(e_off).max() + 0.1
