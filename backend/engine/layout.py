@@ -217,7 +217,7 @@ APPROACH, PLAN = 0.0, 1.0
     K_MB_R,
     K_RING_W,
     K_SHUTDOWN,
-    K_ESTOP_REQ,  # the sticky e-stop: bumped without the mailbox (mailbox full; the API port's watcher)
+    K_ESTOP_REQ,  # the sticky e-stop: bumped without the mailbox when it is full (core.request_estop)
     K_PERIODS,
     K_STATE,
     K_SESSION,
