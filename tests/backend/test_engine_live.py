@@ -3,8 +3,9 @@ the networked arm against the emulator process, and live-vs-offline agreement.
 
 These are the few tests that wait on real time: only bounded waits on conditions, no fixed sleeps for
 correctness. They run beside other test processes on a shared 2-core VM whose vCPUs stall for several ms
-now and then, so they raise WDG-1's bound to its maximum (20 consecutive misses): WDG-1 itself is tested
-deterministically in test_engine_safety.py, and the timing figures come from ``rehab bench loop``.
+now and then: a stall beyond the runs' outage budget (WDG-1, 3.8 ms at these limits' 200 deg/s) stops a
+run, and the test is retried. WDG-1 itself is tested deterministically in test_engine_safety.py and
+test_engine_offline.py, and the timing figures come from ``rehab bench loop``.
 """
 
 from __future__ import annotations
@@ -200,6 +201,33 @@ def test_full_telemetry_queue_drops_chunks_and_never_blocks_the_loop():
         eng.submit(EStop())
         threads = list(eng._threads)
     assert len(threads) == 3 and not any(t.is_alive() for t in threads)
+
+
+def test_WDG_1_a_real_loop_stall_beyond_the_budget_is_measured_and_trips_in_the_therapists_words():
+    """The compiled loop on the real clock stalls (``InjectStall``): the outage it records is the stall as
+    the loop measured it, and beyond the budget the run stops with the plain-words alarm."""
+    from backend.app import make_arm_factory
+    from backend.engine.commands import InjectStall
+
+    settings = load_settings(viser_port=0, heartbeat_timeout_s=30.0)
+    eng = Engine(settings, make_arm_factory(settings), heartbeat_required=False)
+    got = []
+    with eng:
+        eng.add_session_listener(got.append)
+        eng.submit(LoadPlan("stall-1", Sequence([Hold(angle_deg=10.0, duration_s=20.0)]), LIMITS))
+        eng.submit(Start())
+        assert wait_for(lambda: eng.progress().state == "running", 10.0)
+        eng.submit(InjectStall(40.0))
+        assert wait_for(lambda: got, 10.0)
+        snap = eng.snapshot()
+    out = got[0]
+    assert out.status == "stopped_by_safety" and out.fault_record.cause == "loop_outage"
+    held_ms = out.fault_record.value
+    assert 40.5 <= held_ms < 60.0  # the stall and the period before it, as the loop's clock measured them
+    assert out.timing_summary["longest_outage_ms"] == pytest.approx(held_ms)
+    assert f"paused the control loop for {held_ms:.0f} ms" in out.alarm.message
+    assert snap.timing["last_session"]["run_id"] == "stall-1"
+    assert snap.timing["last_session"]["longest_outage_ms"] == pytest.approx(held_ms)
 
 
 def test_lifecycle_start_stop_joins_threads_and_frees_the_ports():
