@@ -1,8 +1,8 @@
 """The FastAPI app factory. ``create_app(settings)`` builds the app; nothing is created at import time.
 
-The lifespan starts, in order, the database (clinical data layer), the engine (arm + loop thread), the
-telemetry writer, the e-stop port and the viser view, and stops them in reverse (docs/architecture.md,
-App factory).
+The lifespan takes the data directory's lock and the station's claim first (``backend.host_lock``), then
+starts, in order, the database (clinical data layer), the engine (arm + loop thread), the telemetry
+writer, the e-stop port and the viser view, and stops them in reverse (docs/architecture.md, App factory).
 """
 
 from __future__ import annotations
