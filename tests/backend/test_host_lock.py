@@ -87,3 +87,23 @@ def test_FLT_4_an_app_on_a_held_data_directory_does_not_start(tmp_path) -> None:
     with DataDirLock(tmp_path), pytest.raises(HostBusy, match="in use by another server"), TestClient(app):
         pass
     assert not (tmp_path / "rehab.sqlite3").exists()
+
+
+@pytest.mark.postgres
+@pytest.mark.skipif(
+    not os.environ.get("REHAB_TEST_POSTGRES_URL"),
+    reason="REHAB_TEST_POSTGRES_URL is not set (no PostgreSQL server; .ci/run provides one)",
+)
+def test_FLT_4_a_station_is_claimed_once_per_postgresql_database() -> None:
+    import uuid
+
+    url = os.environ["REHAB_TEST_POSTGRES_URL"]
+    station = f"st-{uuid.uuid4().hex[:8]}"  # this test's own: other runs share the database
+    first = StationClaim(url, station).acquire()
+    try:
+        with pytest.raises(HostBusy, match=f"station '{station}' is already served"):
+            StationClaim(url, station).acquire()
+        StationClaim(url, station + "-b").acquire().release()
+    finally:
+        first.release()
+    StationClaim(url, station).acquire().release()  # released with its database session
