@@ -1,8 +1,8 @@
 """The FastAPI app factory. ``create_app(settings)`` builds the app; nothing is created at import time.
 
-The lifespan starts, in order, the database (clinical data layer), the engine (arm + loop thread), the
-telemetry writer, the e-stop port and the viser view, and stops them in reverse (docs/architecture.md,
-App factory).
+The lifespan takes the data directory's lock and the station's claim first (``backend.host_lock``), then
+starts, in order, the database (clinical data layer), the engine (arm + loop thread), the telemetry
+writer, the e-stop port and the viser view, and stops them in reverse (docs/architecture.md, App factory).
 """
 
 from __future__ import annotations
@@ -50,11 +50,13 @@ def create_app(
     engine_factory: Callable[[Settings], Any] | None = None,
     clinical: bool = True,
     viewer: bool | None = None,
+    host_locks: tuple[Any, ...] = (),
 ) -> FastAPI:
     """Build the app. ``engine_factory`` replaces the engine (tests); ``clinical=False`` leaves out the
-    database and the clinical routers; ``viewer`` overrides whether viser starts (default: viser_port > 0)."""
+    database and the clinical routers; ``viewer`` overrides whether viser starts (default: viser_port > 0);
+    ``host_locks``: the data-directory lock and station claim the caller already holds (``rehab serve``
+    takes them before anything else); otherwise the lifespan takes them first."""
     from backend.api import engine as engine_api
-    from backend.api.early_estop import SUBMITTER_KEY, WATCHER_KEY
     from backend.api.routing import add_routes
 
     want_viewer = settings.viser_port > 0 if viewer is None else viewer
@@ -69,6 +71,14 @@ def create_app(
         switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(min(switch_interval, SERVER_SWITCH_INTERVAL_S))
         try:
+            # ---- 0. one server per data directory and per station (FLT-4), before anything else ----------
+            if clinical and not host_locks:
+                from backend.host_lock import DataDirLock, StationClaim
+
+                data_lock = DataDirLock(settings.data_dir).acquire()
+                stack.callback(data_lock.release)
+                claim = StationClaim(settings.sqlalchemy_url(), settings.station).acquire()
+                stack.callback(claim.release)
             # ---- 1. database (clinical data layer, issue 4) -------------------------------------------
             if clinical:
                 from backend.api import clinical as clinical_wiring
@@ -97,17 +107,6 @@ def create_app(
                 await run_in_threadpool(stop_port.start)
                 app.state.stop_port = stop_port
                 stack.callback(stop_port.stop)
-            # ---- 4b. the API port's e-stop, seen on the socket by a compiled thread ----------------
-            app.state.estop_watcher = None
-            sticky_counters = getattr(engine, "sticky_estop_counters", None)
-            counters = sticky_counters() if sticky_counters is not None and settings.api_estop_watch else None
-            if counters is not None:
-                from backend.api.estop_watch import EStopWatcher
-
-                watcher = EStopWatcher(counters)
-                watcher.start()
-                app.state.estop_watcher = watcher
-                stack.callback(watcher.stop)
             # ---- 5. the viser view -----------------------------------------------------------------
             app.state.viewer = None
             if want_viewer:
@@ -127,8 +126,7 @@ def create_app(
             awake_text = f"CPU {awake['cpu']} kept awake" if awake.get("on") else "CPU not kept awake"
             print(  # one start-up line for the operator (not on any hot path)
                 f"rehab: engine {loop.get('loop_mode', '?')} at {settings.control_rate_hz} Hz, "
-                f"{loop.get('policy', '?')}{why}, {awake_text}; 3D view {url}; e-stop port {stop_url}; "
-                f"API e-stop watch {'on' if app.state.estop_watcher is not None else 'off'}",
+                f"{loop.get('policy', '?')}{why}, {awake_text}; 3D view {url}; e-stop port {stop_url}",
                 flush=True,
             )
             # Everything built so far lives as long as the server: freezing it keeps the collector's
@@ -137,11 +135,7 @@ def create_app(
             gc.collect()
             gc.freeze()
             frozen = True
-            # lifespan state, which uvicorn hands its protocols: the API port's early e-stop
-            state: dict[str, Any] = {SUBMITTER_KEY: engine_api.early_estop_submitter(engine)}
-            if app.state.estop_watcher is not None:
-                state[WATCHER_KEY] = app.state.estop_watcher
-            yield state
+            yield {}
         finally:
             if frozen:
                 gc.unfreeze()  # the next app in this process (tests) must not inherit our objects
@@ -198,10 +192,7 @@ def _default_engine(settings: Settings) -> Any:
 
 
 def run_server(app: FastAPI, host: str, port: int, **uvicorn_options: Any) -> None:
-    """Serve ``app`` with uvicorn until interrupted, the API port's e-stop submitted as its request is
-    parsed (:class:`~backend.api.early_estop.EarlyEStopProtocol`). Every server of the product starts here."""
+    """Serve ``app`` with uvicorn until interrupted. Every server of the product starts here."""
     import uvicorn
 
-    from backend.api.early_estop import EarlyEStopProtocol
-
-    uvicorn.run(app, host=host, port=port, http=EarlyEStopProtocol, **uvicorn_options)
+    uvicorn.run(app, host=host, port=port, **uvicorn_options)

@@ -1,10 +1,10 @@
 """Stops on a port of their own: ``POST /api/engine/estop`` and ``POST /api/engine/stop`` served by threads
 that never wait for the web server's event loop.
 
-On the API port a stop queues behind every request the event loop already holds (under the issue's load,
-tens of ms at p99). Here a stdlib ``ThreadingHTTPServer`` accepts in its own thread (blocking in
-``accept``/``recv`` without the GIL), reads at most ``ESTOP_BODY_MAX`` bytes, submits the stop to the
-engine's mailbox, answers, and only then writes the audit row. Never refused (STOP-1), the body read
+On the API port a stop queues behind every request the event loop already holds (under load, tens of ms
+at p99). Here a stdlib ``ThreadingHTTPServer`` accepts in its own thread (blocking in ``accept``/``recv``
+without the GIL), reads at most ``ESTOP_BODY_MAX`` bytes, requests the e-stop (``Engine.request_estop``,
+the one e-stop call) or submits the stop, answers, and only then writes the audit row. Never refused (STOP-1), the body read
 leniently (an e-stop's ``source``, a stop's ``reason``: an unknown one stops as ``other``), every stop
 audited (LOG-2) with ``"via": "stop-port"``. A stop here ends the run as ``stopped`` like the API's; it
 needs no login, as on the API (a stop is never refused for want of one). Nothing else is served here
@@ -22,7 +22,14 @@ from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
-from backend.api.engine import ESTOP_BODY_MAX, estop_accepted, estop_source, stop_accepted, stop_reason
+from backend.api.engine import (
+    ESTOP_BODY_MAX,
+    estop_accepted,
+    estop_source,
+    request_estop,
+    stop_accepted,
+    stop_reason,
+)
 
 log = logging.getLogger("rehab.stop_port")
 ESTOP_PATHS = ("/api/engine/estop", "/estop")
@@ -91,12 +98,10 @@ class StopPort:
         return None if self.port is None else {"host": self.host, "port": self.port, "stops": self.stops}
 
     def estop(self, raw: bytes | None) -> dict[str, Any]:
-        """Submit the e-stop first; the answer's body."""
-        from backend.engine.commands import EStop
-
+        """Request the e-stop first (the engine's one e-stop call, never refused by a full mailbox); the
+        answer's body."""
         source, given = estop_source(raw) if raw is not CHUNKED else ("other", NOT_READ)
-        t = time.monotonic_ns()
-        self.engine.submit(EStop(source))  # stops are never refused by the mailbox (a sticky counter)
+        t = request_estop(self.engine, source)
         self.stops += 1
         return estop_accepted(t, source, given)
 

@@ -3,8 +3,9 @@ the networked arm against the emulator process, and live-vs-offline agreement.
 
 These are the few tests that wait on real time: only bounded waits on conditions, no fixed sleeps for
 correctness. They run beside other test processes on a shared 2-core VM whose vCPUs stall for several ms
-now and then, so they raise WDG-1's bound to its maximum (20 consecutive misses): WDG-1 itself is tested
-deterministically in test_engine_safety.py, and the timing figures come from ``rehab bench loop``.
+now and then: a stall beyond the runs' outage budget (WDG-1, 3.8 ms at these limits' 200 deg/s) stops a
+run, and the test is retried. WDG-1 itself is tested deterministically in test_engine_safety.py and
+test_engine_offline.py, and the timing figures come from ``rehab bench loop``.
 """
 
 from __future__ import annotations
@@ -67,7 +68,7 @@ LIMITS = PatientLimits(0.0, 40.0, 200.0, 6.0)  # the energising kick of the sim 
 
 @pytest.fixture(scope="module")
 def client():
-    settings = load_settings(viser_port=free_port(), heartbeat_timeout_s=30.0, missed_deadline_limit=20)
+    settings = load_settings(viser_port=free_port(), heartbeat_timeout_s=30.0)
     app = create_app(settings, clinical=False)
     with TestClient(app) as c:
         yield c
@@ -186,7 +187,7 @@ def test_slow_and_stalled_consumers_never_delay_the_loop(client):
 
 
 def test_full_telemetry_queue_drops_chunks_and_never_blocks_the_loop():
-    settings = load_settings(viser_port=0, heartbeat_timeout_s=30.0, missed_deadline_limit=20)
+    settings = load_settings(viser_port=0, heartbeat_timeout_s=30.0)
     from backend.app import make_arm_factory
 
     eng = Engine(settings, make_arm_factory(settings), telemetry_maxsize=1, heartbeat_required=False)
@@ -200,6 +201,33 @@ def test_full_telemetry_queue_drops_chunks_and_never_blocks_the_loop():
         eng.submit(EStop())
         threads = list(eng._threads)
     assert len(threads) == 3 and not any(t.is_alive() for t in threads)
+
+
+def test_WDG_1_a_real_loop_stall_beyond_the_budget_is_measured_and_trips_in_the_therapists_words():
+    """The compiled loop on the real clock stalls (``InjectStall``): the outage it records is the stall as
+    the loop measured it, and beyond the budget the run stops with the plain-words alarm."""
+    from backend.app import make_arm_factory
+    from backend.engine.commands import InjectStall
+
+    settings = load_settings(viser_port=0, heartbeat_timeout_s=30.0)
+    eng = Engine(settings, make_arm_factory(settings), heartbeat_required=False)
+    got = []
+    with eng:
+        eng.add_session_listener(got.append)
+        eng.submit(LoadPlan("stall-1", Sequence([Hold(angle_deg=10.0, duration_s=20.0)]), LIMITS))
+        eng.submit(Start())
+        assert wait_for(lambda: eng.progress().state == "running", 10.0)
+        eng.submit(InjectStall(40.0))
+        assert wait_for(lambda: got, 10.0)
+        snap = eng.snapshot()
+    out = got[0]
+    assert out.status == "stopped_by_safety" and out.fault_record.cause == "loop_outage"
+    held_ms = out.fault_record.value
+    assert 40.5 <= held_ms < 60.0  # the stall and the period before it, as the loop's clock measured them
+    assert out.timing_summary["longest_outage_ms"] == pytest.approx(held_ms)
+    assert f"paused the control loop for {held_ms:.0f} ms" in out.alarm.message
+    assert snap.timing["last_session"]["run_id"] == "stall-1"
+    assert snap.timing["last_session"]["longest_outage_ms"] == pytest.approx(held_ms)
 
 
 def test_lifecycle_start_stop_joins_threads_and_frees_the_ports():
@@ -231,7 +259,7 @@ def test_live_run_on_the_simulated_arm_matches_the_offline_run():
     They cannot be identical: the live arm has rested for a while (the plant time, hence the sensor noise
     draws, differ) and the live loop's timing jitters; the physics, controller and loop code are the same.
     """
-    settings = load_settings(viser_port=0, heartbeat_timeout_s=30.0, missed_deadline_limit=20)
+    settings = load_settings(viser_port=0, heartbeat_timeout_s=30.0)
     from backend.app import make_arm_factory
 
     eng = Engine(settings, make_arm_factory(settings), heartbeat_required=False)
@@ -251,7 +279,12 @@ def test_live_run_on_the_simulated_arm_matches_the_offline_run():
     assert got[0].cmac_weights is not None
     off = run_plan_offline("off-1", SHORT, LIMITS)
     e_live, e_off = plan_errors(chunks), plan_errors(off.chunks)
-    assert abs(e_live.size - e_off.size) <= 2
+    # after an outage the reference skips the plan rows of the periods that did not run (WDG-1)
+    plan_t = np.concatenate([c.channels["plan_t_s"] for c in chunks])
+    plan_t = plan_t[plan_t >= 0]
+    skipped = int(np.maximum(np.round(np.diff(plan_t) / 1e-3) - 1, 0).sum())
+    assert skipped <= got[0].timing_summary["missed_periods"]
+    assert abs(e_live.size + skipped - e_off.size) <= 2, (e_live.size, skipped, e_off.size)
     rms_live, rms_off = np.sqrt(np.mean(e_live**2)), np.sqrt(np.mean(e_off**2))
     assert abs(rms_live - rms_off) <= 0.10 * rms_off + 0.05, (rms_live, rms_off)
     assert abs(np.abs(e_live).max() - np.abs(e_off).max()) <= 0.2 * np.abs(e_off).max() + 0.1
@@ -263,9 +296,7 @@ def test_WDG_3_emulator_killed_mid_session_trips_within_the_freshness_bound():
     try:
         # k = 50 (the maximum): a Python emulator process and a Python-driven loop on a saturated 2-core box
         # stall by 10+ ms now and then; a firmware board would not
-        settings = load_settings(
-            arm=f"udp://127.0.0.1:{port}", viser_port=0, missed_deadline_limit=20, sensor_freshness_periods=50
-        )
+        settings = load_settings(arm=f"udp://127.0.0.1:{port}", viser_port=0, sensor_freshness_periods=50)
         eng = Engine(settings, lambda: NetworkArm("127.0.0.1", port), heartbeat_required=False)
         got: list = []
         with eng:
