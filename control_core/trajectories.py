@@ -31,6 +31,7 @@ __all__ = [
     "ANGLE_LIMIT_DEG",
     "BLOCK_KINDS",
     "CONVEX_PEAK_SPEED_FACTOR",
+    "MAX_SEQUENCE_DURATION_S",
     "MAX_SPEED_LIMIT_DEG_S",
     "MIN_RAMP_S",
     "Block",
@@ -51,6 +52,9 @@ __all__ = [
 
 ANGLE_LIMIT_DEG = 180.0  # any angle field; the patient/device range is enforced by Sequence.validate
 MAX_SPEED_LIMIT_DEG_S = 600.0
+#: Longest plan the platform stores and runs [s]: one therapy session. The engine holds a run's samples in
+#: memory (3 float64 per control period), so storage, preview and the engine all refuse a longer plan.
+MAX_SEQUENCE_DURATION_S = 3600.0
 MAX_REPETITIONS = 1000
 MAX_CYCLES = 1000
 MIN_RAMP_S = 0.1  # shortest speed-limited ramp: keeps the acceleration of tiny moves bounded

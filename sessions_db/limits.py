@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from control_core.trajectories import MAX_SEQUENCE_DURATION_S
+
 # Engineering caps of the device (hardware and risk file). Units in the names.
 THETA_MIN_CAP_DEG = -10.0
 THETA_MAX_CAP_DEG = 60.0
@@ -69,6 +71,7 @@ def check_limits(limits: Limits) -> Limits:
     return limits
 
 
-# Plans: a bound on the angular acceleration of the reference and on the total duration of one session.
+# Plans: a bound on the angular acceleration of the reference and on the total duration of one session
+# (the engine's limit: a plan that can be stored can be run).
 ACCEL_LIMIT_DEG_S2 = 2000.0
-MAX_PLAN_DURATION_S = 2 * 3600.0
+MAX_PLAN_DURATION_S = MAX_SEQUENCE_DURATION_S

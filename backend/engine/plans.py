@@ -8,11 +8,12 @@ from typing import Any
 import numpy as np
 
 from backend.engine.types import PatientLimits
+from control_core.trajectories import MAX_SEQUENCE_DURATION_S
 
 #: Engineering acceleration cap for plans [deg/s^2] (the 2.6 Hz trapezoid of fig. 17a stays well below it).
 ACCEL_CAP_DEG_S2 = 50_000.0
-#: Longest plan the engine accepts [s] (the samples are held in memory: 3 float64 per period).
-MAX_PLAN_S = 3600.0
+#: Longest plan the engine accepts [s]: the one limit that plan storage and preview apply too.
+MAX_PLAN_S = MAX_SEQUENCE_DURATION_S
 
 
 @dataclass(frozen=True)
@@ -25,13 +26,14 @@ class PreparedPlan:
     controller_params: Any
     cmac_weights: np.ndarray | None
 
-    @property
-    def duration_s(self) -> float:
-        return float(self.samples.shape[0])
-
 
 def sample_plan(sequence: Any, dt_s: float) -> np.ndarray:
-    """Samples of ``sequence`` every ``dt_s`` as an (n, 3) float64 array (theta, dtheta, ddtheta)."""
+    """Samples of ``sequence`` every ``dt_s`` as an (n, 3) float64 array (theta, dtheta, ddtheta).
+
+    A plan longer than :data:`MAX_PLAN_S` is refused before it is sampled."""
+    duration = getattr(sequence, "duration_s", None)
+    if isinstance(duration, int | float) and duration > MAX_PLAN_S:
+        raise ValueError(f"plan duration {duration:.0f} s is above the maximum {MAX_PLAN_S:.0f} s")
     out = sequence.sample(dt_s)
     if isinstance(out, np.ndarray) and out.ndim == 2:
         arr = out[:, -3:] if out.shape[1] >= 3 else None
@@ -49,8 +51,10 @@ def sample_plan(sequence: Any, dt_s: float) -> np.ndarray:
     arr = np.ascontiguousarray(arr, dtype=np.float64)
     if arr.shape[0] < 1:
         raise ValueError("plan is empty")
-    if arr.shape[0] * dt_s > MAX_PLAN_S:
-        raise ValueError(f"plan duration {arr.shape[0] * dt_s:.0f} s is above the maximum {MAX_PLAN_S:.0f} s")
+    if (arr.shape[0] - 1) * dt_s > MAX_PLAN_S * (1 + 1e-9):  # samples at t = 0, dt, ..., duration
+        raise ValueError(
+            f"plan duration {(arr.shape[0] - 1) * dt_s:.0f} s is above the maximum {MAX_PLAN_S:.0f} s"
+        )
     if not np.isfinite(arr).all():
         raise ValueError("plan has non-finite set-points")
     return arr

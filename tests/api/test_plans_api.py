@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import apikit  # noqa: E402
+import pytest
 from apikit import CONVEX, RULE, Api, new_patient, new_plan
 from sqlalchemy import select
 
@@ -51,6 +52,26 @@ def test_plan_faster_than_the_patients_speed_limit_refused(api: Api) -> None:
     p = new_patient(api, speed_limit_deg_s=10.0)
     r = api.as_("alice", "POST", "/api/plans", json={"patient_id": p["id"], "name": "x", "blocks": [CONVEX]})
     assert r.status_code == 422 and "speed" in r.json()["detail"][0]["msg"]
+
+
+def test_a_plan_is_stored_only_if_the_engine_can_run_it(api: Api) -> None:
+    """Storage and the engine share one duration limit: 1 h is stored and sampled, 1.5 h refused by both."""
+    from backend.engine.plans import MAX_PLAN_S, sample_plan
+    from sessions_db.limits import MAX_PLAN_DURATION_S
+    from sessions_db.plans import build_sequence
+
+    assert MAX_PLAN_DURATION_S == MAX_PLAN_S == 3600.0
+    p = new_patient(api)
+    hour = [{"kind": "hold", "angle_deg": 5.0, "duration_s": 1800.0}] * 2
+    plan = new_plan(api, p["id"], blocks=hour)
+    samples = sample_plan(build_sequence(plan["versions"][0]["blocks"]), 0.5)
+    assert samples.shape == (7201, 3)
+    longer = hour + [{"kind": "hold", "angle_deg": 5.0, "duration_s": 1800.0}]
+    r = api.as_("alice", "POST", "/api/plans", json={"patient_id": p["id"], "name": "x", "blocks": longer})
+    assert r.status_code == 422
+    assert r.json()["detail"][0]["loc"] == ["body", "blocks"] and "more than 3600 s" in r.text
+    with pytest.raises(ValueError, match="above the maximum 3600 s"):
+        sample_plan(build_sequence(longer), 0.5)
 
 
 def test_bad_blocks_are_422_naming_the_field(api: Api) -> None:
@@ -164,7 +185,7 @@ def test_preview_of_an_unsaved_plan_refuses_bad_input_naming_the_field_and_hides
         ({"blocks": [CONVEX], "patient_id": 2**31}, ["body", "patient_id"]),
         ({"blocks": [CONVEX], "bogus": 1}, ["body", "bogus"]),
         ({"blocks": [{**CONVEX, "period_s": 0.2, "speed_limit_deg_s": 20.0}]}, ["body", "blocks[0]"]),
-        ({"blocks": [long_hold] * 3}, ["body", "blocks"]),  # longer than a session may last (2 h)
+        ({"blocks": [long_hold] * 3}, ["body", "blocks"]),  # longer than a session may last (1 h)
     ]
     for body, loc in cases:
         r = api.as_("alice", "POST", "/api/plans/preview", json=body)
