@@ -21,7 +21,7 @@ from sqlalchemy import select
 from sessions_db import audit
 from sessions_db.clinicians import create_clinician
 from sessions_db.db import Database
-from sessions_db.models import Clinician, Patient, Plan, SessionRun
+from sessions_db.models import Clinician, Patient, Plan
 from sessions_db.outcomes import apply_outcome, weights_from_bytes
 from sessions_db.patients import create_patient
 from sessions_db.plans import active_version, build_sequence, create_plan, decide_version
@@ -252,8 +252,3 @@ def seed(
             plan = s.scalars(select(Plan).join(Patient).where(Patient.code == dp.code)).one()
             info.versions[dp.code] = max(pv.version for pv in plan.versions)
     return info
-
-
-def run_count(db: Database) -> int:
-    with db.read_session() as s:
-        return len(list(s.scalars(select(SessionRun.id))))

@@ -95,10 +95,6 @@ class ElbowParams:
         """L1 at θ = 0 from eq. 3 (eq. 1's d5 + d6 when d1 = d2)."""
         return float(biceps_length(0.0, self))
 
-    @property
-    def l20_m(self) -> float:
-        return self.d7_m + self.d8_m
-
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["biceps"] = self.biceps.to_dict()
@@ -158,18 +154,6 @@ def contractions(theta_rad: np.ndarray | float, e: ElbowParams) -> tuple[Any, An
     x1 = e.x1_0_m + e.l10_m - biceps_length(theta_rad, e)
     x2 = e.x2_0_m - e.d3_m * np.asarray(theta_rad)
     return x1, x2
-
-
-def theta_from_biceps(x1_m: float, e: ElbowParams) -> float:
-    """Invert x1(θ) on the device range (monotonic there) by bisection [rad]."""
-    lo, hi = math.radians(e.theta_min_deg) - 0.2, math.radians(e.theta_max_deg) + 0.2
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        if contractions(mid, e)[0] < x1_m:
-            lo = mid
-        else:
-            hi = mid
-    return 0.5 * (lo + hi)
 
 
 # Packed layout for the kernels.

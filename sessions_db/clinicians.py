@@ -113,12 +113,6 @@ def create_auth_session(
     return s
 
 
-def find_auth_session(session: Session, token_sha256: str) -> AuthSession | None:
-    return session.scalar(
-        select(AuthSession).where(AuthSession.token_sha256 == token_sha256, AuthSession.revoked_at.is_(None))
-    )
-
-
 def touch_auth_session(session: Session, auth_session_id: int, now: dt.datetime) -> None:
     session.execute(update(AuthSession).where(AuthSession.id == auth_session_id).values(last_seen_at=now))
 

@@ -189,17 +189,6 @@ def load_telemetry(session: Session, run_id: int) -> dict[str, Any]:
     return concat([decode_chunk(r) for r in rows])
 
 
-def telemetry_bytes(session: Session, run_id: int) -> int:
-    return int(
-        session.scalar(
-            select(func.coalesce(func.sum(func.length(TelemetryChunkRow.data)), 0)).where(
-                TelemetryChunkRow.run_id == run_id
-            )
-        )
-        or 0
-    )
-
-
 # -- metrics -------------------------------------------------------------------------------------------
 
 

@@ -4,7 +4,8 @@ Every function here is ``numba.njit(nogil=True, cache=True)`` and works only on 
 described in :mod:`backend.engine.layout`, so the same code runs
 
 - inside the compiled real-time loop (:mod:`backend.engine.rtloop`, simulated arm, no GIL per period),
-- from the Python driver (:mod:`backend.engine.pyloop`, any :class:`backend.arms.Arm`: network, scripted),
+- from the Python driver (``LoopHost._py_period`` in :mod:`backend.engine.host`, any :class:`backend.arms.Arm`:
+  network, scripted),
 - against a virtual clock (``run_plan_offline`` and the tests).
 
 A period is ``begin_period`` (commands at the boundary, safety on the measurement, reference) then the
