@@ -12,12 +12,15 @@ import gc
 import logging
 import sys
 from collections.abc import AsyncIterator, Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
 from backend.settings import Settings
+
+if TYPE_CHECKING:
+    from backend.engine.contract import EngineHandle
 
 log = logging.getLogger("rehab.app")
 SERVER_SWITCH_INTERVAL_S = 1e-3  # the GIL switch interval while the server runs (see the lifespan)
@@ -47,7 +50,7 @@ def make_arm_factory(settings: Settings) -> Callable[[], Any]:
 def create_app(
     settings: Settings,
     *,
-    engine_factory: Callable[[Settings], Any] | None = None,
+    engine_factory: Callable[[Settings], EngineHandle] | None = None,
     clinical: bool = True,
     viewer: bool | None = None,
 ) -> FastAPI:
@@ -191,7 +194,7 @@ def _stop_port_audit(app: FastAPI, clinical: bool) -> Callable[[str, dict[str, A
     return audit
 
 
-def _default_engine(settings: Settings) -> Any:
+def _default_engine(settings: Settings) -> EngineHandle:
     from backend.engine.engine import Engine
 
     return Engine(settings, make_arm_factory(settings))

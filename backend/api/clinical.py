@@ -18,7 +18,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections.abc import AsyncIterator, Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fastapi import FastAPI
 
@@ -30,6 +30,9 @@ from backend.auth import LoginCache, LoginLimiter
 from sessions_db.db import Database
 from sessions_db.outcomes import recover_interrupted
 from sessions_db.writer import TelemetryWriter
+
+if TYPE_CHECKING:
+    from backend.engine.contract import EngineHandle
 
 log = logging.getLogger("rehab.clinical")
 # Most-read first: routes match in the order they were added.
@@ -67,13 +70,12 @@ def start_database(app: FastAPI, settings: Any, *, clock: Clock | None = None) -
     return state
 
 
-def attach_engine(app: FastAPI, engine: Any) -> TelemetryWriter:
-    """Start the telemetry writer on ``engine.telemetry`` and listen for session outcomes."""
+def attach_engine(app: FastAPI, engine: EngineHandle) -> TelemetryWriter:
+    """Start the telemetry writer on ``engine.telemetry`` and listen for session outcomes and alarms."""
     state: ClinicalState = app.state.clinical
-    writer = TelemetryWriter(state.db, getattr(engine, "telemetry", None), station=state.station)
+    writer = TelemetryWriter(state.db, engine.telemetry, station=state.station)
     engine.add_session_listener(writer.on_outcome)
-    if hasattr(engine, "add_alarm_listener"):
-        engine.add_alarm_listener(writer.on_alarm)
+    engine.add_alarm_listener(writer.on_alarm)
     writer.start()
     state.writer = writer
     return writer
@@ -120,7 +122,7 @@ def audit_engine_command(
 def create_clinical_app(
     settings: Any,
     *,
-    engine_factory: Callable[[], Any] | None = None,
+    engine_factory: Callable[[], EngineHandle] | None = None,
     clock: Clock | None = None,
 ) -> FastAPI:
     """The clinical API alone (with an optional engine): for tests and tools."""
@@ -131,14 +133,13 @@ def create_clinical_app(
         engine = engine_factory() if engine_factory else None
         app.state.engine = engine
         if engine is not None:
-            if hasattr(engine, "start"):
-                engine.start()
+            engine.start()
             attach_engine(app, engine)
         try:
             yield
         finally:
             detach_engine(app)
-            if engine is not None and hasattr(engine, "stop"):
+            if engine is not None:
                 engine.stop()
             stop_database(app)
 

@@ -10,12 +10,15 @@ from __future__ import annotations
 import datetime as dt
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 from fastapi import Depends, Path, Request
 from sqlalchemy.orm import Session
 
 from sessions_db.db import Database
+
+if TYPE_CHECKING:
+    from backend.engine.contract import EngineHandle
 
 Clock = Callable[[], dt.datetime]
 # Dependencies that do no I/O are ``async def`` so FastAPI does not hop to the threadpool for each of them
@@ -72,12 +75,17 @@ async def get_now(clinical: ClinicalDep) -> dt.datetime:
 NowDep = Annotated[dt.datetime, Depends(get_now)]
 
 
-async def get_engine(request: Request) -> Any:
+async def get_engine(request: Request) -> EngineHandle | None:
     """The live engine handle (``app.state.engine``), or None when no engine runs in this process."""
     return getattr(request.app.state, "engine", None)
 
 
-EngineDep = Annotated[Any, Depends(get_engine)]
+# The engine's protocol (backend.engine.contract) for the type checker; FastAPI does not validate a
+# dependency's value, and importing the engine's package (numba kernels) is left to the lifespan.
+if TYPE_CHECKING:
+    EngineDep = Annotated[EngineHandle | None, Depends(get_engine)]
+else:
+    EngineDep = Annotated[Any, Depends(get_engine)]
 
 
 def id_path(name: str) -> Any:

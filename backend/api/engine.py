@@ -27,7 +27,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from typing import Any, Literal, get_args
+from typing import TYPE_CHECKING, Any, Literal, get_args
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -35,15 +35,20 @@ from fastapi import APIRouter, Depends, HTTPException, Request, WebSocket, WebSo
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
+from starlette.datastructures import State
 
 from backend.api.early_estop import EarlySubmission, Submitter, mark_submitted, submitted_early
+
+if TYPE_CHECKING:
+    from backend.engine.commands import Command
+    from backend.engine.contract import EngineHandle
 
 router = APIRouter(prefix="/api", tags=["engine"])
 
 MAX_RUN_ID = 64
 
 
-def _engine(request: Request) -> Any:
+def _engine(request: Request) -> EngineHandle:
     engine = getattr(request.app.state, "engine", None)
     if engine is None:
         raise HTTPException(
@@ -92,14 +97,14 @@ def _field_names(cls: type) -> tuple[str, ...] | None:
 _CACHE_S = 0.001  # GET /api/engine under load: one snapshot per millisecond (one loop period) at most
 
 
-def snapshot_json(engine: Any) -> dict[str, Any]:
+def snapshot_json(engine: EngineHandle, cache: State) -> dict[str, Any]:
+    """``engine.snapshot()`` as JSON; the last one is kept in ``cache`` (the app's state) for ``_CACHE_S``."""
     now = time.monotonic()
-    cached = getattr(engine, "_api_snapshot", None)
-    if cached is not None and now - cached[0] < _CACHE_S:
-        return cached[1]
+    cached = getattr(cache, "engine_snapshot", None)
+    if cached is not None and cached[0] is engine and now - cached[1] < _CACHE_S:
+        return cached[2]
     out = _jsonable(engine.snapshot())
-    with contextlib.suppress(AttributeError):
-        engine._api_snapshot = (now, out)
+    cache.engine_snapshot = (engine, now, out)
     return out
 
 
@@ -138,7 +143,7 @@ async def _audit(request: Request, action: str, user: Any, detail: dict[str, Any
     )
 
 
-def _submit(engine: Any, cmd: Any) -> None:
+def _submit(engine: EngineHandle, cmd: Command) -> None:
     from backend.engine import EngineBusy
 
     try:
@@ -225,7 +230,7 @@ def submit_estop(submit: Callable[[Any], None], raw: bytes | None) -> EarlySubmi
     return EarlySubmission(t, source, given)
 
 
-def early_estop_submitter(engine: Any) -> Submitter:
+def early_estop_submitter(engine: EngineHandle) -> Submitter:
     """The lifespan's submitter for :class:`~backend.api.early_estop.EarlyEStopProtocol` (raises
     ``EngineBusy`` as ``engine.submit`` does; the protocol then leaves the e-stop to the route)."""
     return functools.partial(submit_estop, engine.submit)
@@ -343,7 +348,7 @@ def stop_accepted(t_ns: int, reason: str, given: str | None) -> dict[str, Any]:
 @router.get("/engine")
 async def get_engine(request: Request) -> dict[str, Any]:
     """State, arm, rate, loop mode (and whether real-time priority was granted), timing, trip, alarms."""
-    out = dict(snapshot_json(_engine(request)))
+    out = dict(snapshot_json(_engine(request), request.app.state))
     view = getattr(request.app.state, "viewer", None)
     out["viewer"] = (
         {"host": view.host, "port": view.port, "frames": view.frames, "unchanged": view.unchanged}
@@ -587,7 +592,7 @@ async def _ws_login(ws: WebSocket) -> tuple[bool, Any]:
     return True, auth.user
 
 
-async def _receive(ws: WebSocket, engine: Any, user: Any = None) -> None:
+async def _receive(ws: WebSocket, engine: EngineHandle, user: Any = None) -> None:
     from backend.engine.commands import EStop, Heartbeat
 
     while True:

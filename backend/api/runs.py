@@ -5,7 +5,7 @@ from __future__ import annotations
 import csv
 import io
 from collections.abc import Iterator
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Response
@@ -27,24 +27,27 @@ from sessions_db.plans import build_sequence
 from sessions_db.schedule import get_scheduled
 from sessions_db.telemetry import decode_chunk
 
+if TYPE_CHECKING:
+    from backend.engine.contract import EngineHandle
+
 router = APIRouter(prefix="/api/runs", tags=["runs"])
 RunId = Annotated[int, id_path("session run id")]
 RUN_JSON = TypeAdapter(RunPublic)
 
 
-def _live(engine: Any, run: SessionRun) -> dict[str, Any] | None:
+def _live(engine: EngineHandle | None, run: SessionRun) -> dict[str, Any] | None:
     if engine is None or run.status != "running":
         return None
     try:
         now = engine.progress()
     except Exception:  # noqa: BLE001 - a status read must not fail because the engine is busy or gone
         return None
-    if str(getattr(now, "run_id", None)) != str(run.id):
+    if str(now.run_id) != str(run.id):
         return None
-    return {k: getattr(now, k, None) for k in ("state", "t_s", "plan_t_s", "block_index", "repetition")}
+    return {k: getattr(now, k) for k in ("state", "t_s", "plan_t_s", "block_index", "repetition")}
 
 
-def run_public(run: SessionRun, engine: Any = None) -> RunPublic:
+def run_public(run: SessionRun, engine: EngineHandle | None = None) -> RunPublic:
     out = RunPublic.model_validate(run)
     out.live = _live(engine, run)
     return out
@@ -74,7 +77,7 @@ def start_run(
             f"the session is scheduled on station {scheduled.station!r}; "
             f"this server is station {clinical.station!r}",
         )
-    state = getattr(engine.progress(), "state", "idle")
+    state = engine.progress().state
     if state not in ("idle", "armed"):
         raise Conflict("station", f"the engine is {state}: stop or re-arm it first")
     version = db.get(PlanVersion, scheduled.plan_version_id)

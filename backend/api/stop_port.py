@@ -20,9 +20,12 @@ import threading
 import time
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from backend.api.engine import ESTOP_BODY_MAX, estop_accepted, estop_source, stop_accepted, stop_reason
+
+if TYPE_CHECKING:
+    from backend.engine.contract import EngineHandle
 
 log = logging.getLogger("rehab.stop_port")
 ESTOP_PATHS = ("/api/engine/estop", "/estop")
@@ -58,7 +61,7 @@ def check_port_free(host: str, port: int) -> None:
 class StopPort:
     """Owns the listener; ``start`` binds (``port`` 0: any free port, read back in ``port``)."""
 
-    def __init__(self, engine: Any, host: str, port: int, audit: AuditFn | None = None) -> None:
+    def __init__(self, engine: EngineHandle, host: str, port: int, audit: AuditFn | None = None) -> None:
         self.engine, self.host, self.requested_port, self.audit = engine, host, port, audit
         self.port: int | None = None
         self.stops = 0

@@ -134,16 +134,10 @@ def test_the_early_submitter_reads_the_body_as_the_route_does() -> None:
     assert all(isinstance(c, EStop) for c in engine.commands)
 
 
-class StubEngine(FakeEngine):
-    def start(self) -> None: ...
-
-    def stop(self) -> None: ...
-
-
 def test_STOP_1_a_served_app_submits_the_api_ports_estop_once_through_the_protocol(tmp_path) -> None:  # noqa: ANN001
     """The whole path on a real server: the lifespan hands its submitter to uvicorn's protocol, the
     protocol submits, the route answers and does not submit again."""
-    engine = StubEngine()
+    engine = FakeEngine()
     settings = load_settings(viser_port=0, stop_port=-1, data_dir=tmp_path)
     app = create_app(settings, clinical=False, engine_factory=lambda s: engine)
     config = uvicorn.Config(app, host="127.0.0.1", port=0, http=EarlyEStopProtocol, log_level="warning")

@@ -214,10 +214,6 @@ class CountersEngine(FakeEngine):
         super().__init__()
         self.K = np.zeros(NK, dtype=np.int64)
 
-    def start(self) -> None: ...
-
-    def stop(self) -> None: ...
-
     def sticky_estop_counters(self) -> np.ndarray:
         return self.K
 
