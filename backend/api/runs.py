@@ -185,6 +185,42 @@ def run_metrics(run_id: RunId, user: CurrentUser, db: SessionDep) -> list[BlockM
     return data.block_metrics(db, data.get_run(db, user, run_id).id)
 
 
+def _code_names(codes: np.ndarray, names: tuple[str, ...]) -> list[str]:
+    """The name of each integer code (``""`` for a code outside ``names``)."""
+    return [names[int(c)] if 0 <= c < len(names) else "" for c in codes]
+
+
+def _flag_names(flags: np.ndarray, names: tuple[str, ...]) -> list[str]:
+    """Each flags word as the names of its set bits joined by ``+`` (bit i is ``names[i]``)."""
+    words = np.nan_to_num(flags, nan=0.0).astype(np.int64)
+    table: dict[int, str] = {}
+    out = []
+    for w in words.tolist():
+        if w not in table:
+            table[w] = "+".join(name for i, name in enumerate(names) if w >> i & 1)
+        out.append(table[w])
+    return out
+
+
+def csv_columns(ch: dict[str, np.ndarray]) -> tuple[list[str], list[list[str]]]:
+    """The CSV's header and its columns as text: every channel (``%.9g``), and after ``state`` and ``flags``
+    their names (``state_name``, ``flag_names``) from the engine's layout."""
+    from backend.engine.layout import FLAG_NAMES, STATE_NAMES
+
+    names: list[str] = []
+    cols: list[list[str]] = []
+    for k, v in ch.items():
+        names.append(k)
+        cols.append([f"{x:.9g}" for x in v.tolist()])
+        if k == "state":
+            names.append("state_name")
+            cols.append(_code_names(v, STATE_NAMES))
+        elif k == "flags":
+            names.append("flag_names")
+            cols.append(_flag_names(v, FLAG_NAMES))
+    return names, cols
+
+
 @router.get("/{run_id}/telemetry.csv", response_class=StreamingResponse)
 def telemetry_csv(
     run_id: RunId,
@@ -193,7 +229,9 @@ def telemetry_csv(
     clinical: ClinicalDep,
     every: Annotated[int, Query(ge=1, le=10_000, description="keep every n-th sample")] = 1,
 ) -> StreamingResponse:
-    """Full-rate telemetry as CSV (one column per channel, decoded precision as documented in docs/data.md)."""
+    """Full-rate telemetry as CSV: one column per channel (decoded precision as documented in docs/data.md);
+    the integer codes are named beside them: ``state_name`` after ``state``, ``flag_names`` after
+    ``flags`` (the set bits' names joined by ``+``)."""
     run = data.get_run(db, user, run_id)
     ids = list(
         db.scalars(
@@ -218,18 +256,17 @@ def telemetry_csv(
                 )
             for blob in blobs:
                 ch = decode_chunk(blob)
-                names = list(ch)
+                n = len(next(iter(ch.values()))) if ch else 0
+                keep = np.arange((-offset) % every, n, every)
+                offset += n
+                names, cols = csv_columns({k: v[keep] for k, v in ch.items()})
                 buf = io.StringIO()
                 w = csv.writer(buf, lineterminator="\n")
                 if not header_done:
                     w.writerow(names)
                     header_done = True
-                n = len(next(iter(ch.values()))) if ch else 0
-                keep = np.arange((-offset) % every, n, every)
-                offset += n
-                cols = [ch[k][keep] for k in names]
                 for i in range(keep.size):
-                    w.writerow([f"{c[i]:.9g}" for c in cols])
+                    w.writerow([c[i] for c in cols])
                 yield buf.getvalue().encode()
         if not header_done:
             yield b""

@@ -215,6 +215,9 @@ NK = 16
 HIST_BINS = 5001  # 1 us bins up to 5 ms, last bin = overflow
 
 # -- telemetry channels ------------------------------------------------------------------------
+# The one list of the loop's telemetry channels (a row of RING, a column of the stored telemetry and of the
+# telemetry CSV). The live stream (WS /api/live) carries LIVE_CHANNELS, derived below; the dashboard's
+# plots (web/js/live.js) take a subset of those, checked by tests/web/test_schema_drift.py.
 CHANNELS = (
     "t_s",
     "session",
@@ -262,6 +265,11 @@ CHANNELS = (
     C_DTHD,
 ) = range(len(CHANNELS))
 NCH = len(CHANNELS)
+#: Channels kept out of the live stream (the run's token, and what only the stored record needs).
+NOT_LIVE = ("session", "compute_us", "speed_deg_s", "dtheta_d_deg_s")
+#: Channels of a live sample, in ``CHANNELS`` order.
+LIVE_CHANNELS = tuple(c for c in CHANNELS if c not in NOT_LIVE)
 
-# flags channel bits
+# flags channel bits: bit i (value 1 << i) is FLAG_NAMES[i]
 F_VENTED, F_ENERGISED, F_TRIPPED, F_APPROACH, F_PAUSED, F_STALE, F_MISSED = 1, 2, 4, 8, 16, 32, 64
+FLAG_NAMES = ("vented", "energised", "tripped", "approach", "paused", "stale", "missed")

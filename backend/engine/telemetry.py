@@ -19,28 +19,11 @@ from typing import Any
 
 import numpy as np
 
-from backend.engine.layout import C_SESSION, C_T, CHANNELS, K_RING_W, STATE_NAMES
+from backend.engine.layout import C_SESSION, C_T, CHANNELS, K_RING_W, LIVE_CHANNELS, STATE_NAMES
 from backend.engine.types import TelemetryChunk
 
-LIVE_FIELDS = (
-    "t_s",
-    "state",
-    "theta_d_deg",
-    "theta_deg",
-    "x1_m",
-    "x2_m",
-    "p1_cmd_bar",
-    "p2_cmd_bar",
-    "p1_bar",
-    "p2_bar",
-    "u_cmac1_bar",
-    "u_cmac2_bar",
-    "u_pid1_bar",
-    "u_pid2_bar",
-    "flags",
-    "lateness_us",
-    "plan_t_s",
-)
+#: The fields of a live sample: the layout's live channels (``state`` as its name), and ``run_id``.
+LIVE_FIELDS = LIVE_CHANNELS
 _LIVE_IDX = [CHANNELS.index(f) for f in LIVE_FIELDS]
 
 

@@ -123,10 +123,33 @@ def test_telemetry_csv_download(eapi: Api, engine: FakeEngine) -> None:
     r = eapi.as_("alice", "GET", f"/api/runs/{run_id}/telemetry.csv?every=10")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
     rows = list(csv.reader(io.StringIO(r.text)))
-    assert rows[0][:4] == ["t_s", "state", "theta_d_deg", "theta_deg"] and len(rows) == 1 + 300
+    assert rows[0][:5] == ["t_s", "state", "state_name", "theta_d_deg", "theta_deg"] and len(rows) == 1 + 300
     t = np.array([float(x[0]) for x in rows[1:]])
     assert np.allclose(np.diff(t), 0.01)
+    # the integer codes are named beside them (the fake streams state 2 and flags 2)
+    col = {name: [x[i] for x in rows[1:]] for i, name in enumerate(rows[0])}
+    assert rows[0][rows[0].index("flags") + 1] == "flag_names"
+    assert set(col["state"]) == {"2"} and set(col["state_name"]) == {"running"}
+    assert set(col["flags"]) == {"2"} and set(col["flag_names"]) == {"energised"}
     assert eapi.as_("bob", "GET", f"/api/runs/{run_id}/telemetry.csv").status_code == 404
+
+
+def test_telemetry_csv_names_every_state_code_and_flag_bit() -> None:
+    from backend.api.runs import csv_columns
+    from backend.engine import layout
+
+    bits = [layout.F_VENTED, layout.F_ENERGISED, layout.F_TRIPPED, layout.F_APPROACH]
+    bits += [layout.F_PAUSED, layout.F_STALE, layout.F_MISSED]
+    assert bits == [1 << i for i in range(len(layout.FLAG_NAMES))]
+    states = np.array([layout.IDLE, layout.RUNNING, layout.FAULT, 17.0])
+    flags = np.array(
+        [layout.F_VENTED, layout.F_ENERGISED | layout.F_APPROACH, layout.F_VENTED | 36, 0], float
+    )
+    names, cols = csv_columns({"t_s": np.arange(4.0), "state": states, "flags": flags})
+    assert names == ["t_s", "state", "state_name", "flags", "flag_names"]
+    assert cols[2] == ["idle", "running", "fault", ""]
+    assert cols[4] == ["vented", "energised+approach", "vented+tripped+stale", ""]
+    assert cols[1] == ["0", "2", "5", "17"] and cols[0] == ["0", "1", "2", "3"]
 
 
 def test_LOG_2_stop_is_audited_and_run_ends_stopped(eapi: Api, engine: FakeEngine) -> None:

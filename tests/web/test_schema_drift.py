@@ -21,6 +21,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
@@ -132,6 +133,24 @@ def test_every_wire_field_the_dashboard_reads_exists() -> None:
     assert {"theta_deg", "p1_bar", "range_max_deg", "assistance_share", "block_index"} <= used
     missing = sorted(used - _wire_names())
     assert not missing, f"web/js reads fields no server schema or wire source has: {missing}"
+
+
+def test_the_dashboards_live_channels_are_channels_the_engine_streams() -> None:
+    """web/js/live.js keeps a ring per plotted channel: each must be a live channel of the engine's layout
+    (the one channel list, ``backend.engine.layout.CHANNELS``; the live stream carries LIVE_CHANNELS)."""
+    from backend.engine.layout import CHANNELS, LIVE_CHANNELS, NOT_LIVE
+    from backend.engine.telemetry import LIVE_FIELDS, live_sample
+
+    src = (WEB / "js" / "live.js").read_text(encoding="utf-8")
+    m = re.search(r"const CHANNELS = \[([^\]]*)\]", src)
+    assert m, "web/js/live.js has no CHANNELS list"
+    plotted = re.findall(r"'([a-z0-9_]+)'", m.group(1))
+    assert plotted and len(plotted) == len(set(plotted)), plotted
+    missing = [c for c in plotted if c not in LIVE_CHANNELS]
+    assert not missing, f"web/js/live.js plots channels the live stream does not carry: {missing}"
+    assert set(NOT_LIVE) <= set(CHANNELS) and LIVE_FIELDS == LIVE_CHANNELS
+    sample = live_sample(np.zeros(len(CHANNELS)), "7")  # what WS /api/live sends
+    assert list(sample) == [*LIVE_CHANNELS, "run_id"] and sample["state"] == "idle"
 
 
 def test_estop_sources_and_stop_reasons_are_ones_the_engine_accepts() -> None:

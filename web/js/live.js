@@ -6,6 +6,7 @@ import { call } from './api.js';
 
 export const HEARTBEAT_MS = 250; // well inside the engine's bound (REHAB_HEARTBEAT_TIMEOUT_S, default 2 s)
 const RING = 4096; // samples kept (about a minute of the stream's 50-70 samples/s)
+// The plotted channels: live channels of the engine (backend/engine/layout.py LIVE_CHANNELS; a test checks).
 const CHANNELS = ['t_s', 'theta_d_deg', 'theta_deg', 'p1_bar', 'p2_bar', 'p1_cmd_bar', 'p2_cmd_bar',
   'u_cmac1_bar', 'u_cmac2_bar', 'u_pid1_bar', 'u_pid2_bar', 'lateness_us', 'plan_t_s'];
 
