@@ -8,6 +8,30 @@ numba keys its on-disk cache by the source file of each function only, so a kern
 or freezes constants from other modules (``simulate`` calls ``plant`` and ``controllers``) would keep
 running old code after those change. Before the first kernel is defined we hash every control_core
 source and drop control_core's cache files when the hash moved.
+
+Naming of kernels (the suffix says how a kernel takes its data; the rest of the name says what it
+computes, with the paper's equation numbers in its docstring):
+
+``name_k``
+    a :func:`kernel`: compiled on its own, callable from Python and from other kernels; it takes whole
+    packed parameter arrays (``pp``, ``ev``, ...: the layouts ``P_*``, ``E_*`` of ``pam``, ``elbow`` and
+    ``plant``). Where a ``_k`` and an ``_o`` share a name, the ``_k`` is the ``_o`` at offset 0.
+``name_o``
+    an :func:`inline_kernel` that reads a packed array *at an offset*: ``(..., a, o)`` means the record
+    starts at ``a[o]``. Callers pass one big array and an offset instead of a slice, because numba
+    reference-counts every view it makes (see :func:`inline_kernel`).
+``name_fo``
+    an ``_o`` kernel that also takes precomputed factors at an offset, ``(..., f, fo)``: the
+    per-period constants (for example ``exp(-k_h/c_h dt)`` of the Maxwell modules) computed once by the
+    matching ``*_factors_k`` instead of every call.
+``name_sc_o``
+    an ``_o`` kernel that returns, beside its twin's results, a quantity derived from the same sine and
+    cosine (``kinematics_sc_o``: the sine of gravity's angle, sin(θ + β)), so the trigonometry runs once.
+``_name_o``
+    the same convention for a module's private helpers.
+
+Every kernel keeps its plain-Python function at ``fn.py_func`` (and runs as plain Python with
+``REHAB_NO_JIT=1``); the tests compare both paths.
 """
 
 from __future__ import annotations
