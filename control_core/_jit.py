@@ -31,7 +31,7 @@ computes, with the paper's equation numbers in its docstring):
     the same convention for a module's private helpers.
 
 Every kernel keeps its plain-Python function at ``fn.py_func`` (and runs as plain Python with
-``REHAB_NO_JIT=1``); the tests compare both paths.
+``REHAB_NO_JIT=1``); ``tests/control_core/test_pam.py`` and ``test_plant.py`` compare the two paths.
 """
 
 from __future__ import annotations
