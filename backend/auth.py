@@ -1,4 +1,4 @@
-"""Authentication and authorisation of the clinical API (Access, LOG-2, LOG-3 in SAFETY.md).
+"""Authentication and authorisation of the clinical API (Access, LOG-2, LOG-3 in docs/safety-requirements.md).
 
 * Passwords: Argon2id (argon2-cffi ``PasswordHasher``, RFC 9106 low-memory profile); an unknown user name
   costs a verification against a dummy hash too, so timing does not reveal which names exist.

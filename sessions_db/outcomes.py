@@ -9,7 +9,7 @@ One safety trip is one safety event. The engine reports a trip that ends a run t
 (``SessionOutcome.alarm``), and the same alarm goes to the alarm listeners (ALM-1). The telemetry writer
 hands both to this module with a :class:`TripEvents` ledger: whichever arrives first stores the event,
 the other finds it there and completes it instead of adding a second one. The event keeps the alarm's
-UTC time, priority, cause code, SAFETY id and message and names the run, whose ``fault_record`` and
+UTC time, priority, cause code, safety ID and message and names the run, whose ``fault_record`` and
 post-mortem telemetry (``seq = -1``) hold the loop data of the trip.
 """
 

@@ -199,7 +199,7 @@ def test_ALM_1_one_safety_trip_stores_one_safety_event(
     eapi: Api, engine: FakeEngine, alarm_first: bool
 ) -> None:
     """A trip reaches the clinical layer twice (the alarm, and the run's outcome carrying it): one event,
-    with the alarm's time, cause and SAFETY id, naming the run that keeps the fault record."""
+    with the alarm's time, cause and safety ID, naming the run that keeps the fault record."""
     from backend.engine.types import Alarm
 
     p, _, sid = new_scheduled(eapi)

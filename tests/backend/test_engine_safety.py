@@ -1,4 +1,4 @@
-"""The safety supervisor and the state machine on a scripted arm with a virtual clock (SAFETY.md IDs).
+"""The safety supervisor and the state machine on a scripted arm with a virtual clock (the IDs of docs/safety-requirements.md).
 
 Every trip must vent within 2 periods: the arm records each output tagged with the period index of the
 read before it, so "the fault appears in read k" -> "first vented output at k or k+1".
