@@ -72,7 +72,7 @@ def create_app(
         switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(min(switch_interval, SERVER_SWITCH_INTERVAL_S))
         try:
-            # ---- 1. database (clinical data layer, issue 4) -------------------------------------------
+            # ---- 1. database (clinical data layer) ----------------------------------------------------
             if clinical:
                 from backend.api import clinical as clinical_wiring
 
@@ -84,7 +84,7 @@ def create_app(
             await run_in_threadpool(engine.start)
             app.state.engine = engine
             stack.callback(engine.stop)
-            # ---- 3. telemetry writer (clinical data layer, issue 4) -----------------------------------
+            # ---- 3. telemetry writer (clinical data layer) --------------------------------------------
             if clinical:
                 clinical_wiring.attach_engine(app, engine)
                 stack.callback(clinical_wiring.detach_engine, app)
@@ -135,8 +135,8 @@ def create_app(
                 flush=True,
             )
             # Everything built so far lives as long as the server: freezing it keeps the collector's
-            # full passes from walking it again. Those passes had held the GIL for 160-250 ms on
-            # this machine, a stall of every request and of the e-stop path (docs/engine.md, "Third session").
+            # full passes from walking it again. Such a pass holds the GIL for 160-250 ms on a 2-core VM,
+            # a stall of every request and of the e-stop path (docs/engine.md).
             gc.collect()
             gc.freeze()
             frozen = True
@@ -164,13 +164,13 @@ def create_app(
     app.state.settings = settings
     app.state.engine = None
     add_routes(app, engine_api.router)
-    # ---- clinical routers and error handlers (issue 4) ---------------------------------------------------
+    # ---- clinical routers and error handlers --------------------------------------------------------------
     if clinical:
         from backend.api import clinical as clinical_wiring
 
         clinical_wiring.install(app)
     # ---- end clinical section ------------------------------------------------------------------------
-    from backend import web  # the dashboard (issue 5): web/ at /, mounted after every API router
+    from backend import web  # the dashboard: web/ at /, mounted after every API router
 
     web.mount(app)
     return app

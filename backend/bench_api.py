@@ -12,7 +12,7 @@ report_ms          median time of the 200-session progress report (JSON) seen by
 telemetry_cpu_pct  CPU time of the telemetry writer thread (encode + commit) per wall second, % of one core
 db_mb_per_30min    database file growth per second of session telemetry (checkpointed WAL) x 1800, MB
 
-Targets (issue 4): p99 <= 20 ms at 500 req/s, report <= 200 ms, telemetry <= 5 %, <= 40 MB per 30 min.
+Targets (docs/data.md): p99 <= 20 ms at 500 req/s, report <= 200 ms, telemetry <= 5 %, <= 40 MB per 30 min.
 """
 
 from __future__ import annotations

@@ -1,9 +1,8 @@
 """The benchmarks' load generator client: one keep-alive HTTP/1.1 connection that sends prepared GETs.
 
-A load generator must cost far less CPU than the server it measures. On this 2-core machine httpx
-spends ~1-2 ms of CPU per request, as much as the server, so it capped the rate it could offer (the
-fifth session's ``rehab bench loop`` offered 600 requests/s and got 204 through). This client spends a
-few tens of µs per request.
+A load generator must cost far less CPU than the server it measures. On a 2-core machine httpx spends
+~1-2 ms of CPU per request, as much as the server, so it caps the rate it can offer (``rehab bench loop``
+on httpx offered 600 requests/s and got 204 through). This client spends a few tens of µs per request.
 """
 
 from __future__ import annotations
@@ -22,7 +21,7 @@ def measuring_switch_interval(seconds: float = 1e-3) -> Iterator[None]:
     """The bench process's GIL switch interval while it measures. Its other threads (the dashboard's
     heartbeat, the e-stop sender) otherwise hold the GIL for up to CPython's 5 ms before the load's
     event loop may read a response, and that wait lands in the measured latency: ``rehab bench api``'s
-    read p99 was 52-167 ms with 5 ms and 15-40 ms with 1 ms against the same server (seventh session).
+    read p99 was 52-167 ms with 5 ms and 15-40 ms with 1 ms against the same server.
     The server sets its own (backend.app, the lifespan)."""
     before = sys.getswitchinterval()
     sys.setswitchinterval(min(before, seconds))

@@ -1,4 +1,4 @@
-"""Tuning the arm's CMAC + PID against issue 2's accuracy targets (how ``ARM_CMAC``/``ARM_PID`` were found).
+"""Tuning the arm's CMAC + PID against the accuracy targets (docs/results.md) (how ``ARM_CMAC``/``ARM_PID`` were found).
 
 :func:`evaluate` runs the target studies for one setting (≈ 2 s of compute: fig. 15 on six noise seeds, 1,000
 cycles at 2 Hz) and returns their figures;

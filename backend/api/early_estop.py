@@ -2,7 +2,7 @@
 
 uvicorn parses a request in the protocol's ``data_received`` (an I/O callback) and only then creates the
 task that runs the ASGI app; that task's first step waits behind every callback the loop already holds
-(under the issue's load, p50 2.9 ms and p99 24.5 ms: docs/engine.md, "Tenth session").
+(under ``rehab bench loop``'s load of 600 requests/s, p50 2.9 ms and p99 24.5 ms: docs/engine.md).
 :class:`EarlyEStopProtocol` submits the e-stop from the parser's message-complete callback instead, with
 the source read from the body exactly as the route reads it. The route, once it has the body (so after
 that callback, whichever packet the body came in), finds the submission in the request's state and only

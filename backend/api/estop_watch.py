@@ -1,7 +1,7 @@
 """The API port's e-stop, seen on its socket by a compiled thread that needs neither the event loop nor the GIL.
 
-Under the issue's load the event loop holds tens of ms of ready callbacks, and no socket is read until a
-pass over them ends; a Python thread beside it waits for the GIL (docs/engine.md, "Tenth session").
+Under ``rehab bench loop``'s load (600 requests/s) the event loop holds tens of ms of ready callbacks, and no
+socket is read until a pass over them ends; a Python thread beside it waits for the GIL (docs/engine.md).
 :class:`EStopWatcher` runs one ``numba.njit(nogil=True)`` call, ``watch``, in a thread of its own. It waits in
 ``epoll_wait`` (edge-triggered) on every HTTP connection of the API port (registered by
 :class:`~backend.api.early_estop.EarlyEStopProtocol` as a ``dup`` of the connection's socket, so its number

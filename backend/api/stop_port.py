@@ -1,8 +1,8 @@
 """Stops on a port of their own: ``POST /api/engine/estop`` and ``POST /api/engine/stop`` served by threads
 that never wait for the web server's event loop.
 
-On the API port a stop queues behind every request the event loop already holds (under the issue's load,
-tens of ms at p99). Here a stdlib ``ThreadingHTTPServer`` accepts in its own thread (blocking in
+On the API port a stop queues behind every request the event loop already holds (under ``rehab bench
+loop``'s load of 600 requests/s, tens of ms at p99). Here a stdlib ``ThreadingHTTPServer`` accepts in its own thread (blocking in
 ``accept``/``recv`` without the GIL), reads at most ``ESTOP_BODY_MAX`` bytes, submits the stop to the
 engine's mailbox, answers, and only then writes the audit row. Never refused (STOP-1), the body read
 leniently (an e-stop's ``source``, a stop's ``reason``: an unknown one stops as ``other``), every stop

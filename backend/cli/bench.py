@@ -16,14 +16,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     )
     p.add_argument("--json", dest="json_path", default=None, help="write the figures to this JSON file")
     p.add_argument("--seconds", type=float, default=10.0, help="duration for 'loop' (default 10 s)")
-    p.add_argument(
-        "--full", action="store_true", help="core: the issue's full sizes (600 s run, 1,000 plants)"
-    )
+    p.add_argument("--full", action="store_true", help="core: the full sizes (600 s run, 1,000 plants)")
     p.add_argument(
         "--rps",
         type=float,
         default=None,
-        help="loop, api: the API load [requests/s] (defaults: loop 600, api 500, the issues' figures; "
+        help="loop, api: the API load [requests/s] (defaults: loop 600, api 500, the target loads; "
         "a lower rate compares two builds on a machine too slow to serve the target)",
     )
     p.add_argument(

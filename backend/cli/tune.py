@@ -1,4 +1,4 @@
-"""``rehab tune``: search CMAC + PID settings of the simulated arm against issue 2's accuracy targets.
+"""``rehab tune``: search CMAC + PID settings of the simulated arm against the accuracy targets (docs/results.md).
 
     rehab tune [--samples N] [--seed S] [--around FILE|default] [--spread F] [--workers W] [--out FILE]
     rehab tune --check [--around FILE|default]

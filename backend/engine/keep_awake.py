@@ -1,8 +1,8 @@
 """Keep the loop's CPU awake on a virtual machine: a ``SCHED_IDLE`` thread spinning, compiled and without the
 GIL, on the CPU the loop thread is pinned to.
 
-Why (docs/engine.md, "Thirteenth session"): on this 2-vCPU VM a bare ``SCHED_FIFO`` 1 kHz loop (sleep to the
-deadline minus 80 µs, then spin) with nothing else running was > 1 ms late in 334-945 periods a minute.
+Why (docs/engine.md): on a 2-vCPU KVM guest a bare ``SCHED_FIFO`` 1 kHz loop (sleep to the deadline minus
+80 µs, then spin) with nothing else running was > 1 ms late in 334-945 periods a minute.
 While the loop sleeps its vCPU has nothing to run and halts; the hypervisor then takes it off its host CPU,
 and the wake-up at the next deadline waits for the host's scheduler. With a ``SCHED_IDLE`` thread spinning
 on the loop's CPU the vCPU never halts: 18 such periods a minute. ``SCHED_IDLE`` runs only when nothing

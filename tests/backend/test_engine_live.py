@@ -156,7 +156,9 @@ def test_live_websocket_streams_at_least_50_hz_and_takes_heartbeats(client):
             n += len(msg["samples"])
         last = msg["samples"][-1]
     rate = n / (time.monotonic() - t0)
-    assert rate >= 50.0, rate  # the 50 Hz; nominal 1/publish_s ≈ 67 Hz on absolute deadlines
+    assert rate >= 50.0, (
+        rate
+    )  # the live stream's 50 Hz target; nominal 1/publish_s ≈ 67 Hz on absolute deadlines
     assert {"t_s", "theta_deg", "theta_d_deg", "p1_bar", "p2_bar", "state"} <= set(last)
 
 

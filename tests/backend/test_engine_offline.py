@@ -41,8 +41,8 @@ def test_offline_runs_are_deterministic_and_weights_carry_over():
 
 
 def test_weights_that_do_not_fit_the_controller_are_refused_when_the_plan_is_loaded():
-    """Refused by submit(LoadPlan) with the shapes named; until the seventh session they reached the loop
-    thread, whose install failed, and the run never started."""
+    """Refused by submit(LoadPlan) with the shapes named, before they reach the loop thread (whose install
+    would fail, and the run would never start)."""
     from backend.engine.host import WeightsDoNotFit
 
     with pytest.raises(WeightsDoNotFit, match=r"shape \(2, 100\), expected \(2, \d+\)"):

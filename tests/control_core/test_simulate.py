@@ -1,5 +1,5 @@
 """The fast closed-loop path equals stepping ArmPlant + JointController by hand; and the accuracy
-targets of issue 2 that the simulation meets (deterministic, so asserted)."""
+targets (docs/results.md) that the simulation meets (deterministic, so asserted)."""
 
 import numpy as np
 import pytest
@@ -79,8 +79,7 @@ def test_fig15_disturbance_peak_and_recovery() -> None:
 
 def test_fig15_recovery_holds_whatever_the_sensor_noise() -> None:
     """The disturbance deviates by about the 0.2° band, so one noise seed passing could be luck: the
-    target must hold for each of the tuning's seeds (until the seventh session only seed 0 was checked,
-    and 6 of 8 seeds took 0.55 s)."""
+    target must hold for each of the tuning's seeds."""
     from control_core.tuning import FIG15_SEEDS, fig15_disturbance
 
     for seed in FIG15_SEEDS:

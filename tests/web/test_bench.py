@@ -1,4 +1,4 @@
-"""Benchmark mode of the browser tests (``REHAB_WEB_BENCH=1``): the issue's targets, measured and printed.
+"""Benchmark mode of the browser tests (``REHAB_WEB_BENCH=1``): the dashboard's targets, measured and printed.
 
 * first meaningful paint on loopback (target <= 1 s): the log-in page's first contentful paint and the time
   its form is complete; the Today page of a logged-in clinician on a fresh load;

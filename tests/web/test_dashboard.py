@@ -1,6 +1,6 @@
 """The clinician dashboard in a real browser (Debian's Chromium through Playwright) against the live server.
 
-Scenarios of issue 5: log in (wrong credentials, expiry, log-out); create a patient (a limit above the
+Scenarios: log in (wrong credentials, expiry, log-out); create a patient (a limit above the
 engineering cap refused beside its field, LIM-4); build a plan with its live preview (API validation beside
 the field); schedule, move and run a short session on the simulated arm to completion, with its summary and
 telemetry CSV; E-STOP during a session (vented, latched, the alarm shown until acknowledged, ALM-1), then
