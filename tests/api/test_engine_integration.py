@@ -80,4 +80,8 @@ def test_run_through_the_real_engine_completes_with_metrics(tmp_path) -> None:
         metrics = api.as_("alice", "GET", f"/api/runs/{run_id}/metrics").json()
         assert {(m["block_index"], m["kind"]) for m in metrics} == {(0, "hold"), (1, "convex")}
         csv_text = api.as_("alice", "GET", f"/api/runs/{run_id}/telemetry.csv?every=100").text
-        assert csv_text.splitlines()[0].startswith("t_s,state,theta_d_deg,theta_deg")
+        lines = csv_text.splitlines()
+        assert lines[0].startswith("t_s,state,state_name,theta_d_deg,theta_deg")
+        header = lines[0].split(",")
+        names = {row.split(",")[header.index("state_name")] for row in lines[1:]}
+        assert "running" in names and names <= {"idle", "armed", "running", "paused", "stopping"}, names
