@@ -12,12 +12,15 @@ import gc
 import logging
 import sys
 from collections.abc import AsyncIterator, Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
 from backend.settings import Settings
+
+if TYPE_CHECKING:
+    from backend.engine.contract import EngineHandle
 
 log = logging.getLogger("rehab.app")
 SERVER_SWITCH_INTERVAL_S = 1e-3  # the GIL switch interval while the server runs (see the lifespan)
@@ -47,7 +50,7 @@ def make_arm_factory(settings: Settings) -> Callable[[], Any]:
 def create_app(
     settings: Settings,
     *,
-    engine_factory: Callable[[Settings], Any] | None = None,
+    engine_factory: Callable[[Settings], EngineHandle] | None = None,
     clinical: bool = True,
     viewer: bool | None = None,
     host_locks: tuple[Any, ...] = (),
@@ -79,7 +82,7 @@ def create_app(
                 stack.callback(data_lock.release)
                 claim = StationClaim(settings.sqlalchemy_url(), settings.station).acquire()
                 stack.callback(claim.release)
-            # ---- 1. database (clinical data layer, issue 4) -------------------------------------------
+            # ---- 1. database (clinical data layer) ----------------------------------------------------
             if clinical:
                 from backend.api import clinical as clinical_wiring
 
@@ -91,7 +94,7 @@ def create_app(
             await run_in_threadpool(engine.start)
             app.state.engine = engine
             stack.callback(engine.stop)
-            # ---- 3. telemetry writer (clinical data layer, issue 4) -----------------------------------
+            # ---- 3. telemetry writer (clinical data layer) --------------------------------------------
             if clinical:
                 clinical_wiring.attach_engine(app, engine)
                 stack.callback(clinical_wiring.detach_engine, app)
@@ -130,8 +133,8 @@ def create_app(
                 flush=True,
             )
             # Everything built so far lives as long as the server: freezing it keeps the collector's
-            # full passes from walking it again. Those passes had held the GIL for 160-250 ms on
-            # this machine, a stall of every request and of the e-stop path (docs/engine.md, "Third session").
+            # full passes from walking it again. Such a pass holds the GIL for 160-250 ms on a 2-core VM,
+            # a stall of every request and of the e-stop path (docs/engine.md).
             gc.collect()
             gc.freeze()
             frozen = True
@@ -155,13 +158,13 @@ def create_app(
     app.state.settings = settings
     app.state.engine = None
     add_routes(app, engine_api.router)
-    # ---- clinical routers and error handlers (issue 4) ---------------------------------------------------
+    # ---- clinical routers and error handlers --------------------------------------------------------------
     if clinical:
         from backend.api import clinical as clinical_wiring
 
         clinical_wiring.install(app)
     # ---- end clinical section ------------------------------------------------------------------------
-    from backend import web  # the dashboard (issue 5): web/ at /, mounted after every API router
+    from backend import web  # the dashboard: web/ at /, mounted after every API router
 
     web.mount(app)
     return app
@@ -185,7 +188,7 @@ def _stop_port_audit(app: FastAPI, clinical: bool) -> Callable[[str, dict[str, A
     return audit
 
 
-def _default_engine(settings: Settings) -> Any:
+def _default_engine(settings: Settings) -> EngineHandle:
     from backend.engine.engine import Engine
 
     return Engine(settings, make_arm_factory(settings))

@@ -26,7 +26,7 @@ import inspect
 import json
 import math
 import time
-from typing import Any, Literal, get_args
+from typing import TYPE_CHECKING, Any, Literal, get_args
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -34,13 +34,18 @@ from fastapi import APIRouter, Depends, HTTPException, Request, WebSocket, WebSo
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
+from starlette.datastructures import State
+
+if TYPE_CHECKING:
+    from backend.engine.commands import Command
+    from backend.engine.contract import EngineHandle
 
 router = APIRouter(prefix="/api", tags=["engine"])
 
 MAX_RUN_ID = 64
 
 
-def _engine(request: Request) -> Any:
+def _engine(request: Request) -> EngineHandle:
     engine = getattr(request.app.state, "engine", None)
     if engine is None:
         raise HTTPException(
@@ -89,14 +94,14 @@ def _field_names(cls: type) -> tuple[str, ...] | None:
 _CACHE_S = 0.001  # GET /api/engine under load: one snapshot per millisecond (one loop period) at most
 
 
-def snapshot_json(engine: Any) -> dict[str, Any]:
+def snapshot_json(engine: EngineHandle, cache: State) -> dict[str, Any]:
+    """``engine.snapshot()`` as JSON; the last one is kept in ``cache`` (the app's state) for ``_CACHE_S``."""
     now = time.monotonic()
-    cached = getattr(engine, "_api_snapshot", None)
-    if cached is not None and now - cached[0] < _CACHE_S:
-        return cached[1]
+    cached = getattr(cache, "engine_snapshot", None)
+    if cached is not None and cached[0] is engine and now - cached[1] < _CACHE_S:
+        return cached[2]
     out = _jsonable(engine.snapshot())
-    with contextlib.suppress(AttributeError):
-        engine._api_snapshot = (now, out)
+    cache.engine_snapshot = (engine, now, out)
     return out
 
 
@@ -135,7 +140,7 @@ async def _audit(request: Request, action: str, user: Any, detail: dict[str, Any
     )
 
 
-def _submit(engine: Any, cmd: Any) -> None:
+def _submit(engine: EngineHandle, cmd: Command) -> None:
     from backend.engine import EngineBusy
 
     try:
@@ -211,7 +216,7 @@ def estop_source(raw: bytes | None, default: str = "api") -> tuple[str, str | No
     return lenient_field(raw, "source", ESTOP_SOURCE_NAMES, default)
 
 
-def request_estop(engine: Any, source: str) -> int:
+def request_estop(engine: EngineHandle, source: str) -> int:
     """Every e-stop path's one call: the engine's :meth:`~backend.engine.engine.Engine.request_estop`, the
     only writer of the e-stop request; its CLOCK_MONOTONIC time [ns]. ``EngineBusy`` when no loop runs."""
     return int(engine.request_estop(source))
@@ -329,7 +334,7 @@ def stop_accepted(t_ns: int, reason: str, given: str | None) -> dict[str, Any]:
 @router.get("/engine")
 async def get_engine(request: Request) -> dict[str, Any]:
     """State, arm, rate, loop mode (and whether real-time priority was granted), timing, trip, alarms."""
-    out = dict(snapshot_json(_engine(request)))
+    out = dict(snapshot_json(_engine(request), request.app.state))
     view = getattr(request.app.state, "viewer", None)
     out["viewer"] = (
         {"host": view.host, "port": view.port, "frames": view.frames, "unchanged": view.unchanged}
@@ -570,7 +575,7 @@ async def _ws_login(ws: WebSocket) -> tuple[bool, Any]:
     return True, auth.user
 
 
-async def _receive(ws: WebSocket, engine: Any, user: Any = None) -> None:
+async def _receive(ws: WebSocket, engine: EngineHandle, user: Any = None) -> None:
     from backend.engine.commands import Heartbeat
 
     while True:
