@@ -132,7 +132,10 @@ MEAS_LEN = 7
 
 @dataclass(frozen=True)
 class PlantParams:
-    """Everything the simulated arm needs. substep_s: largest integration substep [s]; seed: noise seed."""
+    """Everything the simulated arm needs. substep_s: largest integration substep [s]; seed: noise seed;
+    link_delay_s: transport delay of the commands from the controller to the valves (the device link and
+    the valve driver) [s], applied by the offline closed loop (:func:`control_core.simulate.simulate_session`)
+    in whole control periods."""
 
     elbow: ElbowParams = field(default_factory=ElbowParams)
     valves: ValveParams = field(default_factory=ValveParams)
@@ -140,9 +143,13 @@ class PlantParams:
     patient: PatientParams = field(default_factory=PatientParams)
     substep_s: float = 5e-4
     seed: int = 0
+    link_delay_s: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "substep_s", check_range("substep_s", self.substep_s, 1e-6, 2e-3, "s"))
+        object.__setattr__(
+            self, "link_delay_s", check_range("link_delay_s", self.link_delay_s, 0.0, 0.1, "s")
+        )
         if not isinstance(self.seed, int) or not 0 <= self.seed < 2**62:
             raise ValueError(f"seed={self.seed!r} must be a whole number in [0, 2^62)")
 
@@ -154,6 +161,7 @@ class PlantParams:
             "patient": self.patient.to_dict(),
             "substep_s": self.substep_s,
             "seed": self.seed,
+            "link_delay_s": self.link_delay_s,
         }
 
     @classmethod
@@ -173,7 +181,7 @@ class PlantParams:
         if "patient" in data:
             p = data["patient"]
             kw["patient"] = load_patient(p) if isinstance(p, str) else PatientParams.from_dict(p)
-        for k in ("substep_s", "seed"):
+        for k in ("substep_s", "seed", "link_delay_s"):
             if k in data:
                 kw[k] = data[k]
         return cls(**kw)

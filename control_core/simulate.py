@@ -13,8 +13,22 @@ import numpy as np
 
 from control_core._jit import borrow, kernel
 from control_core.controllers.cmac import COLS_MAX
+from control_core.controllers.guard import (
+    GP_GAIN,
+    GP_RAMP,
+    GS_PEAK,
+    GUARD_STATE_LEN,
+    LEVEL_SOFTENED,
+    LEVEL_TRIP,
+    GuardParams,
+    guard_step_o,
+)
 from control_core.controllers.joint import (
+    CS_FREEZE,
+    CS_GRED,
     CS_LEN,
+    O_FF1,
+    O_FF2,
     O_P1,
     O_P2,
     O_THR,
@@ -69,6 +83,9 @@ CHANNELS = (
     "u_cmac2_bar",
     "u_pid1_bar",
     "u_pid2_bar",
+    "u_ff1_bar",
+    "u_ff2_bar",
+    "guard_level",
 )
 (
     K_T,
@@ -88,7 +105,14 @@ CHANNELS = (
     K_UC2,
     K_UP1,
     K_UP2,
+    K_UF1,
+    K_UF2,
+    K_GUARD,
 ) = range(len(CHANNELS))
+# the closed loop's summary (``stats``): the period the guard softened the controller, the period it
+# tripped (-1: never), the guard's largest envelope [bar]
+ST_SOFTEN, ST_TRIP, ST_PEAK = range(3)
+STATS_LEN = 3
 
 
 @kernel
@@ -110,20 +134,35 @@ def closed_loop_k(
     meas: np.ndarray,
     cols: np.ndarray,
     ref_i: np.ndarray,
+    n_delay: int,
+    ring: np.ndarray,
+    gst: np.ndarray,
+    gpk: np.ndarray,
+    stats: np.ndarray,
 ) -> None:
     """Run len(ref) control periods. ref: (n, 3) [rad, rad/s, rad/s²]; tau_ext: (n,) [N·m];
     s: plant state (modified); w1, w2: CMAC weights (learned in place); out: (n, len(CHANNELS)), angles
     in degrees (converted here: a pass over the columns afterwards cost ~5 % of a run). hist … ref_i: the
     periods' scratch, zeroed (:func:`closed_loop_scratch`), passed in so that the loop holds only its
-    arguments, all borrowed (control_core._jit.borrow)."""
+    arguments, all borrowed (control_core._jit.borrow). n_delay, ring: the commands reach the valves
+    ``n_delay`` periods late (the device link), through ``ring`` (n_delay + 1, 2). gst, gpk: the instability
+    guard's state and settings (CTL-1): once it softens, learning is frozen and the feedback gains ramp
+    down; once it trips, the valves are vented for the rest of the run. stats (``ST_*``): its summary."""
     # fmt: off
     ref, tau_ext, pp, cp, w1, w2 = borrow(ref), borrow(tau_ext), borrow(pp), borrow(cp), borrow(w1), borrow(w2)
     s, out, hist, cs, co = borrow(s), borrow(out), borrow(hist), borrow(cs), borrow(co)
     meas6, meas, cols, ref_i = borrow(meas6), borrow(meas), borrow(cols), borrow(ref_i)
+    ring, gst, gpk, stats = borrow(ring), borrow(gst), borrow(gpk), borrow(stats)
     # fmt: on
     n = ref.shape[0]
     head = record_history_k(s, hist, HIST_LEN - 1, pp)
     count = 1
+    nr = n_delay + 1
+    gred_max = 1.0 - gpk[GP_GAIN]
+    gred_step = gred_max * dt / gpk[GP_RAMP] if gpk[GP_RAMP] > 0.0 else gred_max
+    stats[ST_SOFTEN] = -1.0
+    stats[ST_TRIP] = -1.0
+    tripped = False
     for i in range(n):
         measure_kernel(s, hist, head, count, pp, meas6)
         meas[0] = meas6[0]
@@ -135,6 +174,18 @@ def closed_loop_k(
         ref_i[1] = ref[i, 1]
         ref_i[2] = ref[i, 2]
         controller_step_kernel(cs, w1, w2, cp, meas, ref_i, dt, cols, co)
+        level = guard_step_o(gst, 0, gpk, 0, co[O_P1] - co[O_P2], ref[i, 0] * R2D, dt)
+        if level >= LEVEL_SOFTENED:
+            if stats[ST_SOFTEN] < 0.0:
+                stats[ST_SOFTEN] = i
+            cs[CS_FREEZE] = 1.0
+            cs[CS_GRED] = min(gred_max, cs[CS_GRED] + gred_step)
+        if level >= LEVEL_TRIP and not tripped:
+            tripped = True
+            stats[ST_TRIP] = i
+        if tripped:  # a protective stop: vented from the period it tripped on
+            co[O_P1] = 0.0
+            co[O_P2] = 0.0
         x1 = hist[head, H_X1]  # the newest history entry is this state's (record_history_k)
         x2 = hist[head, H_X2]
         out[i, K_T] = i * dt
@@ -154,11 +205,22 @@ def closed_loop_k(
         out[i, K_UC2] = co[O_UC2]
         out[i, K_UP1] = co[O_UP1]
         out[i, K_UP2] = co[O_UP2]
+        out[i, K_UF1] = co[O_FF1]
+        out[i, K_UF2] = co[O_FF2]
+        out[i, K_GUARD] = level
         target = ref[i, 0] if voluntary else math.nan
-        plant_step_kernel(s, co[O_P1], co[O_P2], dt, tau_ext[i], target, pp)
+        ring[i % nr, 0] = co[O_P1]
+        ring[i % nr, 1] = co[O_P2]
+        if i >= n_delay:
+            j = (i - n_delay) % nr
+            p1, p2 = ring[j, 0], ring[j, 1]
+        else:  # nothing has reached the valves yet: they stay vented
+            p1, p2 = 0.0, 0.0
+        plant_step_kernel(s, p1, p2, dt, tau_ext[i], target, pp)
         head = record_history_k(s, hist, head, pp)
         if count < HIST_LEN:
             count += 1
+    stats[ST_PEAK] = gst[GS_PEAK]
 
 
 def closed_loop_scratch() -> tuple[np.ndarray, ...]:
@@ -179,11 +241,15 @@ def closed_loop_scratch() -> tuple[np.ndarray, ...]:
 @dataclass(frozen=True)
 class SimResult:
     """A closed-loop run: ``data[:, k]`` for ``CHANNELS[k]``; angles in degrees; learned ``weights``
-    (2, n_r); the plant's final state."""
+    (2, n_r); the plant's final state; when the instability guard softened the controller and when it
+    tripped [s from the start] (None: never); the guard's largest envelope [bar]."""
 
     data: np.ndarray
     weights: np.ndarray
     final_state: np.ndarray
+    guard_softened_s: float | None = None
+    guard_trip_s: float | None = None
+    guard_peak_bar: float = 0.0
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.data[:, CHANNELS.index(name)]
@@ -202,11 +268,14 @@ def simulate_session(
     tau_ext_nm: np.ndarray | None = None,
     theta0_deg: float | None = None,
     voluntary: bool = True,
+    guard: GuardParams | None = None,
 ) -> SimResult:
     """Run a sampled reference ``ref_deg`` (n × 3: θ_d [deg], θ̇_d [deg/s], θ̈_d [deg/s²] at ``dt_s``).
 
     The arm starts vented at rest (or at ``theta0_deg``); ``weights`` seeds the CMAC (a previous
-    session's); ``tau_ext_nm`` is an external torque per period (disturbances).
+    session's); ``tau_ext_nm`` is an external torque per period (disturbances). The plant's
+    ``link_delay_s`` delays the commands by whole periods. ``guard``: the instability guard's settings
+    (default :class:`GuardParams`; ``GuardParams(enabled=False)`` to watch a loop go unstable).
     """
     plant = plant or PlantParams()
     controller = controller or ControllerParams()
@@ -225,10 +294,35 @@ def simulate_session(
     s = np.zeros(STATE_LEN)
     s[S_TH] = math.radians(rest_angle_deg(plant) if theta0_deg is None else theta0_deg)
     out = np.zeros((n, len(CHANNELS)))
+    n_delay = int(round(plant.link_delay_s / dt_s))
+    stats = np.zeros(STATS_LEN)
     closed_loop_k(
-        ref, dt_s, tau, voluntary, pack_plant(plant), jc.packed, w1, w2, s, out, *closed_loop_scratch()
+        ref,
+        dt_s,
+        tau,
+        voluntary,
+        pack_plant(plant),
+        jc.packed,
+        w1,
+        w2,
+        s,
+        out,
+        *closed_loop_scratch(),
+        n_delay,
+        np.zeros((n_delay + 1, 2)),
+        np.zeros(GUARD_STATE_LEN),
+        (guard or GuardParams()).packed(),
+        stats,
     )
-    return SimResult(out, np.stack([w1, w2]), s)
+    soft, trip = stats[ST_SOFTEN], stats[ST_TRIP]
+    return SimResult(
+        out,
+        np.stack([w1, w2]),
+        s,
+        None if soft < 0 else float(soft) * dt_s,
+        None if trip < 0 else float(trip) * dt_s,
+        float(stats[ST_PEAK]),
+    )
 
 
 # --- single muscle (figs. 10-13) ---------------------------------------------------------------------------
@@ -282,6 +376,7 @@ def pam_closed_loop_k(
             dt,
             0.0,
             p_max,
+            1.0,
         )
         p = min(max(uc + up, 0.0), p_max)
         out[i, 0] = i * dt

@@ -38,10 +38,10 @@ from control_core.controllers.cmac import (
     cmac_learn_at_o,
     cmac_output_at_o,
 )
-from control_core.controllers.pid import G_HI, G_LO, PIDGains, pid_step_o
+from control_core.controllers.pid import G_HI, G_LO, Q_D, Q_I, Q_P, PIDGains, pid_step_o
 from control_core.elbow import ELBOW_PACKED_LEN, ElbowParams, contractions, moment_arm_biceps, pack_elbow
 from control_core.errors import check_range
-from control_core.pam import PACKED_LEN, fa_o
+from control_core.pam import P_K, PACKED_LEN, active_force_o, fa_o
 from control_core.plant import Measurement, kinematics_rate_o
 
 MODES = ("pid", "cmac", "ff-fb")
@@ -110,6 +110,57 @@ def default_cmac(
 
 
 @dataclass(frozen=True)
+class ModelFeedforward:
+    """The arm's inverse model as a calibration found it, fed forward at the previewed reference:
+
+        τ_ff = J θ̈ + C θ̇ + F_c tanh(θ̇ / 0.05 rad/s) + g_sin sin θ + g_cos cos θ + k_lin θ + c0
+
+    less the torque the co-contraction (base) pressures already give at that pose, shared between the
+    muscles as pressure through their force maps (eq. 20) and moment arms (eqs. 4-5). Torques are in the
+    frame of the controller's muscle model (docs/model.md, "Calibration"). inertia_kgm2 [kg·m²],
+    damping_nms_per_rad [N·m·s/rad], coulomb_nm [N·m], g_sin_nm / g_cos_nm / c0_nm [N·m],
+    k_lin_nm_per_rad [N·m/rad]; preview_s: how far ahead the reference is read (the loop's lag) [s]."""
+
+    inertia_kgm2: float
+    damping_nms_per_rad: float = 0.0
+    coulomb_nm: float = 0.0
+    g_sin_nm: float = 0.0
+    g_cos_nm: float = 0.0
+    k_lin_nm_per_rad: float = 0.0
+    c0_nm: float = 0.0
+    preview_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name, lo, hi, unit in (
+            ("inertia_kgm2", 0.0, 5.0, "kg·m²"),
+            ("damping_nms_per_rad", -5.0, 50.0, "N·m·s/rad"),
+            ("coulomb_nm", 0.0, 20.0, "N·m"),
+            ("g_sin_nm", -100.0, 100.0, "N·m"),
+            ("g_cos_nm", -100.0, 100.0, "N·m"),
+            ("k_lin_nm_per_rad", -100.0, 100.0, "N·m/rad"),
+            ("c0_nm", -100.0, 100.0, "N·m"),
+            ("preview_s", 0.0, 0.2, "s"),
+        ):
+            object.__setattr__(self, name, check_range(name, getattr(self, name), lo, hi, unit))
+
+    def packed(self) -> np.ndarray:
+        v = np.zeros(FF_PACKED_LEN)
+        v[FF_ON] = 1.0
+        v[FF_J], v[FF_C], v[FF_FC] = self.inertia_kgm2, self.damping_nms_per_rad, self.coulomb_nm
+        v[FF_GS], v[FF_GC], v[FF_KL], v[FF_C0] = (
+            self.g_sin_nm,
+            self.g_cos_nm,
+            self.k_lin_nm_per_rad,
+            self.c0_nm,
+        )
+        v[FF_PREV] = self.preview_s
+        return v
+
+    def to_dict(self) -> dict[str, float]:
+        return {k: float(v) for k, v in self.__dict__.items()}
+
+
+@dataclass(frozen=True)
 class ControllerParams:
     """mode: 'pid' | 'cmac' | 'ff-fb'. pid1/pid2: gains on the contraction error [bar/m, bar/(m·s),
     bar·s/m] (output limits are set from the base pressure). cmac1/cmac2: CMAC configs (None: the
@@ -118,7 +169,10 @@ class ControllerParams:
     speed_limit_deg_s (0: no cascade), cascade_gain_per_s, accel_limit_deg_s2: the speed loop;
     learn: CMAC learning on; elbow: the nominal model the controller believes in. cmac_inputs:
     'reference' (s = [x_d, ẋ_d], default) or 'paper' (s = [x, x_d], eq. 29) — see docs/model.md.
-    soft_start_s: the co-contraction pressure ramps up over this time after a reset (no jolt) [s]."""
+    soft_start_s: the co-contraction pressure ramps up over this time after a reset (no jolt) [s].
+    feedforward: the arm's inverse model from a calibration (None: none; docs/model.md).
+    dither_bar, dither_bit_s: a calibration run's pseudo-random pressure dither, common to both muscles
+    with half of it antagonistic, one bit every ``dither_bit_s`` (0 bar: none) [bar, s]."""
 
     mode: str = "ff-fb"
     cmac_inputs: str = "reference"
@@ -135,6 +189,9 @@ class ControllerParams:
     soft_start_s: float = 0.5
     learn: bool = True
     elbow: ElbowParams = field(default_factory=ElbowParams)
+    feedforward: ModelFeedforward | None = None
+    dither_bar: float = 0.0
+    dither_bit_s: float = 0.04
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -160,6 +217,10 @@ class ControllerParams:
         )
         if self.cmac_inputs not in CMAC_INPUTS:
             raise ValueError(f"cmac_inputs={self.cmac_inputs!r} is not one of {list(CMAC_INPUTS)}")
+        object.__setattr__(self, "dither_bar", check_range("dither_bar", self.dither_bar, 0.0, 1.0, "bar"))
+        object.__setattr__(
+            self, "dither_bit_s", check_range("dither_bit_s", self.dither_bit_s, 0.002, 1.0, "s")
+        )
         if self.cmac1 is None:
             object.__setattr__(self, "cmac1", default_cmac(self.elbow, 0, self.cmac_inputs))
         if self.cmac2 is None:
@@ -178,18 +239,30 @@ CP_CMAC2 = CP_CMAC1 + CMAC_PACKED_LEN
 CP_ELBOW = CP_CMAC2 + CMAC_PACKED_LEN
 CP_BIC = CP_ELBOW + ELBOW_PACKED_LEN
 CP_TRI = CP_BIC + PACKED_LEN
-CP_LEN = CP_TRI + PACKED_LEN
 
-# controller state: reference governor, then 12 per muscle (6 PID + 4 differentiator + filtered ε + spare)
+# the model-based feedforward (ModelFeedforward.packed): on, J, C, Coulomb, static map (sin, cos, θ, 1),
+# preview, spare
+CP_FF = CP_TRI + PACKED_LEN
+FF_ON, FF_J, FF_C, FF_FC, FF_GS, FF_GC, FF_KL, FF_C0, FF_PREV = range(9)
+FF_PACKED_LEN = 10
+# a calibration's pressure dither: amplitude [bar] and bit length [s]
+CP_DITHER = CP_FF + FF_PACKED_LEN
+CP_DITHER_BIT = CP_DITHER + 1
+CP_LEN = CP_DITHER_BIT + 1
+
+# controller state: reference governor, then 12 per muscle (6 PID + 4 differentiator + filtered ε + spare),
+# then what the instability guard sets: the feedback gains' reduction (0: none) and learning frozen (1)
 CS_THR, CS_OMR, CS_ALR, CS_INIT, CS_T = range(5)
 CS_M1 = 5
 CS_M2 = CS_M1 + 12
-CS_LEN = CS_M2 + 12
+CS_GRED = CS_M2 + 12
+CS_FREEZE = CS_GRED + 1
+CS_LEN = CS_FREEZE + 1
 M_XF, M_VF, M_AF, M_FINIT, M_EPS = 6, 7, 8, 9, 10
 
 # output
-(O_P1, O_P2, O_UC1, O_UC2, O_UP1, O_UP2, O_X1D, O_X2D, O_THR, O_E1, O_E2) = range(11)
-OUT_LEN = 11
+(O_P1, O_P2, O_UC1, O_UC2, O_UP1, O_UP2, O_X1D, O_X2D, O_THR, O_E1, O_E2, O_FF1, O_FF2) = range(13)
+OUT_LEN = 13
 
 
 def pack_controller(c: ControllerParams) -> np.ndarray:
@@ -213,7 +286,10 @@ def pack_controller(c: ControllerParams) -> np.ndarray:
     v[CP_CMAC2 : CP_CMAC2 + CMAC_PACKED_LEN] = c.cmac2.packed()
     v[CP_ELBOW:CP_BIC] = pack_elbow(c.elbow)
     v[CP_BIC:CP_TRI] = _pam.pack(c.elbow.biceps)
-    v[CP_TRI:CP_LEN] = _pam.pack(c.elbow.triceps)
+    v[CP_TRI:CP_FF] = _pam.pack(c.elbow.triceps)
+    if c.feedforward is not None:
+        v[CP_FF : CP_FF + FF_PACKED_LEN] = c.feedforward.packed()
+    v[CP_DITHER], v[CP_DITHER_BIT] = c.dither_bar, c.dither_bit_s
     return v
 
 
@@ -239,13 +315,16 @@ def muscle_step_o(
     dt: float,
     base: float,
     pmax: float,
+    gain_scale: float,
 ) -> tuple[float, float]:
     """One muscle's CMAC + PID step (eq. 41); returns (u_cmac, u_pid) [bar]. ``q[qo:]`` holds the PID
     state (6) and a critically damped second-order differentiator of x (x_f, ẋ_f, ẍ_f, init); the PID
     gains are at ``gp[go:]`` and the CMAC config at ``cv[co:]`` (offsets, not views: see
     ``control_core._jit.inline_kernel``).
 
-    The CMAC does not learn further into a saturated valve (its anti-windup, like the PID's clamp)."""
+    The CMAC does not learn further into a saturated valve (its anti-windup, like the PID's clamp).
+    ``gain_scale`` < 1 lowers the PID's proportional and derivative parts (the instability guard; the
+    integral, which holds the load, is kept); ``base`` is the pressure the CMAC and PID add to."""
     if q[qo + M_FINIT] == 0.0:
         q[qo + M_XF] = x
         q[qo + M_VF] = xd_dot
@@ -261,6 +340,9 @@ def muscle_step_o(
     u_pid = 0.0
     if mode != 1:
         u_pid = pid_step_o(q, qo, gp, go, xd, x, dt, xd_dot, q[qo + M_VF])  # the PID's state: q[qo:qo+6]
+        if gain_scale < 1.0:
+            u_pid = q[qo + Q_P] * gain_scale + q[qo + Q_I] + q[qo + Q_D] * gain_scale
+            u_pid = min(max(u_pid, gp[go + G_LO]), gp[go + G_HI])
     u_c = 0.0
     if mode != 0:
         # the fields are computed where they are used (cmac_output_at_o, cmac_learn_at_o), never stored
@@ -284,6 +366,47 @@ def muscle_step_o(
             if not ((p >= pmax and eps > 0.0) or (p <= 0.0 and eps < 0.0)):
                 cmac_learn_at_o(s0, s1, cv, co, w, cols, eps, fa)
     return u_c, u_pid
+
+
+@inline_kernel
+def dither_o(t: float, bit_s: float) -> tuple[float, float]:
+    """Two independent pseudo-random ±1 sequences, one bit every ``bit_s`` of the controller's time
+    (a multiplicative hash of the bit's index): the calibration's common and antagonistic dither."""
+    k = np.int64(t / bit_s)
+    h = (k * np.int64(2654435761)) & np.int64(0xFFFFFFFF)
+    return (1.0 if (h >> 7) & 1 else -1.0), (1.0 if (h >> 13) & 1 else -1.0)
+
+
+@inline_kernel
+def model_feedforward_o(
+    cp: np.ndarray, th: float, om: float, al: float, pb1: float, pb2: float, pmax: float
+) -> tuple[float, float]:
+    """The model-based feedforward's pressures (ΔP1, ΔP2) [bar] for the reference (θ, θ̇, θ̈) [rad, rad/s,
+    rad/s²], read ``preview`` ahead: the torque the inverse model asks for, less what the base pressures
+    already give at that pose, shared equally between the muscles through ∂T/∂P = f_a(x) and their moment
+    arms (``ModelFeedforward``)."""
+    f = CP_FF
+    d = cp[f + FF_PREV]
+    thp = th + d * om + 0.5 * d * d * al
+    omp = om + d * al
+    tau = (
+        cp[f + FF_J] * al
+        + cp[f + FF_C] * omp
+        + cp[f + FF_FC] * math.tanh(omp / 0.05)
+        + cp[f + FF_GS] * math.sin(thp)
+        + cp[f + FF_GC] * math.cos(thp)
+        + cp[f + FF_KL] * thp
+        + cp[f + FF_C0]
+    )
+    x1, x2, m1, m2, _ = kinematics_rate_o(thp, cp, CP_ELBOW)
+    t1 = active_force_o(x1, pb1, cp, CP_BIC) - cp[CP_BIC + P_K] * x1
+    t2 = active_force_o(x2, pb2, cp, CP_TRI) - cp[CP_TRI + P_K] * x2
+    need = tau - (max(t1, 0.0) * m1 + max(t2, 0.0) * m2)
+    fa1 = max(fa_o(x1, cp, CP_BIC), 1.0)
+    fa2 = max(fa_o(x2, cp, CP_TRI), 1.0)
+    dp1 = 0.5 * need / (fa1 * max(m1, 1e-3))
+    dp2 = 0.5 * need / (fa2 * min(m2, -1e-3))
+    return min(max(dp1, -pb1), pmax - pb1), min(max(dp2, -pb2), pmax - pb2)
 
 
 @inline_kernel
@@ -331,7 +454,8 @@ def controller_step_kernel(
     x2d_dot = m2 * om_r
     x2d_ddot = m2 * al_r
     mode = int(cp[CP_MODE])
-    learn = cp[CP_LEARN] > 0.0
+    learn = cp[CP_LEARN] > 0.0 and cs[CS_FREEZE] == 0.0
+    gain_scale = 1.0 - cs[CS_GRED]
     paper = cp[CP_CIN] == 1.0
     fw = cp[CP_FW]
     fa1 = fa_o(meas[1], cp, CP_BIC)
@@ -339,11 +463,18 @@ def controller_step_kernel(
     pmax = cp[CP_PMAX]
     # soft start: the base (co-contraction) pressure ramps in after a reset
     ramp = 1.0
-    if cp[CP_SOFT] > 0.0:
+    if cp[CP_SOFT] > 0.0 or cp[CP_DITHER] > 0.0:
         cs[CS_T] += dt
+    if cp[CP_SOFT] > 0.0:
         ramp = min(1.0, cs[CS_T] / cp[CP_SOFT])
     pb1 = cp[CP_PB1] * ramp
     pb2 = cp[CP_PB2] * ramp
+    ff1 = 0.0
+    ff2 = 0.0
+    if cp[CP_FF + FF_ON] > 0.0:
+        ff1, ff2 = model_feedforward_o(cp, th_r, om_r, al_r, pb1, pb2, pmax)
+        ff1 *= ramp
+        ff2 *= ramp
     # the muscles' state, gains and CMAC configs by offset into cs and cp (no views)
     uc1, up1 = muscle_step_o(
         cs,
@@ -364,8 +495,9 @@ def controller_step_kernel(
         fa1,
         fw,
         dt,
-        pb1,
+        pb1 + ff1,
         pmax,
+        gain_scale,
     )
     uc2, up2 = muscle_step_o(
         cs,
@@ -386,11 +518,16 @@ def controller_step_kernel(
         fa2,
         fw,
         dt,
-        pb2,
+        pb2 + ff2,
         pmax,
+        gain_scale,
     )
-    p1 = pb1 + uc1 + up1
-    p2 = pb2 + uc2 + up2
+    p1 = pb1 + ff1 + uc1 + up1
+    p2 = pb2 + ff2 + uc2 + up2
+    if cp[CP_DITHER] > 0.0:
+        common, diff = dither_o(cs[CS_T], cp[CP_DITHER_BIT])
+        p1 += cp[CP_DITHER] * ramp * (common + 0.5 * diff)
+        p2 += cp[CP_DITHER] * ramp * (common - 0.5 * diff)
     # non-finite never reaches a valve: NaN compares false, so it lands on 0 (vent)
     out[O_P1] = min(max(p1, 0.0), pmax) if p1 == p1 else 0.0
     out[O_P2] = min(max(p2, 0.0), pmax) if p2 == p2 else 0.0
@@ -398,6 +535,8 @@ def controller_step_kernel(
     out[O_X1D], out[O_X2D], out[O_THR] = x1d, x2d, th_r
     out[O_E1] = x1d - meas[1]
     out[O_E2] = x2d - meas[2]
+    out[O_FF1] = ff1
+    out[O_FF2] = ff2
 
 
 class JointController:

@@ -1,0 +1,497 @@
+"""Calibration on the arm: a short, safe excitation and what the controller needs from it.
+
+The run (:func:`calibration_sequence`, at most 30 s of motion) stays inside the patient's allowed range and
+speed cap: a hold at mid-range, one slow sweep over most of the range, then sinusoids at three
+frequencies, with the shipped controller at :data:`CALIBRATION_GAIN` of its feedback gains, no learning,
+and a small pseudo-random pressure dither (``ControllerParams.dither_bar``). From what the arm records
+(angle, muscle contractions, pressures and their commands, one row a period) :func:`estimate` finds:
+
+- each valve's time constant and dead time: an output-error fit of P(t) to the commanded pressure
+  through a first-order lag and a delay (the delay includes the device link);
+- the motion capture's latency, and the arm's inverse model in the frame of the controller's muscle
+  model (eqs. 4-5, 18-20): τ_muscles = J θ̈ + C θ̇ + F_c sign θ̇ + g_s sin θ + g_c cos θ + k θ + c0, by
+  least squares on zero-phase filtered signals. Over a clinical range, gravity (g_s sin θ + g_c cos θ) and
+  the limb's passive stiffness (k θ + c0) cannot be told apart; their sum, the *holding torque*, is what
+  the controller feeds forward and what is reported. Torques are as the muscle model reads the pressures:
+  a muscle whose force map is 10 % stronger than the model makes every torque estimate 10 % smaller,
+  which is exactly what the controller needs to command the right pressures.
+
+Each estimate comes with a standard error (from the fit's residuals). :meth:`Calibration.controller` turns
+it into the controller the sessions use (docs/model.md, "Calibration" and "Scheduled CMAC + PID").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+import numpy as np
+from scipy import optimize, signal
+
+from control_core import trajectories as T
+from control_core.controllers.joint import ARM_PID, ControllerParams, ModelFeedforward, default_cmac
+from control_core.elbow import ElbowParams, contractions, moment_arm_biceps
+from control_core.errors import check_range
+from control_core.pam import active_force
+
+CALIBRATION_GAIN = 0.35  # share of the shipped feedback gains while calibrating (stable on every plant)
+DITHER_BAR = 0.25
+MAX_MOTION_S = 30.0
+# the nominal arm's loop, against which gains are scheduled: valve lag + sensing dead time [s]
+NOMINAL_LAG_S = 0.012 + 0.002 + 0.001
+NOMINAL_INERTIA_KGM2 = 0.0201  # ElbowParams' link plus the muscles' reflected masses at mid-range
+
+
+def calibration_sequence(
+    theta_min_deg: float, theta_max_deg: float, speed_cap_deg_s: float, start_deg: float | None = None
+) -> T.Sequence:
+    """The calibration's motion inside [theta_min, theta_max] at no more than ``speed_cap`` (peak speeds
+    at most 80 % of it), at most :data:`MAX_MOTION_S` long; ``start_deg``: where the arm is."""
+    check_range("speed_cap_deg_s", speed_cap_deg_s, 5.0, 600.0, "deg/s")
+    span = theta_max_deg - theta_min_deg
+    if span < 6.0:
+        raise ValueError(
+            f"the allowed range {theta_min_deg:g}-{theta_max_deg:g} deg is too narrow to calibrate "
+            "(at least 6 deg is needed)"
+        )
+    c = 0.5 * (theta_min_deg + theta_max_deg)
+    v = 0.8 * speed_cap_deg_s
+    blocks: list[T.Block] = [T.Hold(c, 1.5)]
+    a_sweep = 0.4 * span
+    f_sweep = min(0.2, v / (2 * math.pi * a_sweep))
+    blocks.append(T.Sinusoid(c, a_sweep, f_sweep, cycles=1, speed_limit_deg_s=speed_cap_deg_s))
+    for f_hz, cycles in ((0.8, 3), (1.6, 5), (2.6, 8)):
+        a = min(0.25 * span, v / (2 * math.pi * f_hz), 8.0)
+        blocks.append(T.Sinusoid(c, a, f_hz, cycles=cycles, speed_limit_deg_s=speed_cap_deg_s))
+    blocks.append(T.Hold(c, 1.0))
+    seq = T.Sequence(tuple(blocks), start_deg=start_deg)
+    if seq.duration_s > MAX_MOTION_S + 10.0:
+        raise ValueError(f"calibration motion would last {seq.duration_s:.0f} s")
+    return seq
+
+
+def calibration_controller(base: ControllerParams | None = None) -> ControllerParams:
+    """The controller of a calibration run: PID at :data:`CALIBRATION_GAIN` of the shipped gains, no CMAC,
+    the pressure dither on."""
+    base = base or ControllerParams()
+    g = CALIBRATION_GAIN
+    pid = replace(base.pid1, kp=ARM_PID["kp"] * g, ki=ARM_PID["ki"] * g, kd=ARM_PID["kd"] * g)
+    return replace(base, mode="pid", pid1=pid, pid2=pid, learn=False, feedforward=None, dither_bar=DITHER_BAR)
+
+
+@dataclass(frozen=True)
+class CalibrationData:
+    """A calibration run's record, one row a control period: t [s], θ measured [deg], x1, x2 measured
+    [m], p1, p2 measured [bar], p1_cmd, p2_cmd [bar]."""
+
+    t_s: np.ndarray
+    theta_deg: np.ndarray
+    x1_m: np.ndarray
+    x2_m: np.ndarray
+    p1_bar: np.ndarray
+    p2_bar: np.ndarray
+    p1_cmd_bar: np.ndarray
+    p2_cmd_bar: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.t_s)
+        for k, v in self.__dict__.items():
+            a = np.asarray(v, dtype=float)
+            if a.shape != (n,):
+                raise ValueError(f"calibration data: {k} has {a.shape} values, t_s has {n}")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"calibration data: {k} has non-finite values")
+            object.__setattr__(self, k, a)
+        if n < 2000:
+            raise ValueError(f"calibration data has {n} periods; at least 2000 (2 s at 1 kHz) are needed")
+        dt = np.diff(self.t_s)
+        if np.any(dt <= 0):
+            raise ValueError("calibration data: t_s must increase")
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """What a calibration found, each with its standard error (``*_se``). Torques are in the frame of the
+    controller's muscle model (module docstring). ``holding_*``: the holding torque (gravity and passive
+    tissue) at the range's low end, middle and high end [N·m]; ``gravity_*``: the fit of the holding
+    torque as G sin(θ + β) alone, G [N·m] and β [deg]."""
+
+    inertia_kgm2: float
+    inertia_se: float
+    damping_nms_per_rad: float
+    coulomb_nm: float
+    g_sin_nm: float
+    g_cos_nm: float
+    k_lin_nm_per_rad: float
+    c0_nm: float
+    holding_angles_deg: tuple[float, float, float]
+    holding_torque_nm: tuple[float, float, float]
+    holding_se_nm: float
+    gravity_nm: float
+    gravity_beta_deg: float
+    valve_tau_s: tuple[float, float]
+    valve_dead_s: tuple[float, float]
+    valve_fit_r2: tuple[float, float]
+    sensor_latency_s: float
+    fit_r2: float
+    theta_min_deg: float
+    theta_max_deg: float
+    version: int = 1
+
+    @property
+    def valve_tau_mean_s(self) -> float:
+        return 0.5 * (self.valve_tau_s[0] + self.valve_tau_s[1])
+
+    @property
+    def loop_lag_s(self) -> float:
+        """The loop's lag the controller is scheduled on: valve time constant + dead time + sensing."""
+        dead = 0.5 * (self.valve_dead_s[0] + self.valve_dead_s[1])
+        return self.valve_tau_mean_s + dead + self.sensor_latency_s + 0.001
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Calibration:
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown calibration field(s) {unknown}")
+        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+        return cls(**kw)
+
+    def feedforward(self) -> ModelFeedforward:
+        return ModelFeedforward(
+            inertia_kgm2=max(self.inertia_kgm2, 0.0),
+            damping_nms_per_rad=self.damping_nms_per_rad,
+            coulomb_nm=max(self.coulomb_nm, 0.0),
+            g_sin_nm=self.g_sin_nm,
+            g_cos_nm=self.g_cos_nm,
+            k_lin_nm_per_rad=self.k_lin_nm_per_rad,
+            c0_nm=self.c0_nm,
+            preview_s=min(self.loop_lag_s, 0.2),
+        )
+
+    def controller(
+        self, base: ControllerParams | None = None, law: ScheduleLaw | None = None
+    ) -> ControllerParams:
+        """The session controller for this arm: CMAC + PID (eq. 41) with gains scheduled on the
+        calibrated inertia and loop lag, the model feedforward, and the CMAC's preview at the loop's lag."""
+        return scheduled_controller(self, base, law)
+
+    def summary(self) -> dict[str, str]:
+        """The calibration in a therapist's words."""
+        lo, mid, hi = self.holding_torque_nm
+        return {
+            "arm": f"the arm and forearm weigh like {self.inertia_kgm2 * 1000:.0f} g·m² of inertia",
+            "holding": f"holding the arm takes {lo:.2f} N·m at {self.holding_angles_deg[0]:.0f}°, "
+            f"{mid:.2f} N·m at {self.holding_angles_deg[1]:.0f}° and {hi:.2f} N·m at "
+            f"{self.holding_angles_deg[2]:.0f}°",
+            "valves": f"the valves answer in about {1000 * self.loop_lag_s:.0f} ms",
+            "quality": f"the model explains {100 * self.fit_r2:.0f} % of the measured muscle torque",
+        }
+
+
+# -- estimation -------------------------------------------------------------------------------------------
+
+
+def _first_order(u: np.ndarray, p0: float, tau: float, dead: int, dt: float) -> np.ndarray:
+    a = math.exp(-dt / tau)
+    ud = np.concatenate((np.full(dead, u[0]), u[: len(u) - dead])) if dead > 0 else u
+    y, _ = signal.lfilter([1.0 - a], [1.0, -a], ud, zi=[a * p0])
+    return y
+
+
+def fit_valve(p_cmd: np.ndarray, p: np.ndarray, dt: float) -> tuple[float, float, float]:
+    """(time constant [s], dead time [s], R²) of P following clip(P_cmd, 0, ·) through a first-order lag
+    and a delay: a grid over the delay and a bounded scalar search over the time constant."""
+    u = np.clip(p_cmd, 0.0, None)
+    var = float(np.var(p))
+    best = (math.inf, 0.01, 0)
+    for dead in range(0, 41):
+
+        def cost(log_tau: float, dead: int = dead) -> float:
+            return float(np.mean((_first_order(u, p[0], math.exp(log_tau), dead, dt) - p) ** 2))
+
+        r = optimize.minimize_scalar(cost, bounds=(math.log(1e-3), math.log(0.3)), method="bounded")
+        if r.fun < best[0]:
+            best = (float(r.fun), math.exp(float(r.x)), dead)
+    mse, tau, dead = best
+    return tau, dead * dt, 1.0 - mse / var if var > 0 else 0.0
+
+
+def muscle_torques_nm(
+    theta_deg: np.ndarray, p1_bar: np.ndarray, p2_bar: np.ndarray, elbow: ElbowParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """The biceps' and the triceps' torque magnitudes the controller's muscle model reads from the
+    pressures at the measured angle (eqs. 4-5, 18-20; tendons only pull; the viscoelastic modules are
+    left to the damping term). The joint torque is their difference."""
+    th = np.radians(theta_deg)
+    x1, x2 = contractions(th, elbow)
+    b, t = elbow.biceps, elbow.triceps
+    t1 = np.maximum(0.0, active_force(x1, p1_bar, b) - b.k_n_per_m * x1)
+    t2 = np.maximum(0.0, active_force(x2, p2_bar, t) - t.k_n_per_m * x2)
+    return t1 * moment_arm_biceps(th, elbow), t2 * elbow.d3_m
+
+
+def _band(x: np.ndarray, dt: float, lo_hz: float = 3.0, hi_hz: float = 12.0) -> np.ndarray:
+    sos = signal.butter(2, (lo_hz, hi_hz), btype="bandpass", fs=1.0 / dt, output="sos")
+    return signal.sosfiltfilt(sos, x, axis=0)
+
+
+def _smooth(x: np.ndarray, dt: float, hz: float) -> np.ndarray:
+    sos = signal.butter(4, hz, fs=1.0 / dt, output="sos")
+    return signal.sosfiltfilt(sos, x)
+
+
+def estimate(data: CalibrationData, elbow: ElbowParams | None = None, skip_s: float = 1.5) -> Calibration:
+    """The arm's calibration from a calibration run's record (see the module docstring)."""
+    elbow = elbow or ElbowParams()
+    dt = float(np.median(np.diff(data.t_s)))
+    keep = data.t_s >= data.t_s[0] + skip_s
+    if keep.sum() < 1000:
+        raise ValueError("calibration data: too little motion after the first 1.5 s")
+    vt, vd, vr = [], [], []
+    for cmd, p in ((data.p1_cmd_bar, data.p1_bar), (data.p2_cmd_bar, data.p2_bar)):
+        tau, dead, r2 = fit_valve(cmd[keep], p[keep], dt)
+        vt.append(tau)
+        vd.append(dead)
+        vr.append(r2)
+
+    t1, t2 = muscle_torques_nm(data.theta_deg, data.p1_bar, data.p2_bar, elbow)
+    th_f = _smooth(data.theta_deg, dt, 12.0)
+    tau_f = _smooth(t1 - t2, dt, 12.0)
+    best: tuple[float, int, np.ndarray, np.ndarray, np.ndarray] | None = None
+    for lat in range(0, 16):
+        # the angle is seen `lat` periods late: compare it with the torque of `lat` periods before
+        th = np.radians(th_f[lat:])
+        y = tau_f[: len(tau_f) - lat]
+        k = keep[lat:]
+        om = np.gradient(th, dt)
+        al = np.gradient(om, dt)
+        X = np.column_stack((al, om, np.tanh(om / 0.05), np.sin(th), np.cos(th), th, np.ones_like(th)))[k]
+        coef, *_ = np.linalg.lstsq(X, y[k], rcond=None)
+        res = y[k] - X @ coef
+        sse = float(res @ res)
+        if best is None or sse < best[0]:
+            best = (sse, lat, coef, X, res)
+    assert best is not None
+    sse, lat, coef, X, res = best
+    yk = X @ coef + res
+    r2 = 1.0 - sse / float(np.sum((yk - yk.mean()) ** 2))
+    # standard errors, with the residuals' correlation over the filter's span (~1/(2·12 Hz)) counted
+    n_eff = max(len(res) * dt * 24.0, 10.0)
+    s2 = sse / len(res)
+    cov = np.linalg.pinv(X.T @ X) * s2 * (len(res) / n_eff)
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    J, C, Fc, gs, gc, kl, c0 = (float(v) for v in coef)
+
+    lo, hi = float(np.percentile(data.theta_deg[keep], 5)), float(np.percentile(data.theta_deg[keep], 95))
+    angles = (lo, 0.5 * (lo + hi), hi)
+    hold = []
+    for a in angles:
+        r = math.radians(a)
+        hold.append(gs * math.sin(r) + gc * math.cos(r) + kl * r + c0)
+    # the holding torque's standard error from the static columns' covariance, at mid-range
+    rm = math.radians(angles[1])
+    v = np.array([0, 0, 0, math.sin(rm), math.cos(rm), rm, 1.0])
+    hold_se = float(math.sqrt(max(v @ cov @ v, 0.0)))
+    # gravity alone: G sin(θ + β) through the holding torque over the range
+    grid = np.radians(np.linspace(lo, hi, 50))
+    h = gs * np.sin(grid) + gc * np.cos(grid) + kl * grid + c0
+    A = np.column_stack((np.sin(grid), np.cos(grid)))
+    (a1, a2), *_ = np.linalg.lstsq(A, h, rcond=None)
+    return Calibration(
+        inertia_kgm2=J,
+        inertia_se=float(se[0]),
+        damping_nms_per_rad=C,
+        coulomb_nm=Fc,
+        g_sin_nm=gs,
+        g_cos_nm=gc,
+        k_lin_nm_per_rad=kl,
+        c0_nm=c0,
+        holding_angles_deg=angles,  # type: ignore[arg-type]
+        holding_torque_nm=tuple(hold),  # type: ignore[arg-type]
+        holding_se_nm=hold_se,
+        gravity_nm=float(math.hypot(a1, a2)),
+        gravity_beta_deg=float(math.degrees(math.atan2(a2, a1))),
+        valve_tau_s=(vt[0], vt[1]),
+        valve_dead_s=(vd[0], vd[1]),
+        valve_fit_r2=(vr[0], vr[1]),
+        sensor_latency_s=lat * dt,
+        fit_r2=float(r2),
+        theta_min_deg=float(np.min(data.theta_deg[keep])),
+        theta_max_deg=float(np.max(data.theta_deg[keep])),
+    )
+
+
+# -- the scheduled controller ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ScheduleLaw:
+    """How a calibration sets the controller (docs/model.md, "Scheduled CMAC + PID").
+
+    The loop is scaled in time by λ = min(1, NOMINAL_LAG_S / lag) and in torque by ρ = J/J_nominal:
+    kp ∝ ρλ², ki ∝ ρλ³, kd ∝ ρλ (the loop's shape, and so its margins, are then the nominal design's,
+    λ times slower); ``margin`` scales the nominal design's gains. The CMAC's ε gains scale as the loop
+    (k_p ∝ λ², k_d ∝ λ), its learning rate as ρλ·``eta_scale``, its preview is the loop's lag."""
+
+    margin: float = 0.75
+    eta_scale: float = 1.0
+    preview_scale: float = 1.0
+    feedforward: bool = True
+
+    def __post_init__(self) -> None:
+        check_range("margin", self.margin, 0.05, 2.0)
+        check_range("eta_scale", self.eta_scale, 0.0, 10.0)
+        check_range("preview_scale", self.preview_scale, 0.0, 3.0)
+
+
+def scheduled_controller(
+    cal: Calibration, base: ControllerParams | None = None, law: ScheduleLaw | None = None
+) -> ControllerParams:
+    base = base or ControllerParams()
+    law = law or ScheduleLaw()
+    lam = min(1.0, NOMINAL_LAG_S / max(cal.loop_lag_s, 1e-3))
+    rho = max(cal.inertia_kgm2, 0.3 * NOMINAL_INERTIA_KGM2) / NOMINAL_INERTIA_KGM2
+    m = law.margin
+    pid = replace(
+        base.pid1,
+        kp=ARM_PID["kp"] * m * rho * lam**2,
+        ki=ARM_PID["ki"] * m * rho * lam**3,
+        kd=ARM_PID["kd"] * m * rho * lam,
+    )
+    from control_core.controllers.joint import ARM_CMAC
+
+    preview = min(0.2, law.preview_scale * cal.loop_lag_s)
+    cm = {
+        "eta": ARM_CMAC["eta"] * rho * lam * law.eta_scale,
+        "kp_eps": ARM_CMAC["kp_eps"] * lam**2,
+        "kd_eps": ARM_CMAC["kd_eps"] * lam,
+        "preview_s": preview,
+    }
+    c1, c2 = (default_cmac(base.elbow, k, base.cmac_inputs, **cm) for k in (0, 1))
+    ff = replace(cal.feedforward(), preview_s=preview) if law.feedforward else None
+    return replace(base, pid1=pid, pid2=pid, cmac1=c1, cmac2=c2, feedforward=ff)
+
+
+# -- on the simulated arm --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CalibrationRun:
+    """A calibration on the simulated arm: the estimates, the record they came from, whether the
+    instability guard intervened (a calibration that made the arm oscillate is not used)."""
+
+    calibration: Calibration
+    data: CalibrationData
+    guard_tripped: bool
+
+
+def run_calibration(
+    plant: Any,
+    theta_min_deg: float = 0.0,
+    theta_max_deg: float = 40.0,
+    speed_cap_deg_s: float = 60.0,
+    base: ControllerParams | None = None,
+) -> CalibrationRun:
+    """Calibrate on the simulated ``plant`` (a :class:`~control_core.plant.PlantParams`) inside the
+    patient's range and speed cap, the patient relaxed. The pressures are read with the plant's sensor
+    noise."""
+    from control_core.plant import rest_angle_deg
+    from control_core.simulate import simulate_session
+
+    seq = calibration_sequence(theta_min_deg, theta_max_deg, speed_cap_deg_s, rest_angle_deg(plant))
+    s = seq.sample(1e-3)
+    ref = np.stack([s.theta_deg, s.dtheta_deg_s, s.ddtheta_deg_s2], axis=1)
+    # the patient is asked to relax while the arm calibrates: no voluntary effort (spasticity stays)
+    r = simulate_session(ref, plant, calibration_controller(base), voluntary=False)
+    rng = np.random.default_rng(plant.seed + 7)
+    sig = plant.sensors.pressure_noise_bar
+    data = CalibrationData(
+        r["t_s"],
+        r["theta_meas_deg"],
+        r["x1_m"],
+        r["x2_m"],
+        r["p1_bar"] + sig * rng.standard_normal(len(ref)),
+        r["p2_bar"] + sig * rng.standard_normal(len(ref)),
+        r["p1_cmd_bar"],
+        r["p2_cmd_bar"],
+    )
+    return CalibrationRun(
+        estimate(data, (base or ControllerParams()).elbow), data, r.guard_trip_s is not None
+    )
+
+
+def force_map_scale(plant: Any, elbow: ElbowParams | None = None) -> float:
+    """The plant's muscles' mean force-map scale against the controller's model (1: as modelled)."""
+    elbow = elbow or ElbowParams()
+    s1 = plant.elbow.biceps.fa_coef[2] / elbow.biceps.fa_coef[2]
+    s2 = plant.elbow.triceps.fa_coef[2] / elbow.triceps.fa_coef[2]
+    return 0.5 * (s1 + s2)
+
+
+def calibration_truth(plant: Any, angles_deg: tuple[float, ...]) -> dict[str, Any]:
+    """What a calibration of ``plant`` should find, physically and in the controller's model frame
+    (divided by :func:`force_map_scale`): effective inertia at the middle angle, holding torque at each
+    angle, valve time constant (None for switching valves, which have none), dead time, sensor latency."""
+    from control_core.patient import pack_patient
+    from control_core.plant import gravity_torque_nm
+
+    e, pt = plant.elbow, plant.patient
+    mid = math.radians(angles_deg[len(angles_deg) // 2])
+    lf = float(moment_arm_biceps(mid, e))
+    j = e.inertia_kgm2 + pt.limb_inertia_kgm2 + e.biceps.m_eq_kg * lf**2 + e.triceps.m_eq_kg * e.d3_m**2
+    ppk = pack_patient(pt)
+    hold = []
+    for a in angles_deg:
+        r = math.radians(a)
+        passive = -ppk[3] * (r - ppk[4])  # PT_K, PT_REST
+        hold.append(-(gravity_torque_nm(r, plant) + passive))
+    s = force_map_scale(plant)
+    model_hold = tuple(
+        _model_frame_holding(plant, math.radians(a), h) for a, h in zip(angles_deg, hold, strict=True)
+    )
+    return {
+        "inertia_kgm2": j,
+        "inertia_model_frame_kgm2": j / s,
+        "holding_torque_nm": tuple(hold),
+        "holding_torque_model_frame_nm": model_hold,
+        "valve_tau_s": plant.valves.tau_s if plant.valves.mode == "proportional" else None,
+        "valve_mode": plant.valves.mode,
+        "dead_time_s": plant.link_delay_s,
+        "sensor_latency_s": plant.sensors.mocap_latency_s,
+        "force_map_scale": s,
+    }
+
+
+def _model_frame_holding(plant: Any, th: float, tau_true: float, base_bar: float = 2.0) -> float:
+    """The holding torque as the controller's muscle model reads it: the pressures that hold the true
+    arm at ``th`` when shared as the model feedforward shares them (``model_feedforward_o``), read back
+    through the nominal muscle model. Equal to ``tau_true`` when the muscles are as modelled."""
+    nominal = ElbowParams()
+    x1, x2 = contractions(th, plant.elbow)
+    m1 = float(moment_arm_biceps(th, nominal))
+    m2 = -nominal.d3_m
+
+    def torque(e: ElbowParams, p1: float, p2: float) -> float:
+        b, t = e.biceps, e.triceps
+        t1 = max(0.0, float(active_force(x1, p1, b)) - b.k_n_per_m * x1)
+        t2 = max(0.0, float(active_force(x2, p2, t)) - t.k_n_per_m * x2)
+        return t1 * m1 + t2 * m2
+
+    from control_core.pam import fa
+
+    fa1 = max(float(fa(x1, nominal.biceps)), 1.0)
+    fa2 = max(float(fa(x2, nominal.triceps)), 1.0)
+
+    def pressures(d: float) -> tuple[float, float]:
+        return base_bar + 0.5 * d / (fa1 * m1), base_bar + 0.5 * d / (fa2 * m2)
+
+    # the true torque is affine in d: solve from two points
+    t0 = torque(plant.elbow, *pressures(0.0))
+    t1_ = torque(plant.elbow, *pressures(1.0))
+    d = (tau_true - t0) / (t1_ - t0)
+    return torque(nominal, *pressures(d))
