@@ -9,10 +9,10 @@ and a small pseudo-random pressure dither (``ControllerParams.dither_bar``). Fro
 - each valve's time constant and dead time: an output-error fit of P(t) to the commanded pressure
   through a first-order lag and a delay (the delay includes the device link);
 - the motion capture's latency, and the arm's inverse model in the frame of the controller's muscle
-  model (eqs. 4-5, 18-20): τ_muscles = J θ̈ + C θ̇ + F_c sign θ̇ + g_s sin θ + g_c cos θ + k θ + c0, by
-  least squares on zero-phase filtered signals. Over a clinical range, gravity (g_s sin θ + g_c cos θ) and
-  the limb's passive stiffness (k θ + c0) cannot be told apart; their sum, the *holding torque*, is what
-  the controller feeds forward and what is reported. Torques are as the muscle model reads the pressures:
+  model (eqs. 4-5, 18-20): τ_muscles = J θ̈ + C θ̇ + F_c sign θ̇ + g_s sin θ + g_c cos θ, by least squares
+  on zero-phase filtered signals. Over a clinical range, gravity and the limb's passive stiffness cannot
+  be told apart; their sum, the *holding torque* g_s sin θ + g_c cos θ, is what the controller feeds
+  forward and what is reported. Torques are as the muscle model reads the pressures:
   a muscle whose force map is 10 % stronger than the model makes every torque estimate 10 % smaller,
   which is exactly what the controller needs to command the right pressures.
 
@@ -270,7 +270,9 @@ def estimate(data: CalibrationData, elbow: ElbowParams | None = None, skip_s: fl
         k = keep[lat:]
         om = np.gradient(th, dt)
         al = np.gradient(om, dt)
-        X = np.column_stack((al, om, np.tanh(om / 0.05), np.sin(th), np.cos(th), th, np.ones_like(th)))[k]
+        # the holding torque as g_s sin θ + g_c cos θ: over a clinical range it also carries the tissue's
+        # stiffness, and unlike a free polynomial it stays bounded outside the calibrated range
+        X = np.column_stack((al, om, np.tanh(om / 0.05), np.sin(th), np.cos(th)))[k]
         coef, *_ = np.linalg.lstsq(X, y[k], rcond=None)
         res = y[k] - X @ coef
         sse = float(res @ res)
@@ -283,9 +285,11 @@ def estimate(data: CalibrationData, elbow: ElbowParams | None = None, skip_s: fl
     # standard errors, with the residuals' correlation over the filter's span (~1/(2·12 Hz)) counted
     n_eff = max(len(res) * dt * 24.0, 10.0)
     s2 = sse / len(res)
-    cov = np.linalg.pinv(X.T @ X) * s2 * (len(res) / n_eff)
+    cov = np.zeros((7, 7))
+    cov[:5, :5] = np.linalg.pinv(X.T @ X) * s2 * (len(res) / n_eff)
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    J, C, Fc, gs, gc, kl, c0 = (float(v) for v in coef)
+    J, C, Fc, gs, gc = (float(v) for v in coef)
+    kl = c0 = 0.0
 
     lo, hi = float(np.percentile(data.theta_deg[keep], 5)), float(np.percentile(data.theta_deg[keep], 95))
     angles = (lo, 0.5 * (lo + hi), hi)

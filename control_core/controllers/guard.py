@@ -125,7 +125,7 @@ def guard_step_o(
     if g[go + GS_LEVEL] >= LEVEL_TRIP:
         return LEVEL_TRIP
     g[go + GS_T] += dt
-    if gp[gpo + GP_ENABLED] == 0.0 or not (u == u) or not (ref_deg == ref_deg):
+    if gp[gpo + GP_ENABLED] == 0.0 or math.isnan(u) or math.isnan(ref_deg):
         return int(g[go + GS_LEVEL])
     if g[go + GS_INIT] == 0.0:  # the filters start from the first values (no step into the band)
         g[go + GS_X1] = u
