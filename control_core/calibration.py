@@ -40,6 +40,7 @@ DITHER_BAR = 0.25
 MAX_MOTION_S = 30.0
 # the nominal arm's loop, against which gains are scheduled: valve lag + sensing dead time [s]
 NOMINAL_LAG_S = 0.012 + 0.002 + 0.001
+SWITCHING_VALVE_LAG_S = 0.04
 NOMINAL_INERTIA_KGM2 = 0.0201  # ElbowParams' link plus the muscles' reflected masses at mid-range
 
 
@@ -57,14 +58,14 @@ def calibration_sequence(
         )
     c = 0.5 * (theta_min_deg + theta_max_deg)
     v = 0.8 * speed_cap_deg_s
-    blocks: list[T.Block] = [T.Hold(c, 1.5)]
+    blocks: list[T.Block] = [T.Hold(c, 1.5, speed_limit_deg_s=speed_cap_deg_s)]
     a_sweep = 0.4 * span
     f_sweep = min(0.2, v / (2 * math.pi * a_sweep))
     blocks.append(T.Sinusoid(c, a_sweep, f_sweep, cycles=1, speed_limit_deg_s=speed_cap_deg_s))
     for f_hz, cycles in ((0.8, 3), (1.6, 5), (2.6, 8)):
         a = min(0.25 * span, v / (2 * math.pi * f_hz), 8.0)
         blocks.append(T.Sinusoid(c, a, f_hz, cycles=cycles, speed_limit_deg_s=speed_cap_deg_s))
-    blocks.append(T.Hold(c, 1.0))
+    blocks.append(T.Hold(c, 1.0, speed_limit_deg_s=speed_cap_deg_s))
     seq = T.Sequence(tuple(blocks), start_deg=start_deg)
     if seq.duration_s > MAX_MOTION_S + 10.0:
         raise ValueError(f"calibration motion would last {seq.duration_s:.0f} s")
@@ -144,10 +145,22 @@ class Calibration:
         return 0.5 * (self.valve_tau_s[0] + self.valve_tau_s[1])
 
     @property
+    def switching_valves(self) -> bool:
+        """The pressures follow no first-order lag (R² of the valve fit below 0.995): switching valves,
+        whose rate is bounded rather than their time constant."""
+        return min(self.valve_fit_r2) < 0.995
+
+    @property
     def loop_lag_s(self) -> float:
-        """The loop's lag the controller is scheduled on: valve time constant + dead time + sensing."""
+        """The loop's lag the controller is scheduled on: valve time constant + dead time + sensing
+        (switching valves count as at least :data:`SWITCHING_VALVE_LAG_S`: their PWM period and rate limit)."""
         dead = 0.5 * (self.valve_dead_s[0] + self.valve_dead_s[1])
-        return self.valve_tau_mean_s + dead + self.sensor_latency_s + 0.001
+        tau = (
+            max(self.valve_tau_mean_s, SWITCHING_VALVE_LAG_S)
+            if self.switching_valves
+            else self.valve_tau_mean_s
+        )
+        return tau + dead + self.sensor_latency_s + 0.001
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}

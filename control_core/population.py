@@ -39,7 +39,7 @@ class LinkPart:
 # a slender rod about its end: m L²/12 about its centre), a 230 mm forearm trough cuff with its straps
 # centred 210 mm from the joint (0.296 kg; its own radius of gyration L/√12 = 66 mm), and the hub, the
 # triceps pulley (r = 22 mm) and the bearing housing at the joint (0.234 kg). Together: 0.800 kg with
-# its centre at 0.120 m and 0.0200 kg·m² about the joint — the defaults of ``ElbowParams``.
+# its centre at 0.120 m and 0.0201 kg·m² about the joint — the defaults of ``ElbowParams`` (0.0200).
 DEVICE_LINK_BUILD: tuple[LinkPart, ...] = (
     LinkPart("aluminium flat bar 250x40x10 mm", 0.270, 0.125, 0.270 * 0.25**2 / 12.0),
     LinkPart("forearm trough cuff 230 mm", 0.2964, 0.210, 0.2964 * 0.23**2 / 12.0),

@@ -178,8 +178,14 @@ def _pct(vals: Seq[float], q: float) -> float:
 def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """The population table: p50 / p95 / worst of each figure, counts, and the bench's JSON keys."""
     s: dict[str, Any] = {"plants": len(rows)}
-    for key in ("sse_deg", "rmse_0.5hz_deg", "rmse_1hz_deg", "rmse_2hz_deg", "disturbance_peak_deg",
-                "disturbance_recovery_s"):
+    for key in (
+        "sse_deg",
+        "rmse_0.5hz_deg",
+        "rmse_1hz_deg",
+        "rmse_2hz_deg",
+        "disturbance_peak_deg",
+        "disturbance_recovery_s",
+    ):
         v = [r[key] for r in rows if key in r]
         s[f"{key}_p50"] = _pct(v, 50)
         s[f"{key}_p95"] = _pct(v, 95)

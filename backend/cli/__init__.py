@@ -12,7 +12,18 @@ import sys
 from collections.abc import Sequence
 
 # Order is the order shown in --help.
-SUBCOMMANDS = ("study", "simulate", "identify", "tune", "bench", "serve", "demo", "device_emulator")
+SUBCOMMANDS = (
+    "study",
+    "simulate",
+    "calibrate",
+    "plants",
+    "identify",
+    "tune",
+    "bench",
+    "serve",
+    "demo",
+    "device_emulator",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -8,11 +8,11 @@ import argparse
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     p = sub.add_parser(
         "bench",
-        help="speed benchmarks: core (control_core), loop (live engine), api (REST)",
+        help="benchmarks: core (control_core), loop (live engine), api (REST), robust (plant population)",
         description="Print benchmark figures; --json writes them to a file.",
     )
     p.add_argument(
-        "which", nargs="?", default="core", choices=["core", "loop", "api"], help="what to measure"
+        "which", nargs="?", default="core", choices=["core", "loop", "api", "robust"], help="what to measure"
     )
     p.add_argument("--json", dest="json_path", default=None, help="write the figures to this JSON file")
     p.add_argument("--seconds", type=float, default=10.0, help="duration for 'loop' (default 10 s)")
@@ -33,6 +33,16 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
         help="loop: stop figures per stop path; a trial that gives none is tried again, up to 2 attempts "
         "per figure (default 1000 for >= 600 s, else 100)",
     )
+    p.add_argument("--plants", type=int, default=200, help="robust: how many plants (default 200)")
+    p.add_argument("--seed", type=int, default=0, help="robust: the population's seed (default 0)")
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="robust: an existing dask scheduler (default: a local cluster)",
+    )
+    p.add_argument("--workers", type=int, default=2, help="robust: local cluster processes (default 2)")
+    p.add_argument("--short", action="store_true", help="robust: leave out the 1,000-cycle run")
     p.set_defaults(handler=run)
 
 
@@ -49,6 +59,12 @@ def run(args: argparse.Namespace) -> int:
         from backend import bench_loop
 
         bench_loop.run(args.seconds, args.json_path, trials=args.trials, rps=args.rps or 600.0)
+    elif args.which == "robust":
+        from backend import bench_robust
+
+        bench_robust.run(
+            args.plants, args.seed, args.json_path, args.scheduler, args.workers, long_run=not args.short
+        )
     else:
         from backend import bench_api
 

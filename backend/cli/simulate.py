@@ -62,6 +62,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     arm.add_argument("--measured", action="store_true", help="write the simulated sensor readings instead")
     arm.set_defaults(handler=run_arm)
+    from backend.cli import simulate_session
+
+    simulate_session.register(modes)
 
 
 def run_pam(args: argparse.Namespace) -> int:

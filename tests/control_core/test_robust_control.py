@@ -1,0 +1,185 @@
+"""The plant population, the calibration on the arm, the scheduled controller and the instability guard
+(CTL-1, CTL-2) on plants other than the nominal one."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from control_core import trajectories as T
+from control_core.calibration import (
+    Calibration,
+    calibration_sequence,
+    calibration_truth,
+    run_calibration,
+)
+from control_core.controllers import ControllerParams
+from control_core.controllers.guard import GuardParams, guard_levels
+from control_core.plant import PlantParams
+from control_core.population import (
+    RANGES,
+    link_properties,
+    limb_from_anthropometrics,
+    plant_from_json,
+    plant_to_json,
+    sample_plants,
+)
+from control_core.robustness import sustained_oscillation_s
+from control_core.simulate import simulate_session
+
+
+def _sine(f_hz: float, cycles: int) -> np.ndarray:
+    s = T.Sequence((T.Sinusoid(25.0, 10.0, f_hz, cycles=cycles, speed_limit_deg_s=600.0),), start_deg=2.5)
+    smp = s.sample(1e-3)
+    return np.stack([smp.theta_deg, smp.dtheta_deg_s, smp.ddtheta_deg_s2], axis=1)
+
+
+def _with(p: PlantParams, inertia: float | None = None, valve_tau: float | None = None) -> PlantParams:
+    e = p.elbow if inertia is None else replace(p.elbow, inertia_kgm2=inertia)
+    v = p.valves if valve_tau is None else replace(p.valves, tau_s=valve_tau)
+    return replace(p, elbow=e, valves=v)
+
+
+def test_the_device_link_build_gives_the_elbow_defaults() -> None:
+    m, com, j = link_properties()
+    e = PlantParams().elbow
+    assert m == pytest.approx(e.forearm_mass_kg, rel=1e-3)
+    assert com == pytest.approx(e.com_distance_m, rel=2e-3)
+    assert j == pytest.approx(e.inertia_kgm2, rel=5e-3)
+
+
+def test_anthropometric_limb_scales_with_body_and_forearm() -> None:
+    m, com, j = limb_from_anthropometrics(70.0, 0.26)  # Winter: 2.2 % of body mass, COM 0.682 L
+    assert m == pytest.approx(1.54)
+    assert com == pytest.approx(0.177, abs=1e-3)
+    child = limb_from_anthropometrics(20.0, 0.17)
+    heavy = limb_from_anthropometrics(130.0, 0.28)
+    assert child[2] < j < heavy[2]
+    with pytest.raises(ValueError, match="body_mass_kg"):
+        limb_from_anthropometrics(5.0, 0.26)
+
+
+def test_sampler_is_seeded_covers_its_ranges_and_round_trips_through_json() -> None:
+    a, b = sample_plants(60, seed=3), sample_plants(60, seed=3)
+    assert [p.to_dict() for p in a] == [p.to_dict() for p in b]
+    assert [p.to_dict() for p in sample_plants(5, seed=4)] != [p.to_dict() for p in a[:5]]
+    taus = [p.valves.tau_s for p in a if p.valves.mode == "proportional"]
+    lo, hi = RANGES["valve_tau_s"][:2]
+    assert lo <= min(taus) and max(taus) <= hi and max(taus) / min(taus) > 2.5
+    assert any(p.valves.mode == "onoff_pwm" for p in a)
+    assert max(p.link_delay_s for p in a) > 0.007
+    masses = [p.patient.limb_mass_kg for p in a]
+    assert min(masses) < 1.0 < 2.0 < max(masses)
+    for p in a[:5]:
+        assert plant_from_json(plant_to_json(p)).to_dict() == p.to_dict()
+
+
+def test_plant_file_errors_name_the_field() -> None:
+    d = plant_to_json(PlantParams())
+    d["plant"]["valves"]["tau_s"] = -1.0
+    with pytest.raises(ValueError, match="tau_s"):
+        plant_from_json(d, "x.json")
+    with pytest.raises(ValueError, match="JSON object"):
+        plant_from_json([1, 2], "x.json")
+
+
+def test_calibration_motion_stays_inside_the_range_and_the_speed_cap() -> None:
+    seq = calibration_sequence(10.0, 35.0, 40.0, start_deg=10.0)
+    s = seq.sample(1e-3)
+    assert seq.duration_s <= 40.0
+    assert s.theta_deg.min() >= 10.0 - 1e-9 and s.theta_deg.max() <= 35.0 + 1e-9
+    assert np.abs(s.dtheta_deg_s).max() <= 40.0 + 1e-9
+    with pytest.raises(ValueError, match="too narrow"):
+        calibration_sequence(10.0, 12.0, 40.0)
+
+
+@pytest.mark.parametrize("k", [0, 5, 9])
+def test_CTL_2_calibration_estimates_match_the_plant(k: int) -> None:
+    plant = PlantParams() if k == 0 else sample_plants(k + 1, seed=11)[k]
+    run = run_calibration(plant, 0.0, 40.0, 60.0)
+    c, t = run.calibration, calibration_truth(plant, run.calibration.holding_angles_deg)
+    assert not run.guard_tripped
+    assert c.inertia_kgm2 == pytest.approx(t["inertia_model_frame_kgm2"], rel=0.15)
+    assert c.holding_torque_nm[1] == pytest.approx(t["holding_torque_model_frame_nm"][1], rel=0.10, abs=0.03)
+    if t["valve_tau_s"] is not None:
+        assert c.valve_tau_mean_s == pytest.approx(t["valve_tau_s"], rel=0.15)
+    assert Calibration.from_dict(c.to_dict()) == c
+
+
+def test_CTL_2_calibrated_controller_holds_where_the_shipped_one_oscillates() -> None:
+    """A light link (J × 0.3) puts the shipped gains into a limit cycle (7° RMSE, 0-6 bar swings); after
+    its own calibration the scheduled controller tracks 1 Hz without one (0.19°)."""
+    plant = _with(PlantParams(), inertia=0.006)
+    ref = _sine(1.0, 20)
+    shipped = simulate_session(ref, plant, ControllerParams(), guard=GuardParams(enabled=False))
+    ctrl = run_calibration(plant).calibration.controller()
+    tuned = simulate_session(ref, plant, ctrl)
+    rmse = lambda r: float(np.sqrt(np.mean(r.error_deg[-5000:] ** 2)))  # noqa: E731
+    assert sustained_oscillation_s(shipped) > 0.5 and rmse(shipped) > 1.5
+    assert sustained_oscillation_s(tuned) == 0.0 and rmse(tuned) < 0.5
+    assert tuned.guard_softened_s is None
+
+
+@pytest.mark.parametrize(("inertia", "valve_tau", "trips"), [(0.006, None, True), (None, 0.048, False)])
+def test_CTL_1_guard_acts_on_a_limit_cycle_within_half_a_second(inertia, valve_tau, trips) -> None:
+    """With the shipped gains, J × 0.3 and valve × 4 go into limit cycles. Within 0.5 s of the onset the
+    guard freezes learning and lowers the gains; on valve × 4 that ends the oscillation (no trip), on
+    J × 0.3 it persists and the guard trips within 0.5 s more, venting the valves from then on."""
+    plant = _with(PlantParams(), inertia, valve_tau)
+    ref = _sine(1.0, 5)
+    free = simulate_session(ref, plant, ControllerParams(), guard=GuardParams(enabled=False))
+    onset = _onset_s(free)
+    assert onset < 2.0  # the plant does oscillate without the guard
+    r = simulate_session(ref, plant, ControllerParams())
+    assert r.guard_softened_s is not None and r.guard_softened_s <= onset + 0.5
+    if trips:
+        assert r.guard_trip_s is not None
+        assert r.guard_softened_s < r.guard_trip_s <= r.guard_softened_s + 0.5
+        after = r["t_s"] > r.guard_trip_s
+        assert np.all(r["p1_cmd_bar"][after] == 0.0) and np.all(r["p2_cmd_bar"][after] == 0.0)
+    else:
+        assert r.guard_trip_s is None
+        assert _onset_s(r, after_s=r.guard_softened_s + 0.5) == float("inf")
+
+
+def _onset_s(r, after_s: float = 0.0) -> float:
+    """When the commands start to swing more than 2 bar peak-to-peak above 5 Hz for three 0.1 s windows
+    in a row (a sustained oscillation, not the start's transient)."""
+    from scipy import signal
+
+    sos = signal.butter(2, 5.0, btype="highpass", fs=1000.0, output="sos")
+    h = signal.sosfilt(sos, r["p1_cmd_bar"] - r["p2_cmd_bar"])
+    blocks = h[: h.size // 100 * 100].reshape(-1, 100)
+    over = blocks.max(axis=1) - blocks.min(axis=1) > 2.0
+    for i in range(int(after_s / 0.1), over.size - 2):
+        if over[i] and over[i + 1] and over[i + 2]:
+            return i * 0.1
+    return float("inf")
+
+
+def test_CTL_1_guard_stays_quiet_on_fast_plans_and_the_nominal_arm() -> None:
+    trap = T.paper_trajectories()["fig17a_trapezoid"].sample(1e-3)
+    for ref in (_sine(2.0, 20), np.stack([trap.theta_deg, trap.dtheta_deg_s, trap.ddtheta_deg_s2], axis=1)):
+        r = simulate_session(ref, PlantParams(), ControllerParams())
+        assert r.guard_softened_s is None and r.guard_trip_s is None
+        assert r.guard_peak_bar < 0.8 * GuardParams().on_bar
+
+
+def test_guard_levels_offline_matches_the_loop_and_refuses_mismatched_input() -> None:
+    plant = _with(PlantParams(), 0.006)
+    r = simulate_session(_sine(1.0, 3), plant, ControllerParams(), guard=GuardParams(enabled=False))
+    levels = guard_levels(r["p1_cmd_bar"] - r["p2_cmd_bar"], r["theta_d_deg"], 1e-3)
+    assert levels.max() == 2
+    with pytest.raises(ValueError, match="one value each"):
+        guard_levels(np.zeros(5), np.zeros(4), 1e-3)
+    with pytest.raises(ValueError, match="trip_s"):
+        GuardParams(soften_s=0.5, trip_s=0.4)
+
+
+def test_link_delay_delays_the_commands_by_whole_periods() -> None:
+    ref = _sine(1.0, 2)
+    a = simulate_session(ref, PlantParams(), ControllerParams())
+    b = simulate_session(ref, replace(PlantParams(), link_delay_s=0.005), ControllerParams())
+    # the valves see nothing for the first 5 periods, then the same arm responds later
+    assert b["p1_bar"][4] == 0.0 and a["p1_bar"][4] > 0.0
+    assert not np.allclose(a["theta_deg"], b["theta_deg"])
