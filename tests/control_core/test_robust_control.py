@@ -18,8 +18,8 @@ from control_core.controllers.guard import GuardParams, guard_levels
 from control_core.plant import PlantParams
 from control_core.population import (
     RANGES,
-    link_properties,
     limb_from_anthropometrics,
+    link_properties,
     plant_from_json,
     plant_to_json,
     sample_plants,
