@@ -210,3 +210,16 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     s["calib_valve_err_p95_pct"] = s["calib_valve_err_pct_p95"]
     s["calib_holding_err_p95_pct"] = s["calib_holding_err_pct_p95"]
     return s
+
+
+def population_violation(s: dict[str, Any]) -> float:
+    """How far a population's table misses its targets: Σ of the relative misses of every p95 and worst
+    figure, plus one for each oscillating or diverging plant and each guard trip (0: every target met).
+    What ``rehab tune`` minimises."""
+    total = 0.0
+    for key, (p95, worst) in TARGETS.items():
+        for target, value in ((p95, s.get(f"{key}_p95")), (worst, s.get(f"{key}_worst"))):
+            if target is None or value is None:
+                continue
+            total += max(0.0, value - target) / target if math.isfinite(value) else 10.0
+    return total + s["oscillating_plants"] + s["diverging_plants"] + s["guard_trips"]

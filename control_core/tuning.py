@@ -3,18 +3,16 @@
 :func:`evaluate` runs the target studies for one setting (≈ 2 s of compute: fig. 15 on six noise seeds, 1,000
 cycles at 2 Hz) and returns their figures;
 :func:`violation` sums how far each figure misses its target, relative to the target (0: all met);
-:func:`search` samples settings log-uniformly over :data:`SPACE`, or around a start setting, on several
-processes. ``rehab tune`` is the command line. docs/results.md ("Tuning") has the run that chose the
-defaults and the sensitivity of the chosen point.
+:func:`sensitivity` scales each setting by ±15 % alone. ``rehab tune --check`` is the command line;
+the search over the population (``rehab tune``) tunes the calibrated controller's scheduling law instead
+(``backend.tune_population``). docs/results.md ("Tuning") has the figures of the chosen point.
 """
 
 from __future__ import annotations
 
 import math
-import random
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
-from typing import Any
+from dataclasses import replace
 
 import numpy as np
 
@@ -23,7 +21,7 @@ from control_core import studies as S
 from control_core import trajectories as T
 from control_core.controllers import ControllerParams
 from control_core.controllers.joint import ARM_CMAC, ARM_CMAC_R, ARM_PID, default_cmac
-from control_core.errors import check_int, check_range
+from control_core.errors import check_range
 from control_core.plant import PlantParams, rest_angle_deg
 from control_core.simulate import simulate_session
 
@@ -137,62 +135,6 @@ def violation(fig: Mapping[str, float]) -> float:
     return total
 
 
-@dataclass(frozen=True)
-class Trial:
-    setting: dict[str, float]
-    figures: dict[str, float] | None  # None: the setting was refused (``error``)
-    violation: float
-    error: str = ""
-
-
-def _trial(setting: dict[str, float]) -> Trial:
-    try:
-        fig = evaluate(setting)
-    except ValueError as exc:  # a sampled setting outside a parameter's allowed range
-        return Trial(setting, None, math.inf, str(exc))
-    return Trial(setting, fig, violation(fig))
-
-
-def sample(
-    rng: random.Random, around: Mapping[str, float] | None = None, spread: float = 0.2
-) -> dict[str, float]:
-    """A setting: uniform (log-uniform where marked) over SPACE, or ``around`` times exp(N(0, spread))."""
-    out: dict[str, float] = {}
-    for k, (lo, hi, log) in SPACE.items():
-        if around is not None:
-            v = float(around.get(k, DEFAULTS[k])) * math.exp(rng.gauss(0.0, spread))
-        elif log:
-            v = math.exp(rng.uniform(math.log(lo), math.log(hi)))
-        else:
-            v = rng.uniform(lo, hi)
-        v = min(max(v, lo), hi)
-        out[k] = float(round(v)) if k == "cmac_r" else v
-    return out
-
-
-def search(
-    samples: int,
-    seed: int = 0,
-    around: Mapping[str, float] | None = None,
-    spread: float = 0.2,
-    workers: int = 2,
-) -> list[Trial]:
-    """Evaluate ``samples`` sampled settings on ``workers`` processes; trials sorted best first."""
-    check_int("samples", samples, 1, 100_000)
-    check_int("workers", workers, 1, 64)
-    check_range("spread", spread, 0.0, 2.0, "")
-    rng = random.Random(seed)
-    settings = [sample(rng, around, spread) for _ in range(samples)]
-    if workers == 1:
-        trials = [_trial(s) for s in settings]
-    else:
-        from multiprocessing import get_context
-
-        with get_context("spawn").Pool(workers) as pool:
-            trials = pool.map(_trial, settings)
-    return sorted(trials, key=lambda tr: tr.violation)
-
-
 def sensitivity(setting: Mapping[str, float], factor: float = 0.15) -> dict[str, float]:
     """Violation when each setting is scaled by (1 ± factor) alone: how robust the chosen point is."""
     check_range("factor", factor, 0.0, 0.9, "")
@@ -203,12 +145,3 @@ def sensitivity(setting: Mapping[str, float], factor: float = 0.15) -> dict[str,
             v = min(max(float(setting.get(k, DEFAULTS[k])) * f, lo), hi)
             out[f"{k}x{f:g}"] = violation(evaluate({**setting, k: round(v) if k == "cmac_r" else v}))
     return out
-
-
-def as_dict(trial: Trial) -> dict[str, Any]:
-    return {
-        "setting": trial.setting,
-        "figures": trial.figures,
-        "violation": trial.violation,
-        "error": trial.error,
-    }

@@ -1,11 +1,15 @@
-"""``rehab tune``: search CMAC + PID settings of the simulated arm against issue 2's accuracy targets.
+"""``rehab tune``: search the calibrated controller's scheduling law over a plant population.
 
-    rehab tune [--samples N] [--seed S] [--around FILE|default] [--spread F] [--workers W] [--out FILE]
+    rehab tune [--trials T] [--plants N] [--seed S] [--storage URL] [--study NAME]
+               [--scheduler ADDRESS] [--workers W]
     rehab tune --check [--around FILE|default]
 
-Each trial runs the target studies (≈ 2 s); the best settings are printed with their figures and all
-trials are written to ``--out`` (JSON). ``--check`` evaluates one setting and the sensitivity of each of
-its values to ±15 %. See control_core/tuning.py and docs/results.md ("Tuning").
+A search is an Optuna study (TPE) kept in ``--storage`` (default ``sqlite:///rehab-tune.db``; a PostgreSQL
+URL shares it between machines): running the command again resumes it. Each trial scores a setting of
+``ScheduleLaw`` on N plants, each after its own calibration, on a dask cluster (local by default), by
+how far the population's table misses its targets (docs/results.md, "Robustness"). ``--check`` evaluates
+one setting of the nominal arm's CMAC + PID against the nominal accuracy targets and the sensitivity of
+each of its values to ±15 % (control_core/tuning.py).
 """
 
 from __future__ import annotations
@@ -19,37 +23,39 @@ from typing import Any
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     p = sub.add_parser(
         "tune",
-        help="search CMAC + PID settings of the simulated arm against the accuracy targets",
-        description="Random search (log-uniform over the tuning space, or around --around) of the arm "
-        "controller's CMAC and PID settings, scored by how far the accuracy targets are missed.",
+        help="search the controller's scheduling law over a plant population (Optuna on dask)",
+        description="Optuna search of the scheduling law that turns a calibration into the session "
+        "controller, scored on a plant population; resumable from its storage.",
     )
-    p.add_argument("--samples", type=int, default=200, help="settings to try (default 200)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--trials", type=int, default=20, help="trials to add to the study (default 20)")
+    p.add_argument("--plants", type=int, default=40, help="plants each trial is scored on (default 40)")
+    p.add_argument("--seed", type=int, default=0, help="population and sampler seed (default 0)")
+    p.add_argument(
+        "--storage", default="sqlite:///rehab-tune.db", help="Optuna storage URL (default sqlite:///rehab-tune.db)"
+    )
+    p.add_argument("--study", default="rehab-schedule", help="study name (default rehab-schedule)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="an existing dask scheduler")
+    p.add_argument("--workers", type=int, default=2, help="local cluster processes (default 2)")
     p.add_argument(
         "--around",
         default=None,
         metavar="FILE|default",
-        help="sample around a setting instead of the whole space: a JSON object of tuning keys, or "
-        "'default' for the shipped defaults",
+        help="--check: the nominal CMAC + PID setting to check, a JSON object of tuning keys or 'default'",
     )
-    p.add_argument("--spread", type=float, default=0.2, help="log-normal spread around --around (0.2)")
-    p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
-    p.add_argument("--top", type=int, default=5, help="best trials to print (default 5)")
-    p.add_argument("--out", type=Path, default=None, help="write every trial here (JSON)")
-    p.add_argument("--check", action="store_true", help="evaluate --around and its ±15 %% sensitivity")
+    p.add_argument("--check", action="store_true", help="check a nominal setting and its ±15 %% sensitivity")
     p.set_defaults(handler=run)
 
 
-def _setting(arg: str | None) -> dict[str, float] | None:
-    if arg is None:
-        return None
-    if arg == "default":
+def _setting(arg: str | None) -> dict[str, float]:
+    if arg is None or arg == "default":
         return {}
     try:
         data = json.loads(Path(arg).read_text())
     except json.JSONDecodeError as exc:
         raise ValueError(f"--around {arg}: not JSON ({exc.msg} at line {exc.lineno})") from None
-    if not isinstance(data, dict) or not all(isinstance(v, int | float) for v in data.values()):
+    if not isinstance(data, dict) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in data.values()
+    ):
         raise ValueError(f'--around {arg}: expected a JSON object of numbers, e.g. {{"pid_kp": 200}}')
     return {str(k): float(v) for k, v in data.items()}
 
@@ -59,30 +65,22 @@ def _line(fig: dict[str, float]) -> str:
 
 
 def run(args: Any) -> int:
-    from control_core import tuning
-
-    around = _setting(args.around)
-    if around is not None:
-        tuning.controller(around)  # unknown keys and out-of-range values fail here, before any work
     if args.check:
-        setting = around or {}
+        from control_core import tuning
+
+        setting = _setting(args.around)
+        tuning.controller(setting)  # unknown keys and out-of-range values fail here, before any work
         fig = tuning.evaluate(setting)
-        print(_line(fig))
-        print(f"violation {tuning.violation(fig):.3f}")
+        print(_line(fig), flush=True)
+        print(f"violation {tuning.violation(fig):.3f}", flush=True)
         for name, v in tuning.sensitivity(setting).items():
-            print(f"  {name:28s} violation {v:.3f}")
+            print(f"  {name:28s} violation {v:.3f}", flush=True)
         return 0
-    trials = tuning.search(args.samples, args.seed, around, args.spread, args.workers)
-    for tr in trials[: max(1, args.top)]:
-        if tr.figures is None:
-            continue
-        print(
-            f"violation {tr.violation:.3f}  "
-            + json.dumps({k: float(f"{v:.4g}") for k, v in tr.setting.items()})
-        )
-        print("    " + _line(tr.figures))
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps([tuning.as_dict(t) for t in trials], indent=1) + "\n")
-        print(f"wrote {len(trials)} trials to {args.out}")
+    from backend.tune_population import tune
+
+    study = tune(args.trials, args.plants, args.seed, args.storage, args.study, args.scheduler, args.workers)
+    best = study.best_trial
+    print(f"{len(study.trials)} trials in study {args.study!r} ({args.storage})")
+    print(f"best: violation {best.value:.3f}  " + json.dumps({k: round(v, 4) for k, v in best.params.items()}))
+    print("    " + _line(best.user_attrs))
     return 0

@@ -24,13 +24,17 @@ def test_violation_is_relative_miss_per_target() -> None:
     assert tuning.violation(worse) == pytest.approx(0.5 + 0.5)
 
 
-def test_search_samples_within_the_space_and_sorts_best_first() -> None:
-    trials = tuning.search(2, seed=3, around={}, spread=0.05, workers=1)
-    assert [t.violation for t in trials] == sorted(t.violation for t in trials)
-    for t in trials:
-        for k, v in t.setting.items():
-            lo, hi, _ = tuning.SPACE[k]
-            assert lo <= v <= hi, k
+def test_population_tune_resumes_its_optuna_study(tmp_path: Path) -> None:
+    """Two trials on two plants, then one more: the study kept in its SQLite storage grows to three."""
+    from backend.tune_population import SPACE, tune
+
+    url = f"sqlite:///{tmp_path / 'tune.db'}"
+    study = tune(2, 2, seed=5, storage=url, workers=1)
+    assert len(study.trials) == 2 and study.best_value >= 0.0
+    for k, v in study.best_params.items():
+        lo, hi, _ = SPACE[k]
+        assert lo <= v <= hi, k
+    assert len(tune(1, 2, seed=5, storage=url, workers=1).trials) == 3
 
 
 def test_unknown_or_out_of_range_setting_names_the_field() -> None:
@@ -44,9 +48,10 @@ def test_cli_bad_input_exits_2_with_one_line(tmp_path: Path, capsys: pytest.Capt
     bad = tmp_path / "bad.json"
     bad.write_text("[1, 2]")
     for argv in (
-        ["tune", "--samples", "0"],
-        ["tune", "--around", str(bad)],
-        ["tune", "--around", str(tmp_path / "no.json")],
+        ["tune", "--trials", "0"],
+        ["tune", "--check", "--around", str(bad)],
+        ["tune", "--check", "--around", str(tmp_path / "no.json")],
+        ["tune", "--trials", "1", "--storage", "mysql://nobody@127.0.0.1:1/x"],
     ):
         with pytest.raises(SystemExit) as exc:
             main(argv)
