@@ -109,3 +109,29 @@ def run(
         except OSError as exc:
             raise ValueError(f"cannot write {json_path}: {exc.strerror}") from None
     return s
+
+
+def run_named(json_path: str | None, scheduler: str | None = None, workers: int = 2) -> list[dict[str, Any]]:
+    """The named plants (``control_core.robustness.named_plants``), shipped controller against calibrated."""
+    from control_core.robustness import compare_named, named_plants
+
+    client, cluster = _client(scheduler, workers)
+    try:
+        rows = client.gather(client.map(compare_named, list(named_plants()), pure=False))
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    keys = ("sse_deg", "rmse_1hz_deg", "rmse_2hz_deg", "disturbance_peak_deg", "oscillation_s")
+    print(f"{'plant':32s} {'controller':11s} " + " ".join(f"{k:>20s}" for k in keys) + "  guard")
+    for r in rows:
+        for which in ("shipped", "calibrated"):
+            f = r[which]
+            guard = "trip" if f["guard_tripped"] else ("softened" if f["guard_softened"] else "-")
+            print(f"{r['plant']:32s} {which:11s} " + " ".join(f"{f[k]:20.3f}" for k in keys) + f"  {guard}")
+    if json_path:
+        try:
+            Path(json_path).write_text(json.dumps(rows, indent=1, default=str) + "\n")
+        except OSError as exc:
+            raise ValueError(f"cannot write {json_path}: {exc.strerror}") from None
+    return rows

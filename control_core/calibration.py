@@ -38,8 +38,9 @@ from control_core.pam import active_force
 CALIBRATION_GAIN = 0.35  # share of the shipped feedback gains while calibrating (stable on every plant)
 DITHER_BAR = 0.25
 MAX_MOTION_S = 30.0
-# the nominal arm's loop, against which gains are scheduled: valve lag + sensing dead time [s]
-NOMINAL_LAG_S = 0.012 + 0.002 + 0.001
+# the nominal arm's loop lag as its calibration measures it (12 ms valve, 1 ms hold, 4 ms sensing with the
+# 500 Hz camera's sample-and-hold, 1 ms period), against which gains are scheduled [s]
+NOMINAL_LAG_S = 0.018
 SWITCHING_VALVE_LAG_S = 0.04
 NOMINAL_INERTIA_KGM2 = 0.0201  # ElbowParams' link plus the muscles' reflected masses at mid-range
 
@@ -355,7 +356,7 @@ class ScheduleLaw:
     λ times slower); ``margin`` scales the nominal design's gains. The CMAC's ε gains scale as the loop
     (k_p ∝ λ², k_d ∝ λ), its learning rate as ρλ·``eta_scale``, its preview is the loop's lag."""
 
-    margin: float = 0.75
+    margin: float = 0.8
     eta_scale: float = 1.0
     preview_scale: float = 1.0
     feedforward: bool = True

@@ -223,3 +223,41 @@ def population_violation(s: dict[str, Any]) -> float:
                 continue
             total += max(0.0, value - target) / target if math.isfinite(value) else 10.0
     return total + s["oscillating_plants"] + s["diverging_plants"] + s["guard_trips"]
+
+
+def named_plants() -> dict[str, PlantParams]:
+    """The plants a control engineer tries first: the nominal arm with one thing changed at a time."""
+    p = PlantParams()
+    e, v, s = p.elbow, p.valves, p.sensors
+    noisy = replace(
+        s,
+        angle_noise_deg=3 * s.angle_noise_deg,
+        length_noise_m=3 * s.length_noise_m,
+        pressure_noise_bar=3 * s.pressure_noise_bar,
+    )
+    return {
+        "nominal": p,
+        "link J x 0.7": replace(p, elbow=replace(e, inertia_kgm2=0.7 * e.inertia_kgm2)),
+        "link J x 0.6": replace(p, elbow=replace(e, inertia_kgm2=0.6 * e.inertia_kgm2)),
+        "valve lag x 2 (24 ms)": replace(p, valves=replace(v, tau_s=2 * v.tau_s)),
+        "valve lag x 3 (36 ms)": replace(p, valves=replace(v, tau_s=3 * v.tau_s)),
+        "J x 0.8, valve x 2, noise x 3": replace(
+            p,
+            elbow=replace(e, inertia_kgm2=0.8 * e.inertia_kgm2),
+            valves=replace(v, tau_s=2 * v.tau_s),
+            sensors=noisy,
+        ),
+        "10 ms link delay": replace(p, link_delay_s=0.010),
+        "link J x 0.3 (outside)": replace(p, elbow=replace(e, inertia_kgm2=0.3 * e.inertia_kgm2)),
+        "valve lag x 4 (outside)": replace(p, valves=replace(v, tau_s=4 * v.tau_s)),
+    }
+
+
+def compare_named(name: str, long_run: bool = False) -> dict[str, Any]:
+    """One named plant with the shipped controller and after its own calibration."""
+    plant = named_plants()[name]
+    return {
+        "plant": name,
+        "shipped": evaluate_plant(plant, long_run=long_run, calibrate=False),
+        "calibrated": evaluate_plant(plant, long_run=long_run, calibrate=True),
+    }

@@ -7,28 +7,19 @@ hand (tested), only ~100× faster.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from control_core._jit import borrow, kernel
 from control_core.controllers.cmac import COLS_MAX
-from control_core.controllers.guard import (
-    GP_GAIN,
-    GP_RAMP,
-    GS_PEAK,
-    GUARD_STATE_LEN,
-    LEVEL_SOFTENED,
-    LEVEL_TRIP,
-    GuardParams,
-    guard_step_o,
-)
+from control_core.controllers.guard import GS_PEAK, LEVEL_SOFTENED, LEVEL_TRIP, GuardParams
 from control_core.controllers.joint import (
-    CS_FREEZE,
-    CS_GRED,
+    CS_GUARD,
     CS_LEN,
     O_FF1,
     O_FF2,
+    O_GUARD,
     O_P1,
     O_P2,
     O_THR,
@@ -136,8 +127,6 @@ def closed_loop_k(
     ref_i: np.ndarray,
     n_delay: int,
     ring: np.ndarray,
-    gst: np.ndarray,
-    gpk: np.ndarray,
     stats: np.ndarray,
 ) -> None:
     """Run len(ref) control periods. ref: (n, 3) [rad, rad/s, rad/s²]; tau_ext: (n,) [N·m];
@@ -145,21 +134,19 @@ def closed_loop_k(
     in degrees (converted here: a pass over the columns afterwards cost ~5 % of a run). hist … ref_i: the
     periods' scratch, zeroed (:func:`closed_loop_scratch`), passed in so that the loop holds only its
     arguments, all borrowed (control_core._jit.borrow). n_delay, ring: the commands reach the valves
-    ``n_delay`` periods late (the device link), through ``ring`` (n_delay + 1, 2). gst, gpk: the instability
-    guard's state and settings (CTL-1): once it softens, learning is frozen and the feedback gains ramp
-    down; once it trips, the valves are vented for the rest of the run. stats (``ST_*``): its summary."""
+    ``n_delay`` periods late (the device link), through ``ring`` (n_delay + 1, 2). The controller's
+    instability guard (CTL-1) softens the controller itself; once it reports a trip, the valves are vented
+    for the rest of the run, as the engine's supervisor does. stats (``ST_*``): the guard's summary."""
     # fmt: off
     ref, tau_ext, pp, cp, w1, w2 = borrow(ref), borrow(tau_ext), borrow(pp), borrow(cp), borrow(w1), borrow(w2)
     s, out, hist, cs, co = borrow(s), borrow(out), borrow(hist), borrow(cs), borrow(co)
     meas6, meas, cols, ref_i = borrow(meas6), borrow(meas), borrow(cols), borrow(ref_i)
-    ring, gst, gpk, stats = borrow(ring), borrow(gst), borrow(gpk), borrow(stats)
+    ring, stats = borrow(ring), borrow(stats)
     # fmt: on
     n = ref.shape[0]
     head = record_history_k(s, hist, HIST_LEN - 1, pp)
     count = 1
     nr = n_delay + 1
-    gred_max = 1.0 - gpk[GP_GAIN]
-    gred_step = gred_max * dt / gpk[GP_RAMP] if gpk[GP_RAMP] > 0.0 else gred_max
     stats[ST_SOFTEN] = -1.0
     stats[ST_TRIP] = -1.0
     tripped = False
@@ -174,12 +161,9 @@ def closed_loop_k(
         ref_i[1] = ref[i, 1]
         ref_i[2] = ref[i, 2]
         controller_step_kernel(cs, w1, w2, cp, meas, ref_i, dt, cols, co)
-        level = guard_step_o(gst, 0, gpk, 0, co[O_P1] - co[O_P2], ref[i, 0] * R2D, dt)
-        if level >= LEVEL_SOFTENED:
-            if stats[ST_SOFTEN] < 0.0:
-                stats[ST_SOFTEN] = i
-            cs[CS_FREEZE] = 1.0
-            cs[CS_GRED] = min(gred_max, cs[CS_GRED] + gred_step)
+        level = co[O_GUARD]
+        if level >= LEVEL_SOFTENED and stats[ST_SOFTEN] < 0.0:
+            stats[ST_SOFTEN] = i
         if level >= LEVEL_TRIP and not tripped:
             tripped = True
             stats[ST_TRIP] = i
@@ -220,7 +204,7 @@ def closed_loop_k(
         head = record_history_k(s, hist, head, pp)
         if count < HIST_LEN:
             count += 1
-    stats[ST_PEAK] = gst[GS_PEAK]
+    stats[ST_PEAK] = cs[CS_GUARD + GS_PEAK]
 
 
 def closed_loop_scratch() -> tuple[np.ndarray, ...]:
@@ -275,7 +259,7 @@ def simulate_session(
     The arm starts vented at rest (or at ``theta0_deg``); ``weights`` seeds the CMAC (a previous
     session's); ``tau_ext_nm`` is an external torque per period (disturbances). The plant's
     ``link_delay_s`` delays the commands by whole periods. ``guard``: the instability guard's settings
-    (default :class:`GuardParams`; ``GuardParams(enabled=False)`` to watch a loop go unstable).
+    (default: the controller's; ``GuardParams(enabled=False)`` to watch a loop go unstable).
     """
     plant = plant or PlantParams()
     controller = controller or ControllerParams()
@@ -289,6 +273,8 @@ def simulate_session(
     tau = np.zeros(n) if tau_ext_nm is None else np.ascontiguousarray(tau_ext_nm, dtype=float)
     if tau.shape != (n,):
         raise ValueError(f"tau_ext_nm must have {n} samples, got {tau.shape}")
+    if guard is not None:
+        controller = replace(controller, guard=guard)
     jc = JointController(controller, weights)
     w1, w2 = jc.w1, jc.w2
     s = np.zeros(STATE_LEN)
@@ -310,8 +296,6 @@ def simulate_session(
         *closed_loop_scratch(),
         n_delay,
         np.zeros((n_delay + 1, 2)),
-        np.zeros(GUARD_STATE_LEN),
-        (guard or GuardParams()).packed(),
         stats,
     )
     soft, trip = stats[ST_SOFTEN], stats[ST_TRIP]

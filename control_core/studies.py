@@ -222,7 +222,9 @@ def fig15_sequence() -> T.Sequence:
     )
 
 
-DISTURBANCE_NM = 0.3
+# about the forearm link's own gravity torque (0.94 N·m at the horizontal): a push or a spasm that a
+# controller has to reject, where the paper's fig. 15 left the size open
+DISTURBANCE_NM = 1.0
 DISTURBANCE_AT_S = 5.0
 
 
@@ -326,7 +328,9 @@ STUDIES: dict[str, Callable[[], StudyResult]] = {
     "fig15": study_fig15,
     "fig17a": lambda: study_fig17("fig17a_trapezoid", "fig17a", min_plateau_s=0.05),
     "fig17b": lambda: study_fig17("fig17b_stepped_square", "fig17b"),
-    "fig17c": lambda: study_fig17("fig17c_convex_low", "fig17c", speed_limit_deg_s=30.0),
+    # the cascade's 10 °/s against the plan's 14.8 °/s rise: the arm rises gently behind the target and
+    # reaches the plateau after it, as in the paper's fig. 17c
+    "fig17c": lambda: study_fig17("fig17c_convex_low", "fig17c", speed_limit_deg_s=10.0),
     "fig17d": lambda: study_fig17("fig17d_convex_high", "fig17d", speed_limit_deg_s=30.0),
     "range_extension": lambda: study_fig17("range_extension", "range_extension", speed_limit_deg_s=30.0),
     "sine_0.5hz": lambda: sinusoid_study(0.5),

@@ -114,12 +114,19 @@ def evaluate(setting: Mapping[str, float]) -> dict[str, float]:
 FIG15_SEEDS = (0, 1, 2, 3, 4, 5)
 
 
-def fig15_disturbance(ctrl: ControllerParams, seed: int) -> dict[str, float]:
-    """Peak deviation and recovery of fig. 15's input disturbance with the sensor noise of ``seed``."""
+# the nominal targets' fig. 15 disturbance (the study itself uses studies.DISTURBANCE_NM, 1 N·m)
+FIG15_TARGET_NM = 0.3
+
+
+def fig15_disturbance(
+    ctrl: ControllerParams, seed: int, torque_nm: float = FIG15_TARGET_NM
+) -> dict[str, float]:
+    """Peak deviation and recovery of fig. 15's input disturbance (``torque_nm`` from 5 s on) with the sensor
+    noise of ``seed``."""
     plant = replace(PlantParams(), seed=seed)
     seq15 = T.Sequence(S.fig15_sequence().blocks, start_deg=rest_angle_deg(plant))
     n = S.sampled_ref(seq15).shape[0]
-    tau = np.where(np.arange(n) * S.DT >= S.DISTURBANCE_AT_S, S.DISTURBANCE_NM, 0.0)
+    tau = np.where(np.arange(n) * S.DT >= S.DISTURBANCE_AT_S, torque_nm, 0.0)
     return S.disturbance_recovery(
         S.run_arm(seq15, plant, ctrl, tau_ext=tau), S.run_arm(seq15, plant, ctrl), S.DISTURBANCE_AT_S
     )

@@ -41,6 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     )
     p.add_argument("--workers", type=int, default=2, help="robust: local cluster processes (default 2)")
     p.add_argument("--short", action="store_true", help="robust: leave out the 1,000-cycle run")
+    p.add_argument(
+        "--named", action="store_true", help="robust: the named plants, shipped controller against calibrated"
+    )
     p.set_defaults(handler=run)
 
 
@@ -60,9 +63,12 @@ def run(args: argparse.Namespace) -> int:
     elif args.which == "robust":
         from backend import bench_robust
 
-        bench_robust.run(
-            args.plants, args.seed, args.json_path, args.scheduler, args.workers, long_run=not args.short
-        )
+        if args.named:
+            bench_robust.run_named(args.json_path, args.scheduler, args.workers)
+        else:
+            bench_robust.run(
+                args.plants, args.seed, args.json_path, args.scheduler, args.workers, long_run=not args.short
+            )
     else:
         from backend import bench_api
 

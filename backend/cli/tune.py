@@ -31,7 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--plants", type=int, default=40, help="plants each trial is scored on (default 40)")
     p.add_argument("--seed", type=int, default=0, help="population and sampler seed (default 0)")
     p.add_argument(
-        "--storage", default="sqlite:///rehab-tune.db", help="Optuna storage URL (default sqlite:///rehab-tune.db)"
+        "--storage",
+        default="sqlite:///rehab-tune.db",
+        help="Optuna storage URL (default sqlite:///rehab-tune.db)",
     )
     p.add_argument("--study", default="rehab-schedule", help="study name (default rehab-schedule)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="an existing dask scheduler")
@@ -81,6 +83,8 @@ def run(args: Any) -> int:
     study = tune(args.trials, args.plants, args.seed, args.storage, args.study, args.scheduler, args.workers)
     best = study.best_trial
     print(f"{len(study.trials)} trials in study {args.study!r} ({args.storage})")
-    print(f"best: violation {best.value:.3f}  " + json.dumps({k: round(v, 4) for k, v in best.params.items()}))
+    print(
+        f"best: violation {best.value:.3f}  " + json.dumps({k: round(v, 4) for k, v in best.params.items()})
+    )
     print("    " + _line(best.user_attrs))
     return 0

@@ -6,7 +6,7 @@ from typing import Protocol
 
 import numpy as np
 
-from backend.engine.layout import U_CMAC1, U_CMAC2, U_P1, U_P2, U_PID1, U_PID2
+from backend.engine.layout import U_CMAC1, U_CMAC2, U_GUARD, U_P1, U_P2, U_PID1, U_PID2
 
 
 class LoopController(Protocol):
@@ -42,6 +42,7 @@ class HoldController:
         U[U_PID2] = -u
         U[U_CMAC1] = 0.0
         U[U_CMAC2] = 0.0
+        U[U_GUARD] = 0.0
         self.steps += 1
         self.weights[0] += 1.0
 
@@ -70,6 +71,7 @@ class JointLoopController:
 
     def step(self, M: np.ndarray, thd: float, dthd: float, ddthd: float, dt_s: float, U: np.ndarray) -> None:
         from control_core.controllers.joint import (
+            O_GUARD,
             O_P1,
             O_P2,
             O_UC1,
@@ -98,6 +100,7 @@ class JointLoopController:
             o[O_UP1],
             o[O_UP2],
         )
+        U[U_GUARD] = o[O_GUARD]
 
     def get_weights(self) -> np.ndarray | None:
         return self.jc.get_weights()

@@ -202,6 +202,7 @@ from backend.engine.layout import (
     TRIP_NONE,
     TRIP_NONFINITE_CMD,
     TRIP_NONFINITE_MEAS,
+    TRIP_OSCILLATION,
     TRIP_PRESSURE,
     TRIP_SENSOR_IMPLAUSIBLE,
     TRIP_SENSOR_STUCK,
@@ -210,6 +211,7 @@ from backend.engine.layout import (
     TRIP_TRACKING,
     U_CMAC1,
     U_CMAC2,
+    U_GUARD,
     U_P1,
     U_P2,
     U_PID1,
@@ -647,6 +649,8 @@ def end_period(
         b = U[U_P2]
         if not (math.isfinite(a) and math.isfinite(b)):
             act |= trip(S, K, TRIP_NONFINITE_CMD, 0.0)
+        elif U[U_GUARD] >= 2.0:  # CTL-1: the oscillation outlived the guard's softening
+            act |= trip(S, K, TRIP_OSCILLATION, U[U_GUARD])
         else:
             cap = min(L[L_PMAX], L[L_P_HW_CAP])
             # energise gently: the cap ramps from 0 over the first L_RAMP_S of a run (no kick from vented)

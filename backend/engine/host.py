@@ -146,6 +146,7 @@ from backend.engine.layout import (
     TRIP_EXCEPTION,
     TRIP_LINK,
     TRIP_NAMES,
+    TRIP_OSCILLATION,
     TRIP_SAFETY_IDS,
 )
 from backend.engine.outage import (
@@ -632,6 +633,12 @@ class LoopHost:
         msg = f"{name} (value {self.S[S_TRIP_VAL]:.4g})"
         if code == TRIP_DEADLINE:
             msg = plain_words(float(self.S[S_TRIP_VAL]), float(self.L[L_OUTAGE_NS]) * 1e-6)
+        if code == TRIP_OSCILLATION:
+            msg = (
+                "the arm started to shake (the controller was oscillating) and did not settle when its "
+                "gains were lowered; the arm was made safe. Check the patient and the cuff, run a new "
+                "calibration before the next session, and re-arm to continue"
+            )
         if code == TRIP_EXCEPTION and self.last_exception:
             msg += f": {self.last_exception}"
         return Alarm(

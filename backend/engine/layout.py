@@ -74,6 +74,7 @@ TRIP_SENSOR_STUCK = 13  # LIM-6 stuck while commanded to move
 TRIP_EXCEPTION = 14  # WDG-5 exception in a control step
 TRIP_LINK = 15  # FLT-2 device link error (bad frames)
 TRIP_DEVICE_VENTED = 16  # the device reports it vented by itself (watchdog / hardware e-stop)
+TRIP_OSCILLATION = 17  # CTL-1 the controller kept oscillating after the guard softened it
 TRIP_NAMES = {
     0: "none",
     1: "estop",
@@ -92,6 +93,7 @@ TRIP_NAMES = {
     14: "control_exception",
     15: "device_link_error",
     16: "device_vented",
+    17: "controller_oscillation",
 }
 TRIP_SAFETY_IDS = {
     1: "STOP-1",
@@ -110,6 +112,7 @@ TRIP_SAFETY_IDS = {
     14: "WDG-5",
     15: "FLT-2",
     16: "WDG-2",
+    17: "CTL-1",
 }
 
 # -- stop reasons / e-stop sources (mailbox argument) -----------------------------------------------
@@ -124,7 +127,8 @@ MFLAG_LINK_ERROR = 2  # the link reports a fault (too many bad frames)
 
 # -- controller output vector U -------------------------------------------------------------------
 U_P1, U_P2, U_CMAC1, U_CMAC2, U_PID1, U_PID2 = 0, 1, 2, 3, 4, 5
-NU = 6
+U_GUARD = 6  # the controller's instability guard: 0 quiet, 1 softened, 2 trip (CTL-1)
+NU = 7
 
 # -- limits vector L (per run, installed with the plan) ----------------------------------------------
 L_THETA_MIN, L_THETA_MAX, L_SPEED, L_PMAX, L_TRACK, L_DEV_MIN, L_DEV_MAX = 0, 1, 2, 3, 4, 5, 6

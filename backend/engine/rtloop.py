@@ -46,6 +46,7 @@ from backend.engine.layout import (
     S_VENT,
     U_CMAC1,
     U_CMAC2,
+    U_GUARD,
     U_P1,
     U_P2,
     U_PID1,
@@ -55,6 +56,7 @@ from control_core._jit import borrow
 from control_core.controllers.joint import (
     CP_PID1,
     CP_PID2,
+    O_GUARD,
     O_P1,
     O_P2,
     O_UC1,
@@ -187,6 +189,7 @@ def run_sim(
             U[U_CMAC2] = cout[O_UC2]
             U[U_PID1] = cout[O_UP1]
             U[U_PID2] = cout[O_UP2]
+            U[U_GUARD] = cout[O_GUARD]
             if IR[IR_VOLUNTARY] != 0:
                 target = cref[0]
         comp = 0 if virtual else clock_ns(ts) - now

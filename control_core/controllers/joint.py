@@ -38,6 +38,15 @@ from control_core.controllers.cmac import (
     cmac_learn_at_o,
     cmac_output_at_o,
 )
+from control_core.controllers.guard import (
+    GP_GAIN,
+    GP_RAMP,
+    GUARD_PACKED_LEN,
+    GUARD_STATE_LEN,
+    LEVEL_SOFTENED,
+    GuardParams,
+    guard_step_o,
+)
 from control_core.controllers.pid import G_HI, G_LO, Q_D, Q_I, Q_P, PIDGains, pid_step_o
 from control_core.elbow import ELBOW_PACKED_LEN, ElbowParams, contractions, moment_arm_biceps, pack_elbow
 from control_core.errors import check_range
@@ -172,7 +181,8 @@ class ControllerParams:
     soft_start_s: the co-contraction pressure ramps up over this time after a reset (no jolt) [s].
     feedforward: the arm's inverse model from a calibration (None: none; docs/model.md).
     dither_bar, dither_bit_s: a calibration run's pseudo-random pressure dither, common to both muscles
-    with half of it antagonistic, one bit every ``dither_bit_s`` (0 bar: none) [bar, s]."""
+    with half of it antagonistic, one bit every ``dither_bit_s`` (0 bar: none) [bar, s]. guard: the
+    instability guard's settings (control_core.controllers.guard; CTL-1)."""
 
     mode: str = "ff-fb"
     cmac_inputs: str = "reference"
@@ -192,6 +202,7 @@ class ControllerParams:
     feedforward: ModelFeedforward | None = None
     dither_bar: float = 0.0
     dither_bit_s: float = 0.04
+    guard: GuardParams = field(default_factory=GuardParams)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -248,21 +259,26 @@ FF_PACKED_LEN = 10
 # a calibration's pressure dither: amplitude [bar] and bit length [s]
 CP_DITHER = CP_FF + FF_PACKED_LEN
 CP_DITHER_BIT = CP_DITHER + 1
-CP_LEN = CP_DITHER_BIT + 1
+# the instability guard's settings (GuardParams.packed)
+CP_GUARD = CP_DITHER_BIT + 1
+CP_LEN = CP_GUARD + GUARD_PACKED_LEN
 
 # controller state: reference governor, then 12 per muscle (6 PID + 4 differentiator + filtered ε + spare),
-# then what the instability guard sets: the feedback gains' reduction (0: none) and learning frozen (1)
+# then what the instability guard sets: the feedback gains' reduction (0: none) and learning frozen (1),
+# then the guard's own state
 CS_THR, CS_OMR, CS_ALR, CS_INIT, CS_T = range(5)
 CS_M1 = 5
 CS_M2 = CS_M1 + 12
 CS_GRED = CS_M2 + 12
 CS_FREEZE = CS_GRED + 1
-CS_LEN = CS_FREEZE + 1
+CS_GUARD = CS_FREEZE + 1
+CS_LEN = CS_GUARD + GUARD_STATE_LEN
 M_XF, M_VF, M_AF, M_FINIT, M_EPS = 6, 7, 8, 9, 10
 
 # output
-(O_P1, O_P2, O_UC1, O_UC2, O_UP1, O_UP2, O_X1D, O_X2D, O_THR, O_E1, O_E2, O_FF1, O_FF2) = range(13)
-OUT_LEN = 13
+# O_GUARD: the instability guard's level (0 quiet, 1 softened, 2 trip: the supervisor's CTL-1 stop)
+(O_P1, O_P2, O_UC1, O_UC2, O_UP1, O_UP2, O_X1D, O_X2D, O_THR, O_E1, O_E2, O_FF1, O_FF2, O_GUARD) = range(14)
+OUT_LEN = 14
 
 
 def pack_controller(c: ControllerParams) -> np.ndarray:
@@ -290,6 +306,7 @@ def pack_controller(c: ControllerParams) -> np.ndarray:
     if c.feedforward is not None:
         v[CP_FF : CP_FF + FF_PACKED_LEN] = c.feedforward.packed()
     v[CP_DITHER], v[CP_DITHER_BIT] = c.dither_bar, c.dither_bit_s
+    v[CP_GUARD : CP_GUARD + GUARD_PACKED_LEN] = c.guard.packed()
     return v
 
 
@@ -537,6 +554,16 @@ def controller_step_kernel(
     out[O_E2] = x2d - meas[2]
     out[O_FF1] = ff1
     out[O_FF2] = ff2
+    # the instability guard (CTL-1) watches this period's commands against the reference: once it acts,
+    # learning stays frozen and the feedback gains ramp down to its share of theirs (bumpless); its
+    # trip level is for the supervisor to act on
+    level = guard_step_o(cs, CS_GUARD, cp, CP_GUARD, out[O_P1] - out[O_P2], th_d * (180.0 / math.pi), dt)
+    if level >= LEVEL_SOFTENED:
+        cs[CS_FREEZE] = 1.0
+        gmax = 1.0 - cp[CP_GUARD + GP_GAIN]
+        ramp_s = cp[CP_GUARD + GP_RAMP]
+        cs[CS_GRED] = min(gmax, cs[CS_GRED] + (gmax * dt / ramp_s if ramp_s > 0.0 else gmax))
+    out[O_GUARD] = level
 
 
 class JointController:

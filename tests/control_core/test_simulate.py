@@ -71,10 +71,17 @@ def test_trapezoid_2_6hz_lag_and_overshoot() -> None:
     assert float(steps["overshoot"].max()) == r.metrics["overshoot_deg"]
 
 
-def test_fig15_disturbance_peak_and_recovery() -> None:
+def test_fig15_study_disturbance_is_a_real_one_and_scales_with_its_torque() -> None:
+    """The study's 1 N·m step (about the link's own gravity torque) moves the arm visibly, and about
+    1/0.3 times as far as the nominal targets' 0.3 N·m (the loop is close to linear there)."""
+    from control_core.tuning import fig15_disturbance
+
     m = S.STUDIES["fig15"]().metrics
-    assert m["disturbance_disturbance_peak_error_deg"] <= 1.0
-    assert m["disturbance_recovery_s"] <= 0.5
+    assert S.DISTURBANCE_NM == 1.0
+    big = m["disturbance_disturbance_peak_error_deg"]
+    small = fig15_disturbance(ControllerParams(), 0)["disturbance_peak_error_deg"]
+    assert 0.5 < big < 2.0
+    assert big / small == pytest.approx(1.0 / 0.3, rel=0.35)
 
 
 def test_fig15_recovery_holds_whatever_the_sensor_noise() -> None:
@@ -95,3 +102,17 @@ def test_no_divergence_over_1000_cycles(f_hz: float, cycles: int, bound: float) 
     )
     rf = _cycles_rmse(simulate_session(ref, controller=ControllerParams(mode="ff-fb")), f_hz)
     assert max(rf[-100:]) < bound
+
+
+def test_fig17c_cascade_limits_the_rise_behind_a_faster_target() -> None:
+    """§5.2 (3): the plan rises faster (14.8 °/s) than the cascade's 10 °/s; the governed reference runs
+    at the limit for part of each rise and the arm still reaches each plateau (steady state ≤ 0.1°)."""
+    r = S.STUDIES["fig17c"]()
+    s = r.series
+    dt = s["t_s"][1] - s["t_s"][0]
+    rate_d = np.abs(np.gradient(s["theta_d_deg"], dt))
+    rate_r = np.abs(np.gradient(s["theta_r_deg"], dt))
+    assert rate_d.max() > 14.0
+    assert rate_r.max() == pytest.approx(10.0, abs=0.2)
+    assert np.mean(rate_r > 9.9) > 0.1  # the limit is where the rises are spent
+    assert r.metrics["steady_state_error_deg"] <= 0.1
