@@ -17,6 +17,7 @@ from typing import Any
 from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
+from backend import __version__
 from backend.settings import Settings
 
 log = logging.getLogger("rehab.app")
@@ -154,7 +155,7 @@ def create_app(
     # providers nobody configured here.
     app = FastAPI(
         title="rehab-pam",
-        version="0.1.0",
+        version=__version__,
         lifespan=lifespan,
         telemetry={"tracing": False, "metrics": False, "logs": False},
     )

@@ -19,7 +19,19 @@ from fastapi.responses import HTMLResponse
 from starlette.staticfiles import StaticFiles
 from starlette.types import Receive, Scope, Send
 
-WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+
+
+def find_web_dir() -> Path:
+    """The dashboard's files: ``web/`` beside the packages in a checkout (and an editable install), the
+    ``backend/dashboard`` package data in an installed wheel."""
+    here = Path(__file__).resolve().parent
+    for candidate in (here.parent / "web", here / "dashboard"):
+        if (candidate / "index.html").is_file():
+            return candidate
+    return here.parent / "web"
+
+
+WEB_DIR = find_web_dir()
 LOOPBACK_NAMES = {"127.0.0.1", "localhost"}
 
 
