@@ -1,24 +1,49 @@
-"""Server settings: environment variables with the ``REHAB_`` prefix, an optional TOML/JSON config file.
+"""Server settings, from (highest first) explicit values (command-line flags), ``REHAB_*`` environment
+variables, a TOML or JSON config file (``--config`` or ``REHAB_CONFIG``), and the defaults below.
 
-An invalid setting stops start-up with one line naming it (see :func:`load_settings`).
+These are pydantic-settings' own sources in that order (:meth:`Settings.settings_customise_sources`).
+An invalid setting stops start-up with one line naming it the way it was given: the flag, the environment
+variable or the config file's key (:func:`load_settings`). An unknown ``REHAB_*`` variable (a typo) is
+logged as a warning with the closest setting's name. ``rehab config sample`` prints a commented config
+file generated from this class (:func:`sample_config`).
 """
 
 from __future__ import annotations
 
+import contextvars
+import difflib
 import json
+import logging
+import os
 import re
 import tomllib
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import Field, ValidationError, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import (
+    BaseSettings,
+    JsonConfigSettingsSource,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    TomlConfigSettingsSource,
+)
 
+log = logging.getLogger("rehab.settings")
 _UDP = re.compile(r"^udp://(?P<host>[A-Za-z0-9.\-\[\]:]+):(?P<port>\d{1,5})$")
+ENV_PREFIX = "REHAB_"
+#: ``REHAB_*`` variables that are not settings: the config file's path, and the test suite's and the
+#: benchmarks' own switches
+OTHER_VARIABLES = frozenset(
+    {"REHAB_CONFIG", "REHAB_TEST_POSTGRES_URL", "REHAB_CHROMIUM", "REHAB_NO_JIT", "REHAB_ARTIFACTS",
+     "REHAB_WEB_BENCH"}
+)  # fmt: skip
+_CONFIG_FILE: contextvars.ContextVar[Path | None] = contextvars.ContextVar("rehab_config_file", default=None)
 
 
 class Settings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="REHAB_", extra="forbid", frozen=True)
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="forbid", frozen=True)
 
     control_rate_hz: int = Field(1000, ge=100, le=2000, description="Control loop rate [Hz]")
     arm: str = Field("sim", description="'sim' (simulated arm) or 'udp://HOST:PORT' (networked device)")
@@ -57,31 +82,182 @@ class Settings(BaseSettings):
         True,
         description="See the API port's e-stops on the socket, from a compiled thread, before the event loop",
     )
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(
+        "INFO", description="Level of the rehab.* and server log lines"
+    )
+    log_format: Literal["text", "json"] = Field(
+        "text",
+        description="text: one readable line per record; json: one JSON object per line (a log shipper)",
+    )
+    forwarded_allow_ips: str = Field(
+        "127.0.0.1",
+        description="Addresses of reverse proxies whose X-Forwarded-For/-Proto headers are trusted "
+        "(comma-separated, '*' for any); the dashboard's secure cookies need the proxy's https",
+    )
+    auto_upgrade: bool = Field(
+        True,
+        description="Apply pending database migrations at start-up (a SQLite database is backed up first)",
+    )
+    backup_dir: Path | None = Field(
+        None,
+        description="Where `rehab db backup` and the start-up upgrade put backups; default data_dir/backups",
+    )
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        """Flags (init) > environment > config file > defaults; no .env or secrets directory."""
+        path = _CONFIG_FILE.get()
+        if path is None:
+            return init_settings, env_settings
+        if path.suffix.lower() == ".json":
+            return init_settings, env_settings, JsonConfigSettingsSource(settings_cls, json_file=path)
+        return init_settings, env_settings, TomlConfigSettingsSource(settings_cls, toml_file=path)
 
     @field_validator("arm")
     @classmethod
     def _arm_spec(cls, v: str) -> str:
-        if v == "sim" or _UDP.match(v):
+        m = _UDP.match(v)
+        if v == "sim":
             return v
-        raise ValueError("must be 'sim' or 'udp://HOST:PORT'")
+        if m is None:
+            raise ValueError("must be 'sim' or 'udp://HOST:PORT'")
+        if not 1 <= int(m["port"]) <= 65535:
+            raise ValueError(f"the device's UDP port {int(m['port'])} is outside [1, 65535]")
+        return v
+
+    @field_validator("database_url")
+    @classmethod
+    def _database_url(cls, v: str | None) -> str | None:
+        if v is None:
+            return v
+        scheme = v.split("://", 1)[0] if "://" in v else ""
+        if scheme.split("+", 1)[0] not in ("sqlite", "postgresql", "postgres"):
+            raise ValueError(
+                f"unsupported database {scheme or v!r}: use sqlite:///PATH or postgresql://USER@HOST/DB"
+            )
+        return v
 
     def sqlalchemy_url(self) -> str:
         return self.database_url or f"sqlite:///{(self.data_dir / 'rehab.sqlite3').resolve()}"
 
+    def backups(self) -> Path:
+        return self.backup_dir or self.data_dir / "backups"
 
-def load_settings(config_file: Path | None = None, **overrides: Any) -> Settings:
-    """Build settings from the environment, an optional config file and explicit overrides (CLI flags).
 
-    Raises ``ValueError`` with one line naming the offending setting.
-    """
-    values: dict[str, Any] = {}
-    if config_file is not None:
-        text = Path(config_file).read_text()
-        values.update(json.loads(text) if str(config_file).endswith(".json") else tomllib.loads(text))
-    values.update({k: v for k, v in overrides.items() if v is not None})
+def _read_config(path: Path) -> dict[str, Any]:
+    """The config file's keys (checked here so that its errors name the file, not a traceback)."""
+    if not path.exists():
+        raise ValueError(f"config file {path} does not exist")
+    if not path.is_file():
+        raise ValueError(f"config file {path} is not a file")
     try:
-        return Settings(**values)
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"config file {path} cannot be read: {exc}") from None
+    try:
+        data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"config file {path}: not JSON ({exc.msg} at line {exc.lineno})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"config file {path}: not TOML ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {path}: expected a table of settings at the top level")
+    return data
+
+
+def _closest(name: str, names: list[str]) -> str:
+    match = difflib.get_close_matches(name, names, n=1, cutoff=0.6)
+    return f" (did you mean {match[0]!r}?)" if match else ""
+
+
+def unknown_variables(environ: Mapping[str, str]) -> list[str]:
+    """One warning per ``REHAB_*`` variable that is no setting, naming the closest setting's variable."""
+    known = {ENV_PREFIX + name.upper() for name in Settings.model_fields}
+    out = []
+    for key in sorted(environ):
+        upper = key.upper()
+        if upper.startswith(ENV_PREFIX) and upper not in known and upper not in OTHER_VARIABLES:
+            match = difflib.get_close_matches(upper, sorted(known), n=1, cutoff=0.6)
+            hint = f" (did you mean {match[0]}?)" if match else ""
+            out.append(f"unknown environment variable {key} is ignored{hint}")
+    return out
+
+
+def load_settings(config_file: Path | str | None = None, **overrides: Any) -> Settings:
+    """Settings from ``overrides`` (CLI flags; None means not given), the environment, ``config_file``
+    (default: ``REHAB_CONFIG``) and the defaults, in that order.
+
+    Raises ``ValueError`` with one line naming the offending setting as it was given.
+    """
+    if config_file is None and os.environ.get("REHAB_CONFIG"):
+        config_file = os.environ["REHAB_CONFIG"]
+    path = Path(config_file) if config_file is not None else None
+    file_data = _read_config(path) if path is not None else {}
+    for line in unknown_variables(os.environ):
+        log.warning("%s", line)
+    given = {k: v for k, v in overrides.items() if v is not None}
+    token = _CONFIG_FILE.set(path)
+    try:
+        return Settings(**given)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        field = ".".join(str(p) for p in err["loc"]) or "settings"
-        raise ValueError(f"invalid setting REHAB_{field.upper()}: {err['msg']}") from None
+        raise ValueError(_describe(exc, given, file_data, path)) from None
+    finally:
+        _CONFIG_FILE.reset(token)
+
+
+def _describe(
+    exc: ValidationError, given: dict[str, Any], file_data: dict[str, Any], path: Path | None
+) -> str:
+    err = exc.errors()[0]
+    field = str(err["loc"][0]) if err["loc"] else ""
+    names = sorted(Settings.model_fields)
+    if err["type"] == "extra_forbidden":
+        if field in file_data:
+            return f"config file {path}: unknown key {field!r}{_closest(field, names)}"
+        return f"unknown setting {field!r}{_closest(field, names)}"
+    msg = err["msg"]
+    if field in given:
+        return f"invalid setting {field} (given as an option, {given[field]!r}): {msg}"
+    env = {k.upper(): v for k, v in os.environ.items()}
+    var = ENV_PREFIX + field.upper()
+    if var in env:
+        return f"invalid setting {var}={env[var]!r}: {msg}"
+    if field in file_data:
+        return f"config file {path}: invalid key {field!r} = {file_data[field]!r}: {msg}"
+    return f"invalid setting {field or 'settings'}: {msg}"
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    return json.dumps(str(value))
+
+
+def sample_config() -> str:
+    """A TOML config file with every setting commented out at its default, each with its description and
+    its environment variable (``rehab config sample``)."""
+    lines = [
+        "# rehab-pam settings (TOML). Give the file with `rehab serve --config FILE` or REHAB_CONFIG=FILE.",
+        "# Precedence, highest first: command-line flags, REHAB_* environment variables, this file, defaults.",
+        "# Every key below is commented out at its default value; uncomment what you change.",
+        "",
+    ]
+    for name, info in Settings.model_fields.items():
+        lines.append(f"# {info.description or name}")
+        lines.append(f"# (environment: {ENV_PREFIX}{name.upper()})")
+        default = info.get_default(call_default_factory=True)
+        if default is None:
+            lines.append(f"# {name} =   (no default)")
+        else:
+            lines.append(f"# {name} = {_toml_value(default)}")
+        lines.append("")
+    return "\n".join(lines)

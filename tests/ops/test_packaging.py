@@ -127,8 +127,17 @@ def test_wheel_installed_outside_the_checkout_serves_the_dashboard(tmp_path: Pat
     # the .pth files there, this checkout's editable install among them, are not run)
     (site / "zz-dependencies.pth").write_text(sysconfig.get_path("purelib") + "\n")
     installed = subprocess.run(
-        [sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "-q",
-         "--no-deps", str(wheel)],  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "--python",
+            str(venv / "bin" / "python"),
+            "install",
+            "-q",
+            "--no-deps",
+            str(wheel),
+        ],  # fmt: skip
         capture_output=True,
         text=True,
         timeout=300,
@@ -183,7 +192,7 @@ def test_wheel_installed_outside_the_checkout_serves_the_dashboard(tmp_path: Pat
             headers={"Content-Type": "application/json"},
         )
         with urllib.request.urlopen(login, timeout=10) as r:
-            assert r.status == 200 and json.loads(r.read())["token"]
+            assert r.status == 200 and json.loads(r.read())["access_token"]
     finally:
         server.terminate()
         try:
