@@ -1,7 +1,10 @@
-"""The ``rehab`` command. Each subcommand lives in its own module with ``register(subparsers)``.
+"""The ``rehab`` command. Each subcommand lives in its own module with ``register(subparsers)``, listed
+once in :data:`SUBCOMMANDS`.
 
-Subcommand modules import their heavy dependencies inside their handlers, so ``rehab --help`` and the
-offline tools stay fast and ``rehab study`` never loads the web stack.
+Subcommand modules import their heavy dependencies (numba, scipy, matplotlib, the web stack) inside their
+handlers, so ``rehab --help`` stays fast and ``rehab study`` never loads the web stack. Every refusal, of
+an argument or of the work itself, is one line ``rehab COMMAND: error: ...`` and exit code 2
+(:mod:`backend.cli.failures` names what is wrong for the errors the libraries raise).
 """
 
 from __future__ import annotations
@@ -10,16 +13,38 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import Any, NoReturn
+
+from backend import __version__
 
 # Order is the order shown in --help.
-SUBCOMMANDS = ("study", "simulate", "identify", "tune", "bench", "serve", "demo", "device_emulator")
+SUBCOMMANDS = (
+    "study",
+    "simulate",
+    "identify",
+    "tune",
+    "bench",
+    "serve",
+    "demo",
+    "device_emulator",
+    "admin",
+    "db",
+    "config",
+)
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with its refusals on one line (``rehab serve: error: ...``), exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr, flush=True)
+        raise SystemExit(2)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="rehab", description="Antagonistic-PAM elbow rehabilitation platform"
-    )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser = Parser(prog="rehab", description="Antagonistic-PAM elbow rehabilitation platform")
+    parser.add_argument("--version", action="version", version=f"rehab {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=Parser)
     for name in SUBCOMMANDS:
         try:
             module = importlib.import_module(f"backend.cli.{name}")
@@ -31,14 +56,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _line_buffered() -> None:
+    """Progress and result lines reach a pipe (a log, ``tee``) as they are printed."""
+    for stream in (sys.stdout, sys.stderr):
+        reconfigure: Any = getattr(stream, "reconfigure", None)
+        if reconfigure is not None:
+            try:
+                reconfigure(line_buffering=True)
+            except (ValueError, OSError):  # a replaced or closed stream (tests capture them)
+                pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    _line_buffered()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         result = args.handler(args)
-    except (ValueError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
-        print(f"rehab {args.command}: error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
     except KeyboardInterrupt:
         raise SystemExit(130) from None
+    except SystemExit:
+        raise
+    except Exception as exc:
+        from backend.cli.failures import describe
+
+        line = describe(exc)
+        if line is None:
+            raise
+        print(f"rehab {args.command}: error: {line}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
     return int(result or 0)
