@@ -10,6 +10,7 @@ an argument or of the work itself, is one line ``rehab COMMAND: error: ...`` and
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import sys
 from collections.abc import Sequence
@@ -61,10 +62,8 @@ def _line_buffered() -> None:
     for stream in (sys.stdout, sys.stderr):
         reconfigure: Any = getattr(stream, "reconfigure", None)
         if reconfigure is not None:
-            try:
+            with contextlib.suppress(ValueError, OSError):  # a replaced or closed stream (tests)
                 reconfigure(line_buffering=True)
-            except (ValueError, OSError):  # a replaced or closed stream (tests capture them)
-                pass
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -20,7 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     sample.add_argument("--out", type=Path, default=None, help="write it to this file instead")
     sample.set_defaults(handler=run_sample)
     check = actions.add_parser("check", help="load and print the settings")
-    check.add_argument("--config", type=Path, default=None, help="TOML or JSON settings file (or REHAB_CONFIG)")
+    check.add_argument(
+        "--config", type=Path, default=None, help="TOML or JSON settings file (or REHAB_CONFIG)"
+    )
     check.set_defaults(handler=run_check)
 
 
