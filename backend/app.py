@@ -17,7 +17,7 @@ from typing import Any
 from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
-from backend import __version__
+from backend import __version__, logs
 from backend.settings import Settings
 
 log = logging.getLogger("rehab.app")
@@ -82,6 +82,11 @@ def create_app(
             await run_in_threadpool(engine.start)
             app.state.engine = engine
             stack.callback(engine.stop)
+            # the run id on the engine's log lines; trips counted for /metrics as they are raised
+            stack.callback(logs.detach_engine, logs.attach_engine(engine))
+            metrics = getattr(app.state, "metrics", None)
+            if metrics is not None and hasattr(engine, "add_alarm_listener"):
+                engine.add_alarm_listener(metrics.on_alarm)
             # ---- 3. telemetry writer (clinical data layer, issue 4) -----------------------------------
             if clinical:
                 clinical_wiring.attach_engine(app, engine)
@@ -168,6 +173,10 @@ def create_app(
 
         clinical_wiring.install(app)
     # ---- end clinical section ------------------------------------------------------------------------
+    if settings.metrics:
+        from backend import metrics
+
+        metrics.install(app)  # GET /metrics and the API request timer
     from backend import web  # the dashboard (issue 5): web/ at /, mounted after every API router
 
     web.mount(app)
@@ -205,4 +214,10 @@ def run_server(app: FastAPI, host: str, port: int, **uvicorn_options: Any) -> No
 
     from backend.api.early_estop import EarlyEStopProtocol
 
-    uvicorn.run(app, host=host, port=port, http=EarlyEStopProtocol, **uvicorn_options)
+    settings = getattr(app.state, "settings", None)
+    if settings is not None:  # the settings' logging, uvicorn's loggers through the same handler
+        logs.configure_from(settings)
+        uvicorn_options.setdefault("log_level", settings.log_level.lower())
+        uvicorn_options.setdefault("proxy_headers", True)
+        uvicorn_options.setdefault("forwarded_allow_ips", settings.forwarded_allow_ips)
+    uvicorn.run(app, host=host, port=port, http=EarlyEStopProtocol, log_config=None, **uvicorn_options)

@@ -94,6 +94,9 @@ class Settings(BaseSettings):
         description="Addresses of reverse proxies whose X-Forwarded-For/-Proto headers are trusted "
         "(comma-separated, '*' for any); the dashboard's secure cookies need the proxy's https",
     )
+    metrics: bool = Field(
+        True, description="Serve Prometheus metrics at GET /metrics (loop, trips, API, telemetry)"
+    )
     auto_upgrade: bool = Field(
         True,
         description="Apply pending database migrations at start-up (a SQLite database is backed up first)",

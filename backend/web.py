@@ -20,7 +20,6 @@ from starlette.staticfiles import StaticFiles
 from starlette.types import Receive, Scope, Send
 
 
-
 def find_web_dir() -> Path:
     """The dashboard's files: ``web/`` beside the packages in a checkout (and an editable install), the
     ``backend/dashboard`` package data in an installed wheel."""

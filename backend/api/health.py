@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Response
 from sqlalchemy import select
 
 from backend.api.deps import ClinicalDep, EngineDep, SessionDep
@@ -15,8 +15,14 @@ from sessions_db.models import AuditLog
 router = APIRouter(tags=["health"])
 
 
-@router.get("/api/health", response_model=Health)
-async def health(clinical: ClinicalDep, engine: EngineDep) -> Health:
+@router.get(
+    "/api/health",
+    response_model=Health,
+    responses={503: {"model": Health, "description": "a dependency is down (the database, the engine)"}},
+)
+async def health(clinical: ClinicalDep, engine: EngineDep, response: Response) -> Health:
+    """200 while the database answers and the engine reports its state; 503 otherwise (a load balancer
+    or a monitor takes the station out), with the same body naming what is down."""
     try:
         clinical.db.ping()
         database = "ok"
@@ -39,8 +45,11 @@ async def health(clinical: ClinicalDep, engine: EngineDep) -> Health:
             "dropped": w.chunks_dropped,
             "errors": w.errors,
         }
+    ok = database == "ok" and state != "unknown"  # None: an app built without the engine (tools)
+    if not ok:
+        response.status_code = 503
     return Health(
-        status="ok" if database == "ok" else "degraded",
+        status="ok" if ok else "degraded",
         database=database,
         engine=state,
         station=clinical.station,

@@ -1,0 +1,107 @@
+"""Logging of the server and the ``rehab`` command, configured from the settings (``log_level``,
+``log_format``).
+
+* ``text``: ``2026-12-18T07:01:02.345Z INFO rehab.engine [run 12] message`` on stderr, one line a record.
+* ``json``: one JSON object a line (``ts``, ``level``, ``logger``, ``msg``, ``run_id`` where there is one,
+  ``exc`` for an exception), for a log shipper or journald's ``--output=cat``.
+
+The ``rehab.*`` loggers and uvicorn's (``uvicorn.error``, ``uvicorn.access``) go through the same handler,
+so a station's log has one format. The engine's lines carry the run id of the session running when they
+were written (:func:`attach_engine`). Nothing here logs a password, a token or a patient identifier (LOG-3).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import logging
+import sys
+from typing import Any
+
+HANDLER_NAME = "rehab"
+LOGGERS = ("rehab", "uvicorn", "uvicorn.error", "uvicorn.access")
+
+
+def _timestamp(created: float) -> str:
+    return dt.datetime.fromtimestamp(created, dt.UTC).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+
+
+class TextFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        run = getattr(record, "run_id", None)
+        line = f"{_timestamp(record.created)} {record.levelname} {record.name}"
+        line += f" [run {run}] " if run is not None else " "
+        line += record.getMessage()
+        if record.exc_info:
+            line += "\n" + self.formatException(record.exc_info)
+        return line
+
+
+class JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        out: dict[str, Any] = {
+            "ts": _timestamp(record.created),
+            "level": record.levelname,
+            "logger": record.name,
+            "msg": record.getMessage(),
+        }
+        run = getattr(record, "run_id", None)
+        if run is not None:
+            out["run_id"] = run
+        if record.exc_info:
+            out["exc"] = self.formatException(record.exc_info)
+        return json.dumps(out, ensure_ascii=False, default=str)
+
+
+def configure(level: str = "INFO", fmt: str = "text", stream: Any = None) -> logging.Handler:
+    """One handler for the ``rehab`` and uvicorn loggers (replacing a previous one of ours)."""
+    handler = logging.StreamHandler(stream or sys.stderr)
+    handler.set_name(HANDLER_NAME)
+    handler.setFormatter(JsonFormatter() if fmt == "json" else TextFormatter())
+    for name in LOGGERS:
+        logger = logging.getLogger(name)
+        for old in [h for h in logger.handlers if h.get_name() == HANDLER_NAME]:
+            logger.removeHandler(old)
+        if name in ("rehab", "uvicorn"):
+            logger.addHandler(handler)
+            logger.setLevel(level)
+            logger.propagate = False
+        else:  # uvicorn.error and uvicorn.access reach the handler through "uvicorn"
+            logger.handlers.clear()
+            logger.setLevel(level)
+            logger.propagate = True
+    return handler
+
+
+def configure_from(settings: Any) -> logging.Handler:
+    return configure(settings.log_level, settings.log_format)
+
+
+class RunIdFilter(logging.Filter):
+    """Adds the running session's run id to the engine's records."""
+
+    def __init__(self, engine: Any) -> None:
+        super().__init__()
+        self.engine = engine
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if getattr(record, "run_id", None) is None:
+            try:
+                record.run_id = self.engine.progress().run_id
+            except Exception:  # noqa: BLE001 - a log line must never fail for want of its run id
+                record.run_id = None
+        return True
+
+
+def attach_engine(engine: Any) -> RunIdFilter | None:
+    """The run id on ``rehab.engine``'s lines; returns the filter (:func:`detach_engine` removes it)."""
+    if not hasattr(engine, "progress"):
+        return None
+    f = RunIdFilter(engine)
+    logging.getLogger("rehab.engine").addFilter(f)
+    return f
+
+
+def detach_engine(f: RunIdFilter | None) -> None:
+    if f is not None:
+        logging.getLogger("rehab.engine").removeFilter(f)
