@@ -66,3 +66,62 @@ def open_database(settings: Any, *, upgrade: bool = True) -> Any:
         db.dispose()
         raise
     return db
+
+
+def check_listen(host: str, port: int, what: str) -> None:
+    """Refuse a fixed port that this host cannot listen on (taken, or an address not of this host)."""
+    import socket
+
+    if port <= 0:
+        return
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        raise ValueError(f"{what}: bind address {host!r} cannot be resolved ({exc.strerror})") from None
+    family, _, _, _, addr = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds it
+        try:
+            s.bind(addr)
+        except OSError as exc:
+            taken = " (taken by another program)" if exc.errno == 98 else ""
+            raise ValueError(f"{what} {port} on {host}: cannot listen: {exc.strerror}{taken}") from None
+
+
+def check_arm(arm: str) -> None:
+    """A networked device's host must resolve before the engine starts."""
+    import socket
+
+    if not arm.startswith("udp://"):
+        return
+    host, _, port = arm[len("udp://") :].rpartition(":")
+    try:
+        socket.getaddrinfo(host.strip("[]"), int(port), type=socket.SOCK_DGRAM)
+    except socket.gaierror as exc:
+        raise ValueError(f"arm {arm}: device host {host!r} cannot be resolved ({exc.strerror})") from None
+
+
+def preflight(settings: Any, *, clinical: bool = True) -> None:
+    """What ``rehab serve`` and ``rehab demo`` check before anything starts, each failure one line: the
+    ports, the device's address, the data directory, the database (reachable, a known schema, migrated
+    after a backup when ``auto_upgrade``)."""
+    from backend.api.stop_port import check_port_free
+
+    check_port_free(settings.host, settings.stop_port)
+    check_listen(settings.host, settings.port, "HTTP port")
+    check_arm(settings.arm)
+    check_data_dir(Path(settings.data_dir))
+    if not clinical:
+        return
+    from sessions_db.maintenance import schema_status
+
+    db = open_database(settings, upgrade=settings.auto_upgrade)
+    try:
+        status = schema_status(db.engine)
+        if status.pending:
+            raise ValueError(
+                f"the database is at schema {status.current or '(empty)'}, this build needs {status.head}: "
+                "run `rehab db upgrade` (auto_upgrade is off)"
+            )
+    finally:
+        db.dispose()

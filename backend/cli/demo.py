@@ -39,19 +39,23 @@ def run(args: argparse.Namespace) -> int:
         arm="sim",
         database_url=f"sqlite:///{db_file}",
     )
+    from backend import logs
     from backend.api.stop_port import check_port_free
+    from backend.cli.common import check_data_dir, check_listen, open_database
 
+    logs.configure_from(settings)
     check_port_free(settings.host, settings.stop_port)  # before seeding, not after
+    if not args.seed_only:
+        check_listen(settings.host, settings.port, "HTTP port")
+    check_data_dir(data_dir)
     if args.reset:
         for suffix in ("", "-wal", "-shm"):
             Path(f"{db_file}{suffix}").unlink(missing_ok=True)
 
     from backend.demo import seed
-    from sessions_db.db import Database
 
-    db = Database(settings.sqlalchemy_url())
+    db = open_database(settings)
     try:
-        db.upgrade()
         print(f"rehab demo: data directory {data_dir}", flush=True)
         info = seed(db, weeks=args.weeks, station=settings.station)
     finally:
@@ -76,5 +80,5 @@ def run(args: argparse.Namespace) -> int:
         return 0
     from backend.app import create_app, run_server
 
-    run_server(create_app(settings), settings.host, settings.port, log_level="info")
+    run_server(create_app(settings), settings.host, settings.port)
     return 0

@@ -10,10 +10,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p = sub.add_parser(
         "serve",
         help="run the server (API, live engine, 3D view)",
-        description="Run the API server with the live engine. Settings: REHAB_* environment "
-        "variables, an optional --config file, and these flags (flags win).",
+        description="Run the API server with the live engine. Settings, highest first: these flags, "
+        "REHAB_* environment variables, the --config file, the defaults (`rehab config sample` lists them). "
+        "Before anything starts, the ports, the data directory and the database are checked (one line and "
+        "exit code 2 naming what is wrong), and pending migrations are applied after a backup.",
     )
-    p.add_argument("--config", type=Path, default=None, help="TOML or JSON settings file")
+    p.add_argument("--config", type=Path, default=None, help="TOML or JSON settings file (or REHAB_CONFIG)")
     p.add_argument("--host", default=None, help="HTTP bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
     p.add_argument("--arm", default=None, help="'sim' or 'udp://HOST:PORT'")
@@ -45,11 +47,13 @@ def run(args: argparse.Namespace) -> int:
         stop_port=args.stop_port,
         data_dir=args.data_dir,
     )
-    from backend.api.stop_port import check_port_free
+    from backend import logs
+    from backend.cli.common import preflight
+
+    logs.configure_from(settings)
+    preflight(settings, clinical=not args.no_clinical)
     from backend.app import create_app, run_server
 
-    check_port_free(settings.host, settings.stop_port)
-
     app = create_app(settings, clinical=not args.no_clinical)
-    run_server(app, settings.host, settings.port, log_level="info", access_log=not args.no_access_log)
+    run_server(app, settings.host, settings.port, access_log=not args.no_access_log)
     return 0
