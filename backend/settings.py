@@ -33,6 +33,7 @@ from pydantic_settings import (
 log = logging.getLogger("rehab.settings")
 _UDP = re.compile(r"^udp://(?P<host>[A-Za-z0-9.\-\[\]:]+):(?P<port>\d{1,5})$")
 ENV_PREFIX = "REHAB_"
+_PASSWORD = re.compile(r"(://[^:/@]*:)[^@]*@")
 #: ``REHAB_*`` variables that are not settings: the config file's path, and the test suite's and the
 #: benchmarks' own switches
 OTHER_VARIABLES = frozenset(
@@ -145,6 +146,13 @@ class Settings(BaseSettings):
             raise ValueError(
                 f"unsupported database {scheme or v!r}: use sqlite:///PATH or postgresql://USER@HOST/DB"
             )
+        from sqlalchemy.engine import make_url
+        from sqlalchemy.exc import ArgumentError
+
+        try:
+            _ = make_url(v).port
+        except (ValueError, ArgumentError) as exc:
+            raise ValueError(f"malformed database URL ({exc})") from None
         return v
 
     def sqlalchemy_url(self) -> str:
@@ -225,15 +233,19 @@ def _describe(
         if field in file_data:
             return f"config file {path}: unknown key {field!r}{_closest(field, names)}"
         return f"unknown setting {field!r}{_closest(field, names)}"
-    msg = err["msg"]
+    msg = str(err["msg"]).removeprefix("Value error, ")
+
+    def shown(value: Any) -> str:  # a database URL's password is never echoed
+        return repr(_PASSWORD.sub(r"\1***@", value) if isinstance(value, str) else value)
+
     if field in given:
-        return f"invalid setting {field} (given as an option, {given[field]!r}): {msg}"
+        return f"invalid setting {field} (given as an option, {shown(given[field])}): {msg}"
     env = {k.upper(): v for k, v in os.environ.items()}
     var = ENV_PREFIX + field.upper()
     if var in env:
-        return f"invalid setting {var}={env[var]!r}: {msg}"
+        return f"invalid setting {var}={shown(env[var])}: {msg}"
     if field in file_data:
-        return f"config file {path}: invalid key {field!r} = {file_data[field]!r}: {msg}"
+        return f"config file {path}: invalid key {field!r} = {shown(file_data[field])}: {msg}"
     return f"invalid setting {field or 'settings'}: {msg}"
 
 
