@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import random
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -176,20 +176,29 @@ def search(
     around: Mapping[str, float] | None = None,
     spread: float = 0.2,
     workers: int = 2,
+    progress: Callable[[Trial], None] | None = None,
 ) -> list[Trial]:
-    """Evaluate ``samples`` sampled settings on ``workers`` processes; trials sorted best first."""
+    """Evaluate ``samples`` sampled settings on ``workers`` processes; trials sorted best first.
+    ``progress`` is called with each trial as it is done, in the order they were sampled."""
     check_int("samples", samples, 1, 100_000)
     check_int("workers", workers, 1, 64)
     check_range("spread", spread, 0.0, 2.0, "")
     rng = random.Random(seed)
     settings = [sample(rng, around, spread) for _ in range(samples)]
+    trials: list[Trial] = []
     if workers == 1:
-        trials = [_trial(s) for s in settings]
+        for s in settings:
+            trials.append(_trial(s))
+            if progress is not None:
+                progress(trials[-1])
     else:
         from multiprocessing import get_context
 
         with get_context("spawn").Pool(workers) as pool:
-            trials = pool.map(_trial, settings)
+            for tr in pool.imap(_trial, settings):  # in order: ties sort as they were sampled
+                trials.append(tr)
+                if progress is not None:
+                    progress(tr)
     return sorted(trials, key=lambda tr: tr.violation)
 
 

@@ -8,11 +8,11 @@ import argparse
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     p = sub.add_parser(
         "bench",
-        help="speed benchmarks: core (control_core), loop (live engine), api (REST)",
+        help="speed benchmarks: core (control_core), loop (live engine), api (REST), cli (start-up)",
         description="Print benchmark figures; --json writes them to a file.",
     )
     p.add_argument(
-        "which", nargs="?", default="core", choices=["core", "loop", "api"], help="what to measure"
+        "which", nargs="?", default="core", choices=["core", "loop", "api", "cli"], help="what to measure"
     )
     p.add_argument("--json", dest="json_path", default=None, help="write the figures to this JSON file")
     p.add_argument("--seconds", type=float, default=10.0, help="duration for 'loop' (default 10 s)")
@@ -37,6 +37,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.json_path is not None:
+        from backend.cli.failures import check_writable_file
+
+        check_writable_file(args.json_path, "--json file")  # before the benchmark, not after it
     if args.rps is not None and not 10.0 <= args.rps <= 5000.0:
         raise ValueError(f"--rps={args.rps} is outside [10, 5000] requests/s")
     if args.which == "core":
@@ -49,8 +53,61 @@ def run(args: argparse.Namespace) -> int:
         from backend import bench_loop
 
         bench_loop.run(args.seconds, args.json_path, trials=args.trials, rps=args.rps or 600.0)
+    elif args.which == "cli":
+        run_cli(args.json_path)
     else:
         from backend import bench_api
 
         bench_api.run(args.json_path, rate=args.rps or bench_api.RATE)
     return 0
+
+
+CLI_TARGET_S = 0.3  # `rehab --help`
+CLI_RUNS = 15
+
+
+def run_cli(json_path: str | None) -> dict[str, float]:
+    """``rehab --help`` and ``rehab --version``, each in a fresh interpreter, beside ``python -c pass``
+    (the interpreter's own start-up on this host, measured in the same run)."""
+    import json
+    import statistics
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    if json_path is not None:
+        from backend.cli.failures import check_writable_file
+
+        check_writable_file(json_path, "--json file")
+
+    def timed(argv: list[str]) -> list[float]:
+        out = []
+        for _ in range(CLI_RUNS):
+            t0 = time.perf_counter()
+            subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
+            out.append(time.perf_counter() - t0)
+        return out
+
+    cmd = [sys.executable, "-m", "backend.cli"]
+    runs = {
+        "python_startup": timed([sys.executable, "-c", "pass"]),
+        "help": timed([*cmd, "--help"]),
+        "version": timed([*cmd, "--version"]),
+        "serve_help": timed([*cmd, "serve", "--help"]),
+    }
+    figures: dict[str, float] = {}
+    for name, values in runs.items():
+        figures[f"{name}_median_s"] = statistics.median(values)
+        figures[f"{name}_min_s"] = min(values)
+    for name in ("help", "version", "serve_help", "python_startup"):
+        print(
+            f"rehab {name.replace('_', ' '):16s} median {figures[name + '_median_s'] * 1e3:7.1f} ms  "
+            f"min {figures[name + '_min_s'] * 1e3:7.1f} ms  ({CLI_RUNS} runs)"
+        )
+    verdict = "meets" if figures["help_median_s"] < CLI_TARGET_S else "misses"
+    print(f"--help {verdict} the {CLI_TARGET_S * 1e3:.0f} ms target (median; python itself "
+          f"{figures['python_startup_median_s'] * 1e3:.0f} ms)")  # fmt: skip
+    if json_path is not None:
+        Path(json_path).write_text(json.dumps({"cli": figures, "target_s": CLI_TARGET_S}, indent=1) + "\n")
+    return figures

@@ -3,11 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 from typing import Any
-
-log = logging.getLogger("rehab.cli")
 
 
 def add_settings_options(p: argparse.ArgumentParser) -> None:
@@ -43,9 +40,12 @@ def check_data_dir(data_dir: Path) -> None:
 def open_database(settings: Any, *, upgrade: bool = True) -> Any:
     """The settings' database, reachable and at this build's schema (a pending migration is applied as at
     start-up, after a backup), or a ValueError naming what is wrong."""
+    import logging
+
     from sessions_db.db import Database
     from sessions_db.maintenance import refuse_newer, schema_status, sqlite_file, upgrade_with_backup
 
+    log = logging.getLogger("rehab.cli")
     url = settings.sqlalchemy_url()
     if sqlite_file(url) is not None:
         check_data_dir(sqlite_file(url).parent)

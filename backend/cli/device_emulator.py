@@ -7,9 +7,8 @@ Events (bound port, watchdog vents) are printed as JSON lines on stdout.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import signal
-import threading
+
+MAX_SECONDS = 7 * 86400.0  # a week; without --seconds it runs until stopped
 
 
 def _fraction(text: str) -> float:
@@ -43,10 +42,22 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
 
 
 def run(args: argparse.Namespace) -> int:
+    import contextlib
+    import signal
+    import threading
+
     from backend.arms.emulator import DeviceEmulator, json_events
 
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port={args.port} is outside [0, 65535]")
+    if not 1.0 <= args.rate <= 10000.0:
+        raise ValueError(f"--rate={args.rate:g} is outside [1, 10000] Hz")
+    if not 0.0 <= args.latency_ms <= 10000.0:
+        raise ValueError(f"--latency-ms={args.latency_ms:g} is outside [0, 10000]")
+    if args.seconds is not None and not 0.0 < args.seconds <= MAX_SECONDS:
+        raise ValueError(
+            f"--seconds={args.seconds:g} is outside (0, {MAX_SECONDS:g}] (omit it to run until stopped)"
+        )
     emit = json_events()
     dev = DeviceEmulator(
         args.rate,

@@ -95,6 +95,19 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.validate and not args.ident:
         raise ValueError("--validate needs --ident records to identify from")
+    from backend.cli import inputs
+    from backend.cli.failures import check_writable_file
+    from control_core.errors import check_int, check_range
+    from control_core.identify import MAX_ORDER
+
+    if args.ident:  # the fit's own bounds, before any record is read
+        check_int("order", args.order, 1, MAX_ORDER)
+        check_range("dt_max_s", args.dt_max_s, 1e-7, 1e-2, "s")
+        check_int("max_nfev", args.max_nfev, 1, 100000)
+    inputs.check_param_file(args.params)
+    for path in [*args.ident, *args.validate, *([args.force_map] if args.force_map else [])]:
+        inputs.check_input_file(path)
+    check_writable_file(args.out, "--out")
     template = load_pam(args.params if args.params is not None else "paper-table1")
     extra: dict[str, Any] = {"template": args.params or "paper-table1"}
     if args.force_map is not None:
@@ -111,6 +124,27 @@ def run(args: argparse.Namespace) -> int:
         return 0
     ident = [load_ident_csv(p, template) for p in args.ident]
     valid = [load_ident_csv(p, template) for p in args.validate]
+    for path, d in zip([*args.ident, *args.validate], ident + valid, strict=True):
+        inputs.check_duration(path, d.t_s)
+        inputs.check_contraction(path, d.x_m, template)
+        if d.force_n is not None:
+            inputs.check_force(path, d.force_n, template)
+        if d.pressure_bar is not None:
+            inputs.check_pressure(path, d.pressure_bar, template)
+    pressure_records = [p.name for p, d in zip([*args.ident, *args.validate], ident + valid, strict=True)
+                        if d.pressure_bar is not None]  # fmt: skip
+    if pressure_records and args.params is None and args.force_map is None:
+        raise ValueError(
+            f"{', '.join(pressure_records)}: pressure records need this rig's force map: give --params "
+            "(a parameter file of this rig) or --force-map ISO.csv (isometric data, fitted first); "
+            "paper-table1's force map is not this rig's"
+        )
+    n_fit = sum(d.t_s.size for d in ident)
+    print(
+        f"identifying N = {args.order} from {len(ident)} record(s), {n_fit:,} samples, at most "
+        f"{args.max_nfev} model evaluations ...",
+        flush=True,
+    )
     for d in ident + valid:
         if abs(d.x_m[0]) > 0.05 * float(np.ptp(d.x_m)):
             print(f"note: {d.name} starts at x_m = {d.x_m[0]:.4g} m; the model starts at rest at x = 0")

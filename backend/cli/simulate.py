@@ -65,21 +65,31 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_pam(args: argparse.Namespace) -> int:
-    from control_core.identify import read_numeric_csv, write_csv
+    from backend.cli import inputs
+    from backend.cli.failures import check_writable_file
+    from control_core.identify import read_numeric_csv
     from control_core.pam import check_time, load_pam, simulate_pam
 
+    inputs.check_param_file(args.params)
     params = load_pam(args.params)
+    inputs.check_input_file(args.input)
+    check_writable_file(args.output, "--output")
     cols = read_numeric_csv(args.input, ("t",), ("force_n", "pressure_bar"))
     try:
         t = check_time(cols["t"], "t")
     except ValueError as exc:
         raise ValueError(f"{args.input}: {exc}") from None
+    inputs.check_duration(args.input, t)
+    if "force_n" in cols:
+        inputs.check_force(args.input, cols["force_n"], params)
+    else:
+        inputs.check_pressure(args.input, cols["pressure_bar"], params)
     try:
         r = simulate_pam(t, params, force_n=cols.get("force_n"), pressure_bar=cols.get("pressure_bar"),
                          dt_max_s=args.dt_max_s)  # fmt: skip
     except ValueError as exc:
         raise ValueError(f"{args.input}: {exc}") from None
-    write_csv(args.output, {"t": t, "x_m": r.x_m, "v_mps": r.v_mps})
+    _write(args.output, {"t": t, "x_m": r.x_m, "v_mps": r.v_mps})
     print(
         f"wrote {args.output} ({t.size} rows, {params.name}, input {'force_n' if 'force_n' in cols else 'pressure_bar'})"
     )
@@ -96,11 +106,16 @@ def plant_params_from(spec: str | None) -> Any:
 
     if spec is None:
         return PlantParams()
+    from backend.cli.inputs import check_param_file
+
     plant_keys = {"elbow", "valves", "sensors", "patient", "substep_s", "seed"}
     if spec not in PRESETS and Path(spec).exists():
-        data = read_param_file(spec)
+        data = check_param_file(spec) or read_param_file(spec)
         if set(data) & plant_keys:
-            return PlantParams.from_dict(data)
+            try:
+                return PlantParams.from_dict(data)
+            except TypeError as exc:  # a section's unknown or missing keys (dataclass arguments)
+                raise ValueError(f"--params {spec}: {exc}") from None
     muscle = load_pam(spec)
     return PlantParams(elbow=replace(ElbowParams(), biceps=muscle, triceps=muscle))
 
@@ -108,16 +123,21 @@ def plant_params_from(spec: str | None) -> Any:
 def run_arm(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from control_core.identify import read_numeric_csv, write_csv
+    from backend.cli import inputs
+    from backend.cli.failures import check_writable_file
+    from control_core.identify import read_numeric_csv
     from control_core.pam import check_time
     from control_core.plant import ArmPlant
 
     params = plant_params_from(args.params)
+    inputs.check_input_file(args.input)
+    check_writable_file(args.output, "--output")
     cols = read_numeric_csv(args.input, ("t", "p1_bar", "p2_bar"))
     try:
         t = check_time(cols["t"], "t")
     except ValueError as exc:
         raise ValueError(f"{args.input}: {exc}") from None
+    inputs.check_duration(args.input, t)
     e = params.elbow
     for name, muscle in (("p1_bar", e.biceps), ("p2_bar", e.triceps)):
         v = cols[name]
@@ -140,6 +160,18 @@ def run_arm(args: argparse.Namespace) -> int:
         out["x2_m"][i] = s.x2_m
         out["p1_bar"][i] = s.p1_bar
         out["p2_bar"][i] = s.p2_bar
-    write_csv(args.output, {"t": t, **out})
+    _write(args.output, {"t": t, **out})
     print(f"wrote {args.output} ({t.size} rows, {'measured' if args.measured else 'true state'})")
     return 0
+
+
+def _write(path: Path, columns: dict[str, Any]) -> None:
+    """Write the CSV; a failed write (a full disk, /dev/full) names the file and leaves no partial file."""
+    from control_core.identify import write_csv
+
+    try:
+        write_csv(path, columns)
+    except OSError as exc:
+        if path.is_file():
+            path.unlink(missing_ok=True)
+        raise ValueError(f"{path}: cannot be written ({exc.strerror or exc})") from None

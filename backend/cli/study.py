@@ -5,21 +5,27 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
+#: ``control_core.studies.STUDIES``'s names, written out so that ``--help`` does not import the studies
+#: (numba, scipy: seconds); tests/test_cli_manners.py fails when the two differ
+STUDY_NAMES = (
+    "fig10", "fig11", "fig12", "fig13", "fig14", "fig15", "fig17a", "fig17b", "fig17c", "fig17d",
+    "range_extension", "sine_0.5hz", "sine_1hz", "sine_2hz",
+)  # fmt: skip
+
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
-    from control_core.studies import STUDIES
-
     p = sub.add_parser(
         "study",
         help="run a paper study (figs. 10-15, 17) and write csv, json and png",
         description="Run one of the paper's studies, or 'all'. Writes DIR/NAME/timeseries.csv, "
         "metrics.json and NAME.png.",
     )
-    p.add_argument("name", choices=[*STUDIES, "all"], help="study name or 'all'")
+    p.add_argument("name", choices=[*STUDY_NAMES, "all"], help="study name or 'all'")
     p.add_argument(
         "--out", type=Path, default=Path("out/studies"), help="output directory (default out/studies)"
     )
@@ -72,11 +78,27 @@ def _plot(result: Any, path: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
     from control_core.studies import STUDIES
 
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out {args.out} is a file, not a directory")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"--out {args.out}: cannot create the directory ({exc.strerror})") from None
+    import os
+
+    if not os.access(args.out, os.W_OK | os.X_OK):
+        raise ValueError(f"--out {args.out}: the directory is not writable")
     names = list(STUDIES) if args.name == "all" else [args.name]
+    print(f"running {len(names)} stud{'y' if len(names) == 1 else 'ies'} into {args.out} "
+          "(the first one compiles the kernels)", flush=True)  # fmt: skip
     t0 = time.perf_counter()
-    for name in names:
+    bar = tqdm(names, unit="study", desc="study", disable=None if len(names) > 1 else True, file=sys.stderr)
+    for name in bar:
+        bar.set_postfix_str(name, refresh=True)
         t1 = time.perf_counter()
         result = STUDIES[name]()
         d = write_study(result, args.out, png=not args.no_png)
@@ -88,6 +110,6 @@ def run(args: argparse.Namespace) -> int:
         summary = ", ".join(
             f"{k}={result.metrics[k]:.4g}" for k in keys if isinstance(result.metrics[k], float)
         )
-        print(f"{name:16s} {time.perf_counter() - t1:6.2f} s  {summary}  -> {d}")
+        tqdm.write(f"{name:16s} {time.perf_counter() - t1:6.2f} s  {summary}  -> {d}", file=sys.stdout)
     print(f"{len(names)} stud{'y' if len(names) == 1 else 'ies'} in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -59,8 +61,11 @@ def _line(fig: dict[str, float]) -> str:
 
 
 def run(args: Any) -> int:
+    from backend.cli.failures import check_writable_file
     from control_core import tuning
 
+    if args.out is not None:
+        check_writable_file(args.out, "--out")  # before the search, not after it
     around = _setting(args.around)
     if around is not None:
         tuning.controller(around)  # unknown keys and out-of-range values fail here, before any work
@@ -72,7 +77,18 @@ def run(args: Any) -> int:
         for name, v in tuning.sensitivity(setting).items():
             print(f"  {name:28s} violation {v:.3f}")
         return 0
-    trials = tuning.search(args.samples, args.seed, around, args.spread, args.workers)
+    from tqdm import tqdm
+
+    print(f"trying {args.samples} settings on {args.workers} process(es), ~2 s of CPU each", flush=True)
+    with tqdm(total=args.samples, unit="trial", desc="tune", disable=None, file=sys.stderr) as bar:
+        best = [math.inf]
+
+        def done(trial: Any) -> None:
+            best[0] = min(best[0], trial.violation)
+            bar.set_postfix_str(f"best violation {best[0]:.3f}", refresh=False)
+            bar.update(1)
+
+        trials = tuning.search(args.samples, args.seed, around, args.spread, args.workers, progress=done)
     for tr in trials[: max(1, args.top)]:
         if tr.figures is None:
             continue
