@@ -121,9 +121,20 @@ def test_wheel_installed_outside_the_checkout_serves_the_dashboard(tmp_path: Pat
             check=True,
         ).stdout.strip()
     )
-    # the dependencies: this environment's site-packages, after the station's own (a plain path line:
-    # the .pth files there, this checkout's editable install among them, are not run)
-    (site / "zz-dependencies.pth").write_text(sysconfig.get_path("purelib") + "\n")
+    # The dependencies: this environment's packages, linked one by one into a directory of their own
+    # that the station's site-packages lists after itself. rehab-pam's own entries there (this
+    # checkout's editable install) are left out, so pip and Python see only the wheel's copy.
+    deps = tmp_path / "dependencies"
+    deps.mkdir()
+    for entry in Path(sysconfig.get_path("purelib")).iterdir():
+        name = entry.name.lower()
+        if name.startswith(("rehab_pam", "__editable__", "backend", "control_core", "sessions_db")):
+            continue
+        if entry.suffix == ".pth":
+            continue
+        (deps / entry.name).symlink_to(entry)
+    (site / "zz-dependencies.pth").write_text(f"{deps}\n")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("REHAB_") and k != "PYTHONPATH"}
     installed = subprocess.run(
         [
             sys.executable,
@@ -139,16 +150,18 @@ def test_wheel_installed_outside_the_checkout_serves_the_dashboard(tmp_path: Pat
         capture_output=True,
         text=True,
         timeout=300,
+        env=env,
     )
     assert installed.returncode == 0, installed.stderr[-2000:]
-    env = {k: v for k, v in os.environ.items() if not k.startswith("REHAB_") and k != "PYTHONPATH"}
     work = tmp_path / "cwd"
     work.mkdir()
     rehab = str(venv / "bin" / "rehab")
-    where = subprocess.run(
+    found = subprocess.run(
         [str(venv / "bin" / "python"), "-c", "import backend, backend.web as w; print(backend.__file__, w.WEB_DIR)"],
-        capture_output=True, text=True, cwd=work, env=env, check=True,
-    ).stdout.split()  # fmt: skip
+        capture_output=True, text=True, cwd=work, env=env,
+    )  # fmt: skip
+    assert found.returncode == 0, found.stderr
+    where = found.stdout.split()
     assert all(Path(p).is_relative_to(venv) for p in where), where
     version = subprocess.run([rehab, "--version"], capture_output=True, text=True, cwd=work, env=env)
     assert version.returncode == 0 and version.stdout.strip().startswith("rehab "), version
