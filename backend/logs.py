@@ -5,8 +5,8 @@
 * ``json``: one JSON object a line (``ts``, ``level``, ``logger``, ``msg``, ``run_id`` where there is one,
   ``exc`` for an exception), for a log shipper or journald's ``--output=cat``.
 
-The ``rehab.*`` loggers and uvicorn's (``uvicorn.error``, ``uvicorn.access``) go through the same handler,
-so a station's log has one format. The engine's lines carry the run id of the session running when they
+The ``rehab.*`` loggers and uvicorn's (``uvicorn.error``, ``uvicorn.access``) reach one handler on the
+root logger, so a station's log has one format. The engine's lines carry the run id of the session running when they
 were written (:func:`attach_engine`). Nothing here logs a password, a token or a patient identifier (LOG-3).
 """
 
@@ -53,24 +53,49 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(out, ensure_ascii=False, default=str)
 
 
+class StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """Writes to the ``sys.stderr`` of the moment (a replaced stream is followed, never kept closed)."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property  # type: ignore[override]
+    def stream(self) -> Any:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value: Any) -> None:
+        pass
+
+
 def configure(level: str = "INFO", fmt: str = "text", stream: Any = None) -> logging.Handler:
-    """One handler for the ``rehab`` and uvicorn loggers (replacing a previous one of ours)."""
-    handler = logging.StreamHandler(stream or sys.stderr)
+    """Our handler on the root logger (replacing a previous one of ours), the ``rehab`` and uvicorn
+    loggers at ``level``; other libraries' loggers stay at the root's level (WARNING)."""
+    handler: logging.Handler = logging.StreamHandler(stream) if stream is not None else StderrHandler()
     handler.set_name(HANDLER_NAME)
     handler.setFormatter(JsonFormatter() if fmt == "json" else TextFormatter())
+    root = logging.getLogger()
+    for old in [h for h in root.handlers if h.get_name() == HANDLER_NAME]:
+        root.removeHandler(old)
+    root.addHandler(handler)
+    if root.level == logging.NOTSET or root.level > logging.WARNING:
+        root.setLevel(logging.WARNING)
     for name in LOGGERS:
         logger = logging.getLogger(name)
-        for old in [h for h in logger.handlers if h.get_name() == HANDLER_NAME]:
-            logger.removeHandler(old)
-        if name in ("rehab", "uvicorn"):
-            logger.addHandler(handler)
-            logger.setLevel(level)
-            logger.propagate = False
-        else:  # uvicorn.error and uvicorn.access reach the handler through "uvicorn"
+        if name != "rehab":  # uvicorn's own handlers (its default config) would print twice
             logger.handlers.clear()
-            logger.setLevel(level)
-            logger.propagate = True
+        logger.propagate = True
+        logger.setLevel(level)
     return handler
+
+
+def reset() -> None:
+    """Undo :func:`configure` (tests)."""
+    root = logging.getLogger()
+    for old in [h for h in root.handlers if h.get_name() == HANDLER_NAME]:
+        root.removeHandler(old)
+    for name in LOGGERS:
+        logging.getLogger(name).setLevel(logging.NOTSET)
 
 
 def configure_from(settings: Any) -> logging.Handler:

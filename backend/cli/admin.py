@@ -94,7 +94,7 @@ def run_create(args: argparse.Namespace) -> int:
         raise ValueError("--display-name must have 1-128 characters")
     settings = settings_from(args)
     password = read_password(args.password_stdin)
-    db = open_database(settings)
+    db = open_database(settings, report=print)
     try:
         with db.transaction() as s:
             c = create_clinician(
@@ -114,7 +114,7 @@ def run_create(args: argparse.Namespace) -> int:
 def run_list(args: argparse.Namespace) -> int:
     from sessions_db.clinicians import list_clinicians
 
-    db = open_database(settings_from(args))
+    db = open_database(settings_from(args), report=print)
     try:
         with db.read_session() as s:
             rows = [
@@ -139,7 +139,7 @@ def run_reset(args: argparse.Namespace) -> int:
 
     settings = settings_from(args)
     password = read_password(args.password_stdin)
-    db = open_database(settings)
+    db = open_database(settings, report=print)
     try:
         with db.transaction() as s:
             c = _find(s, args.username)
@@ -156,7 +156,7 @@ def run_deactivate(args: argparse.Namespace) -> int:
     from sessions_db.clinicians import update_clinician
     from sessions_db.models import Clinician
 
-    db = open_database(settings_from(args))
+    db = open_database(settings_from(args), report=print)
     try:
         with db.transaction() as s:
             c = _find(s, args.username)

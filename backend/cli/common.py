@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,7 @@ def add_settings_options(p: argparse.ArgumentParser) -> None:
 
 
 def settings_from(args: argparse.Namespace) -> Any:
+    """The settings as the server reads them (flags > environment > config file), and their logging."""
     from backend.settings import load_settings
 
     return load_settings(args.config, data_dir=args.data_dir, database_url=args.database_url)
@@ -37,9 +39,10 @@ def check_data_dir(data_dir: Path) -> None:
         raise ValueError(f"data directory {data_dir} is not writable: {exc.strerror or exc}") from None
 
 
-def open_database(settings: Any, *, upgrade: bool = True) -> Any:
+def open_database(settings: Any, *, upgrade: bool = True, report: Callable[[str], None] | None = None) -> Any:
     """The settings' database, reachable and at this build's schema (a pending migration is applied as at
-    start-up, after a backup), or a ValueError naming what is wrong."""
+    start-up, after a backup), or a ValueError naming what is wrong. ``report`` gets the line saying what
+    the upgrade did (default: the ``rehab.cli`` log at INFO)."""
     import logging
 
     from sessions_db.db import Database
@@ -59,7 +62,12 @@ def open_database(settings: Any, *, upgrade: bool = True) -> Any:
                 if made is None and status.current is not None:
                     where = "; no backup taken (pg_dump not installed)"
                     log.warning("database upgraded without a backup: pg_dump is not installed")
-                log.info("database upgraded from %s to %s%s", status.current or "empty", status.head, where)
+                line = (
+                    f"database created at schema {status.head}"
+                    if status.current is None
+                    else f"database upgraded from {status.current} to {status.head}{where}"
+                )
+                (report or log.info)(line)
         else:
             refuse_newer(schema_status(db.engine))
     except BaseException:

@@ -138,7 +138,7 @@ def test_text_logs_have_timestamps_level_and_the_engine_run_id() -> None:
         logging.getLogger("rehab.app").warning("plain line")
     finally:
         logs.detach_engine(f)
-        logs.configure("WARNING", "text")
+        logs.reset()
     lines = out.getvalue().splitlines()
     assert len(lines) == 2, lines
     assert re.match(
@@ -157,7 +157,7 @@ def test_json_logs_are_one_object_a_line() -> None:
         except RuntimeError:
             logging.getLogger("uvicorn.error").exception("failed")
     finally:
-        logs.configure("WARNING", "text")
+        logs.reset()
     first, second = (json.loads(line) for line in out.getvalue().splitlines() if line.startswith("{"))
     assert first["level"] == "DEBUG" and first["logger"] == "rehab.cli" and first["msg"] == "a debug line"
     assert first["ts"].endswith("Z") and "run_id" not in first

@@ -2,9 +2,10 @@
 
 The installation test follows docs/deployment.md ("One station") as far as this machine allows: it builds
 the wheel with ``pip wheel --no-deps``, installs it into a fresh virtual environment outside the checkout
-(the dependencies reached through a ``.pth`` to this environment's site-packages, so nothing is
-downloaded but the build backend), creates the first administrator with ``rehab admin create``, starts
-``rehab serve`` from there and loads the dashboard.
+(the dependencies reached through a ``.pth`` to links into this environment's site-packages, so nothing
+is downloaded but the build backend), compiles the kernels (``python -m backend.warmup``), creates the
+first administrator with ``rehab admin create``, starts ``rehab serve`` from there, loads the dashboard
+and logs in.
 """
 
 from __future__ import annotations
@@ -166,6 +167,13 @@ def test_wheel_installed_outside_the_checkout_serves_the_dashboard(tmp_path: Pat
     version = subprocess.run([rehab, "--version"], capture_output=True, text=True, cwd=work, env=env)
     assert version.returncode == 0 and version.stdout.strip().startswith("rehab "), version
 
+    # as the guide: the kernels compiled once into the cache the service uses, before the first start
+    env["NUMBA_CACHE_DIR"] = str(tmp_path / "numba-cache")
+    warm = subprocess.run(
+        [str(venv / "bin" / "python"), "-m", "backend.warmup"], capture_output=True, text=True, cwd=work,
+        env=env, timeout=900,
+    )  # fmt: skip
+    assert warm.returncode == 0, warm.stderr[-2000:]
     data = tmp_path / "data"
     env["REHAB_DATA_DIR"] = str(data)
     admin = subprocess.run(
@@ -181,7 +189,7 @@ def test_wheel_installed_outside_the_checkout_serves_the_dashboard(tmp_path: Pat
         cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:
-        deadline = time.monotonic() + 400.0  # a first start compiles the loop's kernels
+        deadline = time.monotonic() + 300.0
         status = 0
         while time.monotonic() < deadline and server.poll() is None:
             try:
