@@ -123,7 +123,7 @@ def test_two_servers_on_one_database(
     env.update(PYTHONPATH=str(ROOT), REHAB_DATABASE_URL=pg_url)
     servers = []
     try:
-        for station in ("gym-1", "gym-2"):
+        for station in ("gym-1", "gym-2"):  # one after the other, as stations come up
             port = _free_port()
             argv = [sys.executable, "-m", "backend.cli", "serve", "--port", str(port), "--viser-port", "0",
                     "--stop-port", "-1", "--data-dir", str(tmp_path / station)]  # fmt: skip
@@ -132,8 +132,7 @@ def test_two_servers_on_one_database(
                 stderr=subprocess.STDOUT, text=True,
             )  # fmt: skip
             servers.append((station, port, proc))
-        deadline = time.monotonic() + 400.0  # a first start compiles the loop's kernels
-        for station, port, proc in servers:
+            deadline = time.monotonic() + 300.0
             health: dict = {}
             while time.monotonic() < deadline and proc.poll() is None:
                 try:
