@@ -79,6 +79,10 @@ def run(args: Any) -> int:
         return 0
     from tqdm import tqdm
 
+    from control_core.errors import check_int
+
+    check_int("samples", args.samples, 1, 100_000)  # as the search does, before the start line
+    check_int("workers", args.workers, 1, 64)
     print(f"trying {args.samples} settings on {args.workers} process(es), ~2 s of CPU each", flush=True)
     with tqdm(total=args.samples, unit="trial", desc="tune", disable=None, file=sys.stderr) as bar:
         best = [math.inf]
