@@ -43,6 +43,14 @@ def run(args: argparse.Namespace) -> int:
         check_writable_file(args.json_path, "--json file")  # before the benchmark, not after it
     if args.rps is not None and not 10.0 <= args.rps <= 5000.0:
         raise ValueError(f"--rps={args.rps} is outside [10, 5000] requests/s")
+    starts = {
+        "core": "bench core: control_core's kernels (compiles them first when the cache is cold)",
+        "loop": f"bench loop: a 10 s platform probe, then {args.seconds:g} s of sessions beside an API load, "
+        "then the stop trials",
+        "api": "bench api: a server on the simulated arm, then the REST load",
+        "cli": "bench cli: rehab --help and --version in fresh interpreters",
+    }
+    print(starts[args.which] + " ...", flush=True)
     if args.which == "core":
         from backend import bench_core
 
