@@ -300,3 +300,37 @@ def test_data_dir_that_is_a_file_is_refused(
     f.write_text("x")
     code, _, err = rehab(["db", "current", "--data-dir", str(f)], capsys, monkeypatch)
     assert "is not a directory" in one_line_error(code, err)
+
+
+def test_alembic_itself_works_in_the_checkout(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    db = Database(f"sqlite:///{tmp_path / 'rehab.sqlite3'}")
+    db.upgrade()
+    db.dispose()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("REHAB_")}
+    env.update(REHAB_DATA_DIR=str(tmp_path), PYTHONPATH=str(root))
+    alembic = [sys.executable, "-m", "alembic", "-c", str(root / "alembic.ini")]
+    done = subprocess.run(
+        [*alembic, "current"], capture_output=True, text=True, env=env, cwd=root, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    assert f"{head_revision()} (head)" in done.stdout
+    sql = subprocess.run(
+        [*alembic, "upgrade", "head", "--sql"], capture_output=True, text=True, env=env, cwd=root, timeout=120
+    )
+    assert sql.returncode == 0, sql.stderr
+    assert (
+        "CREATE TABLE clinicians" in sql.stdout
+        and "UPDATE alembic_version SET version_num='0002'" in sql.stdout
+    )
+
+
+def test_rehab_db_upgrade_sql_prints_the_migrations(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    code, out, err = rehab(["db", "upgrade", "--sql", "--data-dir", str(tmp_path)], capsys, monkeypatch)
+    assert code == 0, err
+    assert "CREATE TABLE clinicians" in out and not (tmp_path / "rehab.sqlite3").exists()
