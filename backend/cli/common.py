@@ -50,8 +50,9 @@ def open_database(settings: Any, *, upgrade: bool = True, report: Callable[[str]
 
     log = logging.getLogger("rehab.cli")
     url = settings.sqlalchemy_url()
-    if sqlite_file(url) is not None:
-        check_data_dir(sqlite_file(url).parent)
+    db_file = sqlite_file(url)
+    if db_file is not None:
+        check_data_dir(db_file.parent)
     db = Database(url)
     try:
         db.ping()
