@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import importlib
 import sys
 from collections.abc import Sequence
@@ -34,8 +35,19 @@ SUBCOMMANDS = (
 )
 
 
+@functools.cache
+def _help_width() -> int:
+    import shutil
+
+    return max(40, shutil.get_terminal_size().columns - 2)
+
+
 class Parser(argparse.ArgumentParser):
-    """argparse with its refusals on one line (``rehab serve: error: ...``), exit code 2."""
+    """argparse with its refusals on one line (``rehab serve: error: ...``), exit code 2, and the
+    terminal's width read once (argparse asks for it on every ``add_argument``: most of --help's time)."""
+
+    def _get_formatter(self) -> argparse.HelpFormatter:
+        return self.formatter_class(prog=self.prog, width=_help_width())  # type: ignore[call-arg]
 
     def error(self, message: str) -> NoReturn:
         print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr, flush=True)
