@@ -78,8 +78,11 @@ def run(args: Any) -> int:
         for name, v in tuning.sensitivity(setting).items():
             print(f"  {name:28s} violation {v:.3f}", flush=True)
         return 0
+    from backend.cli.failures import check_writable_file
     from backend.tune_population import tune
 
+    if args.storage.startswith("sqlite:///"):  # the study's file, checked before any work
+        check_writable_file(args.storage[len("sqlite:///") :], "--storage")
     study = tune(args.trials, args.plants, args.seed, args.storage, args.study, args.scheduler, args.workers)
     best = study.best_trial
     print(f"{len(study.trials)} trials in study {args.study!r} ({args.storage})")
