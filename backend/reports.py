@@ -177,14 +177,50 @@ def _svg_series(
     )
 
 
+OUTSIDE_DEG = 0.05  # a range end beyond the allowed limit by more than this (the 0.1 deg the report shows)
+
+
+def _outside(s: dict[str, Any], lim: dict[str, float]) -> str:
+    """How a session's measured range left the allowed range ("" when it stayed inside)."""
+    out = []
+    lo, hi = s["range_min_deg"], s["range_max_deg"]
+    if lo is not None and lo < lim["theta_min_deg"] - OUTSIDE_DEG:
+        out.append(f"went to {lo:.1f} deg, below the allowed minimum {lim['theta_min_deg']:g} deg")
+    if hi is not None and hi > lim["theta_max_deg"] + OUTSIDE_DEG:
+        out.append(f"went to {hi:.1f} deg, above the allowed maximum {lim['theta_max_deg']:g} deg")
+    return "; ".join(out)
+
+
 def to_html(report: dict[str, Any], patient_name: str) -> str:
     e = html.escape
     p = report["patient"]
     lim = p["limits"]
     measured = [s for s in report["sessions"] if s["status"] in MEASURED]
+    outside = {s["run_id"]: _outside(s, lim) for s in measured}
+    outside = {k: v for k, v in outside.items() if v}
+
+    def cell(s: dict[str, Any], c: str) -> str:
+        x = s[c]
+        if c == "started_at" and x:
+            x = x[:16].replace("T", " ")
+        return e("" if x is None else str(x))
+
     rows = "".join(
-        "<tr>" + "".join(f"<td>{e('' if s[c] is None else str(s[c]))}</td>" for c in COLUMNS) + "</tr>"
+        (f'<tr class="outside" title="{e(outside[s["run_id"]])}">' if s["run_id"] in outside else "<tr>")
+        + "".join(f"<td>{cell(s, c)}</td>" for c in COLUMNS)
+        + "</tr>"
         for s in report["sessions"]
+    )
+    outside_list = (
+        "<ul>"
+        + "".join(
+            f"<li>run {rid} ({e(cell(s, 'started_at'))}): {e(outside[rid])}</li>"
+            for s in report["sessions"]
+            if (rid := s["run_id"]) in outside
+        )
+        + "</ul>"
+        if outside
+        else "<p>None.</p>"
     )
     rng, err, asst, adh, ev = (
         report[k] for k in ("range", "error", "assistance", "adherence", "safety_events")
@@ -195,10 +231,13 @@ def to_html(report: dict[str, Any], patient_name: str) -> str:
 
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>Progress report {e(p["code"])}</title>
+<link rel="icon" href="/favicon.svg" type="image/svg+xml">
 <style>
 body{{font-family:system-ui,sans-serif;margin:2em;color:#111}} h1{{font-size:1.4em}}
-table{{border-collapse:collapse;font-size:.8em}} td,th{{border:1px solid #bbb;padding:2px 6px;text-align:right}}
-.kv td:first-child{{text-align:left}} @media print{{body{{margin:1cm}} .noprint{{display:none}}}}
+table{{border-collapse:collapse;font-size:.8em;width:100%}} td,th{{border:1px solid #bbb;padding:2px 4px;text-align:right;overflow-wrap:anywhere}}
+th{{font-weight:600;vertical-align:bottom}} .kv{{width:auto}} .kv td:first-child{{text-align:left}} svg{{max-width:100%;height:auto}}
+tr.outside td{{background:#fde1de}} thead{{display:table-header-group}} tr{{break-inside:avoid}}
+@page{{margin:1cm}} @media print{{body{{margin:0}} table{{font-size:7.5pt}} .noprint{{display:none}}}}
 </style></head><body>
 <h1>Elbow rehabilitation: progress report</h1>
 <p><b>{e(patient_name)}</b> ({e(p["code"])}), affected side {e(p["affected_side"])}.
@@ -214,14 +253,20 @@ pressure ≤ {lim["p_max_bar"]:g} bar. Generated {e(report["generated_at"])}.</p
 <tr><td>Assistance share first / last</td><td>{v(asst["first"])} / {v(asst["last"])}</td></tr>
 <tr><td>Adherence (completed / scheduled to date)</td><td>{adh["completed"]} / {adh["scheduled_to_date"]} ({v(adh["rate"])})</td></tr>
 <tr><td>Safety events (unacknowledged)</td><td>{ev["total"]} ({ev["unacknowledged"]})</td></tr>
+<tr><td>Sessions outside the allowed range</td><td>{len(outside)}</td></tr>
 </table>
+<h2>Sessions outside the allowed range</h2>
+{outside_list}
 <h2>Upper bound of the range achieved per session [deg]</h2>
 {_svg_series([s["range_max_deg"] for s in measured])}
+<h2>Lower bound of the range achieved per session [deg]</h2>
+{_svg_series([s["range_min_deg"] for s in measured], color="#7aa6d6")}
 <h2>Tracking RMSE per session [deg]</h2>
 {_svg_series([s["rmse_deg"] for s in measured], color="#a81f1f")}
 <h2>Assistance share per session</h2>
 {_svg_series([s["assistance_share"] for s in measured], color="#1fa85a")}
 <h2>Sessions</h2>
-<table><tr>{"".join(f"<th>{e(c)}</th>" for c in COLUMNS)}</tr>{rows}</table>
+<table><thead><tr>{"".join(f"<th>{e(c.replace('_', ' '))}</th>" for c in COLUMNS)}</tr></thead>
+<tbody>{rows}</tbody></table>
 </body></html>
 """

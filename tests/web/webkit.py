@@ -97,7 +97,7 @@ def seed(database_url: str, *, history: int = 200) -> Seeded:
     from backend.auth import hash_password
     from sessions_db.clinicians import create_clinician
     from sessions_db.db import Database
-    from sessions_db.models import PlanVersion, SafetyEvent, ScheduledSession, SessionRun
+    from sessions_db.models import Clinician, PlanVersion, SafetyEvent, ScheduledSession, SessionRun
     from sessions_db.patients import create_patient
     from sessions_db.plans import add_version, create_plan
 
@@ -241,6 +241,66 @@ def seed(database_url: str, *, history: int = 200) -> Seeded:
                             acknowledged_by=out.ids["alice"],
                         )
                     )
+        # a patient whose sessions went below the allowed minimum once (-1.1 deg against 0 deg)
+        with db.transaction() as s:
+            low = create_patient(
+                s,
+                s.get(Clinician, out.ids["alice"]),
+                {
+                    "code": "LOW-01",
+                    "display_name": "Low Range Patient",
+                    "affected_side": "left",
+                    "notes": "",
+                    "theta_min_deg": 0.0,
+                    "theta_max_deg": 25.0,
+                    "speed_limit_deg_s": 60.0,
+                    "p_max_bar": 4.0,
+                },
+            )
+            lplan = create_plan(
+                s,
+                s.get(Clinician, out.ids["alice"]),
+                low,
+                name="low range plan",
+                blocks=[{"kind": "convex", "low_deg": 1.0, "high_deg": 12.0, "period_s": 9.0, "cycles": 3}],
+                progression=None,
+                note="seed",
+            )
+            s.flush()
+            lv = s.query(PlanVersion).filter_by(plan_id=lplan.id).one()
+            t0 = dt.datetime.now(dt.UTC).replace(hour=9, minute=0, second=0, microsecond=0)
+            for i, lo in enumerate((0.4, -1.1, 0.2, 0.1)):
+                at = t0 - dt.timedelta(days=4 - i)
+                sch = ScheduledSession(
+                    patient_id=low.id,
+                    plan_version_id=lv.id,
+                    station=STATION,
+                    starts_at=at,
+                    ends_at=at + dt.timedelta(minutes=10),
+                    status="started",
+                )
+                s.add(sch)
+                s.flush()
+                s.add(
+                    SessionRun(
+                        scheduled_session_id=sch.id,
+                        patient_id=low.id,
+                        plan_version_id=lv.id,
+                        station=STATION,
+                        status="completed",
+                        started_at=at,
+                        ended_at=at + dt.timedelta(minutes=9),
+                        samples=540_000,
+                        range_min_deg=lo,
+                        range_max_deg=11.0 + 0.2 * i,
+                        rmse_deg=1.2,
+                        steady_state_error_deg=0.6,
+                        assistance_share=0.6,
+                        peak_pressure_bar=2.5,
+                        timing_summary={"periods": 540_000, "missed_periods": 0, "lateness_p99_us": 20.0},
+                    )
+                )
+            out.ids.update(low=low.id, low_plan=lplan.id)
     finally:
         db.dispose()
     return out

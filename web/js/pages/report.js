@@ -5,6 +5,15 @@ import { h, fmt, pct, when, badge } from '../dom.js';
 import { plot, axis, series, COLORS } from '../charts.js';
 
 const LATE_US = 200; // p99 lateness above this (a fifth of the 1 ms period) flags a session
+const OUTSIDE_DEG = 0.05; // a range end beyond the allowed limit by more than this (the report's 0.1° resolution)
+
+// The ways a session's measured range left the patient's allowed range ([] when it stayed inside).
+export function rangeFlags(s, lim) {
+  const out = [];
+  if (s.range_min_deg !== null && s.range_min_deg < lim.theta_min_deg - OUTSIDE_DEG) out.push(`went to ${fmt(s.range_min_deg)}°, below the allowed minimum ${fmt(lim.theta_min_deg)}°`);
+  if (s.range_max_deg !== null && s.range_max_deg > lim.theta_max_deg + OUTSIDE_DEG) out.push(`went to ${fmt(s.range_max_deg)}°, above the allowed maximum ${fmt(lim.theta_max_deg)}°`);
+  return out;
+}
 
 export function loopFlags(run) {
   const t = run.timing_summary || {};
@@ -27,6 +36,8 @@ export async function render(main, params) {
   const measured = rep.sessions.filter((s) => s.range_max_deg !== null);
   const xs = measured.map((s) => new Date(s.started_at).getTime() / 1000);
   const lim = rep.patient.limits;
+  const outside = measured.map((s) => ({ s, flags: rangeFlags(s, lim) })).filter((x) => x.flags.length);
+  const outsideIds = new Set(outside.map((x) => x.s.run_id));
   const flagged = runs.map((r) => ({ r, flags: loopFlags(r) })).filter((x) => x.flags.length).sort((a, b) => a.r.id - b.r.id);
   const { range, error, assistance, adherence } = rep;
   const ev = rep.safety_events;
@@ -42,6 +53,7 @@ export async function render(main, params) {
       h('span', { class: 'spacer' }),
       h('a', { class: 'button noprint', id: 'report-csv', href: `/api/patients/${id}/progress.csv`, download: `progress-${rep.patient.code}.csv` }, 'Export CSV'),
       h('button', { type: 'button', class: 'noprint', onclick: () => window.print() }, 'Print / PDF'),
+      h('a', { class: 'button noprint', id: 'report-html', href: `/api/patients/${id}/progress.html`, target: '_blank', rel: 'noopener' }, 'Printable page'),
       h('a', { class: 'noprint', href: `#/patient/${id}` }, 'Patient')),
     h('p', { class: 'muted' }, `Allowed range ${lim.theta_min_deg} to ${lim.theta_max_deg} °, speed ≤ ${lim.speed_limit_deg_s} °/s, pressure ≤ ${lim.p_max_bar} bar. Generated ${when(rep.generated_at)}.`),
     h('div', { class: 'grid3' },
@@ -59,7 +71,10 @@ export async function render(main, params) {
         h('dt', {}, 'Sessions recorded'), h('dd', { id: 'r-sessions' }, String(rep.sessions.length)),
         h('dt', {}, 'Completed / scheduled to date'), h('dd', {}, `${adherence.completed} / ${adherence.scheduled_to_date} (${pct(adherence.rate)})`),
         h('dt', {}, 'Safety events'), h('dd', {}, `${ev.total} (${ev.unacknowledged} unacknowledged)`),
-        h('dt', {}, 'Loop-health flags'), h('dd', {}, String(flagged.length))))),
+        h('dt', {}, 'Loop-health flags'), h('dd', {}, String(flagged.length)),
+        h('dt', {}, 'Outside the allowed range'), h('dd', { id: 'r-outside' }, String(outside.length))))),
+    outside.length ? h('section', { class: 'panel outside', 'aria-labelledby': 'r-out' }, h('h2', { id: 'r-out' }, 'Sessions outside the allowed range'),
+      h('ul', { class: 'flags', id: 'range-flags' }, outside.map(({ s, flags }) => h('li', {}, h('a', { href: `#/run/${s.run_id}` }, when(s.started_at)), `: ${flags.join('; ')}`)))) : '',
     h('section', { class: 'panel' }, h('h2', {}, 'Range achieved per session [°]'), rangeBox),
     h('div', { class: 'grid2' },
       h('section', { class: 'panel' }, h('h2', {}, 'Tracking error per session [°]'), errBox),
@@ -75,8 +90,8 @@ export async function render(main, params) {
           : h('p', { class: 'muted' }, `No session missed a control period or ran late (p99 > ${LATE_US} µs).`))),
     h('section', { class: 'panel', 'aria-labelledby': 'r-sess' }, h('h2', { id: 'r-sess' }, 'Sessions'),
       h('table', { id: 'report-sessions' }, h('thead', {}, h('tr', {}, ['Started', 'Status', 'Plan', 'Range [°]', 'RMSE [°]', 'Steady-state [°]', 'Assistance', 'Peak p [bar]'].map((c, i) => h('th', { class: i > 2 ? 'num' : '' }, c)))),
-        h('tbody', {}, [...rep.sessions].reverse().map((s) => h('tr', {}, h('td', {}, h('a', { href: `#/run/${s.run_id}` }, when(s.started_at))), h('td', {}, badge(s.status)),
-          h('td', {}, `${s.plan_id} v${s.version}`), h('td', { class: 'num' }, s.range_max_deg === null ? '–' : `${fmt(s.range_min_deg)}–${fmt(s.range_max_deg)}`),
+        h('tbody', {}, [...rep.sessions].reverse().map((s) => h('tr', { class: outsideIds.has(s.run_id) ? 'outside' : '' }, h('td', {}, h('a', { href: `#/run/${s.run_id}` }, when(s.started_at))), h('td', {}, badge(s.status)),
+          h('td', {}, `${s.plan_id} v${s.version}`), h('td', { class: 'num', title: outsideIds.has(s.run_id) ? 'outside the allowed range' : null }, s.range_max_deg === null ? '–' : `${fmt(s.range_min_deg)} to ${fmt(s.range_max_deg)}${outsideIds.has(s.run_id) ? ' ⚠' : ''}`),
           h('td', { class: 'num' }, fmt(s.rmse_deg, 2)), h('td', { class: 'num' }, fmt(s.steady_state_error_deg, 2)), h('td', { class: 'num' }, pct(s.assistance_share)),
           h('td', { class: 'num' }, fmt(s.peak_pressure_bar, 2))))))));
 
@@ -85,10 +100,11 @@ export async function render(main, params) {
   const xAxis = axis('', { space: 70 });
   if (measured.length) {
     const allowed = measured.map(() => lim.theta_max_deg);
+    const allowedMin = measured.map(() => lim.theta_min_deg);
     disposers.push(plot(rangeBox, { height: 240, scales: time, axes: [xAxis, axis('angle [°]')],
       series: [{}, series('upper bound', COLORS.actual, { points: { show: true, size: 4 } }), series('lower bound', '#7aa6d6', { points: { show: true, size: 3 } }),
-        series('allowed max', COLORS.limit, { dash: [6, 4], width: 1 })],
-      bands: [{ series: [1, 2], fill: COLORS.band }], legend }, [xs, measured.map((s) => s.range_max_deg), measured.map((s) => s.range_min_deg), allowed]).rehabDispose);
+        series('allowed max', COLORS.limit, { dash: [6, 4], width: 1 }), series('allowed min', COLORS.limit, { dash: [2, 3], width: 1 })],
+      bands: [{ series: [1, 2], fill: COLORS.band }], legend }, [xs, measured.map((s) => s.range_max_deg), measured.map((s) => s.range_min_deg), allowed, allowedMin]).rehabDispose);
     disposers.push(plot(errBox, { height: 220, scales: time, axes: [xAxis, axis('error [°]')],
       series: [{}, series('RMSE', COLORS.second, { points: { show: true, size: 4 } }), series('steady-state', '#e08a2c', { points: { show: true, size: 3 } })], legend },
     [xs, measured.map((s) => s.rmse_deg), measured.map((s) => s.steady_state_error_deg)]).rehabDispose);

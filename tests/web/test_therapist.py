@@ -1,0 +1,71 @@
+"""The dashboard as a therapist uses it, in Chromium: the printed report, loop health after a run that
+missed periods, plan playback's Stop, the schedule's layout, plain-language messages, layout at tablet and
+laptop widths, languages and dark mode, compression, notes and goals."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+import webkit
+from playwright.sync_api import expect
+from test_dashboard import engine_idle, new_patient, new_plan, wait_engine  # noqa: F401 (engine_idle: autouse)
+
+pytestmark = [pytest.mark.browser, pytest.mark.flaky(reruns=2)]
+
+A4_CSS_PX = 718  # A4 (210 mm) less 1 cm margins each side, at 96 px/in: the width a print lays out in
+
+CANVAS_SIZES = """() => [...document.querySelectorAll('.chart canvas')].map((c) => {
+  const r = c.getBoundingClientRect(); return [c.closest('.chart').id, r.width, r.height]; })"""
+
+
+def test_printed_report_keeps_its_charts_and_flags_a_session_below_the_allowed_minimum(browser, ids) -> None:
+    b, page = browser, browser.page
+    b.login()
+    b.wait_page("today")
+    b.goto(f"#/report/{ids['low']}", "report")
+    expect(page.locator("#chart-range canvas")).to_have_count(1)
+    # the allowed minimum is drawn as well as the maximum, and the session at -1.1 deg is flagged
+    expect(page.locator("#chart-range .u-legend")).to_contain_text("allowed min")
+    expect(page.locator("#chart-range .u-legend")).to_contain_text("allowed max")
+    expect(page.locator("#r-outside")).to_have_text("1")
+    expect(page.locator("#range-flags li")).to_have_count(1)
+    expect(page.locator("#range-flags li")).to_contain_text(
+        "-1.1° , below the allowed minimum 0.0°".replace(" ,", ",")
+    )
+    expect(page.locator("#report-sessions tr.outside")).to_have_count(1)
+    # the server's printable page is linked from the report
+    expect(page.locator("#report-html")).to_have_attribute(
+        "href", f"/api/patients/{ids['low']}/progress.html"
+    )
+
+    b.goto(f"#/report/{ids['hist']}", "report")
+    expect(page.locator("#chart-assistance canvas")).to_have_count(1)
+    page.set_viewport_size({"width": A4_CSS_PX, "height": 1000})
+    page.emulate_media(media="print")
+    main_w = page.evaluate("document.querySelector('main').getBoundingClientRect().width")
+    sizes = {name: (w, hgt) for name, w, hgt in page.evaluate(CANVAS_SIZES)}
+    assert set(sizes) == {"chart-range", "chart-error", "chart-assistance"}, sizes
+    # the range chart spans the page, the two others half of it each; all keep a readable height
+    assert sizes["chart-range"][0] >= 0.9 * main_w and sizes["chart-range"][1] >= 100, (main_w, sizes)
+    for name in ("chart-error", "chart-assistance"):
+        assert sizes[name][0] >= 0.4 * main_w and sizes[name][1] >= 60, (main_w, sizes)
+    overflow = page.evaluate("document.documentElement.scrollWidth - document.documentElement.clientWidth")
+    assert overflow <= 0, f"the printed report is {overflow}px wider than the paper"
+    pdf = page.pdf(format="A4", margin={"top": "1cm", "bottom": "1cm", "left": "1cm", "right": "1cm"})
+    (b.shots / f"{b.test}--report.pdf").write_bytes(pdf)
+    assert pdf.startswith(b"%PDF") and len(pdf) > 50_000  # charts as images, not only their legends
+    b.shot("report-print")
+
+    # the server's progress.html prints its whole table, unclipped, and flags the session below the minimum
+    page.goto(f"{b.base}/api/patients/{ids['low']}/progress.html")
+    expect(page.locator("tr.outside")).to_have_count(1)
+    expect(page.locator("body")).to_contain_text("below the allowed minimum")
+    page.goto(f"{b.base}/api/patients/{ids['hist']}/progress.html")
+    right = page.evaluate(
+        "Math.max(...[...document.querySelectorAll('table')].map((t) => t.getBoundingClientRect().right))"
+    )
+    width = page.evaluate("document.documentElement.clientWidth")
+    assert right <= width, f"the table is clipped: its right edge {right}px on a {width}px page"
+    assert page.evaluate("document.documentElement.scrollWidth") <= width
+    b.shot("progress-html-print")
