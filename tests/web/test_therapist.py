@@ -4,10 +4,7 @@ laptop widths, languages and dark mode, compression, notes and goals."""
 
 from __future__ import annotations
 
-import re
-
 import pytest
-import webkit
 from playwright.sync_api import expect
 from test_dashboard import engine_idle, new_patient, new_plan, wait_engine  # noqa: F401 (engine_idle: autouse)
 
@@ -69,3 +66,47 @@ def test_printed_report_keeps_its_charts_and_flags_a_session_below_the_allowed_m
     assert right <= width, f"the table is clipped: its right edge {right}px on a {width}px page"
     assert page.evaluate("document.documentElement.scrollWidth") <= width
     b.shot("progress-html-print")
+
+
+def open_live_after(b, run_id: int) -> None:  # noqa: ANN001
+    """The live page as it is right after ``run_id`` ended in this tab."""
+    b.goto("#/today", "today")
+    b.page.evaluate(f"() => sessionStorage.setItem('rehab.run', '{run_id}')")
+    b.goto("#/live", "live")
+
+
+def test_loop_health_after_a_run_that_missed_periods_or_had_an_outage_is_not_ok(
+    browser, live_server, ids
+) -> None:
+    b, page = browser, browser.page
+    api = live_server.api("alice")
+    runs = api.get("/api/runs", params={"patient_id": ids["hist"], "limit": 1000}).json()
+    missed = next(r for r in runs if (r["timing_summary"] or {}).get("missed_periods", 0) > 0)
+    clean = next(r for r in runs if (r["timing_summary"] or {}).get("missed_periods") == 0)
+    low = api.get("/api/runs", params={"patient_id": ids["low"], "limit": 10}).json()
+    outage = next(r for r in low if (r["timing_summary"] or {}).get("outages"))
+    b.login()
+    b.wait_page("today")
+    health = page.locator("#loop-health")
+
+    open_live_after(b, missed["id"])
+    expect(health).to_have_attribute("data-level", "warn")
+    expect(health.locator("b")).to_contain_text(
+        f"last session (run {missed['id']}): 2 missed control periods"
+    )
+    expect(page.locator("#ro-missed")).to_have_text("2")
+    # the sentence is shown whole, not cut off
+    assert page.evaluate(
+        "(() => { const el = document.querySelector('#loop-health b');"
+        " return el.scrollWidth <= el.clientWidth + 1; })()"
+    )
+    b.shot("loop-health-missed", full_page=False)
+
+    open_live_after(b, outage["id"])
+    expect(health).to_have_attribute("data-level", "warn")
+    expect(health.locator("b")).to_contain_text("1 outage (longest 35 ms)")
+
+    open_live_after(b, clean["id"])
+    expect(health).to_have_attribute("data-level", "ok")
+    expect(health.locator("b")).to_have_text(f"OK: the last session (run {clean['id']}) kept every period")
+    expect(page.locator("#ro-missed")).to_have_text("0")

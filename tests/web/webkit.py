@@ -297,7 +297,9 @@ def seed(database_url: str, *, history: int = 200) -> Seeded:
                         steady_state_error_deg=0.6,
                         assistance_share=0.6,
                         peak_pressure_bar=2.5,
-                        timing_summary={"periods": 540_000, "missed_periods": 0, "lateness_p99_us": 20.0},
+                        # the last run kept every period but had one outage of the loop (35 ms)
+                        timing_summary={"periods": 540_000, "missed_periods": 0, "lateness_p99_us": 20.0}
+                        | ({"outages": 1, "outage_max_ms": 35.0} if i == 3 else {}),
                     )
                 )
             out.ids.update(low=low.id, low_plan=lplan.id)

@@ -8,6 +8,7 @@ import { plot, axis, series, COLORS } from '../charts.js';
 import { link, MOVING, HEARTBEAT_MS, viewerUrl } from '../live.js';
 import { patientsById, scheduleOfDay, patientLabel } from './common.js';
 import { refreshAlarms } from '../main.js';
+import { timingProblems, timingCounts } from '../health.js';
 
 const WINDOW_S = 10;
 const MAX_STREAM_HZ = 120; // the live stream carries ~50-70 samples/s (docs/engine.md); the windows take up to this
@@ -21,6 +22,7 @@ export async function render(main, _params, ctx) {
   const { byId } = await patientsById();
   let run = null; // the clinical run shown (RunPublic)
   let patient = null;
+  let lastRun = null; // the last finished run on this station: loop health tells what its timing summary says
   const disposers = [];
 
   // -- start: today's sessions booked on this station ---------------------------------------------------------
@@ -33,6 +35,12 @@ export async function render(main, _params, ctx) {
     if (want && list.some((s) => String(s.id) === want)) schedSel.value = want;
   };
   await loadScheduled();
+  if (!sessionStorage.getItem('rehab.run')) { // no run started from this tab: the newest on this station
+    try {
+      const [newest] = await call('GET /api/runs', { query: { limit: 1 } });
+      if (newest && newest.station === ctx.station && newest.status !== 'running') lastRun = newest;
+    } catch { /* the panel then shows this session's figures only */ }
+  }
 
   const stateBar = h('div', { class: 'statebar', id: 'live-state', role: 'status', 'aria-live': 'polite' });
   const runInfo = h('div', { class: 'muted', id: 'live-run' });
@@ -90,7 +98,7 @@ export async function render(main, _params, ctx) {
   const readouts = h('div', { class: 'readouts', 'aria-label': 'Readouts' },
     readout('theta', 'θ actual [°]'), readout('thetaD', 'θd desired [°]'), readout('err', 'error θd − θ [°]'), readout('rms', 'RMS error, last 2 s [°]'),
     readout('block', 'block · repetition'), readout('planT', 'plan time [s]'), readout('assist', 'assistance (of p_max)'), readout('cmac', 'CMAC share of command'));
-  const health = h('div', { class: 'readout health', id: 'loop-health', 'data-level': 'ok' }, h('span', {}, 'loop health'), h('b', {}, '–'));
+  const health = h('div', { class: 'readout health wide', id: 'loop-health', 'data-level': 'ok' }, h('span', {}, 'loop health'), h('b', {}, '–'));
   const healthRo = h('div', { class: 'readouts' }, health, readout('late', 'late p99 µs'), readout('missed', 'missed'),
     readout('rate', 'stream /s'), readout('fps', 'plot fps'), readout('lag', 'lag p95 ms'), readout('hb', 'heartbeat'), readout('p', 'p1·p2 bar'));
   const alarmsTbl = h('tbody');
@@ -176,6 +184,7 @@ export async function render(main, _params, ctx) {
       if (r.status !== 'running') { run = r; break; }
       await new Promise((res) => setTimeout(res, 150));
     }
+    if (run.status !== 'running') lastRun = run;
     ended.replaceChildren(h('p', {}, 'Session ended: ', badge(run.status), ' ', h('a', { href: `#/run/${run.id}`, id: 'live-summary-link' }, 'Open the session summary')));
     refreshAlarms();
   };
@@ -185,6 +194,7 @@ export async function render(main, _params, ctx) {
     const id = e && e.run_id && /^\d+$/.test(e.run_id) ? Number(e.run_id) : Number(sessionStorage.getItem('rehab.run') || 0);
     if (!id || (run && run.id === id)) return;
     try { run = await call('GET /api/runs/{run_id}', { path: { run_id: id } }); patient = byId.get(run.patient_id) || null; } catch { run = null; }
+    if (run && run.status !== 'running') lastRun = run;
     paintState();
   };
 
@@ -273,11 +283,14 @@ export async function render(main, _params, ctx) {
     }
     ro.block.textContent = e && e.block_index !== null && e.block_index !== undefined ? `${e.block_index + 1} · ${(e.repetition ?? 0) + 1}` : '–';
     const moving = MOVING.has(link.state);
-    const sess = e && e.timing && e.timing.session; // this session's deadlines (null when no session runs)
+    // this session's deadlines while one runs; else the last session's, from its stored timing summary
+    const live = e && e.timing && e.timing.session;
+    const last = !live && lastRun ? lastRun.timing_summary || null : null;
+    const sess = live || last;
     const tim = sess || (e && e.timing) || null;
     ro.late.textContent = tim ? fmt(tim.lateness_p99_us, 0) : '–';
-    ro.missed.textContent = sess ? String(sess.missed_periods ?? '–') : '–';
-    ro.missed.title = tim ? `${tim.missed_periods ?? '–'} missed periods since the server started` : '';
+    ro.missed.textContent = sess ? String(timingCounts(sess).missed) : '–';
+    ro.missed.title = e && e.timing ? `${e.timing.missed_periods ?? '–'} missed periods since the server started` : '';
     const rate = link.sampleRate();
     ro.rate.textContent = fmt(rate, 0);
     const fps = stats.frames.length > 1 ? ((stats.frames.length - 1) * 1000) / (stats.frames[stats.frames.length - 1] - stats.frames[0]) : 0;
@@ -289,13 +302,16 @@ export async function render(main, _params, ctx) {
     ro.hb.title = `${link.heartbeats} heartbeats sent (WDG-4)`;
     // loop health: the engine's deadlines, the stream and the display
     let level = 'ok'; const why = [];
+    const warn = () => { if (level !== 'bad') level = 'warn'; };
     if (!link.wsUp) { level = 'bad'; why.push('engine link down'); }
-    if (sess && sess.missed_periods > 0) { level = level === 'bad' ? 'bad' : 'warn'; why.push(`${sess.missed_periods} missed`); }
-    if (sess && sess.lateness_p99_us > 200) { level = level === 'bad' ? 'bad' : 'warn'; why.push('late periods'); }
+    const problems = sess ? timingProblems(sess, { status: last ? lastRun.status : null }) : [];
+    if (problems.length) { warn(); why.push(`${last ? `last session (run ${lastRun.id}): ` : ''}${problems.join(', ')}`); }
     if (moving && rate < 30) { level = 'bad'; why.push('stream slow'); }
-    if (moving && lag95 !== null && lag95 > 100) { level = level === 'bad' ? 'bad' : 'warn'; why.push('display lag'); }
+    if (moving && lag95 !== null && lag95 > 100) { warn(); why.push('display lag'); }
     health.dataset.level = level;
-    health.querySelector('b').textContent = level === 'ok' ? 'OK' : why.join(', ');
+    const text = level === 'ok' ? (last ? `OK: the last session (run ${lastRun.id}) kept every period` : 'OK') : why.join('; ');
+    const hb = health.querySelector('b');
+    if (hb.textContent !== text) hb.textContent = text;
     health.title = e && e.loop ? `${e.loop.loop_mode || ''} · ${e.loop.policy || ''}` : '';
   };
 

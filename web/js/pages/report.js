@@ -3,8 +3,8 @@
 import { call } from '../api.js';
 import { h, fmt, pct, when, badge } from '../dom.js';
 import { plot, axis, series, COLORS } from '../charts.js';
+import { timingProblems, LATE_US } from '../health.js';
 
-const LATE_US = 200; // p99 lateness above this (a fifth of the 1 ms period) flags a session
 const OUTSIDE_DEG = 0.05; // a range end beyond the allowed limit by more than this (the report's 0.1° resolution)
 
 // The ways a session's measured range left the patient's allowed range ([] when it stayed inside).
@@ -15,14 +15,7 @@ export function rangeFlags(s, lim) {
   return out;
 }
 
-export function loopFlags(run) {
-  const t = run.timing_summary || {};
-  const out = [];
-  if (run.status === 'interrupted') out.push('interrupted (server restart during the session)');
-  if ((t.missed_periods || 0) > 0) out.push(`${t.missed_periods} missed control period(s)`);
-  if ((t.lateness_p99_us || 0) > LATE_US) out.push(`p99 lateness ${fmt(t.lateness_p99_us, 0)} µs`);
-  return out;
-}
+export function loopFlags(run) { return timingProblems(run.timing_summary || {}, { status: run.status }); }
 
 export async function render(main, params) {
   const id = Number(params[0]);
