@@ -4,7 +4,11 @@ laptop widths, languages and dark mode, compression, notes and goals."""
 
 from __future__ import annotations
 
+import datetime as dt
+
+import httpx
 import pytest
+import webkit
 from playwright.sync_api import expect
 from test_dashboard import engine_idle, new_patient, new_plan, wait_engine  # noqa: F401 (engine_idle: autouse)
 
@@ -110,3 +114,80 @@ def test_loop_health_after_a_run_that_missed_periods_or_had_an_outage_is_not_ok(
     expect(health).to_have_attribute("data-level", "ok")
     expect(health.locator("b")).to_have_text(f"OK: the last session (run {clean['id']}) kept every period")
     expect(page.locator("#ro-missed")).to_have_text("0")
+
+
+LONG_PLAN = [{"kind": "convex", "low_deg": 2.5, "high_deg": 14.0, "period_s": 8.0, "cycles": 4}]
+
+
+def test_plan_playback_has_a_stop_that_ends_it_without_latching(browser, live_server) -> None:
+    b, page = browser, browser.page
+    api = live_server.api("alice")
+    p = new_patient(api, "PSTOP")
+    plan = new_plan(api, p["id"], LONG_PLAN, name="playback stop")
+    b.login()
+    b.wait_page("today")
+    b.goto(f"#/plan/{plan['id']}", "plan")
+    stop = page.locator("#play-stop")
+    expect(stop).to_be_disabled()
+    for attempt in range(3):
+        page.get_by_role("button", name="Play on the simulated arm (3D)").click()
+        e = wait_engine(live_server, ("running", "fault"), timeout_s=40)
+        if e["state"] == "running":
+            break
+        assert (e["trip"] or {}).get("safety_id") == "WDG-1" and attempt < 2, e["trip"]
+        httpx.post(f"{live_server.url}/api/engine/rearm", json={"user": "test"})
+        wait_engine(live_server, ("idle", "armed"))
+        b.goto("#/today", "today")
+        b.goto(f"#/plan/{plan['id']}", "plan")
+    expect(stop).to_be_enabled(timeout=5000)
+    expect(page.get_by_role("button", name="Play on the simulated arm (3D)")).to_be_disabled()
+    stop.click()
+    e = wait_engine(live_server, ("idle", "armed", "fault"), timeout_s=10)
+    assert e["state"] in ("idle", "armed") and e["trip"] is None, e  # stopped, not latched
+    expect(stop).to_be_disabled(timeout=5000)
+    expect(page.get_by_role("button", name="Play on the simulated arm (3D)")).to_be_enabled()
+
+
+def test_schedule_draws_bookings_minutes_apart_side_by_side(browser, live_server) -> None:
+    b, page = browser, browser.page
+    api = live_server.api("alice")
+    p = new_patient(api, "SCHED")
+    plan = new_plan(api, p["id"], webkit.SHORT_PLAN, name="short")
+    start = webkit.local_now().replace(second=0, microsecond=0) + dt.timedelta(hours=1)
+    if start.date() != webkit.local_now().date():
+        start -= dt.timedelta(hours=2)
+    ids = []
+    for k in range(3):  # 3 bookings 4 minutes apart: their boxes (at least 18 px tall) would overlap
+        r = api.post(
+            "/api/schedule",
+            json={
+                "patient_id": p["id"],
+                "plan_id": plan["id"],
+                "station": f"room-{p['id']}",
+                "starts_at": (start + dt.timedelta(minutes=4 * k)).astimezone(dt.UTC).isoformat(),
+            },
+        )
+        assert r.status_code == 201, r.text
+        ids.append(r.json()["id"])
+    b.login()
+    b.wait_page("today")
+    b.goto(f"#/schedule?view=day&day={start.strftime('%Y-%m-%d')}", "schedule")
+    boxes = []
+    for i in ids:
+        slot = page.locator(f"[data-slot='{i}']")
+        expect(slot).to_be_visible()
+        boxes.append(slot.bounding_box())
+
+    def overlap(a: dict, c: dict) -> bool:
+        return not (
+            a["x"] + a["width"] <= c["x"] + 0.5
+            or c["x"] + c["width"] <= a["x"] + 0.5
+            or a["y"] + a["height"] <= c["y"] + 0.5
+            or c["y"] + c["height"] <= a["y"] + 0.5
+        )
+
+    for i, a in enumerate(boxes):
+        for c in boxes[i + 1 :]:
+            assert not overlap(a, c), boxes
+    assert all(x["width"] >= 20 for x in boxes), boxes
+    b.shot("schedule-side-by-side")

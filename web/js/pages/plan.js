@@ -6,7 +6,7 @@ import { call, component, blockKinds, ApiError } from '../api.js';
 import { h, field, toast, debounce, fmt, clear } from '../dom.js';
 import { schemaField, showErrors, label } from '../forms.js';
 import { plot, axis, series, COLORS } from '../charts.js';
-import { link, viewerUrl } from '../live.js';
+import { link, viewerUrl, MOVING } from '../live.js';
 
 const KIND_NAMES = { convex: 'Convex (fig. 17c/d)', stepped_square: 'Stepped square (fig. 17b)', trapezoid: 'Trapezoid (fig. 17a)',
   saturated_sinusoid: 'Saturated sinusoid (fig. 13/14)', sinusoid: 'Sinusoid (fig. 10-12)', range_extension: 'Range extension (§5.2)', hold: 'Hold' };
@@ -205,6 +205,7 @@ export async function render(main, params, ctx) {
   const schedulePreview = debounce(runPreview, 250);
 
   // -- 3D playback on the simulated arm (POST /api/engine/demo-run: the live engine's code, no session) ----
+  let loadingViewer = false;
   const viewerBox = h('div', { class: 'viewer-off', id: 'plan-viewer' }, 'The 3D arm plays the plan here (simulated arm, no session is recorded).');
   const playBtn = h('button', { type: 'button', onclick: async () => {
     const e = link.engine;
@@ -217,16 +218,34 @@ export async function render(main, params, ctx) {
         const frameEl = h('iframe', { class: 'viewer', id: 'plan-viewer-frame', title: '3D view of the arm (viser)', src: viewerUrl(e.viewer) });
         const loaded = new Promise((res) => frameEl.addEventListener('load', res, { once: true }));
         viewerBox.replaceWith(frameEl);
-        playBtn.disabled = true;
+        loadingViewer = true; paintPlay();
         await Promise.race([loaded, new Promise((res) => setTimeout(res, 15000))]);
         await new Promise((res) => setTimeout(res, 1000));
-        playBtn.disabled = false;
+        loadingViewer = false; paintPlay();
       }
       await call('POST /api/engine/demo-run', { body: { plan: { blocks: collect(), start_deg: null },
         limits: { theta_min_deg: L.theta_min_deg, theta_max_deg: L.theta_max_deg, speed_limit_deg_s: L.speed_limit_deg_s, p_max_bar: Math.min(L.p_max_bar, 6) } } });
       toast('Playing the plan on the simulated arm (no session is recorded).');
-    } catch (err) { playBtn.disabled = false; toast(err.message); }
+    } catch (err) { loadingViewer = false; paintPlay(); toast(err.message); }
   } }, 'Play on the simulated arm (3D)');
+  // Stop ends the playback as the live page's Stop does (stop port first, then the acknowledged REST stop):
+  // both muscles vent, the engine goes back to idle, nothing latches (the E-STOP stays for emergencies)
+  const playStopBtn = h('button', { type: 'button', id: 'play-stop', disabled: true, onclick: async () => {
+    playStopBtn.disabled = true;
+    try {
+      link.stopFast('clinician');
+      await call('POST /api/engine/stop', { body: { reason: 'clinician' } });
+      toast('Playback stopped: both muscles vent.');
+    } catch (err) { toast(err.message); }
+    link.poll();
+  } }, 'Stop');
+  const paintPlay = () => {
+    const st = link.state;
+    playStopBtn.disabled = !['running', 'paused'].includes(st);
+    playBtn.disabled = loadingViewer || MOVING.has(st);
+  };
+  disposers.push(link.on((kind) => { if (kind === 'state' || kind === 'engine') paintPlay(); }));
+  paintPlay();
 
   // -- save -------------------------------------------------------------------------------------------------
   const formErr = h('p', { class: 'formerr', role: 'alert', id: 'plan-error' });
@@ -285,7 +304,7 @@ export async function render(main, params, ctx) {
     h('div', { class: 'editor' }, form,
       h('div', { class: 'sticky' },
         h('section', { class: 'panel', 'aria-labelledby': 'pv-h' }, h('h2', { id: 'pv-h' }, 'Preview: θd(t) and speed'), status, plotBox, facts),
-        h('section', { class: 'panel' }, h('div', { class: 'row' }, h('h2', {}, '3D playback'), h('span', { class: 'spacer' }), playBtn), viewerBox))));
+        h('section', { class: 'panel' }, h('div', { class: 'row' }, h('h2', {}, '3D playback'), h('span', { class: 'spacer' }), playBtn, playStopBtn), viewerBox))));
   await runPreview();
   return () => disposers.forEach((d) => d());
 }

@@ -13,6 +13,33 @@ function monday(day) { const d = new Date(`${day}T12:00:00`); const wd = (d.getD
 function localIso(day, time) { return new Date(`${day}T${time}`).toISOString(); }
 function hm(d) { return `${String(d.getHours()).padStart(2, '0')}:${String(d.getMinutes()).padStart(2, '0')}`; }
 
+const MIN_SLOT_PX = 18; // a short session is still a box one can read and click
+
+// Where each item of a column is drawn: its top and height (px) and, where boxes overlap on screen (a
+// short booking drawn at its minimum height, sessions minutes apart, a cancelled slot under its rebooking),
+// a lane of a cluster of overlapping boxes, so they stand side by side instead of on top of each other.
+export function layOut(items, h0) {
+  const boxes = items.map((s) => {
+    const a = new Date(s.starts_at); const b = new Date(s.ends_at);
+    const top = (a.getHours() + a.getMinutes() / 60 + a.getSeconds() / 3600 - h0) * PX_PER_H;
+    return { s, top, ht: Math.max(MIN_SLOT_PX, ((b - a) / 3600e3) * PX_PER_H), lane: 0, lanes: 1 };
+  }).sort((x, y) => x.top - y.top || x.s.id - y.s.id);
+  let cluster = []; let clusterEnd = -Infinity;
+  const close = () => { const n = Math.max(1, ...cluster.map((x) => x.lane + 1)); for (const x of cluster) x.lanes = n; cluster = []; };
+  for (const box of boxes) {
+    if (box.top >= clusterEnd) { close(); clusterEnd = -Infinity; }
+    const ends = []; // the bottom of the last box in each lane of this cluster
+    for (const x of cluster) ends[x.lane] = Math.max(ends[x.lane] ?? -Infinity, x.top + x.ht);
+    let lane = 0;
+    while (lane < ends.length && ends[lane] > box.top) lane++;
+    box.lane = lane;
+    cluster.push(box);
+    clusterEnd = Math.max(clusterEnd, box.top + box.ht);
+  }
+  close();
+  return boxes;
+}
+
 export async function render(main, _params, ctx) {
   const q = ctx.query();
   const state = { view: q.get('view') || 'day', day: q.get('day') || dayKey(new Date()), station: q.get('station') || ctx.station || 'station-1', selected: null };
@@ -115,15 +142,16 @@ export async function render(main, _params, ctx) {
       const col = h('div', { class: 'col', role: 'group', 'aria-label': c.title });
       col.style.height = `${height}px`;
       for (let hr = h0; hr < h1; hr++) { const e = h('div', { class: 'hour' }); e.style.top = `${(hr - h0) * PX_PER_H}px`; col.append(e); }
-      for (const s of c.items) {
-        const a = new Date(s.starts_at); const b = new Date(s.ends_at);
-        const top = (a.getHours() + a.getMinutes() / 60 - h0) * PX_PER_H;
-        const ht = Math.max(18, ((b - a) / 3600e3) * PX_PER_H);
+      for (const { s, top, ht, lane, lanes } of layOut(c.items, h0)) {
         const p = byId.get(s.patient_id);
         const slot = h('button', { type: 'button', class: `slot ${s.status}`, 'data-slot': s.id, 'aria-pressed': String(state.selected === s.id),
           'aria-label': `${clock(s.starts_at)} to ${clock(s.ends_at)}, ${patientLabel(p)}, ${s.station}, ${s.status}`,
           onclick: () => { state.selected = s.id; paint(); } }, `${clock(s.starts_at)} ${p ? p.code : s.patient_id}`);
         slot.style.top = `${top}px`; slot.style.height = `${ht}px`;
+        // overlapping items side by side: lane `lane` of `lanes` across the column
+        slot.style.left = `calc(4px + (100% - 8px) * ${lane / lanes})`;
+        slot.style.width = `calc((100% - 8px) / ${lanes} - ${lanes > 1 ? 2 : 0}px)`;
+        slot.style.right = 'auto';
         col.append(slot);
       }
       grid.append(col);
