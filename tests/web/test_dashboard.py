@@ -168,7 +168,7 @@ def test_create_patient_and_build_plan_with_live_preview(browser) -> None:
     page.get_by_label("Speed cap [°/s]").fill("60")
     page.get_by_label("Pressure cap [bar]").fill("8")  # above the 6 bar engineering cap (LIM-4)
     page.get_by_role("button", name="Create patient").click()
-    expect(field_error(page, "Pressure cap [bar]")).to_contain_text("p_max_bar")
+    expect(field_error(page, "Pressure cap [bar]")).to_contain_text("beyond what the device allows")
     expect(page.get_by_label("Pressure cap [bar]")).to_have_attribute("aria-invalid", "true")
     b.shot("patient-new-refused")
     page.get_by_label("Pressure cap [bar]").fill("4")
@@ -203,14 +203,14 @@ def test_create_patient_and_build_plan_with_live_preview(browser) -> None:
     convex = page.locator("[data-block='1']")
     convex.get_by_label("High [°]").fill("35")
     convex.get_by_label("Period [s]").fill("3")  # too short for a 33 deg move at 60 deg/s: said beside it
-    expect(field_error(page, "Period [s]", convex)).to_contain_text("period_s=3 is too short")
+    expect(field_error(page, "Period [s]", convex)).to_contain_text("a period of 3 s is too short")
     convex.get_by_label("Period [s]").fill("20")
     convex.get_by_label("High [°]").fill("55")  # outside the patient's 0..40 deg: the preview says where
     expect(page.locator("#preview-status")).to_contain_text("Outside the patient's limits")
     expect(field_error(page, "High [°]", convex)).to_contain_text("outside")
     convex.get_by_label("High [°]").fill("12")
     convex.get_by_label("Period [s]").fill("0.01")  # below the schema's minimum: pydantic's 422, beside it
-    expect(field_error(page, "Period [s]", convex)).to_contain_text("greater than or equal to 0.1")
+    expect(field_error(page, "Period [s]", convex)).to_have_text("must be at least 0.1")
     b.shot("plan-invalid")
     convex.get_by_label("Period [s]").fill("5")
     expect(page.locator("#preview-status")).to_have_text("Within the patient's limits.")

@@ -5,12 +5,13 @@ laptop widths, languages and dark mode, compression, notes and goals."""
 from __future__ import annotations
 
 import datetime as dt
+import re
 
 import httpx
 import pytest
 import webkit
 from playwright.sync_api import expect
-from test_dashboard import engine_idle, new_patient, new_plan, wait_engine  # noqa: F401 (engine_idle: autouse)
+from test_dashboard import engine_idle, field_error, new_patient, new_plan, wait_engine  # noqa: F401 (engine_idle: autouse)
 
 pytestmark = [pytest.mark.browser, pytest.mark.flaky(reruns=2)]
 
@@ -191,3 +192,60 @@ def test_schedule_draws_bookings_minutes_apart_side_by_side(browser, live_server
             assert not overlap(a, c), boxes
     assert all(x["width"] >= 20 for x in boxes), boxes
     b.shot("schedule-side-by-side")
+
+
+def hint_of(page, label: str, scope) -> str:  # noqa: ANN001
+    el = scope.get_by_label(label, exact=True)
+    hint_id = el.get_attribute("aria-describedby").split()[0]
+    return page.locator(f"#{hint_id}").inner_text()
+
+
+def test_plan_errors_in_plain_words_all_at_once_with_the_patients_range_as_hints(
+    browser, live_server
+) -> None:
+    b, page = browser, browser.page
+    b.allow(r"status of 422")
+    api = live_server.api("alice")
+    p = new_patient(api, "MSG", theta_max_deg=25.0, speed_limit_deg_s=60.0)
+    blocks = [
+        {"kind": "hold", "angle_deg": 5.0, "duration_s": 2.0},
+        {"kind": "convex", "low_deg": 2.0, "high_deg": 12.0, "period_s": 10.0, "cycles": 1},
+    ]
+    plan = new_plan(api, p["id"], blocks, name="messages")
+    b.login()
+    b.wait_page("today")
+    b.goto(f"#/plan/{plan['id']}", "plan")
+    status = page.locator("#preview-status")
+    expect(status).to_have_text("Within the patient's limits.")
+    hold, convex = page.locator("[data-block='0']"), page.locator("[data-block='1']")
+    # the hints give the patient's allowed range and speed cap, not the API's bounds (-180 to 180)
+    assert hint_of(page, "High [°]", convex) == "allowed 0 to 25°"
+    assert hint_of(page, "Angle [°]", hold) == "allowed 0 to 25°"
+    assert hint_of(page, "Speed limit [°/s]", convex) == "up to the patient's 60°/s"
+    # two blocks outside the range: both said at once, numbered as the page numbers them
+    hold.get_by_label("Angle [°]").fill("30")
+    convex.get_by_label("High [°]").fill("40")
+    expect(status).to_contain_text(
+        "Block 1 (Hold): Angle 30° is outside the patient's allowed range 0 to 25°"
+    )
+    expect(status).to_contain_text(
+        "Block 2 (Convex): High 40° is outside the patient's allowed range 0 to 25°"
+    )
+    expect(field_error(page, "Angle [°]", hold)).to_contain_text("outside the patient's allowed range")
+    expect(field_error(page, "High [°]", convex)).to_contain_text("outside the patient's allowed range")
+    text = status.inner_text()
+    for engineer in ("block 0", "blocks[", "_deg", "stepped_square", "(convex)"):
+        assert engineer not in text, text
+    b.shot("plan-plain-errors")
+    # a value below the schema's minimum and a too-short period: plain words beside both fields
+    hold.get_by_label("Angle [°]").fill("5")
+    convex.get_by_label("High [°]").fill("20")
+    convex.get_by_label("Period [s]").fill("2")
+    expect(field_error(page, "Period [s]", convex)).to_contain_text(
+        "a period of 2 s is too short for a 18° move at the speed cap of 60°/s"
+    )
+    hold.get_by_label("Duration [s]").fill("-1")
+    expect(field_error(page, "Duration [s]", hold)).to_have_text(
+        re.compile(r"^must be (at least|more than) ")
+    )
+    expect(status).to_contain_text("Block 1, Duration")

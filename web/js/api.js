@@ -36,7 +36,7 @@ export class ApiError extends Error {
   // [{path: ['blocks', 0, 'high_deg'] , msg}] with the "body"/"query"/"path" prefix and union tags removed.
   fields() {
     if (!Array.isArray(this.detail)) return [];
-    return this.detail.map((d) => ({ path: cleanLoc(d.loc || []), msg: d.msg, type: d.type }));
+    return this.detail.map((d) => ({ path: cleanLoc(d.loc || []), msg: d.msg, type: d.type, ctx: d.ctx }));
   }
 }
 

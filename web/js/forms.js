@@ -2,6 +2,7 @@
 // API, and API validation errors ({loc, msg}) are put back beside the field they name.
 import { prop } from './api.js';
 import { h, field } from './dom.js';
+import { plainField, plain } from './messages.js';
 
 const LABELS = {
   code: 'Patient code (pseudonymous)', display_name: 'Name', affected_side: 'Affected side', notes: 'Notes',
@@ -73,8 +74,8 @@ export function showErrors(err, fields, prefix = []) {
     const path = f.path;
     const ok = prefix.every((x, i) => path[i] === x);
     const key = ok ? path[prefix.length] : undefined;
-    if (key !== undefined && fields[key]) fields[key].setError(f.msg);
-    else rest.push(f.msg);
+    if (key !== undefined && fields[key]) fields[key].setError(plainField(f));
+    else rest.push(plain(f.msg));
   }
   if (!err.fields || !err.fields().length) rest.push(err.message);
   const first = Object.values(fields).find((w) => w.input.getAttribute('aria-invalid') === 'true');

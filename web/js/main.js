@@ -3,6 +3,7 @@
 import { call, loadSchema, setCsrf, onAuthLost, ApiError, csrfFromCookie } from './api.js';
 import { h, clear, toast } from './dom.js';
 import { link, MOVING } from './live.js';
+import { setLang, chooseLang, translateStatic } from './i18n.js';
 
 const main = document.getElementById('main');
 export const ctx = { user: null, station: null, inactivityS: 900, lastInput: Date.now(), firstPaint: null };
@@ -222,7 +223,8 @@ link.on((kind, d) => {
 // -- start -----------------------------------------------------------------------------------------------
 
 async function boot() {
-  await loadSchema();
+  await Promise.all([loadSchema(), setLang(chooseLang()).catch((e) => { console.error(e); })]);
+  translateStatic();
   // who am I and which station, at once (no CSRF cookie: never logged in here, or logged out, so do not
   // ask the server: it would answer 401)
   const [me, health] = await Promise.allSettled([

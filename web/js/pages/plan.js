@@ -7,6 +7,8 @@ import { h, field, toast, debounce, fmt, clear } from '../dom.js';
 import { schemaField, showErrors, label } from '../forms.js';
 import { plot, axis, series, COLORS } from '../charts.js';
 import { link, viewerUrl, MOVING } from '../live.js';
+import { plain, plainField } from '../messages.js';
+import { t } from '../i18n.js';
 
 const KIND_NAMES = { convex: 'Convex (fig. 17c/d)', stepped_square: 'Stepped square (fig. 17b)', trapezoid: 'Trapezoid (fig. 17a)',
   saturated_sinusoid: 'Saturated sinusoid (fig. 13/14)', sinusoid: 'Sinusoid (fig. 10-12)', range_extension: 'Range extension (§5.2)', hold: 'Hold' };
@@ -15,6 +17,8 @@ const PARAMS = ['low_deg', 'high_deg', 'center_deg', 'amplitude_deg', 'base_high
   'saturation', 'duration_s', 'after_sessions', 'max_steady_state_error_deg', 'max_assistance_share', 'extend_deg',
   'repetitions', 'speed_limit_deg_s'];
 const rank = (k) => (PARAMS.includes(k) ? PARAMS.indexOf(k) : PARAMS.length);
+// parameters that are angles the arm goes to: their hint is the patient's allowed range, not the API's bounds
+const ANGLES = new Set(['low_deg', 'high_deg', 'center_deg', 'angle_deg', 'levels_deg', 'base_high_deg', 'extended_high_deg']);
 const ORDER = ['convex', 'stepped_square', 'trapezoid', 'saturated_sinusoid', 'sinusoid', 'range_extension', 'hold'];
 
 export function defaultBlock(kind, patient) {
@@ -93,7 +97,9 @@ export async function render(main, params, ctx) {
       const req = new Set(schemaB.required || []);
       const keys = Object.keys(schemaB.properties).filter((k) => k !== 'kind').sort((a, c) => rank(a) - rank(c));
       const fields = {};
-      for (const k of keys) fields[k] = schemaField(comp, k, b[k], { required: req.has(k) });
+      const hintFor = (k) => (ANGLES.has(k) ? t('hint.range', { lo: patient.theta_min_deg, hi: patient.theta_max_deg })
+        : k === 'speed_limit_deg_s' ? t('hint.speed', { cap: patient.speed_limit_deg_s }) : null);
+      for (const k of keys) fields[k] = schemaField(comp, k, b[k], { required: req.has(k), hint: hintFor(k) });
       blockFields.push(fields);
       const n = blocks.length;
       const title = `${i + 1}. ${KIND_NAMES[b.kind] || b.kind}`;
@@ -137,14 +143,31 @@ export async function render(main, params, ctx) {
   let previewSeq = 0;
   const L = patient;
   const clearBlockErrors = () => { for (const f of blockFields) for (const w of Object.values(f)) w.setError(''); };
-  const markProblem = (msg) => {
+  const markProblem = (msg, block = null) => {
     const at = locate(msg);
-    if (at && blockFields[at.block]) {
-      const w = at.key && blockFields[at.block][at.key];
-      if (w) w.setError(msg);
+    const bi = block ?? (at && at.block);
+    if (at && blockFields[bi]) {
+      const w = at.key && blockFields[bi][at.key];
+      if (w && !w.input.getAttribute('aria-invalid')) w.setError(plain(block === null ? msg : renumber(msg, block)));
       return true;
     }
     return false;
+  };
+  // a message about block 0 of a one-block preview, about block `i` of this plan
+  const renumber = (msg, i) => msg.replace(/^(ramp into )?block 0 \(/, (_, r) => `${r || ''}block ${i} (`).replace(/^blocks\[0\]/, `blocks[${i}]`);
+  // The whole plan's preview stops at its first problem: each block is also previewed alone, so that every
+  // block's problem is shown at once (beside its field and in the status line).
+  const blockProblems = async (body) => {
+    if (body.blocks.length < 2) return [];
+    const each = await Promise.allSettled(body.blocks.map((blk) => call('POST /api/plans/preview', { body: { ...body, blocks: [blk] } })));
+    const out = [];
+    each.forEach((r, i) => {
+      if (r.status === 'fulfilled' && !r.value.within_limits && r.value.problem) out.push(renumber(r.value.problem, i));
+      if (r.status === 'rejected' && r.reason instanceof ApiError && r.reason.status === 422) {
+        for (const f of r.reason.fields()) if (!f.path.length || f.path[0] !== 'blocks') out.push(renumber(f.msg, i));
+      }
+    });
+    return out;
   };
   const runPreview = async () => {
     const seq = ++previewSeq;
@@ -178,11 +201,14 @@ export async function render(main, params, ctx) {
         h('dt', {}, 'Duration'), h('dd', {}, `${fmt(r.duration_s, 1)} s`),
         h('dt', {}, 'Range'), h('dd', {}, `${fmt(r.range_deg[0])} to ${fmt(r.range_deg[1])} ° (allowed ${L.theta_min_deg} to ${L.theta_max_deg} °)`),
         h('dt', {}, 'Peak speed'), h('dd', {}, `${fmt(r.peak_speed_deg_s)} °/s (cap ${L.speed_limit_deg_s} °/s)`));
-      if (r.within_limits) { status.className = 'preview-status ok'; status.textContent = 'Within the patient\'s limits.'; }
+      if (r.within_limits) { status.className = 'preview-status ok'; status.textContent = t('preview.ok'); }
       else {
+        const all = [r.problem || '', ...(await blockProblems(body))].filter(Boolean);
+        if (seq !== previewSeq) return;
+        const shown = [...new Set(all.map((m) => plain(m)))];
         status.className = 'preview-status formerr';
-        status.textContent = `Outside the patient's limits: ${r.problem}`;
-        markProblem(r.problem || '');
+        status.textContent = t('preview.outside', { problems: shown.join(' · ') });
+        for (const m of all) markProblem(m);
       }
     } catch (e) {
       if (seq !== previewSeq) return;
@@ -193,12 +219,13 @@ export async function render(main, params, ctx) {
         const left = [];
         for (const f of e.fields()) {
           const [top, i, key] = f.path;
-          if (top === 'blocks' && typeof i === 'number' && blockFields[i] && key && blockFields[i][key]) blockFields[i][key].setError(f.msg);
-          else if (!markProblem(f.msg)) left.push(f.msg);
-          else left.push(f.msg);
+          if (top === 'blocks' && typeof i === 'number' && blockFields[i] && key && blockFields[i][key]) {
+            blockFields[i][key].setError(plainField(f));
+            left.push(`${t('msg.blockN', { n: i + 1 })}, ${label(key, 'Block').replace(/\s*\[[^\]]*\]$/, '')}: ${plainField(f)}`);
+          } else { markProblem(f.msg); left.push(plain(f.msg)); }
         }
         status.className = 'preview-status formerr';
-        status.textContent = `Not a valid plan yet: ${left.length ? left.join('; ') : 'see the marked fields'}`;
+        status.textContent = t('preview.invalid', { problems: left.length ? [...new Set(left)].join(' · ') : t('preview.marked') });
       } else { status.className = 'preview-status formerr'; status.textContent = e.message; }
     }
   };
@@ -284,11 +311,11 @@ export async function render(main, params, ctx) {
         const [top, i, key] = f.path;
         if (top === 'blocks' && typeof i === 'number' && blockFields[i]) {
           const k = key || (locate(f.msg) || {}).key;
-          if (k && blockFields[i][k]) { blockFields[i][k].setError(f.msg); continue; }
+          if (k && blockFields[i][k]) { blockFields[i][k].setError(key ? plainField(f) : plain(f.msg)); continue; }
         }
-        if (top === 'progression' && ruleFields[i]) { ruleFields[i].setError(f.msg); continue; }
-        if (top === 'name') { nameF.setError(f.msg); continue; }
-        if (!markProblem(f.msg)) left.push(f.msg); else continue;
+        if (top === 'progression' && ruleFields[i]) { ruleFields[i].setError(plainField(f)); continue; }
+        if (top === 'name') { nameF.setError(plainField(f)); continue; }
+        if (!markProblem(f.msg)) left.push(plain(f.msg)); else continue;
       }
       formErr.textContent = left.length ? left.join(' ') : (e.fields && e.fields().length ? 'Correct the marked fields.' : e.message);
       const bad = form.querySelector('[aria-invalid="true"]');
