@@ -249,3 +249,79 @@ def test_plan_errors_in_plain_words_all_at_once_with_the_patients_range_as_hints
         re.compile(r"^must be (at least|more than) ")
     )
     expect(status).to_contain_text("Block 1, Duration")
+
+
+OVERFLOW = "document.documentElement.scrollWidth - document.documentElement.clientWidth"
+SMALL_TARGETS = """() => [...document.querySelectorAll('button, a.button, select, input:not([type=checkbox]), #nav a')]
+  .filter((el) => el.offsetParent !== null && !el.closest('.cal'))
+  .map((el) => [el.id || el.textContent.trim().slice(0, 30) || el.tagName, el.getBoundingClientRect().height])
+  .filter(([, hgt]) => hgt < 44)"""
+
+
+@pytest.mark.parametrize(
+    "browser",
+    [{"width": 1024, "height": 768}, {"width": 1180, "height": 820}],
+    indirect=True,
+    ids=["1024", "1180"],
+)
+def test_laptop_and_landscape_tablet_no_sideways_scroll_sticky_estop_and_44px_targets(browser, ids) -> None:
+    b, page = browser, browser.page
+    b.login()
+    b.wait_page("today")
+    width = page.viewport_size["width"]
+    for name, hash_ in (
+        ("today", "#/today"),
+        ("patient", f"#/patient/{ids['hist']}"),
+        ("report", f"#/report/{ids['hist']}"),
+        ("schedule", "#/schedule"),
+        ("live", "#/live"),
+        ("plan", f"#/plan/{ids['hist_plan']}"),
+    ):
+        b.goto(hash_, name)
+        assert page.evaluate(OVERFLOW) <= 0, (
+            f"{name} scrolls sideways by {page.evaluate(OVERFLOW)}px at {width}px"
+        )
+        small = page.evaluate(SMALL_TARGETS)
+        assert not small, f"{name}: touch targets under 44 px: {small}"
+    # on the live page the E-STOP, the state bar and the header's E-STOP stay in sight however far it scrolls
+    b.goto("#/live", "live")
+    page.mouse.wheel(0, 3000)
+    webkit.wait_js(page, "() => window.scrollY > 100")
+    vh = page.viewport_size["height"]
+    for sel in ("#btn-estop", "#live-state", "#estop-mini"):
+        box = page.locator(sel).bounding_box()
+        assert box and box["y"] >= 0 and box["y"] + box["height"] <= vh, (
+            sel,
+            box,
+            page.evaluate("window.scrollY"),
+        )
+    b.shot("live-scrolled", full_page=False)
+
+
+def test_title_focus_ring_not_shown_on_route_change(browser, ids) -> None:
+    b, page = browser, browser.page
+    b.login()
+    b.wait_page("today")
+    page.keyboard.press("Tab")  # keyboard use: :focus-visible would show on programmatic focus
+    page.locator("#nav").get_by_role("link", name="Schedule").focus()
+    page.keyboard.press("Enter")
+    b.wait_page("schedule")
+    assert page.evaluate("document.activeElement.tagName") == "H1"
+    assert page.evaluate("getComputedStyle(document.activeElement).outlineStyle") == "none"
+    page.emulate_media(media="print")
+    assert page.evaluate("getComputedStyle(document.activeElement).outlineStyle") == "none"
+
+
+def test_run_summary_in_therapist_words(browser, live_server, ids) -> None:
+    b, page = browser, browser.page
+    api = live_server.api("alice")
+    runs = api.get("/api/runs", params={"patient_id": ids["hist"], "limit": 1000}).json()
+    missed = next(r for r in runs if (r["timing_summary"] or {}).get("missed_periods", 0) > 0)
+    b.login()
+    b.wait_page("today")
+    b.goto(f"#/run/{missed['id']}", "run")
+    expect(page.locator("#run-loop-verdict")).to_contain_text("did not keep time: 2 missed control periods")
+    expect(page.locator("#run-safety")).to_contain_text("No safety stop")
+    text = page.locator("main").inner_text()
+    for raw in ("t_s", "periods_to_vent", "lateness_p99_us", "safety_id"):
+        assert raw not in text, raw

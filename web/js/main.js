@@ -175,6 +175,10 @@ setInterval(() => {
 // -- alarms (ALM-1): stored safety events shown until acknowledged, and the engine's latched trip -------
 
 const alarmsEl = document.getElementById('alarms');
+// the banner's height, for what sticks below it (the live page's state bar and E-STOP)
+new ResizeObserver(() => {
+  document.documentElement.style.setProperty('--alarm-h', `${alarmsEl.hidden ? 0 : alarmsEl.offsetHeight}px`);
+}).observe(alarmsEl);
 const alarms = {
   timer: 0,
   events: [],

@@ -317,9 +317,9 @@ export async function render(main, _params, ctx) {
 
   main.append(
     h('div', { class: 'pagehead' }, h('h1', {}, 'Live session'), h('span', { class: 'muted' }, `station ${ctx.station || '–'}`), runInfo),
+    stateBar,
     h('div', { class: 'live' },
       h('div', {},
-        stateBar,
         h('section', { class: 'panel', 'aria-label': 'Session controls' },
           h('div', { class: 'controls' }, field('Session to start', schedSel, { cls: 'field inline' }), startBtn),
           h('div', { class: 'controls' }, pauseBtn, resumeBtn, stopBtn, rearmBtn),

@@ -1,7 +1,9 @@
 // Session summary: outcome, per-block metrics, loop timing, fault record, the recorded angle and pressures
 // (telemetry CSV decimated to 50 Hz), CSV export of the full-rate telemetry.
 import { call } from '../api.js';
-import { h, badge, when, fmt, pct } from '../dom.js';
+import { h, badge, when, clock, fmt, pct } from '../dom.js';
+import { timingProblems } from '../health.js';
+import { causeText } from '../causes.js';
 import { plot, axis, series, COLORS } from '../charts.js';
 
 export function parseCsv(text) {
@@ -21,6 +23,8 @@ export async function render(main, params) {
   const csvUrl = `/api/runs/${id}/telemetry.csv`;
   const dur = run.started_at && run.ended_at ? (new Date(run.ended_at) - new Date(run.started_at)) / 1000 : null;
   const t = run.timing_summary || {};
+  const problems = timingProblems(t, { status: run.status });
+  const fr = run.fault_record;
   const blocks = metrics.filter((m) => m.repetition === null);
   const reps = metrics.filter((m) => m.repetition !== null);
   const angleBox = h('div', { class: 'plot-box', id: 'run-angle', role: 'img', 'aria-label': 'Recorded desired and actual angle' });
@@ -37,13 +41,21 @@ export async function render(main, params) {
         h('dt', {}, 'Samples'), h('dd', {}, String(run.samples)), h('dt', {}, 'Range'), h('dd', {}, run.range_max_deg === null ? '–' : `${fmt(run.range_min_deg)} to ${fmt(run.range_max_deg)} °`),
         h('dt', {}, 'RMSE'), h('dd', {}, `${fmt(run.rmse_deg, 2)} °`), h('dt', {}, 'Steady-state error'), h('dd', {}, `${fmt(run.steady_state_error_deg, 2)} °`),
         h('dt', {}, 'Assistance'), h('dd', {}, pct(run.assistance_share)), h('dt', {}, 'Peak pressure'), h('dd', {}, `${fmt(run.peak_pressure_bar, 2)} bar`))),
-      h('section', { class: 'panel' }, h('h2', {}, 'Loop health'), h('dl', { class: 'kv' },
-        h('dt', {}, 'Periods'), h('dd', {}, String(t.periods ?? '–')), h('dt', {}, 'Rate'), h('dd', {}, `${fmt(t.rate_hz, 0)} Hz`),
-        h('dt', {}, 'Lateness p50 / p99 / max'), h('dd', {}, `${fmt(t.lateness_p50_us, 0)} / ${fmt(t.lateness_p99_us, 0)} / ${fmt(t.lateness_max_us, 0)} µs`),
-        h('dt', {}, 'Missed periods'), h('dd', {}, String(t.missed_periods ?? '–')))),
-      h('section', { class: 'panel' }, h('h2', {}, 'Safety'), run.fault_record
-        ? h('dl', { class: 'kv' }, Object.entries(run.fault_record).filter(([, v]) => typeof v !== 'object').map(([k, v]) => [h('dt', {}, k), h('dd', {}, String(v))]))
-        : h('p', { class: 'muted' }, 'No fault in this session.'))),
+      h('section', { class: 'panel', id: 'run-loop' }, h('h2', {}, 'Loop health'),
+        h('p', { class: problems.length ? 'formerr' : 'ok', id: 'run-loop-verdict' }, problems.length
+          ? `The control loop did not keep time: ${problems.join(', ')}.`
+          : `The control loop kept every ${fmt(1000 / (t.rate_hz || 1000), 0)} ms period.`),
+        h('dl', { class: 'kv' },
+          h('dt', {}, 'Control periods'), h('dd', {}, t.periods === undefined ? '–' : `${Number(t.periods).toLocaleString()} at ${fmt(t.rate_hz, 0)} per second`),
+          h('dt', {}, 'Lateness (typical / worst 1 %)'), h('dd', {}, `${fmt(t.lateness_p50_us, 0)} / ${fmt(t.lateness_p99_us, 0)} µs`),
+          h('dt', {}, 'Missed periods'), h('dd', {}, String(t.missed_periods ?? '–')))),
+      h('section', { class: 'panel', id: 'run-safety' }, h('h2', {}, 'Safety'), fr
+        ? [h('p', { class: 'formerr' }, `Stopped because ${causeText(fr.cause)}${fr.safety_id ? ` (${fr.safety_id})` : ''}.`),
+          h('dl', { class: 'kv' },
+            h('dt', {}, 'When'), h('dd', {}, Number.isFinite(fr.t_s) ? `${fmt(fr.t_s, 1)} s after the start${fr.utc ? ` (${clock(fr.utc)})` : ''}` : (fr.utc ? clock(fr.utc) : '–')),
+            h('dt', {}, 'Both muscles vented'), h('dd', {}, fr.periods_to_vent >= 0 ? `within ${fmt(fr.periods_to_vent * 1000 / (t.rate_hz || 1000), 0)} ms` : 'not seen in the record'),
+            fr.value !== undefined && fr.value !== null && fr.cause !== 'estop' ? [h('dt', {}, 'Measured value'), h('dd', {}, fmt(fr.value, 2))] : '')]
+        : h('p', { class: 'ok' }, 'No safety stop in this session.'))),
     h('section', { class: 'panel' }, h('h2', {}, 'Recorded angle'), plotNote, angleBox, h('h2', {}, 'Recorded pressures'), pressBox),
     h('section', { class: 'panel' }, h('h2', {}, 'Per block'),
       blocks.length ? h('table', {}, h('thead', {}, h('tr', {}, ['Block', 'Kind', 'Reps', 'Range [°]', 'RMSE [°]', 'Steady-state [°]', 'Rise [s]', 'Overshoot', 'Peak p [bar]', 'Assistance'].map((c, i) => h('th', { class: i > 1 ? 'num' : '' }, c)))),
