@@ -325,3 +325,54 @@ def test_run_summary_in_therapist_words(browser, live_server, ids) -> None:
     text = page.locator("main").inner_text()
     for raw in ("t_s", "periods_to_vent", "lateness_p99_us", "safety_id"):
         assert raw not in text, raw
+
+
+def test_language_switch_german_catalogue_numbers_and_dates_then_english(browser, ids) -> None:
+    b, page = browser, browser.page
+    b.login()
+    b.wait_page("today")
+    nav = page.locator("#nav")
+    expect(nav.get_by_role("link", name="Today")).to_be_visible()
+    page.get_by_label("Language").select_option("de")
+    b.wait_page("today")
+    expect(nav.get_by_role("link", name="Heute")).to_be_visible()
+    expect(nav.get_by_role("link", name="Terminplan")).to_be_visible()
+    expect(page.locator("#logout")).to_have_text("Abmelden")
+    expect(page.locator("html")).to_have_attribute("lang", "de")
+    b.goto(f"#/report/{ids['hist']}", "report")
+    # numbers with the German decimal comma, dates in German
+    expect(page.locator("#r-gain")).to_have_text(re.compile(r"^\d+,\d °$"))
+    got = page.evaluate(
+        "async () => { const d = await import('./js/dom.js');"
+        " return [d.fmt(2.345, 1), d.fmt(-0.004, 2), d.pct(0.125, 1), d.when('2026-03-05T10:30:00Z')]; }"
+    )
+    assert got[:3] == ["2,3", "0,00", "12,5 %"], got
+    assert "März" in got[3] or "03.2026" in got[3], got
+    b.goto("#/live", "live")
+    expect(page.get_by_role("button", name="Wieder freigeben", exact=True)).to_be_hidden()
+    expect(page.locator("#live-state")).to_have_text(re.compile("Bereit|Scharf|Verbindung"))
+    b.shot("german-live", full_page=False)
+    page.reload()  # the choice is remembered in this browser
+    b.wait_page("live")
+    expect(nav.get_by_role("link", name="Heute")).to_be_visible()
+    page.get_by_label("Sprache").select_option("en")
+    b.wait_page("live")
+    expect(nav.get_by_role("link", name="Today")).to_be_visible()
+    assert page.evaluate("async () => (await import('./js/dom.js')).fmt(2.345, 1)") == "2.3"
+
+
+def test_dark_mode_follows_the_browser_preference(browser, ids) -> None:
+    b, page = browser, browser.page
+    page.emulate_media(color_scheme="dark")
+    b.login()
+    b.wait_page("today")
+    lum = """(sel) => { const c = getComputedStyle(document.querySelector(sel)).backgroundColor.match(/[\\d.]+/g).map(Number);
+      return (0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]) / 255; }"""
+    assert page.evaluate(lum, "html") < 0.15
+    b.goto(f"#/report/{ids['hist']}", "report")
+    assert page.evaluate(lum, ".panel") < 0.2
+    ink = page.evaluate("getComputedStyle(document.querySelector('main h1')).color")
+    assert page.evaluate(lum.replace("backgroundColor", "color"), "main h1") > 0.7, ink
+    b.shot("dark-report", full_page=False)
+    page.emulate_media(color_scheme="light")
+    assert page.evaluate(lum, "html") > 0.85

@@ -2,6 +2,12 @@
 import uPlot from '../vendor/uplot/uPlot.esm.js';
 
 export { uPlot };
+
+// uPlot's stylesheet comes with the first chart (the log-in page loads neither)
+if (!document.querySelector('link[data-uplot]')) {
+  document.head.append(Object.assign(document.createElement('link'), { rel: 'stylesheet', href: 'vendor/uplot/uPlot.min.css' }));
+  document.head.lastElementChild.dataset.uplot = '';
+}
 export const COLORS = { desired: '#1f9d55', actual: '#1f5fa8', p1: '#c0392b', p2: '#7d3cbd', speed: '#b86e00',
   limit: '#b3261e', band: 'rgba(31,95,168,0.15)', second: '#a81f1f', third: '#1fa85a' };
 
@@ -21,8 +27,11 @@ export function plot(box, opts, data) {
   return u;
 }
 
+// axis colours from the page's theme (light or dark, prefers-color-scheme)
+const css = (name, fallback) => getComputedStyle(document.documentElement).getPropertyValue(name).trim() || fallback;
 export function axis(label, extra = {}) {
-  return { label, stroke: '#445', grid: { stroke: '#e6e9ed' }, ticks: { stroke: '#cfd5db' }, labelSize: 18, size: 48, ...extra };
+  return { label, stroke: css('--chart-ink', '#445'), grid: { stroke: css('--chart-grid', '#e6e9ed') }, ticks: { stroke: css('--chart-tick', '#cfd5db') },
+    labelSize: 18, size: 48, ...extra };
 }
 
 export function series(label, stroke, extra = {}) {

@@ -1,3 +1,5 @@
+import { num, dateFmt, t } from './i18n.js';
+
 // Small DOM helpers: elements are built with textContent only (no HTML from data), so nothing a server or a
 // user typed can run as markup.
 
@@ -46,23 +48,32 @@ export function field(label, input, { hint = '', cls = 'field' } = {}) {
   return wrap;
 }
 
+// Numbers and dates in the dashboard's language and the browser's region (i18n.js): "2.5" in English,
+// "2,5" in German; a dash for no value, never a negative zero from a noisy sensor.
 export function fmt(x, digits = 1, unit = '') {
   if (x === null || x === undefined || Number.isNaN(x)) return '–';
-  let s = typeof x === 'number' ? x.toFixed(digits) : String(x);
-  if (typeof x === 'number' && Number(s) === 0) s = (0).toFixed(digits); // never "-0.00"
+  let s;
+  if (typeof x === 'number') {
+    const r = Number(x.toFixed(digits));
+    s = num(r === 0 ? 0 : r, digits);
+  } else s = String(x);
   return unit ? `${s} ${unit}` : s;
 }
 
 export function pct(x, digits = 0) {
-  return x === null || x === undefined ? '–' : `${(x * 100).toFixed(digits)} %`;
+  return x === null || x === undefined ? '–' : `${num(Number((x * 100).toFixed(digits)) || 0, digits)} %`;
 }
 
-export function badge(status) { return h('span', { class: `badge ${status}` }, String(status).replaceAll('_', ' ')); }
+export function badge(status) { return h('span', { class: `badge ${status}` }, statusText(status)); }
 
-const dtf = new Intl.DateTimeFormat(undefined, { dateStyle: 'medium', timeStyle: 'short' });
-const tf = new Intl.DateTimeFormat(undefined, { hour: '2-digit', minute: '2-digit' });
-export function when(iso) { return iso ? dtf.format(new Date(iso)) : '–'; }
-export function clock(iso) { return iso ? tf.format(new Date(iso)) : '–'; }
+export function statusText(status) {
+  const k = `status.${status}`;
+  const s = t(k);
+  return s !== k ? s : String(status).replaceAll('_', ' ');
+}
+
+export function when(iso) { return iso ? dateFmt({ dateStyle: 'medium', timeStyle: 'short' }).format(new Date(iso)) : '–'; }
+export function clock(iso) { return iso ? dateFmt({ hour: '2-digit', minute: '2-digit' }).format(new Date(iso)) : '–'; }
 
 // Local calendar day YYYY-MM-DD of a Date.
 export function dayKey(d) {

@@ -3,7 +3,7 @@
 import { call, loadSchema, setCsrf, onAuthLost, ApiError, csrfFromCookie } from './api.js';
 import { h, clear, toast } from './dom.js';
 import { link, MOVING } from './live.js';
-import { setLang, chooseLang, translateStatic } from './i18n.js';
+import { setLang, chooseLang, translateStatic, currentLang, t } from './i18n.js';
 
 const main = document.getElementById('main');
 export const ctx = { user: null, station: null, inactivityS: 900, lastInput: Date.now(), firstPaint: null };
@@ -65,14 +65,14 @@ async function route() {
     if (seq !== renderSeq) return;
     clear(main);
     if (e instanceof ApiError && e.status === 404) {
-      main.append(h('div', { class: 'panel' }, h('h1', { tabindex: '-1' }, 'Not found'),
-        h('p', {}, 'This record does not exist or is not one of your patients.'),
-        h('a', { href: '#/today' }, 'Back to Today')));
+      main.append(h('div', { class: 'panel' }, h('h1', { tabindex: '-1' }, t('err.notFound')),
+        h('p', {}, t('err.notFoundText')),
+        h('a', { href: '#/today' }, t('err.backToday'))));
     } else if (e instanceof ApiError && e.status === 401) {
       return;
     } else {
       console.error(e);
-      main.append(h('div', { class: 'panel' }, h('h1', { tabindex: '-1' }, 'Something went wrong'), h('p', { class: 'formerr' }, e.message)));
+      main.append(h('div', { class: 'panel' }, h('h1', { tabindex: '-1' }, t('err.wrong')), h('p', { class: 'formerr' }, e.message)));
     }
   }
   loginMessage = '';
@@ -100,7 +100,7 @@ export function loggedIn(resp) {
   showShell();
 }
 
-export async function logout(message = 'You are logged out.') {
+export async function logout(message = t('login.loggedOut')) {
   try { await call('POST /api/auth/logout', { quiet401: true }); } catch { /* already gone */ }
   authLost(message);
   returnTo = null; // a deliberate log-out (or an idle one) starts the next log-in on Today
@@ -121,8 +121,8 @@ function authLost(message) {
 
 onAuthLost((msg) => {
   if (!ctx.user) return;
-  authLost(/inactivity/.test(msg) ? 'You were logged off after inactivity: log in again.' :
-    /expired|revoked/.test(msg) ? 'Your session expired: log in again.' : `Log in again (${msg}).`);
+  authLost(/inactivity/.test(msg) ? t('login.inactive') :
+    /expired|revoked/.test(msg) ? t('login.expired') : t('login.again', { why: msg }));
 });
 
 function showShell() {
@@ -141,12 +141,12 @@ function paintPill() {
   pill.dataset.state = st;
   pill.dataset.link = link.wsUp ? 'up' : 'down';
   const arm = link.engine ? link.engine.arm : '';
-  pillText.textContent = link.wsUp ? `${arm ? arm + ' · ' : ''}${st}` : 'engine link lost';
+  pillText.textContent = link.wsUp ? `${arm ? arm + ' · ' : ''}${t(`state.${st}`)}` : t('pill.lost');
 }
 link.on((kind) => { if (kind === 'state' || kind === 'link' || kind === 'engine') paintPill(); });
 
 async function estopNow(source) {
-  try { await link.estop(source); toast('E-STOP sent: both muscles vent.'); }
+  try { await link.estop(source); toast(t('estop.sent')); }
   catch (e) { toast(`E-STOP request failed: ${e.message}`); }
 }
 document.getElementById('estop-mini').addEventListener('click', () => estopNow('dashboard'));
@@ -169,7 +169,7 @@ for (const ev of ['keydown', 'pointerdown', 'wheel', 'touchstart']) {
 }
 setInterval(() => {
   if (!ctx.user || MOVING.has(link.state)) { ctx.lastInput = Math.max(ctx.lastInput, MOVING.has(link.state) ? Date.now() : 0); return; }
-  if (Date.now() - ctx.lastInput > ctx.inactivityS * 1000) logout('You were logged off after inactivity: log in again.');
+  if (Date.now() - ctx.lastInput > ctx.inactivityS * 1000) logout(t('login.inactive'));
 }, 5000);
 
 // -- alarms (ALM-1): stored safety events shown until acknowledged, and the engine's latched trip -------
@@ -199,21 +199,21 @@ const alarms = {
       const trip = e.trip || {};
       alarmsEl.append(h('div', { class: 'alarm', 'data-kind': 'engine' },
         h('span', { class: 'prio high' }, 'high'),
-        h('b', {}, 'Engine latched, both muscles vented'),
+        h('b', {}, t('alarm.latched')),
         h('span', {}, trip.cause ? `${trip.cause}${trip.safety_id ? ` (${trip.safety_id})` : ''}` : 'fault'),
-        h('a', { href: '#/live' }, 'Re-arm on the live page')));
+        h('a', { href: '#/live' }, t('alarm.rearmLink'))));
     }
     for (const ev of this.events) {
       alarmsEl.append(h('div', { class: 'alarm', 'data-event': ev.id },
         h('span', { class: `prio ${ev.priority}` }, ev.priority),
         h('b', {}, ev.cause_code.replaceAll('_', ' ')),
         h('span', {}, `${ev.message} · run ${ev.run_id ?? '–'} · ${new Date(ev.at).toLocaleString()}`),
-        h('button', { type: 'button', onclick: () => this.ack(ev) }, 'Acknowledge')));
+        h('button', { type: 'button', onclick: () => this.ack(ev) }, t('alarm.ack'))));
     }
     alarmsEl.hidden = !latched && this.events.length === 0;
   },
   async ack(ev) {
-    try { await call('POST /api/events/{event_id}/ack', { path: { event_id: ev.id } }); toast('Alarm acknowledged.'); }
+    try { await call('POST /api/events/{event_id}/ack', { path: { event_id: ev.id } }); toast(t('alarm.acked')); }
     catch (e) { toast(e.message); }
     this.refresh();
   },
@@ -229,6 +229,16 @@ link.on((kind, d) => {
 async function boot() {
   await Promise.all([loadSchema(), setLang(chooseLang()).catch((e) => { console.error(e); })]);
   translateStatic();
+  const langSel = document.getElementById('lang');
+  langSel.value = currentLang();
+  langSel.addEventListener('change', async () => {
+    localStorage.setItem('rehab.lang', langSel.value);
+    await setLang(langSel.value);
+    translateStatic();
+    paintPill();
+    alarms.paint();
+    route();
+  });
   // who am I and which station, at once (no CSRF cookie: never logged in here, or logged out, so do not
   // ask the server: it would answer 401)
   const [me, health] = await Promise.allSettled([

@@ -9,13 +9,11 @@ import { link, MOVING, HEARTBEAT_MS, viewerUrl } from '../live.js';
 import { patientsById, scheduleOfDay, patientLabel } from './common.js';
 import { refreshAlarms } from '../main.js';
 import { timingProblems, timingCounts } from '../health.js';
+import { t } from '../i18n.js';
 
 const WINDOW_S = 10;
 const MAX_STREAM_HZ = 120; // the live stream carries ~50-70 samples/s (docs/engine.md); the windows take up to this
-const STATE_TEXT = {
-  idle: 'Idle: vented, no session', armed: 'Armed: vented, ready for a session', running: 'Running', paused: 'Paused: holding',
-  stopping: 'Stopping: venting', fault: 'FAULT: latched, both muscles vented', unknown: 'Connecting to the engine…',
-};
+const stateText = (st) => t(`live.state.${st}`);
 
 export async function render(main, _params, ctx) {
   const q = ctx.query();
@@ -44,11 +42,11 @@ export async function render(main, _params, ctx) {
 
   const stateBar = h('div', { class: 'statebar', id: 'live-state', role: 'status', 'aria-live': 'polite' });
   const runInfo = h('div', { class: 'muted', id: 'live-run' });
-  const startBtn = h('button', { type: 'button', class: 'primary', id: 'btn-start' }, 'Start');
-  const pauseBtn = h('button', { type: 'button', id: 'btn-pause' }, 'Pause');
-  const resumeBtn = h('button', { type: 'button', id: 'btn-resume' }, 'Resume');
-  const stopBtn = h('button', { type: 'button', id: 'btn-stop' }, 'Stop');
-  const rearmBtn = h('button', { type: 'button', id: 'btn-rearm' }, 'Re-arm');
+  const startBtn = h('button', { type: 'button', class: 'primary', id: 'btn-start' }, t('live.start'));
+  const pauseBtn = h('button', { type: 'button', id: 'btn-pause' }, t('live.pause'));
+  const resumeBtn = h('button', { type: 'button', id: 'btn-resume' }, t('live.resume'));
+  const stopBtn = h('button', { type: 'button', id: 'btn-stop' }, t('live.stop'));
+  const rearmBtn = h('button', { type: 'button', id: 'btn-rearm' }, t('live.rearm'));
   const estopBtn = h('button', { type: 'button', class: 'estop', id: 'btn-estop', 'aria-keyshortcuts': 'Escape',
     title: 'Emergency stop: vents both muscles and latches (Esc)' }, 'E-STOP');
   const msg = h('p', { class: 'formerr', role: 'alert', id: 'live-msg' });
@@ -164,8 +162,8 @@ export async function render(main, _params, ctx) {
     const st = link.wsUp ? link.state : 'unknown';
     stateBar.dataset.state = st;
     const e = link.engine;
-    let text = STATE_TEXT[st] || st;
-    if (st === 'fault' && e && e.trip) text += ` · cause ${e.trip.cause}${e.trip.safety_id ? ` (${e.trip.safety_id})` : ''}`;
+    let text = stateText(st);
+    if (st === 'fault' && e && e.trip) text += ` · ${t('live.cause')} ${e.trip.cause}${e.trip.safety_id ? ` (${e.trip.safety_id})` : ''}`;
     if (stateBar.textContent !== text) stateBar.textContent = text; // a live region: set only on a change
     startBtn.disabled = !['idle', 'armed'].includes(st) || !schedSel.value;
     pauseBtn.disabled = st !== 'running';

@@ -1,6 +1,7 @@
 import { call } from '../api.js';
 import { h, badge, clock, dayKey, field } from '../dom.js';
 import { patientsById, scheduleOfDay, patientLabel } from './common.js';
+import { t } from '../i18n.js';
 
 export async function render(main, _params, ctx) {
   const today = dayKey(new Date());
@@ -12,16 +13,16 @@ export async function render(main, _params, ctx) {
   const stations = [...new Set(sessions.map((s) => s.station))].sort();
   if (ctx.station && !stations.includes(ctx.station)) stations.unshift(ctx.station);
   const sched = h('section', { class: 'panel', 'aria-labelledby': 'today-sessions' },
-    h('div', { class: 'row' }, h('h2', { id: 'today-sessions' }, 'Sessions today'), h('span', { class: 'spacer' }),
-      h('a', { class: 'button', href: '#/schedule' }, 'Open the schedule')));
-  if (!sessions.length) sched.append(h('p', { class: 'muted' }, 'No sessions are scheduled today.'));
+    h('div', { class: 'row' }, h('h2', { id: 'today-sessions' }, t('today.sessions')), h('span', { class: 'spacer' }),
+      h('a', { class: 'button', href: '#/schedule' }, t('today.openSchedule'))));
+  if (!sessions.length) sched.append(h('p', { class: 'muted' }, t('today.none')));
   for (const st of stations) {
     const rows = sessions.filter((s) => s.station === st);
     const here = st === ctx.station;
-    sched.append(h('h3', {}, `Station ${st}`, here ? h('span', { class: 'muted' }, ' · this station') : ''));
-    if (!rows.length) { sched.append(h('p', { class: 'muted' }, 'Nothing booked.')); continue; }
+    sched.append(h('h3', {}, t('today.station', { st }), here ? h('span', { class: 'muted' }, ` · ${t('today.thisStation')}`) : ''));
+    if (!rows.length) { sched.append(h('p', { class: 'muted' }, t('today.nothing'))); continue; }
     sched.append(h('table', {},
-      h('thead', {}, h('tr', {}, h('th', {}, 'Time'), h('th', {}, 'Patient'), h('th', {}, 'Plan'), h('th', {}, 'Status'), h('th', {}, ''))),
+      h('thead', {}, h('tr', {}, h('th', {}, t('today.thTime')), h('th', {}, t('today.thPatient')), h('th', {}, t('today.thPlan')), h('th', {}, t('today.thStatus')), h('th', {}, ''))),
       h('tbody', {}, rows.map((s) => {
         const run = runBySched.get(s.id);
         const p = byId.get(s.patient_id);
@@ -30,8 +31,8 @@ export async function render(main, _params, ctx) {
           h('td', {}, h('a', { href: `#/patient/${s.patient_id}` }, patientLabel(p))),
           h('td', {}, `${planName.get(s.plan_id) || `plan ${s.plan_id}`} v${s.version}`),
           h('td', {}, run ? badge(run.status) : badge(s.status)),
-          h('td', {}, run ? h('a', { href: `#/run/${run.id}` }, 'Summary')
-            : (here && s.status === 'scheduled' ? h('a', { href: `#/live?scheduled=${s.id}` }, 'Run on this station') : '')));
+          h('td', {}, run ? h('a', { href: `#/run/${run.id}` }, t('today.summary'))
+            : (here && s.status === 'scheduled' ? h('a', { href: `#/live?scheduled=${s.id}` }, t('today.run')) : '')));
       }))));
   }
 
