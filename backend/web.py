@@ -7,6 +7,8 @@
   ``web/vendor/``: no build step). Paths under ``/api/`` are never answered from here, so an unknown API
   path still answers the API's JSON 404.
 * Files are sent with ``Cache-Control: no-cache`` (revalidated by ETag), so an update shows at once.
+* Answers of 1 KiB and more (files and the API's JSON) are gzip-compressed for a client that accepts it
+  (the chart library: 145 KB -> about 42 KB); small answers, such as a stop's, are sent as they are.
 """
 
 from __future__ import annotations
@@ -16,11 +18,13 @@ from typing import Any
 
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.responses import HTMLResponse
+from starlette.middleware.gzip import GZipMiddleware
 from starlette.staticfiles import StaticFiles
 from starlette.types import Receive, Scope, Send
 
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 LOOPBACK_NAMES = {"127.0.0.1", "localhost"}
+GZIP_MIN_BYTES = 1024  # smaller answers gain little and would pay the compressor's latency
 
 
 def content_security_policy(request: Request) -> str:
@@ -91,6 +95,7 @@ def mount(app: FastAPI, web_dir: Path = WEB_DIR) -> None:
         )
 
     app.mount("/", _WebFiles(directory=web_dir, check_dir=False), name="web")
+    app.add_middleware(GZipMiddleware, minimum_size=GZIP_MIN_BYTES, compresslevel=6)
 
 
 # -- the API shapes the dashboard uses, generated from the server's OpenAPI ------------------------------

@@ -376,3 +376,24 @@ def test_dark_mode_follows_the_browser_preference(browser, ids) -> None:
     b.shot("dark-report", full_page=False)
     page.emulate_media(color_scheme="light")
     assert page.evaluate(lum, "html") > 0.85
+
+
+def test_login_page_does_not_load_the_charts_and_today_fetches_only_what_it_shows(browser) -> None:
+    b, page = browser, browser.page
+    urls: list[str] = []
+    page.on("request", lambda r: urls.append(r.url))
+    b.goto("#/login", "login")
+    assert not [u for u in urls if "uplot" in u.lower() or "charts.js" in u], urls
+    # bytes on the wire, cold: compressed (gzip) files
+    sent = page.evaluate(
+        "performance.getEntriesByType('resource').concat(performance.getEntriesByType('navigation'))"
+        ".reduce((a, e) => a + e.transferSize, 0)"
+    )
+    print(f"log-in page cold: {sent / 1024:.1f} KiB on the wire")
+    assert 0 < sent < 120_000, sent
+    urls.clear()
+    b.login()
+    b.wait_page("today")
+    api = [u.split(b.base, 1)[1] for u in urls if "/api/" in u]
+    assert not [u for u in api if u.split("?")[0] == "/api/plans"], api  # not every plan of every patient
+    assert not [u for u in api if u.startswith("/api/runs?") and "limit=200" in u], api

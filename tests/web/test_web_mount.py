@@ -56,3 +56,19 @@ def test_api_paths_never_fall_through_to_the_files(client: TestClient) -> None:
     assert client.get("/no-such-file.js").status_code == 404
     assert client.get("/../backend/app.py").status_code == 404
     assert client.get("/%2e%2e/backend/app.py").status_code == 404
+
+
+def test_files_and_json_are_gzip_compressed_small_answers_are_not(client: TestClient) -> None:
+    gz = {"accept-encoding": "gzip"}
+    with client.stream("GET", "/vendor/uplot/uPlot.esm.js", headers=gz) as r:
+        wire = sum(len(chunk) for chunk in r.iter_raw())  # the bytes as sent, before decoding
+    assert r.status_code == 200 and r.headers.get("content-encoding") == "gzip"
+    assert "accept-encoding" in r.headers.get("vary", "").lower()
+    assert wire < 50_000, wire  # 145 KB -> ~42 KB
+    assert r.headers["cache-control"] == "no-cache" and "etag" in r.headers
+    r = client.get("/openapi.json", headers=gz)
+    assert r.headers.get("content-encoding") == "gzip"  # the API's JSON too
+    r = client.get("/favicon.svg", headers=gz)
+    assert r.status_code == 200 and "content-encoding" not in r.headers  # under 1 KiB: sent as it is
+    r = client.get("/vendor/uplot/uPlot.esm.js", headers={"accept-encoding": "identity"})
+    assert "content-encoding" not in r.headers and len(r.content) > 140_000

@@ -5,9 +5,15 @@ import { t } from '../i18n.js';
 
 export async function render(main, _params, ctx) {
   const today = dayKey(new Date());
-  const [{ list, byId }, sessions, runs, plans] = await Promise.all([
-    patientsById(), scheduleOfDay(today), call('GET /api/runs', { query: { limit: 200 } }), call('GET /api/plans')]);
-  const planName = new Map(plans.map((p) => [p.id, p.name]));
+  const [{ list, byId }, sessions] = await Promise.all([patientsById(), scheduleOfDay(today)]);
+  // only what today's sessions need: the runs of the sessions already started (the newest runs: they
+  // started today) and the names of their plans
+  const started = sessions.filter((s) => s.status !== 'scheduled' && s.status !== 'cancelled').length;
+  const planIds = [...new Set(sessions.map((s) => s.plan_id))];
+  const [runs, plans] = await Promise.all([
+    started ? call('GET /api/runs', { query: { limit: Math.min(1000, 2 * started + 5) } }) : [],
+    Promise.all(planIds.map((id) => call('GET /api/plans/{plan_id}', { path: { plan_id: id } }).catch(() => null)))]);
+  const planName = new Map(plans.filter(Boolean).map((p) => [p.id, p.name]));
   const runBySched = new Map(runs.filter((r) => r.scheduled_session_id).map((r) => [r.scheduled_session_id, r]));
 
   const stations = [...new Set(sessions.map((s) => s.station))].sort();
