@@ -276,3 +276,69 @@ class RecordGeneration(Base):
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     n: Mapped[int] = mapped_column(Integer, nullable=False)
+
+
+class SessionNote(Base):
+    """The therapist's note of one therapy session: pain and fatigue (0-10, as the patient rates them) and a
+    comment. Tied to the patient and, where the session was run, to its run."""
+
+    __tablename__ = "session_notes"
+    __table_args__ = (
+        Index("ix_session_notes_patient_at", "patient_id", "at"),
+        CheckConstraint("pain IS NULL OR (pain >= 0 AND pain <= 10)", name="ck_session_notes_pain"),
+        CheckConstraint(
+            "fatigue IS NULL OR (fatigue >= 0 AND fatigue <= 10)", name="ck_session_notes_fatigue"
+        ),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    patient_id: Mapped[int] = mapped_column(ForeignKey("patients.id"), nullable=False)
+    run_id: Mapped[int | None] = mapped_column(ForeignKey("session_runs.id"), nullable=True)
+    clinician_id: Mapped[int] = mapped_column(ForeignKey("clinicians.id"), nullable=False)
+    at: Mapped[dt.datetime] = mapped_column(nullable=False)
+    pain: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    fatigue: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    comment: Mapped[str] = mapped_column(Text, nullable=False, default="")
+    updated_at: Mapped[dt.datetime] = mapped_column(nullable=False)
+
+
+class TherapyGoal(Base):
+    """A therapy goal scaled for goal attainment scaling (GAS): what each level from -2 (much less than
+    expected) to +2 (much more than expected) means for this patient, and the goal's weight."""
+
+    __tablename__ = "therapy_goals"
+    __table_args__ = (
+        Index("ix_therapy_goals_patient", "patient_id"),
+        CheckConstraint("weight >= 1 AND weight <= 10", name="ck_therapy_goals_weight"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    patient_id: Mapped[int] = mapped_column(ForeignKey("patients.id"), nullable=False)
+    clinician_id: Mapped[int] = mapped_column(ForeignKey("clinicians.id"), nullable=False)
+    title: Mapped[str] = mapped_column(String(200), nullable=False)
+    levels: Mapped[dict[str, Any]] = mapped_column(nullable=False)  # {"-2": text, ..., "2": text}
+    weight: Mapped[int] = mapped_column(Integer, nullable=False, default=1)
+    status: Mapped[str] = mapped_column(
+        String(16), nullable=False, default="active"
+    )  # active | achieved | dropped
+    created_at: Mapped[dt.datetime] = mapped_column(nullable=False)
+    updated_at: Mapped[dt.datetime] = mapped_column(nullable=False)
+    ratings: Mapped[list[GoalRating]] = relationship(order_by="GoalRating.at", cascade="all", lazy="selectin")
+
+
+class GoalRating(Base):
+    """One rating of a goal's attainment (-2 … +2) by a therapist, at a date, optionally after a run."""
+
+    __tablename__ = "goal_ratings"
+    __table_args__ = (
+        Index("ix_goal_ratings_goal_at", "goal_id", "at"),
+        CheckConstraint("score >= -2 AND score <= 2", name="ck_goal_ratings_score"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    goal_id: Mapped[int] = mapped_column(ForeignKey("therapy_goals.id"), nullable=False)
+    run_id: Mapped[int | None] = mapped_column(ForeignKey("session_runs.id"), nullable=True)
+    clinician_id: Mapped[int] = mapped_column(ForeignKey("clinicians.id"), nullable=False)
+    at: Mapped[dt.datetime] = mapped_column(nullable=False)
+    score: Mapped[int] = mapped_column(Integer, nullable=False)
+    comment: Mapped[str] = mapped_column(Text, nullable=False, default="")

@@ -22,7 +22,19 @@ from typing import Any
 
 from fastapi import FastAPI
 
-from backend.api import clinicians, errors, events, health, login, patients, plans, progress, runs, schedule
+from backend.api import (
+    clinicians,
+    errors,
+    events,
+    health,
+    login,
+    notes,
+    patients,
+    plans,
+    progress,
+    runs,
+    schedule,
+)
 from backend.api.deps import ClinicalState, Clock, system_clock
 from backend.api.read_cache import ReadCache
 from backend.api.routing import add_routes
@@ -33,7 +45,7 @@ from sessions_db.writer import TelemetryWriter
 
 log = logging.getLogger("rehab.clinical")
 # Most-read first: routes match in the order they were added.
-ROUTERS = (health, runs, patients, progress, schedule, plans, events, login, clinicians)
+ROUTERS = (health, runs, patients, progress, schedule, plans, events, login, clinicians, notes)
 
 
 def install(app: FastAPI) -> None:

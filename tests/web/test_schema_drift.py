@@ -106,13 +106,14 @@ def _wire_names() -> set[str]:
     for p in openapi()["paths"].values():  # query parameters
         for op in p.values():
             names.update(q["name"] for q in op.get("parameters", ()))
-    # untyped answers: engine snapshot (GET /api/engine), live samples (WS /api/live), progress report
+    # untyped answers: engine snapshot (GET /api/engine), a run's fault record, live samples (WS /api/live), progress report
     import dataclasses
 
     from backend.engine.telemetry import LIVE_FIELDS
-    from backend.engine.types import Alarm, EngineSnapshot
+    from backend.engine.types import Alarm, EngineSnapshot, FaultRecord
 
     names.update(f.name for f in dataclasses.fields(EngineSnapshot))
+    names.update(f.name for f in dataclasses.fields(FaultRecord))  # a run's fault_record
     names.update(f.name for f in dataclasses.fields(Alarm))
     names.update(LIVE_FIELDS)
     for path in [

@@ -51,7 +51,9 @@ export function plain(msg) {
 export function plainField(f) {
   // the bound from pydantic's context, else from its message ("Input should be greater than or equal to 0.1")
   const bound = (String(f.msg || '').match(/(-?[\d.]+(?:e[+-]?\d+)?)\s*$/) || [])[1];
-  const c = { ge: bound, gt: bound, le: bound, lt: bound, min_length: (String(f.msg).match(/at least (\d+)/) || [])[1], max_length: (String(f.msg).match(/at most (\d+)/) || [])[1], ...(f.ctx || {}) };
+  const c = { ge: bound, gt: bound, le: bound, lt: bound, ...(f.ctx || {}) };
+  const fewest = c['min_length'] ?? (String(f.msg).match(/at least (\d+)/) || [])[1];
+  const most = c['max_length'] ?? (String(f.msg).match(/at most (\d+)/) || [])[1];
   switch (f.type) {
     case 'greater_than_equal': return t('msg.atLeast', { v: n(c.ge) });
     case 'greater_than': return t('msg.moreThan', { v: n(c.gt) });
@@ -60,8 +62,8 @@ export function plainField(f) {
     case 'missing': return t('msg.required');
     case 'float_parsing': case 'float_type': return t('msg.number');
     case 'int_parsing': case 'int_type': case 'int_from_float': return t('msg.whole');
-    case 'too_short': return t('msg.tooFew', { v: c.min_length });
-    case 'too_long': case 'string_too_long': return t('msg.tooLong', { v: c.max_length });
+    case 'too_short': return t('msg.tooFew', { v: fewest });
+    case 'too_long': case 'string_too_long': return t('msg.tooLong', { v: most });
     default: return plain(String(f.msg || '').replace(/^Value error, /, ''));
   }
 }
