@@ -397,3 +397,61 @@ def test_login_page_does_not_load_the_charts_and_today_fetches_only_what_it_show
     api = [u.split(b.base, 1)[1] for u in urls if "/api/" in u]
     assert not [u for u in api if u.split("?")[0] == "/api/plans"], api  # not every plan of every patient
     assert not [u for u in api if u.startswith("/api/runs?") and "limit=200" in u], api
+
+
+def test_session_note_and_goal_attainment_are_stored_and_shown_in_the_report(
+    browser, live_server, ids
+) -> None:
+    b, page = browser, browser.page
+    b.allow(r"status of 422")
+    api = live_server.api("alice")
+    p = new_patient(api, "GOAL")
+    b.login()
+    b.wait_page("today")
+    # a goal with its five levels, rated from the patient page
+    b.goto(f"#/patient/{p['id']}", "patient")
+    goals = page.locator("#goals")
+    expect(goals).to_contain_text("No goals yet.")
+    goals.get_by_text("Add a goal").click()
+    form = page.locator("#goal-new")
+    form.get_by_label("Goal", exact=True).fill("Elbow extension to 20°")
+    form.get_by_role("button", name="Add goal").click()  # levels missing: refused, nothing stored
+    expect(field_error(page, "-2: much less than expected", form)).to_have_text("describe this level")
+    assert api.get(f"/api/patients/{p['id']}/goals").json()["goals"] == []
+    for k, text in (("-2", "no extension"), ("-1", "10°"), ("0", "20°"), ("+1", "25°"), ("+2", "30°")):
+        form.get_by_label(re.compile(rf"^{re.escape(k)}: ")).fill(text)
+    form.get_by_label("Weight (1-10)").fill("2")
+    form.get_by_role("button", name="Add goal").click()
+    goal = goals.locator("[data-goal]")
+    expect(goal).to_have_count(1)
+    goal.get_by_role("button", name=re.compile(r"^Rate \+1: ")).click()
+    expect(goal.locator(".goal-score")).to_contain_text("+1 (more than expected)")
+    expect(page.locator("#gas-t")).to_contain_text("T-score 60.0")  # one goal at +1: 50 + 10
+    b.shot("patient-goals")
+
+    # the note of a session, on its summary
+    runs = api.get("/api/runs", params={"patient_id": ids["low"], "limit": 10}).json()
+    run = runs[0]
+    b.goto(f"#/run/{run['id']}", "run")
+    note = page.locator("#session-note")
+    note.get_by_label("Pain (0 none – 10 worst)").fill("12")
+    note.get_by_role("button", name="Add note").click()
+    expect(field_error(page, "Pain (0 none – 10 worst)", note)).to_have_text("must be at most 10")
+    note.get_by_label("Pain (0 none – 10 worst)").fill("3")
+    note.get_by_label("Fatigue (0 none – 10 exhausted)").fill("6")
+    note.get_by_label("Comment").fill("tired after the second block")
+    note.get_by_role("button", name="Add note").click()
+    expect(note.get_by_role("button", name="Save note")).to_be_visible()
+    stored = api.get(f"/api/patients/{ids['low']}/notes").json()
+    assert [(n["run_id"], n["pain"], n["fatigue"]) for n in stored] == [(run["id"], 3, 6)], stored
+    b.goto(f"#/run/{run['id']}", "run")  # shown again when the summary is opened again
+    expect(page.locator("#session-note").get_by_label("Comment")).to_have_value(
+        "tired after the second block"
+    )
+
+    b.goto(f"#/report/{ids['low']}", "report")
+    expect(page.locator("#report-notes tbody tr")).to_have_count(1)
+    expect(page.locator("#report-notes")).to_contain_text("tired after the second block")
+    b.goto(f"#/report/{p['id']}", "report")
+    expect(page.locator("#r-gas")).to_contain_text("T-score 60.0")
+    expect(page.locator("#report-goal-table")).to_contain_text("Elbow extension to 20°")

@@ -1,6 +1,7 @@
 import { call, component } from '../api.js';
 import { h, badge, when, fmt, pct, toast } from '../dom.js';
 import { schemaField, showErrors } from '../forms.js';
+import { goalsPanel } from './notes.js';
 
 const DETAIL_KEYS = ['code', 'display_name', 'affected_side', 'notes'];
 const LIMIT_KEYS = ['theta_min_deg', 'theta_max_deg', 'speed_limit_deg_s', 'p_max_bar'];
@@ -159,6 +160,7 @@ export async function render(main, params, ctx) {
   }
   const id = Number(params[0]);
   const view = h('div');
+  const goals = goalsPanel(id);
   const load = async () => {
     const [patient, plans, runs, events] = await Promise.all([
       call('GET /api/patients/{patient_id}', { path: { patient_id: id } }),
@@ -169,7 +171,7 @@ export async function render(main, params, ctx) {
       h('div', { class: 'pagehead' }, h('h1', {}, `${patient.display_name}`), h('span', { class: 'muted' }, `${patient.code} · ${patient.affected_side} arm`),
         h('span', { class: 'spacer' }), h('a', { class: 'button', href: `#/report/${id}` }, 'Progress report')),
       h('div', { class: 'grid2' }, h('div', {}, patientForm(patient, ctx), eventsSection(events)),
-        h('div', {}, plansSection(patient, plans, ctx, load), historySection(runs))));
+        h('div', {}, plansSection(patient, plans, ctx, load), goals, historySection(runs))));
   };
   await load();
   main.append(view);

@@ -4,6 +4,7 @@ import { call } from '../api.js';
 import { h, fmt, pct, when, badge } from '../dom.js';
 import { plot, axis, series, COLORS } from '../charts.js';
 import { timingProblems, LATE_US } from '../health.js';
+import { reportSection } from './notes.js';
 
 const OUTSIDE_DEG = 0.05; // a range end beyond the allowed limit by more than this (the report's 0.1° resolution)
 
@@ -20,11 +21,13 @@ export function loopFlags(run) { return timingProblems(run.timing_summary || {},
 export async function render(main, params) {
   const id = Number(params[0]);
   const t0 = performance.now();
-  const [rep, runs, events, patient] = await Promise.all([
+  const [rep, runs, events, patient, notes, goals] = await Promise.all([
     call('GET /api/patients/{patient_id}/progress', { path: { patient_id: id } }),
     call('GET /api/runs', { query: { patient_id: id, limit: 1000 } }),
     call('GET /api/patients/{patient_id}/events', { path: { patient_id: id }, query: { limit: 1000 } }),
-    call('GET /api/patients/{patient_id}', { path: { patient_id: id } })]);
+    call('GET /api/patients/{patient_id}', { path: { patient_id: id } }),
+    call('GET /api/patients/{patient_id}/notes', { path: { patient_id: id }, query: { limit: 1000 } }),
+    call('GET /api/patients/{patient_id}/goals', { path: { patient_id: id } })]);
   const disposers = [];
   const measured = rep.sessions.filter((s) => s.range_max_deg !== null);
   const xs = measured.map((s) => new Date(s.started_at).getTime() / 1000);
@@ -81,6 +84,7 @@ export async function render(main, params) {
       h('section', { class: 'panel', 'aria-labelledby': 'r-loop' }, h('h2', { id: 'r-loop' }, 'Loop-health flags'),
         flagged.length ? h('ul', { class: 'flags' }, flagged.slice(0, 100).map(({ r, flags }) => h('li', {}, h('a', { href: `#/run/${r.id}` }, `run ${r.id}`), ` (${when(r.started_at)}): ${flags.join('; ')}`)))
           : h('p', { class: 'muted' }, `No session missed a control period or ran late (p99 > ${LATE_US} µs).`))),
+    reportSection(notes, goals),
     h('section', { class: 'panel', 'aria-labelledby': 'r-sess' }, h('h2', { id: 'r-sess' }, 'Sessions'),
       h('table', { id: 'report-sessions' }, h('thead', {}, h('tr', {}, ['Started', 'Status', 'Plan', 'Range [°]', 'RMSE [°]', 'Steady-state [°]', 'Assistance', 'Peak p [bar]'].map((c, i) => h('th', { class: i > 2 ? 'num' : '' }, c)))),
         h('tbody', {}, [...rep.sessions].reverse().map((s) => h('tr', { class: outsideIds.has(s.run_id) ? 'outside' : '' }, h('td', {}, h('a', { href: `#/run/${s.run_id}` }, when(s.started_at))), h('td', {}, badge(s.status)),

@@ -4,6 +4,7 @@ import { call } from '../api.js';
 import { h, badge, when, clock, fmt, pct } from '../dom.js';
 import { timingProblems } from '../health.js';
 import { causeText } from '../causes.js';
+import { noteForm } from './notes.js';
 import { plot, axis, series, COLORS } from '../charts.js';
 
 export function parseCsv(text) {
@@ -18,7 +19,9 @@ export async function render(main, params) {
   const id = Number(params[0]);
   const [run, metrics] = await Promise.all([call('GET /api/runs/{run_id}', { path: { run_id: id } }),
     call('GET /api/runs/{run_id}/metrics', { path: { run_id: id } })]);
-  const patient = await call('GET /api/patients/{patient_id}', { path: { patient_id: run.patient_id } });
+  const [patient, notes] = await Promise.all([call('GET /api/patients/{patient_id}', { path: { patient_id: run.patient_id } }),
+    call('GET /api/patients/{patient_id}/notes', { path: { patient_id: run.patient_id } })]);
+  const note = notes.find((n) => n.run_id === run.id) || null;
   const disposers = [];
   const csvUrl = `/api/runs/${id}/telemetry.csv`;
   const dur = run.started_at && run.ended_at ? (new Date(run.ended_at) - new Date(run.started_at)) / 1000 : null;
@@ -56,6 +59,7 @@ export async function render(main, params) {
             h('dt', {}, 'Both muscles vented'), h('dd', {}, fr.periods_to_vent >= 0 ? `within ${fmt(fr.periods_to_vent * 1000 / (t.rate_hz || 1000), 0)} ms` : 'not seen in the record'),
             fr.value !== undefined && fr.value !== null && fr.cause !== 'estop' ? [h('dt', {}, 'Measured value'), h('dd', {}, fmt(fr.value, 2))] : '')]
         : h('p', { class: 'ok' }, 'No safety stop in this session.'))),
+    noteForm(patient.id, run.id, note),
     h('section', { class: 'panel' }, h('h2', {}, 'Recorded angle'), plotNote, angleBox, h('h2', {}, 'Recorded pressures'), pressBox),
     h('section', { class: 'panel' }, h('h2', {}, 'Per block'),
       blocks.length ? h('table', {}, h('thead', {}, h('tr', {}, ['Block', 'Kind', 'Reps', 'Range [°]', 'RMSE [°]', 'Steady-state [°]', 'Rise [s]', 'Overshoot', 'Peak p [bar]', 'Assistance'].map((c, i) => h('th', { class: i > 1 ? 'num' : '' }, c)))),
