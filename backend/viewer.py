@@ -2,21 +2,25 @@
 
 - Bound to loopback by default; viser silently moves to the next port when one is taken, so the port
   actually bound is read back (``Viewer.port``) and reported by ``GET /api/engine`` and ``rehab serve``.
-- Updated at ~30 Hz by its own thread from the engine's live stream (a latest-wins subscription): it never
+- Updated at up to ``rate_hz`` by its own thread from the engine's live stream (a latest-wins subscription): it never
   touches the loop thread or its arrays.
 - A frame is pushed only when what it shows moved by more than ``DEADBAND`` (or the state changed).
   viser's client renders on demand; at rest the sensors' noise (σ 0.01°, 0.005 bar, 20 µm) would
   otherwise make every open view re-render its scene 30 times a second, which on a machine without a GPU
   costs a browser most of a core for a picture that does not change.
-- GUI callbacks run on viser's thread pool: they only post commands (the e-stop button) or start a preview.
-- With no session running, "Preview" plays a plan back on the simulated arm: an offline run of the same
-  engine code (``run_plan_offline``), shown in real time.
+- GUI callbacks run on viser's thread pool: they only post commands (the e-stop button). The panel is
+  small and collapsible: the state, the readouts and one E-STOP (the dashboard carries the controls).
+- The push rate (``rate_hz``, 20 Hz by default) is what a browser without a GPU can draw beside the live
+  plot: a frame that comes while the last one is still due is dropped (latest wins), never queued.
 
-Geometry (x forward, z up, elbow at the origin): the upper arm goes up, the forearm hangs down at θ = 0
-and rotates forward with θ. The biceps runs from the upper arm (d1 in front, d5 above the joint) to the
-forearm (d2 in front, d6 along it); the triceps from the back of the upper arm (d4 behind, d7 above) to
-the elbow's pulley of radius d3. Tube length is the muscle's length, its radius grows with contraction
-(the braid shortens and bulges) and its colour goes from blue (vented) to red (6 bar).
+Geometry (x forward, z up, elbow at the origin, y towards the patient): the device's upper link goes up,
+its forearm link hangs down at θ = 0 and rotates forward with θ; the patient's upper arm and forearm lie
+beside the links (solid, skin-coloured, the hand at the wrist). The biceps runs from the upper link (d1 in
+front, d5 above the joint) to the forearm link (d2 in front, d6 along it); the triceps from the back of
+the upper link (d4 behind, d7 above) to the elbow's pulley of radius d3. A tube's length is the muscle's
+length, its radius grows with contraction (the braid shortens and bulges) and its colour goes from blue
+(vented) to red (6 bar). A translucent green forearm shows the desired pose; an orange arc the patient's
+allowed range (the running session's limits, read when the engine's state changes).
 """
 
 from __future__ import annotations
@@ -25,7 +29,6 @@ import contextlib
 import logging
 import math
 import threading
-import time
 from typing import Any
 
 import numpy as np
@@ -35,6 +38,12 @@ log = logging.getLogger("rehab.viewer")
 FOREARM_M = 0.30
 UPPER_ARM_M = 0.30
 P_FULL_BAR = 6.0
+LIMB_Y_M = 0.075  # the patient's arm beside the device's links
+SKIN = (233, 196, 170)
+METAL = (150, 158, 170)
+ARC_RGB = (240, 150, 40)
+ARC_R_M = FOREARM_M + 0.04
+MUSCLE_R_M = 0.008  # vented; up to 2x at full contraction
 
 # What the view shows, and by how much each value must move before a new frame is worth pushing: 5 σ of
 # the simulated sensors' noise, below what the picture resolves (0.05° moves the hand 0.3 mm; 0.02 bar is
@@ -113,7 +122,7 @@ class ArmGeometry:
 
 
 class Viewer:
-    def __init__(self, engine: Any, host: str = "127.0.0.1", port: int = 8080, rate_hz: float = 30.0):
+    def __init__(self, engine: Any, host: str = "127.0.0.1", port: int = 8080, rate_hz: float = 20.0):
         self.engine = engine
         self.host = host
         self.requested_port = port
@@ -123,8 +132,6 @@ class Viewer:
         self.geometry = ArmGeometry(getattr(getattr(engine, "plant_params", None), "elbow", None))
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self._preview: list[dict[str, float]] | None = None
-        self._preview_t0 = 0.0
         self.frames = 0  # pushed to the clients
         self.unchanged = 0  # samples not pushed: nothing visible had moved (DEADBAND)
         self._shown: tuple[Any, ...] | None = None
@@ -162,39 +169,94 @@ class Viewer:
     def _build(self) -> None:
         sc = self.server.scene
         h = self.h
-        sc.add_grid("/grid", width=1.0, height=1.0, position=(0.0, 0.0, -0.35))
-        h["upper"] = sc.add_cylinder(
-            "/arm/upper",
-            radius=1.0,
-            height=1.0,
-            color=(200, 200, 210),
-            scale=(0.012, 0.012, UPPER_ARM_M),
+        gui = self.server.gui
+        with contextlib.suppress(Exception):  # a small, collapsible panel that leaves the arm in view
+            gui.configure_theme(
+                control_layout="collapsible", control_width="small", show_logo=False, show_share_button=False
+            )
+        with contextlib.suppress(Exception):  # side view of the elbow, arm and range filling the frame
+            cam = self.server.initial_camera
+            cam.position = (0.12, 0.95, 0.02)
+            cam.look_at = (0.08, 0.0, -0.06)
+            cam.up = (0.0, 0.0, 1.0)
+        sc.add_grid("/grid", width=1.0, height=1.0, position=(0.0, 0.0, -0.42), cell_color=(200, 200, 200))
+        # the device: a base plate, the upper link, the hinge with its pulley, the forearm link
+        sc.add_box(
+            "/device/base",
+            dimensions=(0.16, 0.22, 0.02),
+            color=METAL,
+            position=(-0.04, 0.02, UPPER_ARM_M + 0.01),
+        )
+        sc.add_box(
+            "/device/upper",
+            dimensions=(0.022, 0.022, UPPER_ARM_M),
+            color=METAL,
             position=(0.0, 0.0, UPPER_ARM_M / 2),
         )
-        h["joint"] = sc.add_icosphere("/arm/elbow", radius=0.018, color=(120, 120, 130))
-        h["fore"] = sc.add_cylinder("/arm/forearm", radius=1.0, height=1.0, color=(220, 220, 230))
-        h["ghost"] = sc.add_cylinder("/arm/ghost", radius=1.0, height=1.0, color=(80, 220, 120), opacity=0.35)
+        sc.add_cylinder(
+            "/device/hinge",
+            radius=0.026,
+            height=0.05,
+            color=(95, 100, 110),
+            wxyz=quat_z_to(np.array([0.0, 1.0, 0.0])),
+        )
+        h["fore"] = sc.add_box("/device/forearm", dimensions=(0.02, 0.02, FOREARM_M), color=METAL)
+        # the patient's arm beside the links
+        sc.add_cylinder(
+            "/patient/upper",
+            radius=0.042,
+            height=UPPER_ARM_M,
+            color=SKIN,
+            position=(0.0, LIMB_Y_M, UPPER_ARM_M / 2),
+        )
+        sc.add_icosphere("/patient/elbow", radius=0.04, color=SKIN, position=(0.0, LIMB_Y_M, 0.0))
+        h["limb"] = sc.add_cylinder("/patient/forearm", radius=0.034, height=FOREARM_M, color=SKIN)
+        h["hand"] = sc.add_icosphere("/patient/hand", radius=0.04, color=SKIN)
+        h["ghost"] = sc.add_cylinder(
+            "/patient/desired", radius=0.037, height=FOREARM_M, color=(60, 200, 110), opacity=0.35
+        )
         h["bic"] = sc.add_cylinder("/muscles/biceps", radius=1.0, height=1.0, color=pressure_rgb(0))
         h["tri"] = sc.add_cylinder("/muscles/triceps", radius=1.0, height=1.0, color=pressure_rgb(0))
-        gui = self.server.gui
+        h["range"] = None
+        self._range: tuple[float, float] | None = None
         h["state"] = gui.add_markdown("**state**: -")
         h["angle"] = gui.add_markdown("θ -, θd -")
         h["press"] = gui.add_markdown("p1 -, p2 -")
         h["estop"] = gui.add_button("E-STOP", color="red")
         h["estop"].on_click(lambda _ev: self._estop())
-        try:
-            from control_core.trajectories import paper_trajectories
-
-            names = sorted(paper_trajectories())
-        except Exception:  # noqa: BLE001
-            names = []
-        if names:
-            h["preset"] = gui.add_dropdown("plan preview", options=names, initial_value=names[0])
-            h["preview"] = gui.add_button("Preview (simulated, no session)")
-            h["preview"].on_click(
-                lambda _ev: threading.Thread(target=self._make_preview, daemon=True).start()
-            )
         self.pose(10.0, 10.0, 0.0, 0.0, 0.005, 0.02)
+
+    def show_range(self, lo_deg: float, hi_deg: float) -> None:
+        """The patient's allowed range as an arc around the elbow, from ``lo_deg`` to ``hi_deg``."""
+        if not (math.isfinite(lo_deg) and math.isfinite(hi_deg)) or hi_deg <= lo_deg:
+            return
+        if self._range == (lo_deg, hi_deg):
+            return
+        self._range = (lo_deg, hi_deg)
+        if self.h.get("range") is not None:
+            with contextlib.suppress(Exception):
+                self.h["range"].remove()
+        n = max(2, int((hi_deg - lo_deg) / 3) + 2)
+        pts = np.array(
+            [
+                self.geometry.forearm_dir(lo_deg + (hi_deg - lo_deg) * i / (n - 1)) * ARC_R_M
+                + (0.0, LIMB_Y_M, 0.0)
+                for i in range(n)
+            ]
+        )
+        self.h["range"] = self.server.scene.add_spline_catmull_rom(
+            "/patient/allowed_range", points=pts, color=ARC_RGB, thickness=4.0, thickness_units="screen"
+        )
+
+    def _limits(self) -> tuple[float, float] | None:
+        """The running session's allowed range, read from the engine's limits (a copy, read-only)."""
+        try:
+            from backend.engine.layout import L_THETA_MAX, L_THETA_MIN
+
+            L = self.engine.host.L.copy()
+            return float(L[L_THETA_MIN]), float(L[L_THETA_MAX])
+        except Exception:  # noqa: BLE001 - an engine without limits (tests, no host): no arc
+            return None
 
     def _estop(self) -> None:  # a GUI callback only posts a command
         from backend.engine.commands import EStop
@@ -202,49 +264,26 @@ class Viewer:
         with contextlib.suppress(Exception):
             self.engine.submit(EStop("viewer"))
 
-    def _make_preview(self) -> None:
-        from backend.engine import PatientLimits, run_plan_offline
-        from control_core.trajectories import paper_trajectories
-
-        name = self.h["preset"].value
-        seq = paper_trajectories()[name]
-        lo, hi = seq.range_deg()
-        try:
-            limits = PatientLimits(min(lo, 0.0) - 1, max(hi, 1.0) + 1, 600.0, 6.0, 45.0)
-            run = run_plan_offline(f"preview-{name}", seq, limits)
-        except Exception as exc:  # noqa: BLE001
-            self.h["state"].content = f"**preview failed**: {exc}"
-            return
-        frames = []
-        step = max(1, int(round(1000 / self.rate_hz)))
-        for c in run.chunks:
-            ch = c.channels
-            for i in range(0, len(c), step):
-                frames.append(
-                    {
-                        k: float(ch[k][i])
-                        for k in ("t_s", "theta_deg", "theta_d_deg", "x1_m", "x2_m", "p1_bar", "p2_bar")
-                    }
-                )
-        self._preview = frames
-        self._preview_t0 = time.monotonic()
-
     def pose(self, theta: float, theta_d: float, p1: float, p2: float, x1: float, x2: float) -> None:
         g = self.geometry
         h = self.h
+        side = np.array([0.0, LIMB_Y_M, 0.0])
         f = g.forearm_dir(theta)
+        q = quat_z_to(f)
         h["fore"].position = tuple(f * FOREARM_M / 2)
-        h["fore"].wxyz = quat_z_to(f)
-        h["fore"].scale = (0.011, 0.011, FOREARM_M)
+        h["fore"].wxyz = q
+        h["limb"].position = tuple(f * FOREARM_M / 2 + side)
+        h["limb"].wxyz = q
+        h["hand"].position = tuple(f * (FOREARM_M + 0.03) + side)
         fd = g.forearm_dir(theta_d)
-        h["ghost"].position = tuple(fd * FOREARM_M / 2)
+        h["ghost"].position = tuple(fd * FOREARM_M / 2 + side)
         h["ghost"].wxyz = quat_z_to(fd)
-        h["ghost"].scale = (0.013, 0.013, FOREARM_M)
         pts = g.points(theta)
         for key, a, b, x, p in (("bic", "n1", "n2", x1, p1), ("tri", "n3", "n4", x2, p2)):
             d = pts[b] - pts[a]
             length = float(np.linalg.norm(d))
-            r = 0.006 * (1.0 + 8.0 * max(0.0, x if math.isfinite(x) else 0.0) / 0.2)
+            contraction = min(max(x if math.isfinite(x) else 0.0, 0.0) / 0.04, 1.0)  # ~4 cm: fully contracted
+            r = MUSCLE_R_M * (1.0 + contraction)
             h[key].position = tuple((pts[a] + pts[b]) / 2)
             h[key].wxyz = quat_z_to(d)
             h[key].scale = (r, r, max(length, 1e-3))
@@ -261,13 +300,6 @@ class Viewer:
 
     def _frame(self) -> None:
         s = self._sub.latest()
-        live = s is not None and s.get("state") in ("running", "paused", "stopping")
-        if not live and self._preview:
-            i = int((time.monotonic() - self._preview_t0) * self.rate_hz)
-            if i >= len(self._preview):
-                self._preview = None
-            else:
-                s = dict(self._preview[i], state="preview")
         if s is None:
             return
         values = tuple(s.get(k) if isinstance(s.get(k), float) else math.nan for k in SHOWN)
@@ -278,7 +310,10 @@ class Viewer:
         if not moved(shown, self._shown):
             self.unchanged += 1
             return
+        state_changed = self._shown is None or shown[len(SHOWN) :] != self._shown[len(SHOWN) :]
         with self.server.atomic():
+            if state_changed and (rng := self._limits()) is not None:
+                self.show_range(*rng)
             self.pose(th, thd if math.isfinite(thd) else th, p1, p2, x1, x2)
             self.h["state"].content = f"**state**: {s.get('state')}" + (
                 f" · run {s['run_id']}" if s.get("run_id") else ""

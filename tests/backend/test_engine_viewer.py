@@ -117,9 +117,16 @@ def test_viewer_binds_loopback_reports_the_bound_port_and_follows_the_live_strea
         assert v.unchanged >= seen + 5 and v.frames <= pushed + 1
         v._estop()  # the GUI button only posts a command
         assert type(eng.submitted[-1]).__name__ == "EStop" and eng.submitted[-1].source == "viewer"
-        v._make_preview()  # what the "preview" button runs (in a thread): an offline run of the plan
-        assert "failed" not in v.h["state"].content
-        assert len(v._preview) > 100 and {"theta_deg", "theta_d_deg", "p1_bar"} <= set(v._preview[0])
+        # the patient's allowed range as an arc, redrawn only when it changes
+        v.show_range(0.0, 40.0)
+        arc = v.h["range"]
+        assert arc is not None and len(arc.points) > 10
+        v.show_range(0.0, 40.0)
+        assert v.h["range"] is arc
+        v.show_range(5.0, 30.0)
+        assert v.h["range"] is not arc
+        # the panel carries the readouts and one E-STOP, no other control
+        assert not hasattr(v, "_make_preview") and "preview" not in v.h
     finally:
         v.stop()
         taken.close()

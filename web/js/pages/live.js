@@ -126,8 +126,11 @@ export async function render(main, _params, ctx) {
   const guard = { late: 0, fired: 0 };
   const checkStarvation = (gapMs) => {
     if (!viewerShown || !MOVING.has(link.state)) { guard.late = 0; return; }
-    guard.late = gapMs > 150 ? guard.late + 1 : Math.max(0, guard.late - 1);
-    if (gapMs > 600 || guard.late >= 4) {
+    // the 3D view renders in its own process (another site) and drops its frames when the machine is
+    // busy; it is hidden only when this page's own frames stall long enough to put the heartbeat at risk
+    // (one gap of 1 s, half the engine's 2 s bound, or ten frames in a row later than 300 ms)
+    guard.late = gapMs > 300 ? guard.late + 1 : 0;
+    if (gapMs > 1000 || guard.late >= 10) {
       guard.fired += 1;
       guard.firedAt = performance.now();
       guard.lastGapMs = gapMs;
