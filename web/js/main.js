@@ -3,6 +3,7 @@
 import { call, loadSchema, setCsrf, onAuthLost, ApiError, csrfFromCookie } from './api.js';
 import { h, clear, toast } from './dom.js';
 import { link, MOVING } from './live.js';
+import { causeText } from './causes.js';
 import { setLang, chooseLang, translateStatic, currentLang, t } from './i18n.js';
 
 const main = document.getElementById('main');
@@ -200,13 +201,13 @@ const alarms = {
       alarmsEl.append(h('div', { class: 'alarm', 'data-kind': 'engine' },
         h('span', { class: 'prio high' }, 'high'),
         h('b', {}, t('alarm.latched')),
-        h('span', {}, trip.cause ? `${trip.cause}${trip.safety_id ? ` (${trip.safety_id})` : ''}` : 'fault'),
+        h('span', {}, trip.cause ? `${causeText(trip.cause)}${trip.safety_id ? ` (${trip.safety_id})` : ''}` : 'fault'),
         h('a', { href: '#/live' }, t('alarm.rearmLink'))));
     }
     for (const ev of this.events) {
       alarmsEl.append(h('div', { class: 'alarm', 'data-event': ev.id },
         h('span', { class: `prio ${ev.priority}` }, ev.priority),
-        h('b', {}, ev.cause_code.replaceAll('_', ' ')),
+        h('b', {}, causeText(ev.cause_code)),
         h('span', {}, `${ev.message} · run ${ev.run_id ?? '–'} · ${new Date(ev.at).toLocaleString()}`),
         h('button', { type: 'button', onclick: () => this.ack(ev) }, t('alarm.ack'))));
     }
