@@ -26,6 +26,7 @@ allowed range (the running session's limits, read when the engine's state change
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
 import threading
@@ -44,6 +45,7 @@ METAL = (150, 158, 170)
 ARC_RGB = (240, 150, 40)
 ARC_R_M = FOREARM_M + 0.04
 MUSCLE_R_M = 0.008  # vented; up to 2x at full contraction
+SEGMENTS = 16  # around a cylinder
 
 # What the view shows, and by how much each value must move before a new frame is worth pushing: 5 σ of
 # the simulated sensors' noise, below what the picture resolves (0.05° moves the hand 0.3 mm; 0.02 bar is
@@ -170,6 +172,9 @@ class Viewer:
         sc = self.server.scene
         h = self.h
         gui = self.server.gui
+        # coarse enough for a browser that renders WebGL on the CPU (no GPU), smooth at this size
+        cyl = functools.partial(sc.add_cylinder, radial_segments=SEGMENTS)
+        ball = functools.partial(sc.add_icosphere, subdivisions=2)
         with contextlib.suppress(Exception):  # a small, collapsible panel that leaves the arm in view
             gui.configure_theme(
                 control_layout="collapsible", control_width="small", show_logo=False, show_share_button=False
@@ -193,7 +198,7 @@ class Viewer:
             color=METAL,
             position=(0.0, 0.0, UPPER_ARM_M / 2),
         )
-        sc.add_cylinder(
+        cyl(
             "/device/hinge",
             radius=0.026,
             height=0.05,
@@ -202,21 +207,21 @@ class Viewer:
         )
         h["fore"] = sc.add_box("/device/forearm", dimensions=(0.02, 0.02, FOREARM_M), color=METAL)
         # the patient's arm beside the links
-        sc.add_cylinder(
+        cyl(
             "/patient/upper",
             radius=0.042,
             height=UPPER_ARM_M,
             color=SKIN,
             position=(0.0, LIMB_Y_M, UPPER_ARM_M / 2),
         )
-        sc.add_icosphere("/patient/elbow", radius=0.04, color=SKIN, position=(0.0, LIMB_Y_M, 0.0))
-        h["limb"] = sc.add_cylinder("/patient/forearm", radius=0.034, height=FOREARM_M, color=SKIN)
-        h["hand"] = sc.add_icosphere("/patient/hand", radius=0.04, color=SKIN)
-        h["ghost"] = sc.add_cylinder(
+        ball("/patient/elbow", radius=0.04, color=SKIN, position=(0.0, LIMB_Y_M, 0.0))
+        h["limb"] = cyl("/patient/forearm", radius=0.034, height=FOREARM_M, color=SKIN)
+        h["hand"] = ball("/patient/hand", radius=0.04, color=SKIN)
+        h["ghost"] = cyl(
             "/patient/desired", radius=0.037, height=FOREARM_M, color=(60, 200, 110), opacity=0.35
         )
-        h["bic"] = sc.add_cylinder("/muscles/biceps", radius=1.0, height=1.0, color=pressure_rgb(0))
-        h["tri"] = sc.add_cylinder("/muscles/triceps", radius=1.0, height=1.0, color=pressure_rgb(0))
+        h["bic"] = cyl("/muscles/biceps", radius=1.0, height=1.0, color=pressure_rgb(0))
+        h["tri"] = cyl("/muscles/triceps", radius=1.0, height=1.0, color=pressure_rgb(0))
         h["range"] = None
         self._range: tuple[float, float] | None = None
         h["state"] = gui.add_markdown("**state**: -")

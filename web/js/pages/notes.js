@@ -86,7 +86,7 @@ export function goalsPanel(patientId) {
     });
     return h('details', { class: 'gap-top' }, h('summary', {}, 'Add a goal'), form);
   };
-  paint();
+  paint().catch((e) => { sec.replaceChildren(h('h2', {}, 'Therapy goals'), h('p', { class: 'formerr' }, e.message)); });
   return sec;
 }
 

@@ -160,13 +160,14 @@ export async function render(main, params, ctx) {
   }
   const id = Number(params[0]);
   const view = h('div');
-  const goals = goalsPanel(id);
+  let goals = null; // built once the patient is known to be this clinician's
   const load = async () => {
     const [patient, plans, runs, events] = await Promise.all([
       call('GET /api/patients/{patient_id}', { path: { patient_id: id } }),
       call('GET /api/plans', { query: { patient_id: id } }),
       call('GET /api/runs', { query: { patient_id: id, limit: 200 } }),
       call('GET /api/patients/{patient_id}/events', { path: { patient_id: id }, query: { limit: 100 } })]);
+    goals = goals || goalsPanel(id);
     view.replaceChildren(
       h('div', { class: 'pagehead' }, h('h1', {}, `${patient.display_name}`), h('span', { class: 'muted' }, `${patient.code} · ${patient.affected_side} arm`),
         h('span', { class: 'spacer' }), h('a', { class: 'button', href: `#/report/${id}` }, 'Progress report')),
