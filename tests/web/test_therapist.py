@@ -342,6 +342,8 @@ def test_language_switch_german_catalogue_numbers_and_dates_then_english(browser
     b.goto(f"#/report/{ids['hist']}", "report")
     # numbers with the German decimal comma, dates in German
     expect(page.locator("#r-gain")).to_have_text(re.compile(r"^\d+,\d °$"))
+    expect(page.get_by_role("heading", level=1)).to_have_text("Verlaufsbericht: History Patient")
+    expect(page.locator("#report-csv")).to_have_text("CSV exportieren")
     got = page.evaluate(
         "async () => { const d = await import('./js/dom.js');"
         " return [d.fmt(2.345, 1), d.fmt(-0.004, 2), d.pct(0.125, 1), d.when('2026-03-05T10:30:00Z')]; }"
