@@ -181,8 +181,8 @@ class Viewer:
             )
         with contextlib.suppress(Exception):  # side view of the elbow, arm and range filling the frame
             cam = self.server.initial_camera
-            cam.position = (0.12, 0.95, 0.02)
-            cam.look_at = (0.08, 0.0, -0.06)
+            cam.position = (0.16, -1.0, 0.05)  # from the device side: links and muscles in front of the arm
+            cam.look_at = (0.08, 0.03, -0.04)
             cam.up = (0.0, 0.0, 1.0)
         sc.add_grid("/grid", width=1.0, height=1.0, position=(0.0, 0.0, -0.42), cell_color=(200, 200, 200))
         # the device: a base plate, the upper link, the hinge with its pulley, the forearm link
