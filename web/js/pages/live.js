@@ -53,16 +53,16 @@ export async function render(main, _params, ctx) {
   const act = async (fn, ok) => { msg.textContent = ''; try { await fn(); if (ok) toast(ok); } catch (e) { msg.textContent = e.message; } link.poll(); };
 
   startBtn.addEventListener('click', () => act(async () => {
-    if (!schedSel.value) throw new Error('Choose a session booked on this station.');
+    if (!schedSel.value) throw new Error(t('live.choose_a_session_booked_on_this_station'));
     run = await call('POST /api/runs', { body: { scheduled_session_id: Number(schedSel.value) } });
     sessionStorage.setItem('rehab.run', String(run.id));
     patient = byId.get(run.patient_id) || null;
     ended.replaceChildren();
     await loadScheduled();
     paintState();
-  }, 'Session started.'));
-  pauseBtn.addEventListener('click', () => act(() => call('POST /api/engine/pause'), 'Paused.'));
-  resumeBtn.addEventListener('click', () => act(() => call('POST /api/engine/resume'), 'Resumed.'));
+  }, t('live.session_started')));
+  pauseBtn.addEventListener('click', () => act(() => call('POST /api/engine/pause'), t('live.paused')));
+  resumeBtn.addEventListener('click', () => act(() => call('POST /api/engine/resume'), t('live.resumed')));
   stopBtn.addEventListener('click', () => act(() => {
     // the stop port's stop (outside the API's event loop) may end the run before the REST stop arrives:
     // then the acknowledged stop is the engine's, which a finished run does not refuse, and records who
@@ -70,9 +70,9 @@ export async function render(main, _params, ctx) {
       return call('POST /api/engine/stop', { body: { reason: 'clinician' } });
     }
     return call('POST /api/runs/{run_id}/stop', { path: { run_id: run.id }, body: { reason: 'clinician' } });
-  }, 'Stopping: both muscles vent.'));
-  rearmBtn.addEventListener('click', () => act(() => call('POST /api/engine/rearm', { body: { user: ctx.user.username } }), 'Re-armed: still vented; start a new session to move.'));
-  estopBtn.addEventListener('click', () => act(() => link.estop('dashboard'), 'E-STOP sent: both muscles vent.'));
+  }, t('live.stopping_both_muscles_vent')));
+  rearmBtn.addEventListener('click', () => act(() => call('POST /api/engine/rearm', { body: { user: ctx.user.username } }), t('live.re_armed_still_vented_start_a_new_session_to_move')));
+  estopBtn.addEventListener('click', () => act(() => link.estop('dashboard'), t('live.e_stop_sent_both_muscles_vent')));
 
   // -- plots ----------------------------------------------------------------------------------------------
   const angleBox = h('div', { class: 'plot-box', id: 'live-angle', role: 'img', 'aria-label': 'Live plot of the desired and actual elbow angle' });
@@ -94,11 +94,11 @@ export async function render(main, _params, ctx) {
   const ro = {};
   const readout = (key, labelText, cls = 'readout') => { ro[key] = h('b', { id: `ro-${key}` }, '–'); return h('div', { class: cls, 'data-key': key }, h('span', {}, labelText), ro[key]); };
   const readouts = h('div', { class: 'readouts', 'aria-label': 'Readouts' },
-    readout('theta', 'θ actual [°]'), readout('thetaD', 'θd desired [°]'), readout('err', 'error θd − θ [°]'), readout('rms', 'RMS error, last 2 s [°]'),
-    readout('block', 'block · repetition'), readout('planT', 'plan time [s]'), readout('assist', 'assistance (of p_max)'), readout('cmac', 'CMAC share of command'));
+    readout('theta', t('live.theta_actual')), readout('thetaD', t('live.thetad_desired')), readout('err', t('live.error_thetad_theta')), readout('rms', t('live.rms_error_last_2_s')),
+    readout('block', t('live.block_repetition')), readout('planT', t('live.plan_time_s')), readout('assist', t('live.assistance_of_p_max')), readout('cmac', t('live.cmac_share_of_command')));
   const health = h('div', { class: 'readout health wide', id: 'loop-health', 'data-level': 'ok' }, h('span', {}, 'loop health'), h('b', {}, '–'));
-  const healthRo = h('div', { class: 'readouts' }, health, readout('late', 'late p99 µs'), readout('missed', 'missed'),
-    readout('rate', 'stream /s'), readout('fps', 'plot fps'), readout('lag', 'lag p95 ms'), readout('hb', 'heartbeat'), readout('p', 'p1·p2 bar'));
+  const healthRo = h('div', { class: 'readouts' }, health, readout('late', t('live.late_p99_s')), readout('missed', t('live.missed')),
+    readout('rate', t('live.stream_s')), readout('fps', t('live.plot_fps')), readout('lag', t('live.lag_p95_ms')), readout('hb', t('live.heartbeat')), readout('p', 'p1·p2 bar'));
   const alarmsTbl = h('tbody');
   const ended = h('div', { id: 'live-ended', role: 'status' });
 
@@ -174,7 +174,7 @@ export async function render(main, _params, ctx) {
     stopBtn.disabled = !['running', 'paused'].includes(st);
     rearmBtn.disabled = st !== 'fault';
     rearmBtn.hidden = st !== 'fault';
-    runInfo.textContent = run ? `Session run ${run.id} · ${patientLabel(patient)}` : (e && e.run_id ? `Engine run ${e.run_id}` : 'No session on the engine.');
+    runInfo.textContent = run ? `Session run ${run.id} · ${patientLabel(patient)}` : (e && e.run_id ? `Engine run ${e.run_id}` : t('live.no_session_on_the_engine'));
   };
   schedSel.addEventListener('change', paintState);
 
@@ -186,7 +186,7 @@ export async function render(main, _params, ctx) {
       await new Promise((res) => setTimeout(res, 150));
     }
     if (run.status !== 'running') lastRun = run;
-    ended.replaceChildren(h('p', {}, 'Session ended: ', badge(run.status), ' ', h('a', { href: `#/run/${run.id}`, id: 'live-summary-link' }, 'Open the session summary')));
+    ended.replaceChildren(h('p', {}, t('live.session_ended'), badge(run.status), ' ', h('a', { href: `#/run/${run.id}`, id: 'live-summary-link' }, t('live.open_the_session_summary'))));
     refreshAlarms();
   };
 
@@ -214,7 +214,7 @@ export async function render(main, _params, ctx) {
     const e = link.engine;
     const list = e && e.alarms ? [...e.alarms].reverse().slice(0, 6) : [];
     alarmsTbl.replaceChildren(...(list.length ? list.map((a) => h('tr', {}, h('td', {}, a.priority), h('td', {}, new Date(a.utc).toLocaleTimeString()),
-      h('td', {}, a.code), h('td', {}, a.safety_id || ''), h('td', {}, a.run_id || '–'))) : [h('tr', {}, h('td', { colspan: 5, class: 'muted' }, 'No engine alarm since the server started.'))]));
+      h('td', {}, a.code), h('td', {}, a.safety_id || ''), h('td', {}, a.run_id || '–'))) : [h('tr', {}, h('td', { colspan: 5, class: 'muted' }, t('live.no_engine_alarm_since_the_server_started')))]));
   };
 
   // -- the frame loop: new samples -> plots; readouts at 10 Hz ------------------------------------------------
@@ -317,26 +317,26 @@ export async function render(main, _params, ctx) {
   };
 
   main.append(
-    h('div', { class: 'pagehead' }, h('h1', {}, 'Live session'), h('span', { class: 'muted' }, `station ${ctx.station || '–'}`), runInfo),
+    h('div', { class: 'pagehead' }, h('h1', {}, t('live.live_session')), h('span', { class: 'muted' }, `station ${ctx.station || '–'}`), runInfo),
     stateBar,
     h('div', { class: 'live' },
       h('div', {},
         h('section', { class: 'panel', 'aria-label': 'Session controls' },
-          h('div', { class: 'controls' }, field('Session to start', schedSel, { cls: 'field inline' }), startBtn),
+          h('div', { class: 'controls' }, field(t('live.session_to_start'), schedSel, { cls: 'field inline' }), startBtn),
           h('div', { class: 'controls' }, pauseBtn, resumeBtn, stopBtn, rearmBtn),
           msg, ended),
         h('section', { class: 'panel', 'aria-label': 'Live plots' },
-          h('div', { class: 'row' }, h('h2', {}, 'Angle'), h('span', { class: 'legend-note' }, `last ${WINDOW_S} s · green desired, blue actual`)), angleBox,
-          h('div', { class: 'row' }, h('h2', {}, 'Pressures'), h('span', { class: 'legend-note' }, 'red biceps p1, purple triceps p2')), pressBox),
+          h('div', { class: 'row' }, h('h2', {}, t('live.angle')), h('span', { class: 'legend-note' }, `last ${WINDOW_S} s · green desired, blue actual`)), angleBox,
+          h('div', { class: 'row' }, h('h2', {}, t('live.pressures')), h('span', { class: 'legend-note' }, 'red biceps p1, purple triceps p2')), pressBox),
         h('section', { class: 'panel' }, readouts)),
       h('div', {},
-        h('div', { class: 'panel estop-box' }, estopBtn, h('p', { class: 'hint' }, 'Esc also stops. The E-STOP vents both muscles and latches until re-armed.')),
-        h('section', { class: 'panel', 'aria-label': 'Loop health' }, h('h2', {}, 'Loop health'), healthRo),
+        h('div', { class: 'panel estop-box' }, estopBtn, h('p', { class: 'hint' }, t('live.esc_also_stops_the_e_stop_vents_both_muscles_and_latches_until_re_armed'))),
+        h('section', { class: 'panel', 'aria-label': t('live.loop_health') }, h('h2', {}, t('live.loop_health')), healthRo),
         h('section', { class: 'panel', 'aria-label': '3D view' }, h('div', { class: 'row' }, h('h2', {}, '3D arm'), h('span', { class: 'spacer' }),
           h('label', { for: 'viewer-on', class: 'h2label' }, viewerOn, ' show')), viewBox),
-        h('section', { class: 'panel', 'aria-label': 'Engine alarms' }, h('h2', {}, 'Engine alarms'),
-          h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, 'Priority'), h('th', {}, 'Time'), h('th', {}, 'Cause'), h('th', {}, 'Req.'), h('th', {}, 'Run'))), alarmsTbl),
-          h('p', { class: 'hint' }, 'Stored alarms stay in the red banner until acknowledged.')))));
+        h('section', { class: 'panel', 'aria-label': t('live.engine_alarms') }, h('h2', {}, t('live.engine_alarms')),
+          h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, t('live.priority')), h('th', {}, t('live.time')), h('th', {}, t('live.thCause')), h('th', {}, 'Req.'), h('th', {}, t('live.run')))), alarmsTbl),
+          h('p', { class: 'hint' }, t('live.stored_alarms_stay_in_the_red_banner_until_acknowledged'))))));
   paintState();
   paintAlarms();
   link.poll();
