@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import datetime as dt
 import re
+import time
 
 import httpx
 import pytest
 import webkit
 from playwright.sync_api import expect
-from test_dashboard import engine_idle, field_error, new_patient, new_plan, wait_engine  # noqa: F401 (engine_idle: autouse)
+from test_dashboard import book, engine_idle, field_error, new_patient, new_plan, wait_engine  # noqa: F401 (engine_idle: autouse)
 
 pytestmark = [pytest.mark.browser, pytest.mark.flaky(reruns=2)]
 
@@ -457,3 +458,36 @@ def test_session_note_and_goal_attainment_are_stored_and_shown_in_the_report(
     b.goto(f"#/report/{p['id']}", "report")
     expect(page.locator("#r-gas")).to_contain_text("T-score 60.0")
     expect(page.locator("#report-goal-table")).to_contain_text("Elbow extension to 20°")
+
+
+def test_3d_view_stays_visible_during_a_session_and_the_plot_keeps_drawing(browser, live_server) -> None:
+    b, page = browser, browser.page
+    b.show_3d(True)
+    api = live_server.api("alice")
+    p = new_patient(api, "VIEW3D")
+    plan = new_plan(api, p["id"], LONG_PLAN, name="3d")
+    sched = book(api, p["id"], plan["id"], minutes_ahead=480)
+    b.login()
+    b.wait_page("today")
+    b.goto(f"#/live?scheduled={sched['id']}", "live")
+    expect(page.frame_locator("iframe#viewer").locator("canvas").first).to_be_attached(timeout=30000)
+    page.get_by_role("button", name="Start").click()
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=10000)
+    webkit.wait_js(page, "() => window.__rehab.liveStats.drawn > 30")
+    d0 = page.evaluate("window.__rehab.liveStats.drawn")
+    t0 = time.monotonic()
+    # about six seconds of motion (300 plot frames at 50/s) with the 3D view rendering beside the plot;
+    # at under 15 frames/s this takes over 20 s and the poll fails
+    webkit.wait_js(page, f"() => window.__rehab.liveStats.drawn > {d0 + 300}", timeout_s=20)
+    stats = page.evaluate(
+        """() => { const s = window.__rehab.liveStats; const l = s.lags.slice().sort((a, b) => a - b);
+        return { drawn: s.drawn, fired: s.guard.fired, p95: l.length ? l[Math.floor(l.length * 0.95)] : null }; }"""
+    )
+    fps = (stats["drawn"] - d0) / (time.monotonic() - t0)
+    print(f"with the 3D view shown: plot {fps:.0f} frames/s, sample-to-screen p95 {stats['p95']:.0f} ms")
+    state = page.locator("#live-state").get_attribute("data-state")
+    assert page.locator("iframe#viewer").count() == 1 and stats["fired"] == 0, (stats, state)
+    assert fps >= 15, fps
+    b.shot("live-3d-session", full_page=False)
+    page.get_by_role("button", name="Stop", exact=True).click()
+    wait_engine(live_server, ("idle", "armed", "fault"), timeout_s=15)
