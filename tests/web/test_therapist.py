@@ -112,6 +112,12 @@ def test_loop_health_after_a_run_that_missed_periods_or_had_an_outage_is_not_ok(
     expect(health).to_have_attribute("data-level", "warn")
     expect(health.locator("b")).to_contain_text("1 outage (longest 35 ms)")
 
+    # a run with no outage (only its budget recorded) is OK
+    kept = next(r for r in low if r["timing_summary"].get("outages") == 0)
+    open_live_after(b, kept["id"])
+    expect(health).to_have_attribute("data-level", "ok")
+    expect(health.locator("b")).to_have_text(f"OK: the last session (run {kept['id']}) kept every period")
+
     open_live_after(b, clean["id"])
     expect(health).to_have_attribute("data-level", "ok")
     expect(health.locator("b")).to_have_text(f"OK: the last session (run {clean['id']}) kept every period")

@@ -298,8 +298,16 @@ def seed(database_url: str, *, history: int = 200) -> Seeded:
                         assistance_share=0.6,
                         peak_pressure_bar=2.5,
                         # the last run kept every period but had one outage of the loop (35 ms)
-                        timing_summary={"periods": 540_000, "missed_periods": 0, "lateness_p99_us": 20.0}
-                        | ({"outages": 1, "outage_max_ms": 35.0} if i == 3 else {}),
+                        # as the engine records them: outages, the longest, their total, the budget
+                        timing_summary={
+                            "periods": 540_000,
+                            "missed_periods": 0,
+                            "lateness_p99_us": 20.0,
+                            "outages": 1 if i == 3 else 0,
+                            "longest_outage_ms": 35.0 if i == 3 else 0.0,
+                            "outage_total_ms": 35.0 if i == 3 else 0.0,
+                            "outage_budget_ms": 48.0,
+                        },
                     )
                 )
             out.ids.update(low=low.id, low_plan=lplan.id)
