@@ -466,7 +466,9 @@ def test_session_note_and_goal_attainment_are_stored_and_shown_in_the_report(
     expect(page.locator("#report-goal-table")).to_contain_text("Elbow extension to 20°")
 
 
-def test_3d_view_stays_visible_during_a_session_and_the_plot_keeps_drawing(browser, live_server) -> None:
+def test_STOP_1_3d_view_stays_visible_during_a_session_the_plot_keeps_drawing_and_the_estop_shows_at_once(
+    browser, live_server
+) -> None:
     b, page = browser, browser.page
     b.show_3d(True)
     api = live_server.api("alice")
@@ -495,5 +497,22 @@ def test_3d_view_stays_visible_during_a_session_and_the_plot_keeps_drawing(brows
     assert page.locator("iframe#viewer").count() == 1 and stats["fired"] == 0, (stats, state)
     assert fps >= 15, fps
     b.shot("live-3d-session", full_page=False)
-    page.get_by_role("button", name="Stop", exact=True).click()
-    wait_engine(live_server, ("idle", "armed", "fault"), timeout_s=15)
+    # E-STOP click to the fault shown on the state bar, with the 3D view rendering
+    ms = page.evaluate(
+        """() => new Promise((resolve, reject) => {
+          const bar = document.getElementById('live-state');
+          const t0 = performance.now();
+          const obs = new MutationObserver(() => {
+            if (bar.dataset.state === 'fault') { obs.disconnect(); resolve(performance.now() - t0); }
+          });
+          obs.observe(bar, { attributes: true, attributeFilter: ['data-state'] });
+          document.getElementById('btn-estop').click();
+          setTimeout(() => { obs.disconnect(); reject(new Error('no fault shown within 5 s')); }, 5000);
+        })"""
+    )
+    print(f"E-STOP click to fault shown: {ms:.0f} ms")
+    assert ms < 1000, ms
+    e = wait_engine(live_server, ("fault",), timeout_s=5)
+    assert e["last_sample"]["p1_cmd_bar"] == 0.0 and e["last_sample"]["p2_cmd_bar"] == 0.0
+    page.get_by_role("button", name="Re-arm").click()
+    wait_engine(live_server, ("idle", "armed"), timeout_s=10)
