@@ -8,19 +8,19 @@ import { plot, axis, series, COLORS } from '../charts.js';
 import { link, MOVING, HEARTBEAT_MS, viewerUrl } from '../live.js';
 import { patientsById, scheduleOfDay, patientLabel } from './common.js';
 import { refreshAlarms } from '../main.js';
+import { timingProblems, timingCounts } from '../health.js';
+import { t } from '../i18n.js';
 
 const WINDOW_S = 10;
 const MAX_STREAM_HZ = 120; // the live stream carries ~50-70 samples/s (docs/engine.md); the windows take up to this
-const STATE_TEXT = {
-  idle: 'Idle: vented, no session', armed: 'Armed: vented, ready for a session', running: 'Running', paused: 'Paused: holding',
-  stopping: 'Stopping: venting', fault: 'FAULT: latched, both muscles vented', unknown: 'Connecting to the engine…',
-};
+const stateText = (st) => t(`live.state.${st}`);
 
 export async function render(main, _params, ctx) {
   const q = ctx.query();
   const { byId } = await patientsById();
   let run = null; // the clinical run shown (RunPublic)
   let patient = null;
+  let lastRun = null; // the last finished run on this station: loop health tells what its timing summary says
   const disposers = [];
 
   // -- start: today's sessions booked on this station ---------------------------------------------------------
@@ -33,30 +33,36 @@ export async function render(main, _params, ctx) {
     if (want && list.some((s) => String(s.id) === want)) schedSel.value = want;
   };
   await loadScheduled();
+  if (!sessionStorage.getItem('rehab.run')) { // no run started from this tab: the newest on this station
+    try {
+      const [newest] = await call('GET /api/runs', { query: { limit: 1 } });
+      if (newest && newest.station === ctx.station && newest.status !== 'running') lastRun = newest;
+    } catch { /* the panel then shows this session's figures only */ }
+  }
 
   const stateBar = h('div', { class: 'statebar', id: 'live-state', role: 'status', 'aria-live': 'polite' });
   const runInfo = h('div', { class: 'muted', id: 'live-run' });
-  const startBtn = h('button', { type: 'button', class: 'primary', id: 'btn-start' }, 'Start');
-  const pauseBtn = h('button', { type: 'button', id: 'btn-pause' }, 'Pause');
-  const resumeBtn = h('button', { type: 'button', id: 'btn-resume' }, 'Resume');
-  const stopBtn = h('button', { type: 'button', id: 'btn-stop' }, 'Stop');
-  const rearmBtn = h('button', { type: 'button', id: 'btn-rearm' }, 'Re-arm');
+  const startBtn = h('button', { type: 'button', class: 'primary', id: 'btn-start' }, t('live.start'));
+  const pauseBtn = h('button', { type: 'button', id: 'btn-pause' }, t('live.pause'));
+  const resumeBtn = h('button', { type: 'button', id: 'btn-resume' }, t('live.resume'));
+  const stopBtn = h('button', { type: 'button', id: 'btn-stop' }, t('live.stop'));
+  const rearmBtn = h('button', { type: 'button', id: 'btn-rearm' }, t('live.rearm'));
   const estopBtn = h('button', { type: 'button', class: 'estop', id: 'btn-estop', 'aria-keyshortcuts': 'Escape',
     title: 'Emergency stop: vents both muscles and latches (Esc)' }, 'E-STOP');
   const msg = h('p', { class: 'formerr', role: 'alert', id: 'live-msg' });
   const act = async (fn, ok) => { msg.textContent = ''; try { await fn(); if (ok) toast(ok); } catch (e) { msg.textContent = e.message; } link.poll(); };
 
   startBtn.addEventListener('click', () => act(async () => {
-    if (!schedSel.value) throw new Error('Choose a session booked on this station.');
+    if (!schedSel.value) throw new Error(t('live.choose_a_session_booked_on_this_station'));
     run = await call('POST /api/runs', { body: { scheduled_session_id: Number(schedSel.value) } });
     sessionStorage.setItem('rehab.run', String(run.id));
     patient = byId.get(run.patient_id) || null;
     ended.replaceChildren();
     await loadScheduled();
     paintState();
-  }, 'Session started.'));
-  pauseBtn.addEventListener('click', () => act(() => call('POST /api/engine/pause'), 'Paused.'));
-  resumeBtn.addEventListener('click', () => act(() => call('POST /api/engine/resume'), 'Resumed.'));
+  }, t('live.session_started')));
+  pauseBtn.addEventListener('click', () => act(() => call('POST /api/engine/pause'), t('live.paused')));
+  resumeBtn.addEventListener('click', () => act(() => call('POST /api/engine/resume'), t('live.resumed')));
   stopBtn.addEventListener('click', () => act(() => {
     // the stop port's stop (outside the API's event loop) may end the run before the REST stop arrives:
     // then the acknowledged stop is the engine's, which a finished run does not refuse, and records who
@@ -64,9 +70,9 @@ export async function render(main, _params, ctx) {
       return call('POST /api/engine/stop', { body: { reason: 'clinician' } });
     }
     return call('POST /api/runs/{run_id}/stop', { path: { run_id: run.id }, body: { reason: 'clinician' } });
-  }, 'Stopping: both muscles vent.'));
-  rearmBtn.addEventListener('click', () => act(() => call('POST /api/engine/rearm', { body: { user: ctx.user.username } }), 'Re-armed: still vented; start a new session to move.'));
-  estopBtn.addEventListener('click', () => act(() => link.estop('dashboard'), 'E-STOP sent: both muscles vent.'));
+  }, t('live.stopping_both_muscles_vent')));
+  rearmBtn.addEventListener('click', () => act(() => call('POST /api/engine/rearm', { body: { user: ctx.user.username } }), t('live.re_armed_still_vented_start_a_new_session_to_move')));
+  estopBtn.addEventListener('click', () => act(() => link.estop('dashboard'), t('live.e_stop_sent_both_muscles_vent')));
 
   // -- plots ----------------------------------------------------------------------------------------------
   const angleBox = h('div', { class: 'plot-box', id: 'live-angle', role: 'img', 'aria-label': 'Live plot of the desired and actual elbow angle' });
@@ -88,11 +94,11 @@ export async function render(main, _params, ctx) {
   const ro = {};
   const readout = (key, labelText, cls = 'readout') => { ro[key] = h('b', { id: `ro-${key}` }, '–'); return h('div', { class: cls, 'data-key': key }, h('span', {}, labelText), ro[key]); };
   const readouts = h('div', { class: 'readouts', 'aria-label': 'Readouts' },
-    readout('theta', 'θ actual [°]'), readout('thetaD', 'θd desired [°]'), readout('err', 'error θd − θ [°]'), readout('rms', 'RMS error, last 2 s [°]'),
-    readout('block', 'block · repetition'), readout('planT', 'plan time [s]'), readout('assist', 'assistance (of p_max)'), readout('cmac', 'CMAC share of command'));
-  const health = h('div', { class: 'readout health', id: 'loop-health', 'data-level': 'ok' }, h('span', {}, 'loop health'), h('b', {}, '–'));
-  const healthRo = h('div', { class: 'readouts' }, health, readout('late', 'late p99 µs'), readout('missed', 'missed'),
-    readout('rate', 'stream /s'), readout('fps', 'plot fps'), readout('lag', 'lag p95 ms'), readout('hb', 'heartbeat'), readout('p', 'p1·p2 bar'));
+    readout('theta', t('live.theta_actual')), readout('thetaD', t('live.thetad_desired')), readout('err', t('live.error_thetad_theta')), readout('rms', t('live.rms_error_last_2_s')),
+    readout('block', t('live.block_repetition')), readout('planT', t('live.plan_time_s')), readout('assist', t('live.assistance_of_p_max')), readout('cmac', t('live.cmac_share_of_command')));
+  const health = h('div', { class: 'readout health wide', id: 'loop-health', 'data-level': 'ok' }, h('span', {}, 'loop health'), h('b', {}, '–'));
+  const healthRo = h('div', { class: 'readouts' }, health, readout('late', t('live.late_p99_s')), readout('missed', t('live.missed')),
+    readout('rate', t('live.stream_s')), readout('fps', t('live.plot_fps')), readout('lag', t('live.lag_p95_ms')), readout('hb', t('live.heartbeat')), readout('p', 'p1·p2 bar'));
   const alarmsTbl = h('tbody');
   const ended = h('div', { id: 'live-ended', role: 'status' });
 
@@ -120,8 +126,11 @@ export async function render(main, _params, ctx) {
   const guard = { late: 0, fired: 0 };
   const checkStarvation = (gapMs) => {
     if (!viewerShown || !MOVING.has(link.state)) { guard.late = 0; return; }
-    guard.late = gapMs > 150 ? guard.late + 1 : Math.max(0, guard.late - 1);
-    if (gapMs > 600 || guard.late >= 4) {
+    // the 3D view renders in its own process (another site) and drops its frames when the machine is
+    // busy; it is hidden only when this page's own frames stall long enough to put the heartbeat at risk
+    // (one gap of 1 s, half the engine's 2 s bound, or ten frames in a row later than 300 ms)
+    guard.late = gapMs > 300 ? guard.late + 1 : 0;
+    if (gapMs > 1000 || guard.late >= 10) {
       guard.fired += 1;
       guard.firedAt = performance.now();
       guard.lastGapMs = gapMs;
@@ -156,8 +165,8 @@ export async function render(main, _params, ctx) {
     const st = link.wsUp ? link.state : 'unknown';
     stateBar.dataset.state = st;
     const e = link.engine;
-    let text = STATE_TEXT[st] || st;
-    if (st === 'fault' && e && e.trip) text += ` · cause ${e.trip.cause}${e.trip.safety_id ? ` (${e.trip.safety_id})` : ''}`;
+    let text = stateText(st);
+    if (st === 'fault' && e && e.trip) text += ` · ${t('live.cause')} ${e.trip.cause}${e.trip.safety_id ? ` (${e.trip.safety_id})` : ''}`;
     if (stateBar.textContent !== text) stateBar.textContent = text; // a live region: set only on a change
     startBtn.disabled = !['idle', 'armed'].includes(st) || !schedSel.value;
     pauseBtn.disabled = st !== 'running';
@@ -165,7 +174,7 @@ export async function render(main, _params, ctx) {
     stopBtn.disabled = !['running', 'paused'].includes(st);
     rearmBtn.disabled = st !== 'fault';
     rearmBtn.hidden = st !== 'fault';
-    runInfo.textContent = run ? `Session run ${run.id} · ${patientLabel(patient)}` : (e && e.run_id ? `Engine run ${e.run_id}` : 'No session on the engine.');
+    runInfo.textContent = run ? `Session run ${run.id} · ${patientLabel(patient)}` : (e && e.run_id ? `Engine run ${e.run_id}` : t('live.no_session_on_the_engine'));
   };
   schedSel.addEventListener('change', paintState);
 
@@ -176,7 +185,8 @@ export async function render(main, _params, ctx) {
       if (r.status !== 'running') { run = r; break; }
       await new Promise((res) => setTimeout(res, 150));
     }
-    ended.replaceChildren(h('p', {}, 'Session ended: ', badge(run.status), ' ', h('a', { href: `#/run/${run.id}`, id: 'live-summary-link' }, 'Open the session summary')));
+    if (run.status !== 'running') lastRun = run;
+    ended.replaceChildren(h('p', {}, t('live.session_ended'), badge(run.status), ' ', h('a', { href: `#/run/${run.id}`, id: 'live-summary-link' }, t('live.open_the_session_summary'))));
     refreshAlarms();
   };
 
@@ -185,6 +195,7 @@ export async function render(main, _params, ctx) {
     const id = e && e.run_id && /^\d+$/.test(e.run_id) ? Number(e.run_id) : Number(sessionStorage.getItem('rehab.run') || 0);
     if (!id || (run && run.id === id)) return;
     try { run = await call('GET /api/runs/{run_id}', { path: { run_id: id } }); patient = byId.get(run.patient_id) || null; } catch { run = null; }
+    if (run && run.status !== 'running') lastRun = run;
     paintState();
   };
 
@@ -203,7 +214,7 @@ export async function render(main, _params, ctx) {
     const e = link.engine;
     const list = e && e.alarms ? [...e.alarms].reverse().slice(0, 6) : [];
     alarmsTbl.replaceChildren(...(list.length ? list.map((a) => h('tr', {}, h('td', {}, a.priority), h('td', {}, new Date(a.utc).toLocaleTimeString()),
-      h('td', {}, a.code), h('td', {}, a.safety_id || ''), h('td', {}, a.run_id || '–'))) : [h('tr', {}, h('td', { colspan: 5, class: 'muted' }, 'No engine alarm since the server started.'))]));
+      h('td', {}, a.code), h('td', {}, a.safety_id || ''), h('td', {}, a.run_id || '–'))) : [h('tr', {}, h('td', { colspan: 5, class: 'muted' }, t('live.no_engine_alarm_since_the_server_started')))]));
   };
 
   // -- the frame loop: new samples -> plots; readouts at 10 Hz ------------------------------------------------
@@ -273,11 +284,14 @@ export async function render(main, _params, ctx) {
     }
     ro.block.textContent = e && e.block_index !== null && e.block_index !== undefined ? `${e.block_index + 1} · ${(e.repetition ?? 0) + 1}` : '–';
     const moving = MOVING.has(link.state);
-    const sess = e && e.timing && e.timing.session; // this session's deadlines (null when no session runs)
+    // this session's deadlines while one runs; else the last session's, from its stored timing summary
+    const live = e && e.timing && e.timing.session;
+    const last = !live && lastRun ? lastRun.timing_summary || null : null;
+    const sess = live || last;
     const tim = sess || (e && e.timing) || null;
     ro.late.textContent = tim ? fmt(tim.lateness_p99_us, 0) : '–';
-    ro.missed.textContent = sess ? String(sess.missed_periods ?? '–') : '–';
-    ro.missed.title = tim ? `${tim.missed_periods ?? '–'} missed periods since the server started` : '';
+    ro.missed.textContent = sess ? String(timingCounts(sess).missed) : '–';
+    ro.missed.title = e && e.timing ? `${e.timing.missed_periods ?? '–'} missed periods since the server started` : '';
     const rate = link.sampleRate();
     ro.rate.textContent = fmt(rate, 0);
     const fps = stats.frames.length > 1 ? ((stats.frames.length - 1) * 1000) / (stats.frames[stats.frames.length - 1] - stats.frames[0]) : 0;
@@ -289,37 +303,40 @@ export async function render(main, _params, ctx) {
     ro.hb.title = `${link.heartbeats} heartbeats sent (WDG-4)`;
     // loop health: the engine's deadlines, the stream and the display
     let level = 'ok'; const why = [];
+    const warn = () => { if (level !== 'bad') level = 'warn'; };
     if (!link.wsUp) { level = 'bad'; why.push('engine link down'); }
-    if (sess && sess.missed_periods > 0) { level = level === 'bad' ? 'bad' : 'warn'; why.push(`${sess.missed_periods} missed`); }
-    if (sess && sess.lateness_p99_us > 200) { level = level === 'bad' ? 'bad' : 'warn'; why.push('late periods'); }
+    const problems = sess ? timingProblems(sess, { status: last ? lastRun.status : null }) : [];
+    if (problems.length) { warn(); why.push(`${last ? `last session (run ${lastRun.id}): ` : ''}${problems.join(', ')}`); }
     if (moving && rate < 30) { level = 'bad'; why.push('stream slow'); }
-    if (moving && lag95 !== null && lag95 > 100) { level = level === 'bad' ? 'bad' : 'warn'; why.push('display lag'); }
+    if (moving && lag95 !== null && lag95 > 100) { warn(); why.push('display lag'); }
     health.dataset.level = level;
-    health.querySelector('b').textContent = level === 'ok' ? 'OK' : why.join(', ');
+    const text = level === 'ok' ? (last ? `OK: the last session (run ${lastRun.id}) kept every period` : 'OK') : why.join('; ');
+    const hb = health.querySelector('b');
+    if (hb.textContent !== text) hb.textContent = text;
     health.title = e && e.loop ? `${e.loop.loop_mode || ''} · ${e.loop.policy || ''}` : '';
   };
 
   main.append(
-    h('div', { class: 'pagehead' }, h('h1', {}, 'Live session'), h('span', { class: 'muted' }, `station ${ctx.station || '–'}`), runInfo),
+    h('div', { class: 'pagehead' }, h('h1', {}, t('live.live_session')), h('span', { class: 'muted' }, `station ${ctx.station || '–'}`), runInfo),
+    stateBar,
     h('div', { class: 'live' },
       h('div', {},
-        stateBar,
         h('section', { class: 'panel', 'aria-label': 'Session controls' },
-          h('div', { class: 'controls' }, field('Session to start', schedSel, { cls: 'field inline' }), startBtn),
+          h('div', { class: 'controls' }, field(t('live.session_to_start'), schedSel, { cls: 'field inline' }), startBtn),
           h('div', { class: 'controls' }, pauseBtn, resumeBtn, stopBtn, rearmBtn),
           msg, ended),
         h('section', { class: 'panel', 'aria-label': 'Live plots' },
-          h('div', { class: 'row' }, h('h2', {}, 'Angle'), h('span', { class: 'legend-note' }, `last ${WINDOW_S} s · green desired, blue actual`)), angleBox,
-          h('div', { class: 'row' }, h('h2', {}, 'Pressures'), h('span', { class: 'legend-note' }, 'red biceps p1, purple triceps p2')), pressBox),
+          h('div', { class: 'row' }, h('h2', {}, t('live.angle')), h('span', { class: 'legend-note' }, `last ${WINDOW_S} s · green desired, blue actual`)), angleBox,
+          h('div', { class: 'row' }, h('h2', {}, t('live.pressures')), h('span', { class: 'legend-note' }, 'red biceps p1, purple triceps p2')), pressBox),
         h('section', { class: 'panel' }, readouts)),
       h('div', {},
-        h('div', { class: 'panel estop-box' }, estopBtn, h('p', { class: 'hint' }, 'Esc also stops. The E-STOP vents both muscles and latches until re-armed.')),
-        h('section', { class: 'panel', 'aria-label': 'Loop health' }, h('h2', {}, 'Loop health'), healthRo),
+        h('div', { class: 'panel estop-box' }, estopBtn, h('p', { class: 'hint' }, t('live.esc_also_stops_the_e_stop_vents_both_muscles_and_latches_until_re_armed'))),
+        h('section', { class: 'panel', 'aria-label': t('live.loop_health') }, h('h2', {}, t('live.loop_health')), healthRo),
         h('section', { class: 'panel', 'aria-label': '3D view' }, h('div', { class: 'row' }, h('h2', {}, '3D arm'), h('span', { class: 'spacer' }),
           h('label', { for: 'viewer-on', class: 'h2label' }, viewerOn, ' show')), viewBox),
-        h('section', { class: 'panel', 'aria-label': 'Engine alarms' }, h('h2', {}, 'Engine alarms'),
-          h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, 'Priority'), h('th', {}, 'Time'), h('th', {}, 'Cause'), h('th', {}, 'Req.'), h('th', {}, 'Run'))), alarmsTbl),
-          h('p', { class: 'hint' }, 'Stored alarms stay in the red banner until acknowledged.')))));
+        h('section', { class: 'panel', 'aria-label': t('live.engine_alarms') }, h('h2', {}, t('live.engine_alarms')),
+          h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, t('live.priority')), h('th', {}, t('live.time')), h('th', {}, t('live.thCause')), h('th', {}, 'Req.'), h('th', {}, t('live.run')))), alarmsTbl),
+          h('p', { class: 'hint' }, t('live.stored_alarms_stay_in_the_red_banner_until_acknowledged'))))));
   paintState();
   paintAlarms();
   link.poll();
