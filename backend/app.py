@@ -170,6 +170,9 @@ def create_app(
     from backend import web  # the dashboard (issue 5): web/ at /, mounted after every API router
 
     web.mount(app)
+    from backend.api import middleware  # body limit, API headers, the client address behind a proxy
+
+    middleware.install(app, settings)
     return app
 
 
@@ -204,4 +207,7 @@ def run_server(app: FastAPI, host: str, port: int, **uvicorn_options: Any) -> No
 
     from backend.api.early_estop import EarlyEStopProtocol
 
+    # X-Forwarded-For is read by the app, from its configured proxies only (backend.api.middleware):
+    # uvicorn's own default would believe it from any loopback client.
+    uvicorn_options.setdefault("proxy_headers", False)
     uvicorn.run(app, host=host, port=port, http=EarlyEStopProtocol, **uvicorn_options)

@@ -11,17 +11,20 @@
 * Sessions are revocable (log-out, password change, deactivation) and end after ``inactivity_logout_min``
   without a request (the clock is injected, see ``ClinicalState.clock``). ``last_seen_at`` is written at
   most every ``TOUCH_EVERY_S`` so reads stay read-only; the inactivity bound is exact to that interval.
-* Log-ins are rate-limited per user name and per client address (:class:`LoginLimiter`).
+* Log-ins are throttled per user name + client address and per client address with growing delays,
+  shared through the database (:class:`LoginThrottle`); the client address is the TCP peer's unless it is
+  a configured proxy (``trusted_proxies``). Hashes run at most ``login_hash_concurrency`` at a time, in a
+  worker thread, never inside a database transaction (:class:`HashGate`).
 * Nothing here logs or audits a password, a token or a patient identifier (LOG-3).
 """
 
 from __future__ import annotations
 
 import asyncio
-import collections
 import datetime as dt
 import hashlib
 import hmac
+import ipaddress
 import logging
 import math
 import secrets
@@ -31,13 +34,15 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
 
+import anyio
+import anyio.to_thread
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 from fastapi import Depends, HTTPException, Request, status
 from starlette.concurrency import run_in_threadpool
 
 from backend.api.deps import UNSAFE_METHODS, ClinicalState
-from sessions_db import audit
+from sessions_db import audit, throttle
 from sessions_db.clinicians import lookup_login, revoke_auth_session, touch_auth_session
 from sessions_db.models import Clinician
 
@@ -82,40 +87,73 @@ def sha256(token: str) -> str:
     return hashlib.sha256(token.encode()).hexdigest()
 
 
-class LoginLimiter:
-    """Failed log-ins per user name and per client address in a sliding window (thread-safe)."""
+def client_address(request: Request) -> str:
+    """The client's address: the TCP peer's, or, from a configured proxy only, the one it forwarded
+    (``trusted_proxies``: the app's proxy-headers middleware rewrites the peer before this runs)."""
+    host = request.client.host if request.client else ""
+    try:
+        return str(ipaddress.ip_address(host))
+    except ValueError:
+        return host[:64] or "?"
 
-    def __init__(self, per_user: int = 5, per_address: int = 20, window_s: float = 900.0) -> None:
-        self.per_user, self.per_address, self.window_s = per_user, per_address, window_s
-        self._fail: dict[str, collections.deque[float]] = collections.defaultdict(collections.deque)
-        self._lock = threading.Lock()
 
-    def _recent(self, key: str, now_s: float) -> collections.deque[float]:
-        q = self._fail[key]
-        while q and q[0] <= now_s - self.window_s:
-            q.popleft()
-        return q
+#: Five failed log-ins of one account from one address are free, twenty of any accounts from one address;
+#: each failure past that doubles the wait before the next try from there (1 s, 2 s, 4 s, ..., 15 min).
+PER_ACCOUNT = throttle.Rule(free=5)
+PER_ADDRESS = throttle.Rule(free=20)
 
-    def retry_after_s(self, username: str, address: str, now: dt.datetime) -> float:
-        """0 when a log-in may be tried now, else the seconds until it may."""
-        t = now.timestamp()
-        with self._lock:
-            waits = []
-            for key, limit in ((f"u:{username.lower()}", self.per_user), (f"a:{address}", self.per_address)):
-                q = self._recent(key, t)
-                if len(q) >= limit:
-                    waits.append(q[0] + self.window_s - t)
-            return max(waits, default=0.0)
 
-    def failed(self, username: str, address: str, now: dt.datetime) -> None:
-        t = now.timestamp()
-        with self._lock:
-            self._fail[f"u:{username.lower()}"].append(t)
-            self._fail[f"a:{address}"].append(t)
+class LoginThrottle:
+    """Growing delays after failed log-ins, per user name + client address and per client address, kept in
+    the database (``sessions_db.throttle``) so the stations of one database share them.
 
-    def succeeded(self, username: str) -> None:
-        with self._lock:
-            self._fail.pop(f"u:{username.lower()}", None)
+    A wrong password from one address never delays the right one from another: an attacker can slow
+    their own tries, not lock a clinician out. The per-address key bounds guessing across user names.
+    """
+
+    def __init__(
+        self,
+        per_account: throttle.Rule = PER_ACCOUNT,
+        per_address: throttle.Rule = PER_ADDRESS,
+        forget_after_s: float = 86_400.0,
+    ) -> None:
+        self.per_account, self.per_address, self.forget_after_s = per_account, per_address, forget_after_s
+
+    @staticmethod
+    def keys(username: str, address: str) -> tuple[str, str]:
+        return f"u:{username.lower()}|a:{address}", f"a:{address}"
+
+    def wait_s(self, session: Any, username: str, address: str, now: dt.datetime) -> float:
+        return throttle.wait_s(session, self.keys(username, address), now, self.forget_after_s)
+
+    def failed(self, session: Any, username: str, address: str, now: dt.datetime) -> float:
+        account, addr = self.keys(username, address)
+        rules = {account: self.per_account, addr: self.per_address}
+        return throttle.record_failure(session, rules, now, self.forget_after_s)
+
+    def succeeded(self, session: Any, username: str, address: str) -> None:
+        throttle.clear(session, self.keys(username, address)[0])
+
+
+class HashGate:
+    """At most ``concurrency`` password hashes at once, each in a worker thread off the event loop, and
+    at most ``max_waiting`` log-ins queued for one: a flood of log-ins slows log-ins, not the rest."""
+
+    def __init__(self, concurrency: int = 1, max_waiting: int = 32) -> None:
+        self.concurrency, self.max_waiting = concurrency, max_waiting
+        self._limiter: anyio.CapacityLimiter | None = None
+
+    @property
+    def limiter(self) -> anyio.CapacityLimiter:
+        if self._limiter is None:  # created on the event loop that uses it
+            self._limiter = anyio.CapacityLimiter(self.concurrency)
+        return self._limiter
+
+    def full(self) -> bool:
+        return self.limiter.statistics().tasks_waiting >= self.max_waiting
+
+    async def run(self, fn: Callable[..., Any], *args: Any) -> Any:
+        return await anyio.to_thread.run_sync(fn, *args, limiter=self.limiter)
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,7 @@ An invalid setting stops start-up with one line naming it (see :func:`load_setti
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import re
 import tomllib
@@ -57,6 +58,32 @@ class Settings(BaseSettings):
         True,
         description="See the API port's e-stops on the socket, from a compiled thread, before the event loop",
     )
+
+    # ---- the clinical API under abuse: proxies, log-ins, request bodies, bookings (docs/api.md) ----
+    trusted_proxies: tuple[str, ...] = Field(
+        (),
+        description="Addresses or networks (CIDR) of reverse proxies whose X-Forwarded-For is believed; "
+        "none by default (the client address is the TCP peer's)",
+    )
+    login_hash_concurrency: int = Field(
+        1, ge=1, le=8, description="Password hashes computed at once (each Argon2id: 64 MiB, ~1 s)"
+    )
+    max_body_bytes: int = Field(
+        1_048_576, ge=4096, le=67_108_864, description="Largest request body accepted (413 above)"
+    )
+    early_start_min: float = Field(
+        15.0, ge=0.0, le=240.0, description="A booked session may start at most this early [min]"
+    )
+
+    @field_validator("trusted_proxies")
+    @classmethod
+    def _proxies(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        for item in v:
+            try:
+                ipaddress.ip_network(item, strict=False)
+            except ValueError:
+                raise ValueError(f"{item!r} is not an IP address or network") from None
+        return v
 
     @field_validator("arm")
     @classmethod

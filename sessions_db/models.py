@@ -185,6 +185,9 @@ class SessionRun(Base):
     cmac_weights: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)  # npy bytes
     # Session summary (denormalised from the block metrics so that reports stay one query).
     samples: Mapped[int] = mapped_column(Integer, nullable=False, default=0)
+    # Samples the loop recorded for the run (its periods): more than ``samples`` means telemetry was lost.
+    # None: not known (a run that ended without the loop's count: interrupted by a restart).
+    samples_expected: Mapped[int | None] = mapped_column(Integer, nullable=True)
     range_min_deg: Mapped[float | None] = mapped_column(Float, nullable=True)
     range_max_deg: Mapped[float | None] = mapped_column(Float, nullable=True)
     rmse_deg: Mapped[float | None] = mapped_column(Float, nullable=True)
@@ -276,3 +279,14 @@ class RecordGeneration(Base):
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     n: Mapped[int] = mapped_column(Integer, nullable=False)
+
+
+class LoginThrottle(Base):
+    """Failed log-ins per key (``a:<address>`` and ``u:<user name>|a:<address>``), shared by every station
+    of one database: each failure past a key's free allowance doubles the wait before the next try."""
+
+    __tablename__ = "login_throttle"
+    key: Mapped[str] = mapped_column(String(128), primary_key=True)
+    failures: Mapped[int] = mapped_column(Integer, nullable=False, default=0)
+    last_failed_at: Mapped[dt.datetime] = mapped_column(nullable=False)
+    blocked_until: Mapped[dt.datetime] = mapped_column(nullable=False)

@@ -22,11 +22,23 @@ from typing import Any
 
 from fastapi import FastAPI
 
-from backend.api import clinicians, errors, events, health, login, patients, plans, progress, runs, schedule
+from backend.api import (
+    clinicians,
+    errors,
+    events,
+    health,
+    login,
+    middleware,
+    patients,
+    plans,
+    progress,
+    runs,
+    schedule,
+)
 from backend.api.deps import ClinicalState, Clock, system_clock
 from backend.api.read_cache import ReadCache
 from backend.api.routing import add_routes
-from backend.auth import LoginCache, LoginLimiter
+from backend.auth import HashGate, LoginCache, LoginThrottle
 from sessions_db.db import Database
 from sessions_db.outcomes import recover_interrupted
 from sessions_db.writer import TelemetryWriter
@@ -57,7 +69,8 @@ def start_database(app: FastAPI, settings: Any, *, clock: Clock | None = None) -
         settings=settings,
         station=station,
         clock=clock or system_clock,
-        limiter=LoginLimiter(),
+        limiter=LoginThrottle(),
+        hash_gate=HashGate(int(getattr(settings, "login_hash_concurrency", 1))),
         login_cache=LoginCache(),
         read_cache=ReadCache(db.data_version, db.read_session),
         inactivity_s=float(settings.inactivity_logout_min) * 60.0,
@@ -143,5 +156,7 @@ def create_clinical_app(
             stop_database(app)
 
     app = FastAPI(title="rehab clinical API", lifespan=lifespan)
+    app.state.settings = settings
     install(app)
+    middleware.install(app, settings)
     return app

@@ -36,7 +36,8 @@ class ClinicalState:
     settings: Any
     station: str
     clock: Clock = system_clock
-    limiter: Any = None
+    limiter: Any = None  # backend.auth.LoginThrottle
+    hash_gate: Any = None  # backend.auth.HashGate
     login_cache: Any = None
     read_cache: Any = None  # backend.api.read_cache.ReadCache
     writer: Any = None

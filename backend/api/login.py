@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, Request, Response, status
+import datetime as dt
+import math
+from typing import Any
 
-from backend.api.deps import ClinicalDep, NowDep, SessionDep
+from fastapi import APIRouter, HTTPException, Request, Response, status
+from starlette.concurrency import run_in_threadpool
+
+from backend.api.deps import ClinicalDep, ClinicalState, NowDep, SessionDep
 from backend.api.schemas import ClinicianPublic, LoginRequest, LoginResponse, TokenResponse
 from backend.auth import (
     CSRF_COOKIE,
     SESSION_COOKIE,
     AuthDep,
     CurrentUser,
+    HashGate,
+    client_address,
     new_token,
     verify_password,
 )
@@ -21,27 +28,23 @@ from sessions_db.models import Clinician
 router = APIRouter(prefix="/api/auth", tags=["auth"])
 
 
-def _check_credentials(
-    request: Request, body: LoginRequest, db: SessionDep, clinical: ClinicalDep, now: NowDep
-) -> Clinician:
-    address = request.client.host if request.client else "?"
-    wait = clinical.limiter.retry_after_s(body.username, address, now)
-    if wait > 0:
-        raise HTTPException(
-            status.HTTP_429_TOO_MANY_REQUESTS,
-            detail="too many failed log-ins: try again later",
-            headers={"Retry-After": str(int(wait) + 1)},
-        )
-    user = get_by_username(db, body.username)
-    ok = (
-        verify_password(user.password_hash if user else None, body.password)
-        and user is not None
-        and user.active
-    )
-    if not ok:
-        clinical.limiter.failed(body.username, address, now)
+_TOO_MANY_AT_ONCE = "too many log-ins at once: try again in a moment"
+
+
+def _prepare(clinical: ClinicalState, username: str, address: str, now: dt.datetime) -> tuple[float, Any]:
+    """(seconds to wait, the account or None), in one short read transaction that ends before hashing."""
+    with clinical.db.read_session() as s:
+        wait = clinical.limiter.wait_s(s, username, address, now)
+        user = get_by_username(s, username) if wait <= 0 else None
+        s.expunge_all()
+    return wait, user
+
+
+def _failed(clinical: ClinicalState, user: Any, username: str, address: str, now: dt.datetime) -> None:
+    with clinical.db.transaction() as s:
+        clinical.limiter.failed(s, username, address, now)
         audit.record(
-            db,
+            s,
             actor_id=user.id if user else None,
             action="auth.login_failed",
             entity="clinician",
@@ -49,39 +52,66 @@ def _check_credentials(
             new={"known_user": user is not None},
             at=now,
         )
-        db.commit()
+
+
+def _open_session(
+    clinical: ClinicalState, user: Clinician, username: str, address: str, kind: str, now: dt.datetime
+) -> tuple[str, str | None]:
+    """Store the new login (and clear this account's failures from this address): (token, csrf)."""
+    token, digest = new_token()
+    csrf, csrf_digest = new_token() if kind == "cookie" else (None, None)
+    with clinical.db.transaction() as s:
+        clinical.limiter.succeeded(s, username, address)
+        create_auth_session(
+            s, clinician_id=user.id, kind=kind, token_sha256=digest, csrf_sha256=csrf_digest, now=now
+        )
+        audit.record(
+            s,
+            actor_id=user.id,
+            action="auth.login",
+            entity="clinician",
+            entity_id=user.id,
+            new={"kind": kind},
+            at=now,
+        )
+    return token, csrf
+
+
+def _too_many(wait_s: float, detail: str) -> HTTPException:
+    return HTTPException(
+        status.HTTP_429_TOO_MANY_REQUESTS, detail=detail, headers={"Retry-After": str(math.ceil(wait_s))}
+    )
+
+
+async def _log_in(request: Request, body: LoginRequest, clinical: ClinicalState, kind: str) -> Any:
+    """Check the credentials and open a login of ``kind``: (user, token, csrf).
+
+    The password hash runs in a worker thread under the hash gate and outside any database transaction:
+    the throttle and account are read before it, the outcome written after it, each in a short
+    transaction of its own."""
+    now = clinical.clock()
+    address = client_address(request)
+    gate: HashGate = clinical.hash_gate
+    if gate.full():
+        raise _too_many(1, _TOO_MANY_AT_ONCE)
+    wait, user = await run_in_threadpool(_prepare, clinical, body.username, address, now)
+    if wait > 0:
+        raise _too_many(wait, "too many failed log-ins from this address: try again later")
+    ok = await gate.run(verify_password, user.password_hash if user else None, body.password)
+    ok = ok and user is not None and user.active
+    if not ok:
+        await run_in_threadpool(_failed, clinical, user, body.username, address, now)
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, detail="wrong user name or password")
-    assert user is not None
-    clinical.limiter.succeeded(body.username)
-    return user
+    token, csrf = await run_in_threadpool(_open_session, clinical, user, body.username, address, kind, now)
+    return user, token, csrf
 
 
 @router.post("/login", response_model=LoginResponse)
-def login(
-    request: Request,
-    response: Response,
-    body: LoginRequest,
-    db: SessionDep,
-    clinical: ClinicalDep,
-    now: NowDep,
+async def login(
+    request: Request, response: Response, body: LoginRequest, clinical: ClinicalDep
 ) -> LoginResponse:
     """Browser log-in: sets the HttpOnly session cookie and returns the CSRF token."""
-    user = _check_credentials(request, body, db, clinical, now)
-    token, digest = new_token()
-    csrf, csrf_digest = new_token()
-    create_auth_session(
-        db, clinician_id=user.id, kind="cookie", token_sha256=digest, csrf_sha256=csrf_digest, now=now
-    )
-    audit.record(
-        db,
-        actor_id=user.id,
-        action="auth.login",
-        entity="clinician",
-        entity_id=user.id,
-        new={"kind": "cookie"},
-        at=now,
-    )
-    db.commit()
+    user, token, csrf = await _log_in(request, body, clinical, "cookie")
     secure = request.url.scheme == "https"
     response.set_cookie(SESSION_COOKIE, token, httponly=True, samesite="strict", secure=secure, path="/")
     response.set_cookie(CSRF_COOKIE, csrf, httponly=False, samesite="strict", secure=secure, path="/")
@@ -91,25 +121,9 @@ def login(
 
 
 @router.post("/token", response_model=TokenResponse)
-def token(
-    request: Request, body: LoginRequest, db: SessionDep, clinical: ClinicalDep, now: NowDep
-) -> TokenResponse:
+async def token(request: Request, body: LoginRequest, clinical: ClinicalDep) -> TokenResponse:
     """API-client log-in: returns a bearer token (send as ``Authorization: Bearer <token>``)."""
-    user = _check_credentials(request, body, db, clinical, now)
-    tok, digest = new_token()
-    create_auth_session(
-        db, clinician_id=user.id, kind="bearer", token_sha256=digest, csrf_sha256=None, now=now
-    )
-    audit.record(
-        db,
-        actor_id=user.id,
-        action="auth.login",
-        entity="clinician",
-        entity_id=user.id,
-        new={"kind": "bearer"},
-        at=now,
-    )
-    db.commit()
+    user, tok, _ = await _log_in(request, body, clinical, "bearer")
     return TokenResponse(
         access_token=tok, user=ClinicianPublic.model_validate(user), inactivity_logout_s=clinical.inactivity_s
     )

@@ -18,7 +18,7 @@ from sessions_db.models import Base, PlanVersion, SessionRun
 sqlite_db = dbkit.sqlite_db
 
 # Tables no cached read shows, or that only ever change beside a counted one.
-NOT_COUNTED = {"telemetry_chunks", "auth_sessions", "audit_log", "record_generation"}
+NOT_COUNTED = {"telemetry_chunks", "auth_sessions", "audit_log", "record_generation", "login_throttle"}
 TELEMETRY_COLUMNS = {"samples"}  # session_runs: what the telemetry writer updates every second
 
 
