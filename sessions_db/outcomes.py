@@ -261,10 +261,22 @@ def recover_interrupted(session: Session, station: str | None) -> list[int]:
     return ids
 
 
+def _during(run: SessionRun, at: dt.datetime) -> bool:
+    """Whether an alarm at ``at`` belongs to ``run``: the run is active, or it ended no earlier. The
+    engine names its last run in the alarms it raises while idle afterwards (an e-stop pressed between
+    sessions): those are the station's events, not that patient's."""
+    if run.status == "running":
+        return True
+    return (
+        run.ended_at is not None and (run.started_at is None or run.started_at <= at) and at <= run.ended_at
+    )
+
+
 def store_alarm(
     session: Session, alarm: Any, *, station: str, trips: TripEvents | None = None
 ) -> SafetyEvent | None:
-    """An engine ``Alarm`` (priority, UTC time, cause code, run) as a safety event (ALM-1).
+    """An engine ``Alarm`` (priority, UTC time, cause code, run) as a safety event (ALM-1); one raised
+    while no run of the station is active is a station event (no run, no patient).
 
     None when ``trips`` shows the alarm already stored, with the outcome of the run its trip ended."""
     if _event_of(session, trips, alarm) is not None:
@@ -274,7 +286,8 @@ def store_alarm(
         run = session.get(SessionRun, int(alarm.run_id)) if alarm.run_id is not None else None
     except (TypeError, ValueError):
         run = None
-    if run is not None:
+    at = _utc(alarm.utc) or utcnow()
+    if run is not None and _during(run, at):
         run_id, patient_id = run.id, run.patient_id
     ev = runs.add_safety_event(
         session,
@@ -285,7 +298,7 @@ def store_alarm(
         message=_alarm_message(alarm),
         run_id=run_id,
         patient_id=patient_id,
-        at=_utc(alarm.utc) or utcnow(),
+        at=at,
     )
     if trips is not None:
         trips.put(alarm, ev.id)

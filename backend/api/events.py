@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Query
-from sqlalchemy import select
+from sqlalchemy import or_, select
 
 from backend.api.deps import NowDep, SessionDep, id_path
 from backend.api.schemas import SafetyEventPublic
@@ -20,9 +20,12 @@ EventId = Annotated[int, id_path("safety event id")]
 
 
 def _visible_events(user):  # noqa: ANN001, ANN202
+    """Events of the caller's patients, and the station's own (no patient: an e-stop between sessions)."""
     pids = visible(user).with_only_columns(Patient.id)
     q = select(SafetyEvent)
-    return q if user.role == "admin" else q.where(SafetyEvent.patient_id.in_(pids))
+    if user.role == "admin":
+        return q
+    return q.where(or_(SafetyEvent.patient_id.in_(pids), SafetyEvent.patient_id.is_(None)))
 
 
 @router.get("", response_model=list[SafetyEventPublic])

@@ -264,3 +264,33 @@ def test_station_runs_one_session_at_a_time(db: Database) -> None:
         runs.start_run(s, None, s.get(ScheduledSession, s1), now=NOW)
     with pytest.raises(Conflict), db.transaction() as s:
         runs.start_run(s, None, s.get(ScheduledSession, s2), now=NOW)
+
+
+def test_ALM_1_an_estop_while_idle_is_a_station_event_not_the_last_runs_patient(db: Database) -> None:
+    ids = setup_patient(db)
+    sid = _book(db, ids, NOW + dt.timedelta(hours=1))
+    with db.transaction() as s:
+        run = runs.start_run(s, None, s.get(ScheduledSession, sid), now=NOW)
+        run_id = run.id
+        runs.finish_run(s, run, status="completed", ended_at=NOW + dt.timedelta(minutes=10))
+
+    def alarm(n: int, at: dt.datetime) -> SimpleNamespace:
+        return SimpleNamespace(
+            id=n,
+            priority="high",
+            utc=at.isoformat(),
+            code="estop",
+            safety_id="STOP-1",
+            run_id=str(run_id),
+            message="e-stop",
+        )
+
+    with db.transaction() as s:
+        during = store_alarm(s, alarm(1, NOW + dt.timedelta(minutes=5)), station="st-1")
+        idle = store_alarm(s, alarm(2, NOW + dt.timedelta(minutes=30)), station="st-1")
+        assert during is not None and idle is not None
+        during_id, idle_id = during.id, idle.id
+    with db.read_session() as s:
+        d, i = s.get(SafetyEvent, during_id), s.get(SafetyEvent, idle_id)
+        assert (d.run_id, d.patient_id) == (run_id, ids[1])
+        assert (i.run_id, i.patient_id, i.station, i.cause_code) == (None, None, "st-1", "estop")
