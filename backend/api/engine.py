@@ -37,6 +37,7 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from backend.api.early_estop import EarlySubmission, Submitter, mark_submitted, submitted_early
+from backend.api.schemas import Angle, Blocks
 
 router = APIRouter(prefix="/api", tags=["engine"])
 
@@ -159,6 +160,15 @@ class LimitsIn(BaseModel):
     tracking_error_max_deg: float = Field(10.0, ge=0.5, le=45.0)
 
 
+class DemoPlanIn(BaseModel):
+    """A plan in wire form (``Sequence.to_dict``): its blocks are typed and counted (at most 100, each
+    list in them bounded) before any block is built."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    blocks: Blocks
+    start_deg: Angle | None = None
+
+
 class DemoRunIn(BaseModel):
     """A plan on the simulated arm: a paper preset by name, or a plan in the wire format (``Sequence.to_dict``)."""
 
@@ -166,7 +176,7 @@ class DemoRunIn(BaseModel):
     preset: str | None = Field(
         None, max_length=64, description="a name from control_core.trajectories.paper_trajectories()"
     )
-    plan: dict[str, Any] | None = Field(
+    plan: DemoPlanIn | None = Field(
         None, description="a Sequence in wire form: {'blocks': [...], 'start_deg': ...}"
     )
     limits: LimitsIn = Field(default_factory=lambda: LimitsIn.model_validate({}))
@@ -495,7 +505,7 @@ def demo_run(request: Request, body: DemoRunIn, user: Any = Operator) -> Any:
         seq = named[body.preset]
     else:
         try:
-            seq = sequence_from_dict(body.plan)
+            seq = sequence_from_dict(body.plan.model_dump(exclude_none=True))
         except (ValueError, TypeError) as exc:
             return _err(422, "plan", str(exc))
     try:
