@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 
 from backend.api.deps import ClinicalDep, NowDep, SessionDep, id_path
 from backend.api.read_cache import Entry, scope
-from backend.api.schemas import ScheduledCreate, ScheduledPublic
+from backend.api.schemas import Day, ScheduledCreate, ScheduledPublic
 from backend.auth import CurrentUser
 from sessions_db import plans
 from sessions_db import schedule as data
@@ -52,7 +52,7 @@ def scheduled_public(
 async def list_schedule(
     user: CurrentUser,
     clinical: ClinicalDep,
-    day: Annotated[dt.date | None, Query(description="UTC day, YYYY-MM-DD")] = None,
+    day: Annotated[Day | None, Query(description="UTC day, YYYY-MM-DD")] = None,
     station: Annotated[str | None, Query(min_length=1, max_length=32)] = None,
     patient_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
     include_cancelled: bool = False,

@@ -8,9 +8,10 @@ is audited, LIM-4); the caps themselves are in ``sessions_db.limits``.
 from __future__ import annotations
 
 import datetime as dt
+import re
 from typing import Annotated, Any, Literal
 
-from pydantic import AwareDatetime, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, AwareDatetime, BaseModel, BeforeValidator, ConfigDict, Field
 
 from sessions_db.limits import PLAUSIBLE_ANGLE_DEG, PLAUSIBLE_PRESSURE_BAR, PLAUSIBLE_SPEED_DEG_S
 
@@ -20,6 +21,34 @@ Angle = Annotated[float, Field(ge=-PLAUSIBLE_ANGLE_DEG, le=PLAUSIBLE_ANGLE_DEG, 
 Speed = Annotated[float, Field(gt=0, le=PLAUSIBLE_SPEED_DEG_S, description="deg/s")]
 Pressure = Annotated[float, Field(gt=0, le=PLAUSIBLE_PRESSURE_BAR, description="bar")]
 Station = Annotated[str, Field(min_length=1, max_length=32, pattern=r"^[A-Za-z0-9_.\-]+$")]
+#: Dates and times the API takes are within these years: arithmetic on them (a day's end, a booking's end,
+#: a time zone's offset) never leaves Python's date range.
+FIRST_DAY, LAST_DAY = dt.date(1970, 1, 1), dt.date(9998, 12, 31)
+_ISO_DAY = re.compile(r"^\d{4}-\d{2}-\d{2}$")
+
+
+def _iso_day(v: Any) -> Any:
+    if isinstance(v, dt.date):
+        return v
+    if not isinstance(v, str) or not _ISO_DAY.match(v):
+        raise ValueError("must be a day written YYYY-MM-DD")
+    return v
+
+
+def _utc_time(v: dt.datetime) -> dt.datetime:
+    try:
+        utc = v.astimezone(dt.UTC)
+    except OverflowError:
+        raise ValueError("is out of range") from None
+    if not FIRST_DAY <= utc.date() <= LAST_DAY:
+        raise ValueError(f"must be between {FIRST_DAY} and {LAST_DAY}")
+    return utc
+
+
+#: A UTC day (``YYYY-MM-DD`` only: no timestamps, no other forms), 1970-01-01 to 9998-12-31.
+Day = Annotated[dt.date, BeforeValidator(_iso_day), Field(ge=FIRST_DAY, le=LAST_DAY)]
+#: A time with its UTC offset, returned in UTC, 1970-01-01 to 9998-12-31.
+UtcTime = Annotated[AwareDatetime, AfterValidator(_utc_time)]
 
 
 class Strict(BaseModel):
@@ -322,7 +351,7 @@ class ScheduledBase(Strict):
         None, description="default: the active one"
     )
     station: Station
-    starts_at: AwareDatetime
+    starts_at: UtcTime
     duration_s: float | None = Field(None, ge=10.0, le=4 * 3600.0, description="default: the plan's + 60 s")
 
 

@@ -123,3 +123,19 @@ def test_demo_run_counts_blocks_before_building_any(
     hold = {"kind": "hold", "angle_deg": 10.0, "duration_s": 1.0}
     r = eapi.as_("alice", "POST", "/api/engine/demo-run", json={"plan": {"blocks": [hold] * 5000}})
     assert r.status_code == 422 and "blocks" in r.text
+
+
+# -- dates: overflows and loose forms answer 422 --------------------------------------------------------
+
+
+def test_schedule_days_and_times_out_of_range_answer_422(api: Api) -> None:
+    for day in ("9999-12-31", "0001-01-01", "0", "1700000000", "2026-3-2", "2026-02-30", "tomorrow"):
+        r = api.as_("alice", "GET", "/api/schedule", params={"day": day})
+        assert r.status_code == 422, (day, r.status_code)
+    assert api.as_("alice", "GET", "/api/schedule", params={"day": "2026-03-02"}).status_code == 200
+    p = new_patient(api)
+    plan = apikit.new_plan(api, p["id"])
+    for at in ("9999-12-31T23:59:59-12:00", "0001-01-01T00:00:00+01:00", "9999-12-31T23:00:00Z"):
+        body = {"patient_id": p["id"], "plan_id": plan["id"], "station": "st-1", "starts_at": at}
+        r = api.as_("alice", "POST", "/api/schedule", json=body)
+        assert r.status_code == 422, (at, r.status_code, r.text)
