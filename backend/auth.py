@@ -77,6 +77,36 @@ def verify_password(password_hash: str | None, password: str) -> bool:
         return False
 
 
+PASSWORD_MIN, PASSWORD_MAX = 10, 256
+#: Passwords of ten or more characters that lists of leaked passwords start with (compared lower-case).
+COMMON_PASSWORDS = frozenset(
+    {
+        "1234567890", "12345678910", "0123456789", "0987654321", "1111111111", "123456789a", "a123456789",
+        "1q2w3e4r5t", "q1w2e3r4t5", "1qaz2wsx3edc", "zaq12wsxcde", "qwertyuiop", "qwerty1234", "qwerty12345",
+        "qwerty123456", "asdfghjkl1", "password12", "password123", "password1234", "password!!", "passw0rd123",
+        "p@ssw0rd123", "iloveyou123", "welcome123", "welcome1234", "letmein123", "changeme123", "trustno1234",
+        "sunshine123", "football123", "baseball123", "superman123", "princess123", "dragon12345",
+        "monkey12345", "abcdefghij", "abc1234567", "abcd123456", "administrator", "admin12345",
+        "admin123456", "rehab12345", "rehabpam123", "hospital123", "clinic12345",
+    }
+)  # fmt: skip
+
+
+def password_problem(password: str, username: str) -> str | None:
+    """Why ``password`` is not acceptable for ``username`` (None: it is): at least ten characters, not
+    the user name, not a character or two repeated, not one of the commonest passwords."""
+    if not PASSWORD_MIN <= len(password) <= PASSWORD_MAX:
+        return f"the password must have {PASSWORD_MIN} to {PASSWORD_MAX} characters"
+    low = password.lower()
+    if username and username.lower() in (low, low[::-1]):
+        return "the password must not be the user name"
+    if len(set(low)) < 4:
+        return "the password must not be one character or a few repeated"
+    if low in COMMON_PASSWORDS:
+        return "this password is one of the commonest: choose another"
+    return None
+
+
 def new_token() -> tuple[str, str]:
     """A fresh random token and the SHA-256 hex digest that the database stores."""
     token = secrets.token_urlsafe(32)

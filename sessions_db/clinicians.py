@@ -66,6 +66,12 @@ def update_clinician(
 ) -> Clinician:
     if "role" in changes and changes["role"] not in ROLES:
         raise Invalid("role", f"role={changes['role']!r} must be one of {', '.join(ROLES)}")
+    demoted = changes.get("role", c.role) != "admin" or not changes.get("active", c.active)
+    if c.role == "admin" and c.active and demoted and _other_active_admins(session, c.id) == 0:
+        field = "role" if changes.get("role", c.role) != "admin" else "active"
+        raise Conflict(
+            field, "the last active administrator cannot be demoted or deactivated: make another one first"
+        )
     old = _public(c)
     password_changed = "password_hash" in changes
     for k, v in changes.items():
@@ -86,6 +92,41 @@ def update_clinician(
         new=n,
     )
     return c
+
+
+def _other_active_admins(session: Session, clinician_id: int) -> int:
+    q = select(Clinician.id).where(
+        Clinician.role == "admin", Clinician.active.is_(True), Clinician.id != clinician_id
+    )
+    if session.get_bind().dialect.name == "postgresql":
+        q = q.with_for_update()  # two administrators demoting each other at once: one of them waits
+    return len(session.scalars(q).all())
+
+
+def change_password(
+    session: Session, c: Clinician, password_hash: str, *, keep_auth_session_id: int, now: dt.datetime
+) -> None:
+    """The clinician's own password change: every other login of theirs is revoked, this one kept (audited)."""
+    c.password_hash = password_hash
+    session.execute(
+        update(AuthSession)
+        .where(
+            AuthSession.clinician_id == c.id,
+            AuthSession.revoked_at.is_(None),
+            AuthSession.id != keep_auth_session_id,
+        )
+        .values(revoked_at=now)
+    )
+    audit.record(
+        session,
+        actor_id=c.id,
+        action="auth.password_change",
+        entity="clinician",
+        entity_id=c.id,
+        old={"password": "<redacted>"},
+        new={"password": "<redacted>", "other_sessions": "revoked"},
+        at=now,
+    )
 
 
 # -- login sessions ------------------------------------------------------------------------------------

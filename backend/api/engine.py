@@ -351,8 +351,10 @@ def stop_accepted(t_ns: int, reason: str, given: str | None) -> dict[str, Any]:
 
 
 @router.get("/engine")
-async def get_engine(request: Request) -> dict[str, Any]:
-    """State, arm, rate, loop mode (and whether real-time priority was granted), timing, trip, alarms."""
+async def get_engine(request: Request, user: Any = Operator) -> dict[str, Any]:
+    """State, arm, rate, loop mode (and whether real-time priority was granted), timing, trip, alarms.
+
+    With the clinical layer: for a logged-in clinician (the live run, angle and pressures are patient data)."""
     out = dict(snapshot_json(_engine(request)))
     view = getattr(request.app.state, "viewer", None)
     out["viewer"] = (
@@ -443,27 +445,73 @@ async def heartbeat(request: Request, user: Any = Operator) -> Any:
     return _accepted("heartbeat", t)
 
 
+def _run_owner(request: Request, run_id: Any) -> int | None:
+    """Who started the engine's run: the clinical run's ``started_by``, or the demo run's sender."""
+    owners = getattr(request.app.state, "demo_run_owners", {})
+    if run_id in owners:
+        return owners[run_id]
+    clinical = getattr(request.app.state, "clinical", None)
+    try:
+        rid = int(run_id)
+    except (TypeError, ValueError):
+        return None
+    if clinical is None or not 1 <= rid <= 2**31 - 1:
+        return None
+    from sessions_db.models import SessionRun
+
+    with clinical.db.read_session() as s:
+        run = s.get(SessionRun, rid)
+        return run.started_by if run is not None else None
+
+
+async def _refuse_unless_owner(request: Request, engine: Any, user: Any) -> JSONResponse | None:
+    """403 unless ``user`` started the running session or is an admin (engine-only apps: no users)."""
+    if user is None or user.role == "admin":
+        return None
+    owner = await run_in_threadpool(_run_owner, request, engine.progress().run_id)
+    if owner is not None and owner != user.id:
+        return _err(
+            403,
+            "run",
+            "only the clinician who started this session, or an admin, pauses or resumes it",
+            "forbidden",
+        )
+    return None
+
+
 @router.post("/engine/pause", status_code=202, response_model=Accepted)
 async def pause(request: Request, user: Any = Operator) -> Any:
+    """Pause the running session (the clinician who started it, or an admin; audited, LOG-2)."""
     from backend.engine.commands import Pause
 
     engine = _engine(request)
-    if engine.progress().state != "running":
+    progress = engine.progress()
+    if progress.state != "running":
         return _err(409, "state", "only a running session is paused", "conflict")
+    refused = await _refuse_unless_owner(request, engine, user)
+    if refused is not None:
+        return refused
     t = time.monotonic_ns()
     _submit(engine, Pause())
+    await _audit(request, "pause", user, {"run_id": str(progress.run_id)})
     return _accepted("pause", t)
 
 
 @router.post("/engine/resume", status_code=202, response_model=Accepted)
 async def resume(request: Request, user: Any = Operator) -> Any:
+    """Resume the paused session (the clinician who started it, or an admin; audited, LOG-2)."""
     from backend.engine.commands import Resume
 
     engine = _engine(request)
-    if engine.progress().state != "paused":
+    progress = engine.progress()
+    if progress.state != "paused":
         return _err(409, "state", "only a paused session is resumed", "conflict")
+    refused = await _refuse_unless_owner(request, engine, user)
+    if refused is not None:
+        return refused
     t = time.monotonic_ns()
     _submit(engine, Resume())
+    await _audit(request, "resume", user, {"run_id": str(progress.run_id)})
     return _accepted("resume", t)
 
 
@@ -478,7 +526,7 @@ async def reset_stats(request: Request, user: Any = Operator) -> Any:
 
 
 @router.get("/engine/presets")
-def presets() -> dict[str, Any]:
+def presets(user: Any = Operator) -> dict[str, Any]:
     from control_core.trajectories import paper_trajectories
 
     return {name: seq.to_dict() for name, seq in paper_trajectories().items()}
@@ -521,6 +569,13 @@ def demo_run(request: Request, body: DemoRunIn, user: Any = Operator) -> Any:
     except ValueError as exc:
         return _err(422, "plan", str(exc))
     _submit(engine, Start())
+    if user is not None:  # who may pause and resume it
+        owners = getattr(request.app.state, "demo_run_owners", None)
+        if owners is None:
+            owners = request.app.state.demo_run_owners = {}
+        while len(owners) >= 64:
+            owners.pop(next(iter(owners)))
+        owners[run_id] = user.id
     return {"accepted": True, "run_id": run_id, "duration_s": float(getattr(seq, "duration_s", 0.0))}
 
 

@@ -10,19 +10,29 @@ from fastapi import APIRouter, HTTPException, Request, Response, status
 from starlette.concurrency import run_in_threadpool
 
 from backend.api.deps import ClinicalDep, ClinicalState, NowDep, SessionDep
-from backend.api.schemas import ClinicianPublic, LoginRequest, LoginResponse, TokenResponse
+from backend.api.schemas import ClinicianPublic, LoginRequest, LoginResponse, PasswordChange, TokenResponse
 from backend.auth import (
     CSRF_COOKIE,
     SESSION_COOKIE,
+    AuthContext,
     AuthDep,
     CurrentUser,
     HashGate,
     client_address,
+    hash_password,
     new_token,
+    password_problem,
     verify_password,
 )
 from sessions_db import audit
-from sessions_db.clinicians import create_auth_session, get_by_username, revoke_auth_session
+from sessions_db.clinicians import (
+    change_password,
+    create_auth_session,
+    get_by_username,
+    get_clinician,
+    revoke_auth_session,
+)
+from sessions_db.errors import Invalid
 from sessions_db.models import Clinician
 
 router = APIRouter(prefix="/api/auth", tags=["auth"])
@@ -149,6 +159,39 @@ def logout(response: Response, auth: AuthDep, db: SessionDep, clinical: Clinical
     response.delete_cookie(SESSION_COOKIE, path="/")
     response.delete_cookie(CSRF_COOKIE, path="/")
     return response
+
+
+def _store_password(clinical: ClinicalState, auth: AuthContext, password_hash: str, now: dt.datetime) -> None:
+    with clinical.db.transaction() as s:
+        user = get_clinician(s, auth.user.id)
+        change_password(s, user, password_hash, keep_auth_session_id=auth.auth_session_id, now=now)
+
+
+@router.post("/password", status_code=204)
+async def change_own_password(
+    request: Request, body: PasswordChange, auth: AuthDep, clinical: ClinicalDep
+) -> Response:
+    """Change one's own password (the current one required; audited). Every other login of the caller
+    (other browsers, bearer tokens) is revoked; this one stays."""
+    now = clinical.clock()
+    user = auth.user
+    address = client_address(request)
+    wait, stored = await run_in_threadpool(_prepare, clinical, user.username, address, now)
+    if wait > 0:
+        raise _too_many(wait, "too many wrong passwords from this address: try again later")
+    gate: HashGate = clinical.hash_gate
+    if gate.full():
+        raise _too_many(1, _TOO_MANY_AT_ONCE)
+    if stored is None or not await gate.run(verify_password, stored.password_hash, body.current_password):
+        await run_in_threadpool(_failed, clinical, stored, user.username, address, now)
+        raise Invalid("current_password", "the current password is wrong")
+    problem = password_problem(body.new_password, user.username)
+    if problem is not None:
+        raise Invalid("new_password", problem)
+    new_hash = await gate.run(hash_password, body.new_password)
+    await run_in_threadpool(_store_password, clinical, auth, new_hash, now)
+    clinical.login_cache.clear()  # the revoked logins end at once on this station
+    return Response(status_code=204)
 
 
 @router.get("/me", response_model=ClinicianPublic)

@@ -67,6 +67,15 @@ class LoginRequest(Strict):
     password: str = Field(min_length=1, max_length=256)
 
 
+class PasswordChange(Strict):
+    current_password: str = Field(min_length=1, max_length=256)
+    new_password: str = Field(
+        min_length=1,
+        max_length=256,
+        description="10 to 256 characters, not the user name, not a few characters repeated, not a common one",
+    )
+
+
 class ClinicianPublic(Public):
     id: int
     username: str

@@ -196,3 +196,21 @@ def eapi(settings: Settings, clock: FakeClock, engine: FakeEngine) -> Iterator[A
 
 FIXTURES = (api, clock, settings, fast_argon2)
 ENGINE_FIXTURES = (engine, eapi)
+
+
+def log_in_client(client: TestClient, app: Any, username: str = "alice") -> int:
+    """Create clinician ``username`` in ``app``'s database and log ``client`` in as them (a bearer token on
+    every later request): their id."""
+    with app.state.clinical.db.transaction() as s:
+        c = create_clinician(
+            s,
+            username=username,
+            display_name=username.title(),
+            password_hash=backend.auth.hash_password(PASSWORD),
+        )
+        s.flush()
+        cid = c.id
+    r = client.post("/api/auth/token", json={"username": username, "password": PASSWORD})
+    assert r.status_code == 200, r.text
+    client.headers["Authorization"] = f"Bearer {r.json()['access_token']}"
+    return cid

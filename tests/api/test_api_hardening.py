@@ -30,6 +30,9 @@ class StationEngine(FakeEngine):
     def start(self) -> None:
         pass
 
+    def snapshot(self) -> Any:
+        return {"state": self.state, "run_id": self.run_id}
+
     def stop(self) -> None:
         pass
 
@@ -139,3 +142,133 @@ def test_schedule_days_and_times_out_of_range_answer_422(api: Api) -> None:
         body = {"patient_id": p["id"], "plan_id": plan["id"], "station": "st-1", "starts_at": at}
         r = api.as_("alice", "POST", "/api/schedule", json=body)
         assert r.status_code == 422, (at, r.status_code, r.text)
+
+
+# -- the engine's state and commands: who may read and command them -------------------------------------
+
+
+def test_Access_engine_state_and_presets_need_a_login_and_estop_stays_open(
+    station: tuple[Api, StationEngine],
+) -> None:
+    a, eng = station
+    for path in ("/api/engine", "/api/engine/presets"):
+        assert a.client.get(path).status_code == 401, path
+        assert a.as_("bob", "GET", path).status_code == 200, path
+    assert a.client.post("/api/engine/estop").status_code == 202
+    assert a.client.post("/api/engine/stop").status_code == 202
+
+
+def _engine_audit(a: Api) -> list[tuple[str, int | None]]:
+    from sqlalchemy import select
+
+    from sessions_db.models import AuditLog
+
+    with a.db.read_session() as s:
+        rows = s.scalars(select(AuditLog).where(AuditLog.action.in_(("engine.pause", "engine.resume"))))
+        return [(r.action, r.actor_id) for r in rows]
+
+
+def test_Access_only_the_sessions_clinician_or_an_admin_pauses_and_resumes_it_LOG_2(
+    station: tuple[Api, StationEngine],
+) -> None:
+    a, eng = station
+    _, _, sid = new_scheduled(a)
+    assert a.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).status_code == 201
+    assert eng.state == "running"
+    r = a.as_("bob", "POST", "/api/engine/pause")
+    assert r.status_code == 403 and "started this session" in r.text
+    assert a.as_("alice", "POST", "/api/engine/pause").status_code == 202
+    eng.state = "paused"  # the stand-in engine applies no pause itself
+    assert a.as_("bob", "POST", "/api/engine/resume").status_code == 403
+    assert a.as_("admin", "POST", "/api/engine/resume").status_code == 202
+    assert _engine_audit(a) == [("engine.pause", a.ids["alice"]), ("engine.resume", a.ids["admin"])]
+
+
+def test_Access_a_demo_run_is_paused_by_whoever_started_it(station: tuple[Api, StationEngine]) -> None:
+    a, eng = station
+    assert (
+        a.as_("alice", "POST", "/api/engine/demo-run", json={"preset": "fig17c_convex_low"}).status_code
+        == 202
+    )
+    assert eng.state == "running"
+    assert a.as_("bob", "POST", "/api/engine/pause").status_code == 403
+    assert a.as_("alice", "POST", "/api/engine/pause").status_code == 202
+
+
+# -- accounts: the last administrator, the password policy, one's own password -----------------------------
+
+
+def test_Access_the_last_active_administrator_cannot_demote_or_deactivate_itself(api: Api) -> None:
+    me = api.ids["admin"]
+    for change in ({"role": "clinician"}, {"active": False}):
+        r = api.as_("admin", "PATCH", f"/api/clinicians/{me}", json=change)
+        assert r.status_code == 409 and "last active administrator" in r.text, change
+    assert (
+        api.as_("admin", "PATCH", f"/api/clinicians/{api.ids['bob']}", json={"role": "admin"}).status_code
+        == 200
+    )
+    assert api.as_("admin", "PATCH", f"/api/clinicians/{me}", json={"role": "clinician"}).status_code == 200
+    r = api.as_("bob", "PATCH", f"/api/clinicians/{api.ids['bob']}", json={"active": False})
+    assert r.status_code == 409  # bob is the last one now
+
+
+def test_Access_password_policy(api: Api) -> None:
+    def create(username: str, password: str) -> Any:
+        body = {"username": username, "display_name": "N", "password": password}
+        return api.as_("admin", "POST", "/api/clinicians", json=body)
+
+    for pw, why in (
+        ("aaaaaaaaaa", "repeated"),
+        ("abababababab", "repeated"),
+        ("carol.smith", "user name"),
+        ("CAROL.SMITH", "user name"),
+        ("password123", "commonest"),
+        ("Qwertyuiop", "commonest"),
+        ("short1", "at least 10"),
+    ):
+        r = create("carol.smith", pw)
+        assert r.status_code == 422 and why in r.text, (pw, r.text)
+    assert create("carol.smith", "a fine long passphrase").status_code == 201
+    r = api.as_("admin", "PATCH", f"/api/clinicians/{api.ids['bob']}", json={"password": "bob"})
+    assert r.status_code == 422
+    r = api.as_("admin", "PATCH", f"/api/clinicians/{api.ids['bob']}", json={"password": "zzzzzzzzzzzz"})
+    assert r.status_code == 422 and "repeated" in r.text
+
+
+def test_Access_LOG_2_a_clinician_changes_their_own_password_and_other_logins_end(api: Api) -> None:
+    from sqlalchemy import select
+
+    from sessions_db.models import AuditLog
+
+    h = api.h("alice")
+    other = api.client.post("/api/auth/token", json={"username": "alice", "password": PASSWORD}).json()
+    other_h = {"Authorization": f"Bearer {other['access_token']}"}
+    new = "a brand new passphrase"
+    r = api.client.post(
+        "/api/auth/password", headers=h, json={"current_password": "wrong one!", "new_password": new}
+    )
+    assert r.status_code == 422 and "current_password" in r.text
+    r = api.client.post(
+        "/api/auth/password", headers=h, json={"current_password": PASSWORD, "new_password": "alice"}
+    )
+    assert r.status_code == 422 and "new_password" in r.text
+    r = api.client.post(
+        "/api/auth/password", headers=h, json={"current_password": PASSWORD, "new_password": new}
+    )
+    assert r.status_code == 204
+    assert api.client.get("/api/auth/me", headers=h).status_code == 200  # this login stays
+    assert api.client.get("/api/auth/me", headers=other_h).status_code == 401  # the others end
+    assert (
+        api.client.post("/api/auth/token", json={"username": "alice", "password": PASSWORD}).status_code
+        == 401
+    )
+    assert api.client.post("/api/auth/token", json={"username": "alice", "password": new}).status_code == 200
+    with api.db.read_session() as s:
+        row = s.scalars(select(AuditLog).where(AuditLog.action == "auth.password_change")).one()
+        assert row.actor_id == api.ids["alice"] and PASSWORD not in str(row.new) and new not in str(row.new)
+    assert (
+        api.client.post(
+            "/api/auth/password", json={"current_password": new, "new_password": "x" * 12}
+        ).status_code
+        == 401
+    )

@@ -72,7 +72,7 @@ def test_STOP_3_LOG_2_rearm_is_by_the_logged_in_clinician_and_audited(served) ->
     client, app, auth, alice_id = served
     client.post("/api/engine/estop", json={"source": "dashboard"})
     for _ in range(200):  # the e-stop reaches the loop within a couple of periods
-        if client.get("/api/engine").json()["state"] == "fault":
+        if client.get("/api/engine", headers=auth).json()["state"] == "fault":
             break
     assert client.post("/api/engine/rearm", json={"user": "mallory"}).status_code == 401
     assert client.post("/api/engine/rearm", json={"user": "mallory"}, headers=auth).status_code == 202

@@ -7,14 +7,16 @@ import http.client
 import json
 import socket
 
-import apikit  # noqa: F401 - sets up the test database helpers
+import apikit
 import pytest
-from apikit import TestClient
+from apikit import TestClient, log_in_client
 from sqlalchemy import select
 
 from backend.api.stop_port import StopPort
 from backend.settings import Settings
 from sessions_db.models import AuditLog
+
+fast_argon2 = apikit.fast_argon2  # pytest fixture (see apikit)
 
 
 @pytest.fixture
@@ -23,6 +25,7 @@ def served(tmp_path):
 
     app = create_app(Settings(data_dir=tmp_path, viser_port=0, missed_deadline_limit=20), viewer=False)
     with TestClient(app) as client:
+        log_in_client(client, app)  # GET /api/engine needs a login; the stop port's stops do not
         yield client, app
 
 
@@ -177,6 +180,7 @@ def test_stop_port_minus_one_is_off(tmp_path) -> None:
 
     app = create_app(Settings(data_dir=tmp_path, viser_port=0, stop_port=-1), viewer=False)
     with TestClient(app) as client:
+        log_in_client(client, app)
         assert client.get("/api/engine").json()["stop_port"] is None
 
 
