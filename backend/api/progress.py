@@ -13,6 +13,12 @@ from backend.auth import CurrentUser
 from sessions_db.patients import get_patient
 
 router = APIRouter(prefix="/api/patients", tags=["progress"])
+#: The printable report is self-contained (inline styles and SVG): it may load nothing, run nothing, be
+#: framed by nothing and submit nowhere.
+REPORT_CSP = (
+    "default-src 'none'; style-src 'unsafe-inline'; img-src data:; base-uri 'none'; "
+    "form-action 'none'; frame-ancestors 'none'"
+)
 PatientId = Annotated[int, id_path("patient id")]
 
 
@@ -35,4 +41,7 @@ def progress_csv(patient_id: PatientId, user: CurrentUser, db: SessionDep, now: 
 @router.get("/{patient_id}/progress.html", response_class=HTMLResponse)
 def progress_html(patient_id: PatientId, user: CurrentUser, db: SessionDep, now: NowDep) -> HTMLResponse:
     p = get_patient(db, user, patient_id)
-    return HTMLResponse(reports.to_html(reports.progress(db, p, now), p.display_name))
+    return HTMLResponse(
+        reports.to_html(reports.progress(db, p, now), p.display_name),
+        headers={"Content-Security-Policy": REPORT_CSP},
+    )

@@ -272,3 +272,18 @@ def test_Access_LOG_2_a_clinician_changes_their_own_password_and_other_logins_en
         ).status_code
         == 401
     )
+
+
+# -- answers are not kept by browsers or proxies, not sniffed; the report runs nothing ---------------------
+
+
+def test_api_answers_are_no_store_and_nosniff_and_the_report_has_a_csp(api: Api) -> None:
+    p = new_patient(api)
+    for path in ("", ".csv", ".html"):
+        r = api.as_("alice", "GET", f"/api/patients/{p['id']}/progress{path}")
+        assert r.status_code == 200, path
+        assert r.headers["cache-control"] == "no-store" and r.headers["x-content-type-options"] == "nosniff"
+    csp = api.as_("alice", "GET", f"/api/patients/{p['id']}/progress.html").headers["content-security-policy"]
+    assert "default-src 'none'" in csp and "script-src" not in csp and "frame-ancestors 'none'" in csp
+    for r in (api.client.get("/api/patients"), api.as_("alice", "GET", "/api/patients/999")):
+        assert r.status_code in (401, 404) and r.headers["cache-control"] == "no-store"
