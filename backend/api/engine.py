@@ -37,7 +37,7 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from backend.api.early_estop import EarlySubmission, Submitter, mark_submitted, submitted_early
-from backend.api.schemas import Angle, Blocks
+from backend.api.schemas import Angle, Blocks, Strict
 
 router = APIRouter(prefix="/api", tags=["engine"])
 
@@ -151,8 +151,7 @@ def _submit(engine: Any, cmd: Any) -> None:
 # -- schemas ---------------------------------------------------------------------------------------------
 
 
-class LimitsIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class LimitsIn(Strict):
     theta_min_deg: float = Field(0.0, ge=-30.0, le=150.0)
     theta_max_deg: float = Field(40.0, ge=-30.0, le=150.0)
     speed_limit_deg_s: float = Field(200.0, ge=1.0, le=600.0)
@@ -160,19 +159,16 @@ class LimitsIn(BaseModel):
     tracking_error_max_deg: float = Field(10.0, ge=0.5, le=45.0)
 
 
-class DemoPlanIn(BaseModel):
+class DemoPlanIn(Strict):
     """A plan in wire form (``Sequence.to_dict``): its blocks are typed and counted (at most 100, each
     list in them bounded) before any block is built."""
-
-    model_config = ConfigDict(extra="forbid", strict=True)
     blocks: Blocks
     start_deg: Angle | None = None
 
 
-class DemoRunIn(BaseModel):
+class DemoRunIn(Strict):
     """A plan on the simulated arm: a paper preset by name, or a plan in the wire format (``Sequence.to_dict``)."""
 
-    model_config = ConfigDict(extra="forbid")
     preset: str | None = Field(
         None, max_length=64, description="a name from control_core.trajectories.paper_trajectories()"
     )
@@ -312,13 +308,11 @@ async def _estop_body(request: Request) -> bytes | None:
     return buf
 
 
-class StopIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class StopIn(Strict):
     reason: str = Field("clinician", max_length=16)
 
 
-class RearmIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class RearmIn(Strict):
     user: str | None = Field(
         None,
         min_length=1,

@@ -11,7 +11,7 @@ import datetime as dt
 import re
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, AwareDatetime, BaseModel, BeforeValidator, ConfigDict, Field
+from pydantic import AfterValidator, AwareDatetime, BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
 from sessions_db.limits import PLAUSIBLE_ANGLE_DEG, PLAUSIBLE_PRESSURE_BAR, PLAUSIBLE_SPEED_DEG_S
 
@@ -48,11 +48,33 @@ def _utc_time(v: dt.datetime) -> dt.datetime:
 #: A UTC day (``YYYY-MM-DD`` only: no timestamps, no other forms), 1970-01-01 to 9998-12-31.
 Day = Annotated[dt.date, BeforeValidator(_iso_day), Field(ge=FIRST_DAY, le=LAST_DAY)]
 #: A time with its UTC offset, returned in UTC, 1970-01-01 to 9998-12-31.
-UtcTime = Annotated[AwareDatetime, AfterValidator(_utc_time)]
+UtcTime = Annotated[AwareDatetime, Field(strict=False), AfterValidator(_utc_time)]
+
+
+def _no_nul(value: Any) -> Any:
+    if isinstance(value, str):
+        if "\x00" in value:
+            raise ValueError("must not contain NUL characters")
+    elif isinstance(value, list | tuple):
+        for v in value:
+            _no_nul(v)
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            _no_nul(k)
+            _no_nul(v)
+    return value
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """Every request body: unknown fields refused, no conversions (no booleans or strings as numbers, no
+    numbers as booleans; times are the one exception, as JSON has no time type), no NUL in any text."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    @field_validator("*", mode="after")
+    @classmethod
+    def _text_without_nul(cls, value: Any) -> Any:
+        return _no_nul(value)
 
 
 class Public(BaseModel):

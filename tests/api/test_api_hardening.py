@@ -287,3 +287,33 @@ def test_api_answers_are_no_store_and_nosniff_and_the_report_has_a_csp(api: Api)
     assert "default-src 'none'" in csp and "script-src" not in csp and "frame-ancestors 'none'" in csp
     for r in (api.client.get("/api/patients"), api.as_("alice", "GET", "/api/patients/999")):
         assert r.status_code in (401, 404) and r.headers["cache-control"] == "no-store"
+
+
+# -- strict input types ------------------------------------------------------------------------------------
+
+
+def test_no_booleans_or_strings_as_numbers_no_numbers_as_booleans_no_nul_in_text(api: Api) -> None:
+    base = {**apikit.PATIENT, "code": "P-strict"}
+    for field, value in (
+        ("theta_max_deg", True),
+        ("theta_max_deg", "40"),
+        ("p_max_bar", False),
+        ("display_name", "Ann\x00Example"),
+        ("notes", "a\x00"),
+        ("code", 12),
+    ):
+        r = api.as_("alice", "POST", "/api/patients", json={**base, field: value})
+        assert r.status_code == 422 and field in r.text, (field, value, r.text)
+    assert api.as_("alice", "POST", "/api/patients", json={**base, "theta_max_deg": 40}).status_code == 201
+    bob = api.ids["bob"]
+    for change in ({"active": 0}, {"active": "false"}, {"display_name": "B\x00"}):
+        r = api.as_("admin", "PATCH", f"/api/clinicians/{bob}", json=change)
+        assert r.status_code == 422, change
+    assert api.as_("bob", "GET", "/api/auth/me").status_code == 200  # still active
+    p = new_patient(api)
+    plan = {"patient_id": p["id"], "name": "n", "blocks": [{**apikit.CONVEX, "cycles": "2"}]}
+    assert api.as_("alice", "POST", "/api/plans", json=plan).status_code == 422
+    plan["blocks"] = [{**apikit.CONVEX, "cycles": True}]
+    assert api.as_("alice", "POST", "/api/plans", json=plan).status_code == 422
+    r = api.client.post("/api/auth/token", json={"username": "alice\x00", "password": PASSWORD})
+    assert r.status_code == 422
