@@ -162,6 +162,7 @@ class LimitsIn(Strict):
 class DemoPlanIn(Strict):
     """A plan in wire form (``Sequence.to_dict``): its blocks are typed and counted (at most 100, each
     list in them bounded) before any block is built."""
+
     blocks: Blocks
     start_deg: Angle | None = None
 
