@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import datetime as dt
 import io
 from collections.abc import Iterator
 from typing import Annotated, Any
@@ -30,6 +31,7 @@ from sessions_db.telemetry import decode_chunk
 router = APIRouter(prefix="/api/runs", tags=["runs"])
 RunId = Annotated[int, id_path("session run id")]
 RUN_JSON = TypeAdapter(RunPublic)
+EARLY_START_MIN = 15.0  # the setting's default (backend.settings.Settings.early_start_min)
 
 
 def _live(engine: Any, run: SessionRun) -> dict[str, Any] | None:
@@ -64,7 +66,10 @@ def list_runs(
 def start_run(
     body: RunCreate, user: CurrentUser, db: SessionDep, clinical: ClinicalDep, engine: EngineDep, now: NowDep
 ) -> RunPublic:
-    """Start a scheduled session on this station's engine (the engine must be idle or armed)."""
+    """Start a scheduled session on this station's engine (the engine must be idle or armed).
+
+    A session starts at most ``early_start_min`` (a setting, 15 min by default) before its booked time:
+    earlier answers 409. It may start late (a patient who comes late still has their session)."""
     scheduled = get_scheduled(db, user, body.scheduled_session_id)
     if engine is None:
         raise Conflict("station", "no engine runs in this server")
@@ -73,6 +78,14 @@ def start_run(
             "station",
             f"the session is scheduled on station {scheduled.station!r}; "
             f"this server is station {clinical.station!r}",
+        )
+    early_min = float(getattr(clinical.settings, "early_start_min", EARLY_START_MIN))
+    earliest = scheduled.starts_at - dt.timedelta(minutes=early_min)
+    if now < earliest:
+        raise Conflict(
+            "scheduled_session_id",
+            f"this session is booked for {scheduled.starts_at:%Y-%m-%d %H:%M} UTC and may start from "
+            f"{earliest:%H:%M} UTC (at most {early_min:g} min early)",
         )
     state = getattr(engine.progress(), "state", "idle")
     if state not in ("idle", "armed"):

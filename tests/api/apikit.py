@@ -175,7 +175,9 @@ def clock() -> FakeClock:
 
 @pytest.fixture
 def settings(tmp_path) -> Settings:
-    return Settings(data_dir=tmp_path, station="st-1")
+    # new_scheduled books 09:00 and the clock reads 08:00: sessions here may start up to 90 min early
+    # (the booking policy itself is tested with its default, test_api_hardening.py)
+    return Settings(data_dir=tmp_path, station="st-1", early_start_min=90.0)
 
 
 @pytest.fixture

@@ -44,7 +44,7 @@ def station(tmp_path: Any, clock: Any) -> Iterator[tuple[Api, StationEngine]]:
 
     eng = StationEngine()
     app = create_app(
-        Settings(data_dir=tmp_path, station="st-1", viser_port=0, stop_port=-1),
+        Settings(data_dir=tmp_path, station="st-1", viser_port=0, stop_port=-1, early_start_min=90.0),
         engine_factory=lambda _s: eng,
         viewer=False,
     )
@@ -317,3 +317,27 @@ def test_no_booleans_or_strings_as_numbers_no_numbers_as_booleans_no_nul_in_text
     assert api.as_("alice", "POST", "/api/plans", json=plan).status_code == 422
     r = api.client.post("/api/auth/token", json={"username": "alice\x00", "password": PASSWORD})
     assert r.status_code == 422
+
+
+# -- booking policy -----------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def policy_eapi(tmp_path: Any, clock: Any, engine: FakeEngine) -> Iterator[Api]:
+    """The API with the booking policy's default (``early_start_min`` 15 min)."""
+    yield from apikit.make_api(
+        Settings(data_dir=tmp_path, station="st-1"), clock, engine_factory=lambda: engine
+    )
+
+
+def test_a_session_starts_at_most_15_minutes_before_its_booking(policy_eapi: Api, engine: FakeEngine) -> None:
+    a = policy_eapi
+    assert Settings().early_start_min == 15.0
+    _, _, sid = new_scheduled(a)  # booked 09:00; the clock reads 08:00
+    a.clock.advance(minutes=44)
+    a.tokens.clear()  # logged off after inactivity meanwhile: log in again
+    r = a.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid})
+    assert r.status_code == 409 and "08:45 UTC" in r.text and "15 min early" in r.text
+    assert engine.commands == []
+    a.clock.advance(minutes=1)
+    assert a.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).status_code == 201

@@ -28,7 +28,11 @@ SKIP = {("POST", "/api/auth/logout"), ("PATCH", "/api/clinicians/{clinician_id}"
 
 def test_Data_openapi_fuzz_no_server_errors(tmp_path) -> None:
     engine = FakeEngine()
-    gen = make_api(Settings(data_dir=tmp_path, station="st-1"), FakeClock(), engine_factory=lambda: engine)
+    gen = make_api(
+        Settings(data_dir=tmp_path, station="st-1", early_start_min=90.0),
+        FakeClock(),
+        engine_factory=lambda: engine,
+    )
     api = next(gen)
     try:
         p = new_patient(api)

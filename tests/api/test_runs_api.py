@@ -74,7 +74,9 @@ def test_completed_run_stores_telemetry_metrics_and_outcome(eapi: Api, engine: F
             },
         ).json()["id"],
     )
-    eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid2})
+    eapi.clock.advance(days=1)  # the next day's session, started in its time
+    eapi.tokens.clear()
+    assert eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid2}).status_code == 201
     assert np.array_equal(engine.commands[-2].cmac_weights, np.arange(6.0))
 
 
@@ -85,7 +87,10 @@ def _next_session(eapi: Api, p: dict, plan: dict, day: int) -> int:
         "station": "st-1",
         "starts_at": f"2026-03-{day:02d}T09:00:00Z",
     }
-    return int(eapi.as_("alice", "POST", "/api/schedule", json=body).json()["id"])
+    sid = int(eapi.as_("alice", "POST", "/api/schedule", json=body).json()["id"])
+    eapi.clock.now = eapi.clock.now.replace(day=day)  # that day, an hour before the booking
+    eapi.tokens.clear()
+    return sid
 
 
 @pytest.mark.parametrize("stored", ["another grid", "unreadable"])
@@ -256,18 +261,8 @@ def test_run_without_engine_is_409(api: Api) -> None:
 def test_progression_proposes_after_k_good_sessions(eapi: Api, engine: FakeEngine) -> None:
     p, plan, _ = new_scheduled(eapi)
     for day in (3, 4):
-        sid = eapi.as_(
-            "alice",
-            "POST",
-            "/api/schedule",
-            json={
-                "patient_id": p["id"],
-                "plan_id": plan["id"],
-                "station": "st-1",
-                "starts_at": f"2026-03-0{day}T09:00:00Z",
-            },
-        ).json()["id"]
-        eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid})
+        sid = _next_session(eapi, p, plan, day)
+        assert eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).status_code == 201
         engine.play()
         engine.finish("completed")
         _flush(eapi)

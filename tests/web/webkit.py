@@ -271,6 +271,8 @@ class LiveServer:
             # the browser, the server and other work share this machine's CPUs: allow the longest run of
             # missed deadlines the settings allow (WDG-1 still trips, at 20 consecutive periods)
             REHAB_MISSED_DEADLINE_LIMIT=os.environ.get("REHAB_MISSED_DEADLINE_LIMIT", "20"),
+            # the tests book sessions up to two hours ahead and start them at once
+            REHAB_EARLY_START_MIN="240",
             PYTHONUNBUFFERED="1",
         )
         env.pop("REHAB_DATABASE_URL", None)
