@@ -33,6 +33,9 @@ COLUMNS = (
     "steady_state_error_deg",
     "assistance_share",
     "peak_pressure_bar",
+    "samples",
+    "samples_lost",
+    "telemetry_complete",
 )
 MEASURED = ("completed", "interrupted", "stopped", "stopped_by_safety")
 
@@ -74,6 +77,10 @@ def progress(session: Session, patient: Patient, now: dt.datetime) -> dict[str, 
                 "steady_state_error_deg": _r(run.steady_state_error_deg),
                 "assistance_share": _r(run.assistance_share),
                 "peak_pressure_bar": _r(run.peak_pressure_bar),
+                "samples": run.samples,
+                "samples_lost": run.samples_lost,
+                # false: samples were lost, whatever the status says (never a clean "completed")
+                "telemetry_complete": run.telemetry_complete,
             }
         )
     measured = [s for s in sessions if s["status"] in MEASURED and s["range_max_deg"] is not None]
@@ -182,9 +189,14 @@ def to_html(report: dict[str, Any], patient_name: str) -> str:
     p = report["patient"]
     lim = p["limits"]
     measured = [s for s in report["sessions"] if s["status"] in MEASURED]
+
+    def cell(s: dict[str, Any], c: str) -> str:
+        if c == "status" and s.get("telemetry_complete") is False:
+            return f"{s[c]} (telemetry gap: {s['samples_lost']} samples lost)"
+        return "" if s[c] is None else str(s[c])
+
     rows = "".join(
-        "<tr>" + "".join(f"<td>{e('' if s[c] is None else str(s[c]))}</td>" for c in COLUMNS) + "</tr>"
-        for s in report["sessions"]
+        "<tr>" + "".join(f"<td>{e(cell(s, c))}</td>" for c in COLUMNS) + "</tr>" for s in report["sessions"]
     )
     rng, err, asst, adh, ev = (
         report[k] for k in ("range", "error", "assistance", "adherence", "safety_events")

@@ -195,6 +195,19 @@ class SessionRun(Base):
     assistance_share: Mapped[float | None] = mapped_column(Float, nullable=True)
     peak_pressure_bar: Mapped[float | None] = mapped_column(Float, nullable=True)
 
+    @property
+    def samples_lost(self) -> int | None:
+        """Samples the loop recorded for the run that were not stored (None: not known)."""
+        if self.samples_expected is None:
+            return None
+        return max(0, self.samples_expected - self.samples)
+
+    @property
+    def telemetry_complete(self) -> bool | None:
+        """Whether every sample the loop recorded was stored (None: not known, e.g. interrupted)."""
+        lost = self.samples_lost
+        return None if lost is None else lost == 0
+
 
 class BlockMetric(Base):
     """Metrics of one repetition of one block (``repetition`` None: the whole block)."""

@@ -141,6 +141,28 @@ def compute_and_store_metrics(session: Session, run: SessionRun) -> None:
     runs.store_metrics(session, run, blocks, summary)
 
 
+def _expected_samples(timing: dict[str, Any]) -> int | None:
+    """The samples the loop recorded for the run: one per period of the session (``periods``)."""
+    n = timing.get("periods")
+    if (
+        isinstance(n, bool)
+        or not isinstance(n, int | float | np.integer | np.floating)
+        or not math.isfinite(n)
+    ):
+        return None
+    return int(n) if 0 <= n < 2**31 else None
+
+
+def _run_end(session: Session, run: SessionRun, timing: dict[str, Any]) -> dt.datetime:
+    """When the run ended: its start plus the loop's own count of its periods; without that count, when
+    its stored data ends; only without either, now. (The outcome may reach the database late: after a
+    backlog of telemetry, or once storage works again.)"""
+    n, rate = _expected_samples(timing), timing.get("rate_hz")
+    if run.started_at is not None and n is not None and isinstance(rate, int | float) and rate > 0:
+        return run.started_at + dt.timedelta(seconds=n / float(rate))
+    return runs.data_end(session, run) or utcnow()
+
+
 def apply_outcome(
     session: Session, outcome: Any, *, station: str, trips: TripEvents | None = None
 ) -> SessionRun | None:
@@ -155,12 +177,14 @@ def apply_outcome(
     if run is None or run.status != "running":
         return None
     fr = getattr(outcome, "fault_record", None)
+    timing = dict(outcome.timing_summary or {})
+    run.samples_expected = _expected_samples(timing)
     runs.finish_run(
         session,
         run,
         status=outcome.status,
-        ended_at=utcnow(),
-        timing_summary=jsonable(dict(outcome.timing_summary or {})),
+        ended_at=_run_end(session, run, timing),
+        timing_summary=jsonable(timing),
         cmac_weights=weights_to_bytes(getattr(outcome, "cmac_weights", None)),
         fault_record=_fault_dict(fr),
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import math
 from typing import Any
 
 from sqlalchemy import bindparam, delete, func, select, update
@@ -137,17 +138,18 @@ def finish_run(
 def mark_interrupted(
     session: Session, station: str | None = None, now: dt.datetime | None = None
 ) -> list[int]:
-    """At start-up: runs left ``running`` by a crash become ``interrupted`` (their metrics follow)."""
+    """At start-up: runs left ``running`` by a crash become ``interrupted`` (their metrics follow); a run
+    ends when its data ends (its last stored sample), not at the restart."""
     q = select(SessionRun).where(SessionRun.status == "running")
     if station is not None:
         q = q.where(SessionRun.station == station)
     ids = []
-    for run in session.scalars(q):
+    for run in session.scalars(q).all():
         finish_run(
             session,
             run,
             status="interrupted",
-            ended_at=now or utcnow(),
+            ended_at=data_end(session, run) or run.started_at or now or utcnow(),
             fault_record={"cause": "server restarted while the run was active"},
         )
         ids.append(run.id)
@@ -173,6 +175,28 @@ def add_telemetry(session: Session, run_id: int, seq: int, t0_s: float, channels
     )
     session.execute(update(SessionRun).where(SessionRun.id == run_id).values(samples=SessionRun.samples + n))
     return len(data)
+
+
+def last_sample_t_s(session: Session, run_id: int) -> float | None:
+    """The run time of the run's last stored sample [s] (None: nothing stored)."""
+    row = session.scalars(
+        select(TelemetryChunkRow)
+        .where(TelemetryChunkRow.run_id == run_id, TelemetryChunkRow.seq >= 0)
+        .order_by(TelemetryChunkRow.seq.desc())
+        .limit(1)
+    ).first()
+    if row is None:
+        return None
+    t = decode_chunk(row.data).get("t_s")
+    return float(t[-1]) if t is not None and len(t) else float(row.t0_s)
+
+
+def data_end(session: Session, run: SessionRun) -> dt.datetime | None:
+    """When the run's stored data ends: its start plus its last sample's run time (None: no data)."""
+    t = last_sample_t_s(session, run.id)
+    if t is None or run.started_at is None or not math.isfinite(t) or not 0 <= t < 10 * 86_400:
+        return None
+    return run.started_at + dt.timedelta(seconds=t)
 
 
 def next_seq(session: Session, run_id: int) -> int:

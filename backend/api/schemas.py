@@ -430,8 +430,17 @@ class RunPublic(Public):
     station: str
     status: str
     started_at: dt.datetime | None
-    ended_at: dt.datetime | None
-    samples: int
+    ended_at: dt.datetime | None = Field(
+        description="when the run's data ends (an interrupted run: its last sample)"
+    )
+    samples: int = Field(description="samples stored")
+    samples_expected: int | None = Field(
+        None, description="samples the loop recorded (one per period); null: not known (an interrupted run)"
+    )
+    samples_lost: int | None = Field(None, description="samples recorded but not stored; null: not known")
+    telemetry_complete: bool | None = Field(
+        None, description="every recorded sample stored; false: the run's data has a gap, whatever its status"
+    )
     range_min_deg: float | None
     range_max_deg: float | None
     rmse_deg: float | None

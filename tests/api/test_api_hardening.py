@@ -341,3 +341,30 @@ def test_a_session_starts_at_most_15_minutes_before_its_booking(policy_eapi: Api
     assert engine.commands == []
     a.clock.advance(minutes=1)
     assert a.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).status_code == 201
+
+
+# -- telemetry loss is recorded and shown ------------------------------------------------------------------
+
+
+def test_a_completed_run_with_lost_telemetry_is_shown_with_its_gap(eapi: Api, engine: FakeEngine) -> None:
+    from backend.engine.types import SessionOutcome
+
+    p, _, sid = new_scheduled(eapi)
+    run_id = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
+    engine.play(2.0)
+    _flush(eapi)
+    # the loop ran 3000 periods; one second of them never reached the database
+    engine.state = "idle"
+    eapi.app.state.clinical.writer.on_outcome(
+        SessionOutcome(str(run_id), "completed", {"periods": 3000, "rate_hz": 1000.0}, None)
+    )
+    _flush(eapi)
+    run = eapi.as_("alice", "GET", f"/api/runs/{run_id}").json()
+    assert run["status"] == "completed" and run["telemetry_complete"] is False
+    assert (run["samples"], run["samples_expected"], run["samples_lost"]) == (2000, 3000, 1000)
+    (row,) = eapi.as_("alice", "GET", f"/api/patients/{p['id']}/progress").json()["sessions"]
+    assert row["telemetry_complete"] is False and row["samples_lost"] == 1000
+    html = eapi.as_("alice", "GET", f"/api/patients/{p['id']}/progress.html").text
+    assert "completed (telemetry gap: 1000 samples lost)" in html
+    csv_text = eapi.as_("alice", "GET", f"/api/patients/{p['id']}/progress.csv").text
+    assert "samples_lost,telemetry_complete" in csv_text.splitlines()[0] and ",1000,False" in csv_text

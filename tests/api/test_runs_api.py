@@ -222,16 +222,21 @@ def test_ALM_1_one_safety_trip_stores_one_safety_event(
     assert kinds == (
         ["safety.alarm", "safety.stopped_by_safety"] if alarm_first else ["safety.stopped_by_safety"]
     )
-    # a later trip (re-armed, then an e-stop while idle) is another event, even when the engine names the run
+    # a later trip (re-armed, then an e-stop while idle) is another event, even when the engine names the
+    # run: the station's, not the patient's (the run had ended)
     engine.alarm_listeners[0](
         Alarm(7, "high", "2026-03-02T09:05:00.000+00:00", "estop", "STOP-1", str(run_id), "estop (value 1)")
     )
     _flush(eapi)
     events = eapi.as_("alice", "GET", f"/api/patients/{p['id']}/events").json()
-    assert [(e["kind"], e["cause_code"]) for e in events] == [
-        ("alarm", "estop"),
-        ("stopped_by_safety", "heartbeat_lost"),
-    ]
+    assert [(e["kind"], e["cause_code"]) for e in events] == [("stopped_by_safety", "heartbeat_lost")]
+    station = eapi.as_("alice", "GET", "/api/events").json()
+    assert [(e["kind"], e["cause_code"], e["run_id"], e["patient_id"]) for e in station][0] == (
+        "alarm",
+        "estop",
+        None,
+        None,
+    )
 
 
 def test_engine_refusal_aborts_the_run_with_409(eapi: Api, engine: FakeEngine) -> None:

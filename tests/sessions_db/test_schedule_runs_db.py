@@ -294,3 +294,46 @@ def test_ALM_1_an_estop_while_idle_is_a_station_event_not_the_last_runs_patient(
         d, i = s.get(SafetyEvent, during_id), s.get(SafetyEvent, idle_id)
         assert (d.run_id, d.patient_id) == (run_id, ids[1])
         assert (i.run_id, i.patient_id, i.station, i.cause_code) == (None, None, "st-1", "estop")
+
+
+def test_an_interrupted_run_ends_at_its_last_sample_not_at_the_restart(db: Database) -> None:
+    ids = setup_patient(db)
+    sid = _book(db, ids, NOW + dt.timedelta(hours=1))
+    with db.transaction() as s:
+        run = runs.start_run(s, None, s.get(ScheduledSession, sid), now=NOW)
+        run_id = run.id
+        seq = build_sequence(active_version(s, load(s, *ids)[2]).blocks)
+        for k, ch in enumerate(_chunks(seq, str(run_id), 3)):
+            runs.add_telemetry(s, run_id, k, ch.t0_s, ch.channels)
+    with db.transaction() as s:  # the restart, an hour later
+        assert recover_interrupted(s, "st-1") == [run_id]
+    with db.read_session() as s:
+        run = s.get(SessionRun, run_id)
+        assert run.ended_at == NOW + dt.timedelta(seconds=2.999)
+        assert run.samples_expected is None and run.telemetry_complete is None  # not known
+
+
+def test_a_run_records_samples_expected_and_a_gap_is_not_complete(db: Database) -> None:
+    ids = setup_patient(db)
+    sid = _book(db, ids, NOW + dt.timedelta(hours=1))
+    with db.transaction() as s:
+        run = runs.start_run(s, None, s.get(ScheduledSession, sid), now=NOW)
+        run_id = run.id
+        seq = build_sequence(active_version(s, load(s, *ids)[2]).blocks)
+        for k, ch in enumerate(_chunks(seq, str(run_id), 4)):
+            if k != 1:  # one second of telemetry never stored
+                runs.add_telemetry(s, run_id, k, ch.t0_s, ch.channels)
+    outcome = _Outcome(str(run_id), "completed")
+    outcome.timing_summary = {"periods": 4000, "rate_hz": 1000.0}
+    with db.transaction() as s:
+        apply_outcome(s, outcome, station="st-1")
+    with db.read_session() as s:
+        run = s.get(SessionRun, run_id)
+        assert (run.status, run.samples, run.samples_expected, run.samples_lost) == (
+            "completed",
+            3000,
+            4000,
+            1000,
+        )
+        assert run.telemetry_complete is False
+        assert run.ended_at == NOW + dt.timedelta(seconds=4)  # the loop's 4000 periods at 1 kHz
