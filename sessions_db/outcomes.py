@@ -30,6 +30,7 @@ from sessions_db.plans import build_sequence
 from sessions_db.session_metrics import compute
 from sessions_db.telemetry import ENCODING, encode_chunk
 
+ENERGISED_STATES = (2.0, 3.0)  # telemetry ``state``: running, paused (backend.engine.layout.STATE_NAMES)
 POST_MORTEM_SEQ = -1  # the fault record's last seconds of loop data (FLT-3)
 #: Run outcomes that store a safety event (with the trip's alarm when a trip caused them).
 EVENT_STATUSES = ("stopped_by_safety", "aborted")
@@ -128,7 +129,8 @@ def _fault_dict(fr: Any) -> dict[str, Any] | None:
     return jsonable({k: getattr(fr, k, None) for k in keys})
 
 
-def compute_and_store_metrics(session: Session, run: SessionRun) -> None:
+def compute_and_store_metrics(session: Session, run: SessionRun) -> dict[str, Any]:
+    """Compute and store the run's metrics from its stored telemetry; that telemetry."""
     v = session.get(PlanVersion, run.plan_version_id)
     patient = session.get(Patient, run.patient_id)
     assert v is not None and patient is not None
@@ -139,10 +141,11 @@ def compute_and_store_metrics(session: Session, run: SessionRun) -> None:
         seq = None
     blocks, summary = compute(tel, seq, patient.p_max_bar)
     runs.store_metrics(session, run, blocks, summary)
+    return tel
 
 
-def _expected_samples(timing: dict[str, Any]) -> int | None:
-    """The samples the loop recorded for the run: one per period of the session (``periods``)."""
+def _periods(timing: dict[str, Any]) -> int | None:
+    """The loop's count of the run's energised (running or paused) periods, one telemetry row each."""
     n = timing.get("periods")
     if (
         isinstance(n, bool)
@@ -153,14 +156,29 @@ def _expected_samples(timing: dict[str, Any]) -> int | None:
     return int(n) if 0 <= n < 2**31 else None
 
 
-def _run_end(session: Session, run: SessionRun, timing: dict[str, Any]) -> dt.datetime:
-    """When the run ended: its start plus the loop's own count of its periods; without that count, when
-    its stored data ends; only without either, now. (The outcome may reach the database late: after a
-    backlog of telemetry, or once storage works again.)"""
-    n, rate = _expected_samples(timing), timing.get("rate_hz")
-    if run.started_at is not None and n is not None and isinstance(rate, int | float) and rate > 0:
-        return run.started_at + dt.timedelta(seconds=n / float(rate))
-    return runs.data_end(session, run) or utcnow()
+def _account(run: SessionRun, tel: dict[str, Any], timing: dict[str, Any]) -> None:
+    """The run's expected samples and end time, from the loop's count and the stored telemetry.
+
+    The loop records one row per energised period (``timing_summary.periods``) and a few rows around
+    them (armed, stopping), all stored with the run: expected = those periods + the stored rows that are
+    not energised, so ``samples_lost`` is the energised rows that never reached the database. The run
+    ended when the later of its periods and its stored data ends (the outcome itself may be stored late:
+    after a backlog of telemetry, or once storage works again)."""
+    t = np.asarray(tel.get("t_s", ()), float)
+    state = np.asarray(tel.get("state", ()), float)
+    periods = _periods(timing)
+    if periods is not None:
+        around = int(state.size - np.isin(state, ENERGISED_STATES).sum()) if state.size == t.size else 0
+        run.samples_expected = periods + around
+    ends = []
+    rate = timing.get("rate_hz")
+    if run.started_at is not None:
+        if periods is not None and isinstance(rate, int | float) and rate > 0:
+            ends.append(run.started_at + dt.timedelta(seconds=periods / float(rate)))
+        if t.size and math.isfinite(t[-1]) and 0 <= t[-1] < 10 * 86_400:
+            ends.append(run.started_at + dt.timedelta(seconds=float(t[-1])))
+    if ends:
+        run.ended_at = max(ends)
 
 
 def apply_outcome(
@@ -178,12 +196,11 @@ def apply_outcome(
         return None
     fr = getattr(outcome, "fault_record", None)
     timing = dict(outcome.timing_summary or {})
-    run.samples_expected = _expected_samples(timing)
     runs.finish_run(
         session,
         run,
         status=outcome.status,
-        ended_at=_run_end(session, run, timing),
+        ended_at=utcnow(),  # until the data below says when it ended
         timing_summary=jsonable(timing),
         cmac_weights=weights_to_bytes(getattr(outcome, "cmac_weights", None)),
         fault_record=_fault_dict(fr),
@@ -202,7 +219,8 @@ def apply_outcome(
             )
         )
     session.flush()
-    compute_and_store_metrics(session, run)
+    tel = compute_and_store_metrics(session, run)
+    _account(run, tel, timing)
     if outcome.status in EVENT_STATUSES:
         _store_run_event(session, run, outcome, station=station, trips=trips)
     if outcome.status == "completed":

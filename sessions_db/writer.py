@@ -5,10 +5,18 @@ thread takes whatever is there, encodes each chunk (``sessions_db.telemetry``) a
 short transaction, so a ``kill -9`` loses at most the chunk(s) not yet committed (≤ about 1 s). Session
 outcomes from ``engine.add_session_listener`` are queued here too and applied *after* the telemetry that
 preceded them, so the run's metrics are computed from everything it recorded.
+
+Storage trouble (a full disk, an unwritable or unreachable database): nothing is given up. Telemetry that
+could not be stored waits in memory (at most ``pending_max`` chunks, about two minutes at 1 kHz; older ones
+are dropped past that and counted, and the run's ``samples_expected`` then shows the loss), outcomes and
+alarms wait in order, and every ``retry_s`` the writer tries again. ``failing`` names the error meanwhile
+(the health check answers 503 and the dashboard shows it); once a write succeeds everything waiting is
+stored, the run's outcome with it, and the station is free for the next session.
 """
 
 from __future__ import annotations
 
+import collections
 import logging
 import queue
 import threading
@@ -37,10 +45,16 @@ class TelemetryWriter:
         station: str,
         batch_max: int = 32,
         poll_s: float = 0.2,
+        retry_s: float = 1.0,
+        pending_max: int = 120,
         on_outcome_applied: Callable[[Any], None] | None = None,
     ) -> None:
         self.db, self.source, self.station = db, source, station
-        self.batch_max, self.poll_s = batch_max, poll_s
+        self.batch_max, self.poll_s, self.retry_s, self.pending_max = batch_max, poll_s, retry_s, pending_max
+        self._pending: collections.deque[Any] = collections.deque()  # chunks taken, not yet stored
+        self._waiting: collections.deque[Any] = collections.deque()  # outcomes and alarms, not yet stored
+        self.failing: str | None = None  # the storage error while writes fail, else None
+        self.failing_since: float | None = None  # time.monotonic() of the first failure of this spell
         self.on_outcome_applied = on_outcome_applied
         self._outcomes: queue.Queue[Any] = queue.Queue()
         self._stop = threading.Event()
@@ -71,7 +85,10 @@ class TelemetryWriter:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
-        self._drain_all()  # whatever arrived last
+        try:
+            self._step(None)  # whatever arrived last
+        except Exception:  # noqa: BLE001 - storage trouble at shutdown: the restart marks the run interrupted
+            log.exception("telemetry writer stopped with data it could not store")
 
     def on_outcome(self, outcome: Any) -> None:
         """Session listener (called off the loop thread): apply after the run's telemetry."""
@@ -85,7 +102,13 @@ class TelemetryWriter:
         """Wait until the queues are empty and written (tests, shutdown, benchmarks)."""
         deadline = time.monotonic() + timeout_s
         with self._idle:
-            while self._busy or not self._outcomes.empty() or not self._source_empty():
+            while (
+                self._busy
+                or not self._outcomes.empty()
+                or not self._source_empty()
+                or self._pending
+                or self._waiting
+            ):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
@@ -105,7 +128,9 @@ class TelemetryWriter:
     def _run(self) -> None:
         while not self._stop.is_set():
             first = None
-            if self.source is not None:
+            if self.failing is not None:
+                self._stop.wait(self.retry_s)  # storage trouble: try again in a moment, not in a hot loop
+            elif self.source is not None:
                 try:
                     first = self.source.get(timeout=self.poll_s)
                 except queue.Empty:
@@ -116,13 +141,31 @@ class TelemetryWriter:
                 self._busy = True
             try:
                 self._step(first)
-            except Exception:  # the writer must survive a bad chunk or a database hiccup
+                if self.failing is not None:
+                    log.warning("storage works again: everything waiting was stored")
+                self.failing = self.failing_since = None
+            except Exception as exc:  # the writer must survive a bad chunk or a database hiccup
                 self.errors += 1
-                log.exception("telemetry writer step failed")
+                if self.failing is None:
+                    self.failing_since = time.monotonic()
+                    log.exception("telemetry writer cannot store: keeping the data, retrying")
+                self.failing = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
             finally:
                 with self._idle:
                     self._busy = False
                     self._idle.notify_all()
+
+    @property
+    def pending(self) -> tuple[int, int]:
+        """(telemetry chunks, outcomes and alarms) waiting to be stored."""
+        return len(self._pending), len(self._waiting)
+
+    def _keep(self, batch: list[Any]) -> None:
+        """Queue chunks for storing; past ``pending_max`` the oldest are dropped (counted)."""
+        self._pending.extend(batch)
+        while len(self._pending) > self.pending_max:
+            self._pending.popleft()
+            self.chunks_dropped += 1
 
     def _take(self, first: Any) -> list[Any]:
         batch = [first] if first is not None else []
@@ -134,23 +177,32 @@ class TelemetryWriter:
         return batch
 
     def _step(self, first: Any) -> None:
-        batch = self._take(first)
-        if batch:
-            self._write(batch)
+        self._keep(self._take(first))
+        self._store_pending()
         while True:
             try:
-                outcome = self._outcomes.get_nowait()
+                self._waiting.append(self._outcomes.get_nowait())
             except queue.Empty:
                 break
+        while self._waiting:
             self._drain_all()
-            self._apply(outcome)
+            self._apply(self._waiting[0])  # raises on storage trouble: it stays first in line
+            self._waiting.popleft()
+
+    def _store_pending(self) -> None:
+        while self._pending:
+            batch = [self._pending[i] for i in range(min(self.batch_max, len(self._pending)))]
+            self._write(batch)  # raises on storage trouble: the batch stays pending
+            for _ in batch:
+                self._pending.popleft()
 
     def _drain_all(self) -> None:
         while True:
             batch = self._take(None)
-            if not batch:
+            self._keep(batch)
+            if not self._pending:
                 return
-            self._write(batch)
+            self._store_pending()
 
     def _known_running(self, run_id: int) -> bool:
         if run_id in self._running_ids:
@@ -163,24 +215,33 @@ class TelemetryWriter:
         return False
 
     def _write(self, batch: list[Any]) -> None:
+        """Store ``batch`` in one transaction; the counters and sequence numbers move only once it is
+        committed (a failed batch is written again, whole, with the same numbers)."""
         t0 = time.thread_time()
+        seqs: dict[int, int] = {}
+        chunks = samples = nbytes = dropped = 0
         with self.db.transaction() as s:
             for chunk in batch:
                 try:
                     run_id = int(chunk.run_id)
                 except (TypeError, ValueError):
-                    self.chunks_dropped += 1
+                    dropped += 1
                     continue
                 if not self._known_running(run_id) or not len(chunk):
-                    self.chunks_dropped += 1
+                    dropped += 1
                     continue
-                if run_id not in self._seq:
-                    self._seq[run_id] = runs.next_seq(s, run_id)
-                seq = self._seq[run_id]
-                self._seq[run_id] = seq + 1
-                self.bytes_written += runs.add_telemetry(s, run_id, seq, float(chunk.t0_s), chunk.channels)
-                self.chunks_written += 1
-                self.samples_written += len(chunk)
+                seq = seqs.get(run_id, self._seq.get(run_id))
+                if seq is None:
+                    seq = runs.next_seq(s, run_id)
+                seqs[run_id] = seq + 1
+                nbytes += runs.add_telemetry(s, run_id, seq, float(chunk.t0_s), chunk.channels)
+                chunks += 1
+                samples += len(chunk)
+        self._seq.update(seqs)
+        self.chunks_written += chunks
+        self.samples_written += samples
+        self.bytes_written += nbytes
+        self.chunks_dropped += dropped
         self.cpu_s += time.thread_time() - t0
 
     def _apply(self, outcome: Any) -> None:

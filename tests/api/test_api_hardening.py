@@ -368,3 +368,10 @@ def test_a_completed_run_with_lost_telemetry_is_shown_with_its_gap(eapi: Api, en
     assert "completed (telemetry gap: 1000 samples lost)" in html
     csv_text = eapi.as_("alice", "GET", f"/api/patients/{p['id']}/progress.csv").text
     assert "samples_lost,telemetry_complete" in csv_text.splitlines()[0] and ",1000,False" in csv_text
+
+
+def test_the_data_layers_energised_states_are_the_engines() -> None:
+    from backend.engine.layout import STATE_NAMES
+    from sessions_db.outcomes import ENERGISED_STATES
+
+    assert [STATE_NAMES[int(s)] for s in ENERGISED_STATES] == ["running", "paused"]

@@ -3,6 +3,7 @@ writer stores the telemetry, the listener the outcome, metrics per block (the co
 
 from __future__ import annotations
 
+import datetime as dt
 import time
 
 import apikit  # noqa: E402
@@ -76,6 +77,17 @@ def test_run_through_the_real_engine_completes_with_metrics(tmp_path) -> None:
         run = api.as_("alice", "GET", f"/api/runs/{run_id}").json()
         assert run["status"] == "completed", (run["status"], run["fault_record"])
         assert run["samples"] >= 3500 and run["timing_summary"]["rate_hz"] == 1000.0
+        # every energised period's row stored (plus the armed and stopping rows around them), and the run
+        # ends where its data ends
+        assert run["samples_expected"] >= run["timing_summary"]["periods"]
+        assert run["telemetry_complete"] is True and run["samples_lost"] == 0, (
+            run["samples"],
+            run["samples_expected"],
+        )
+        span = (
+            dt.datetime.fromisoformat(run["ended_at"]) - dt.datetime.fromisoformat(run["started_at"])
+        ).total_seconds()
+        assert run["timing_summary"]["periods"] / 1000.0 <= span < run["samples"] / 1000.0 + 0.5
         assert 10.0 < run["range_max_deg"] < 14.0 and run["rmse_deg"] < 3.0
         metrics = api.as_("alice", "GET", f"/api/runs/{run_id}/metrics").json()
         assert {(m["block_index"], m["kind"]) for m in metrics} == {(0, "hold"), (1, "convex")}
