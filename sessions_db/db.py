@@ -138,6 +138,10 @@ class Database:
     def upgrade(self) -> None:
         upgrade(self.engine)
 
+    def sqlite_path(self) -> Path | None:
+        """The SQLite file (None: PostgreSQL or an in-memory database)."""
+        return Path(self._version_file) if self._version_file else None
+
     def read_session(self) -> Session:
         return self._read()
 

@@ -178,12 +178,12 @@ class TelemetryWriter:
 
     def _step(self, first: Any) -> None:
         self._keep(self._take(first))
-        self._store_pending()
-        while True:
+        while True:  # in line before storing: each waits for the telemetry taken before it
             try:
                 self._waiting.append(self._outcomes.get_nowait())
             except queue.Empty:
                 break
+        self._store_pending()
         while self._waiting:
             self._drain_all()
             self._apply(self._waiting[0])  # raises on storage trouble: it stays first in line

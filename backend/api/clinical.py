@@ -24,7 +24,6 @@ from fastapi import FastAPI
 
 from backend.api import (
     clinicians,
-    errors,
     events,
     health,
     login,
@@ -49,8 +48,7 @@ ROUTERS = (health, runs, patients, progress, schedule, plans, events, login, cli
 
 
 def install(app: FastAPI) -> None:
-    """Add the clinical routers and the 4xx error handlers to ``app``."""
-    errors.install(app)
+    """Add the clinical routers to ``app`` (the error handlers: ``backend.api.middleware.install``)."""
     for module in ROUTERS:
         add_routes(app, module.router)
 

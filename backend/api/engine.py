@@ -54,9 +54,9 @@ def _engine(request: Request) -> Any:
 
 
 def _err(status: int, field: str, msg: str, typ: str = "value_error") -> JSONResponse:
-    return JSONResponse(
-        status_code=status, content={"detail": [{"loc": ["body", field], "msg": msg, "type": typ}]}
-    )
+    from backend.api.errors import field_error
+
+    return field_error(status, ["body", field], msg, typ)
 
 
 _PLAIN = (str, int, bool, type(None))
@@ -361,6 +361,11 @@ async def get_engine(request: Request, user: Any = Operator) -> dict[str, Any]:
     out["stop_port"] = stop_port.describe() if stop_port is not None else None
     watcher = getattr(request.app.state, "estop_watcher", None)
     out["api_estop_watch"] = watcher.describe() if watcher is not None else None
+    clinical = getattr(request.app.state, "clinical", None)
+    if clinical is not None:  # storage trouble is an alarm the therapist sees beside the engine's
+        from backend.api.health import storage_health
+
+        out["storage"] = storage_health(clinical).model_dump()
     return out
 
 

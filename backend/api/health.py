@@ -2,21 +2,61 @@
 
 from __future__ import annotations
 
+import shutil
+import time
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Response
 from sqlalchemy import select
 
-from backend.api.deps import ClinicalDep, EngineDep, SessionDep
-from backend.api.schemas import AuditPublic, Health
+from backend.api.deps import ClinicalDep, ClinicalState, EngineDep, SessionDep
+from backend.api.schemas import AuditPublic, Health, StorageHealth
 from backend.auth import AdminUser
 from sessions_db.models import AuditLog
 
 router = APIRouter(tags=["health"])
 
 
-@router.get("/api/health", response_model=Health)
-async def health(clinical: ClinicalDep, engine: EngineDep) -> Health:
+#: Below this much free space beside the SQLite file, the station reports that it cannot record: a 30-min
+#: session's telemetry is ~20 MB.
+MIN_FREE_BYTES = 64 * 1024 * 1024
+
+
+def storage_health(clinical: ClinicalState) -> StorageHealth:
+    """Whether the clinical record can be written: the telemetry writer's last attempt, and the free
+    space beside the SQLite file (a full disk at start-up is seen before the first write fails)."""
+    w = clinical.writer
+    error = getattr(w, "failing", None) if w is not None else None
+    since = getattr(w, "failing_since", None) if w is not None else None
+    chunks, outcomes = getattr(w, "pending", (0, 0)) if w is not None else (0, 0)
+    free = None
+    path = clinical.db.sqlite_path()
+    if path is not None:
+        try:
+            free = shutil.disk_usage(path.parent).free
+        except OSError as exc:
+            error = error or f"the database directory cannot be read: {exc.strerror}"
+        else:
+            if free < MIN_FREE_BYTES and error is None:
+                error = f"only {free // (1024 * 1024)} MiB free for the database (at least {MIN_FREE_BYTES // (1024 * 1024)} needed)"
+    return StorageHealth(
+        ok=error is None,
+        error=error,
+        failing_for_s=round(time.monotonic() - since, 1) if since is not None else None,
+        pending_chunks=chunks,
+        pending_outcomes=outcomes,
+        free_bytes=free,
+    )
+
+
+@router.get(
+    "/api/health",
+    response_model=Health,
+    responses={
+        503: {"model": Health, "description": "the station cannot record (database or storage trouble)"}
+    },
+)
+async def health(clinical: ClinicalDep, engine: EngineDep, response: Response) -> Health:
     try:
         clinical.db.ping()
         database = "ok"
@@ -39,12 +79,17 @@ async def health(clinical: ClinicalDep, engine: EngineDep) -> Health:
             "dropped": w.chunks_dropped,
             "errors": w.errors,
         }
+    storage = storage_health(clinical)
+    ok = database == "ok" and storage.ok
+    if not ok:
+        response.status_code = 503
     return Health(
-        status="ok" if database == "ok" else "degraded",
+        status="ok" if ok else "degraded",
         database=database,
         engine=state,
         station=clinical.station,
         telemetry=telemetry,
+        storage=storage,
     )
 
 

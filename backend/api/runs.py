@@ -16,6 +16,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend.api.deps import ClinicalDep, EngineDep, NowDep, SessionDep, id_path
+from backend.api.health import storage_health
 from backend.api.read_cache import Entry, json_response, scope
 from backend.api.schemas import BlockMetricPublic, RunCreate, RunPublic, RunStop
 from backend.auth import CurrentUser
@@ -79,6 +80,9 @@ def start_run(
             f"the session is scheduled on station {scheduled.station!r}; "
             f"this server is station {clinical.station!r}",
         )
+    storage = storage_health(clinical)
+    if not storage.ok:  # a session now would not be recorded
+        raise HTTPException(503, detail=f"the station cannot record a session now: {storage.error}")
     early_min = float(getattr(clinical.settings, "early_start_min", EARLY_START_MIN))
     earliest = scheduled.starts_at - dt.timedelta(minutes=early_min)
     if now < earliest:

@@ -492,9 +492,21 @@ class AuditPublic(Public):
     new: dict[str, Any] | None
 
 
+class StorageHealth(BaseModel):
+    ok: bool = Field(description="the clinical record can be written")
+    error: str | None = Field(None, description="why not: the last storage error, or too little free space")
+    failing_for_s: float | None = Field(None, description="how long writes have been failing [s]")
+    pending_chunks: int = Field(0, description="telemetry chunks waiting to be stored")
+    pending_outcomes: int = Field(0, description="run outcomes and alarms waiting to be stored")
+    free_bytes: int | None = Field(None, description="free space for the SQLite file (null: PostgreSQL)")
+
+
 class Health(BaseModel):
+    """200 when the station can record a session; 503 (same body) when it cannot."""
+
     status: Literal["ok", "degraded"]
     database: str
     engine: str | None
     station: str
     telemetry: dict[str, float] | None = None
+    storage: StorageHealth | None = None

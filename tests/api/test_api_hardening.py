@@ -375,3 +375,56 @@ def test_the_data_layers_energised_states_are_the_engines() -> None:
     from sessions_db.outcomes import ENERGISED_STATES
 
     assert [STATE_NAMES[int(s)] for s in ENERGISED_STATES] == ["running", "paused"]
+
+
+# -- storage trouble ---------------------------------------------------------------------------------------
+
+
+def test_storage_trouble_degrades_health_keeps_the_data_and_frees_the_station_when_it_ends(
+    eapi: Api, engine: FakeEngine, monkeypatch: Any
+) -> None:
+    import sqlite3
+    import time
+
+    writer = eapi.app.state.clinical.writer
+    writer.retry_s = 0.02
+    p, plan, sid = new_scheduled(eapi)
+    run_id = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
+    engine.play(2.0)
+    _flush(eapi)
+    assert eapi.client.get("/api/health").status_code == 200
+    real = type(writer.db).transaction
+
+    def full(_self: Any) -> Any:
+        raise sqlite3.OperationalError("database or disk is full")
+
+    monkeypatch.setattr(type(writer.db), "transaction", full)  # the disk fills up mid-session
+    engine.play(2.0)
+    engine.finish("completed")
+    deadline = time.monotonic() + 10
+    while writer.pending[1] == 0 or writer.failing is None:  # the writer thread meets the full disk
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    r = eapi.client.get("/api/health")
+    assert r.status_code == 503 and r.json()["status"] == "degraded"
+    storage = r.json()["storage"]
+    assert storage["ok"] is False and "disk is full" in storage["error"] and storage["pending_outcomes"] == 1
+    assert storage["pending_chunks"] == 2
+    assert eapi.as_("alice", "GET", f"/api/runs/{run_id}").json()["status"] == "running"  # not yet stored
+    body = {
+        "patient_id": p["id"],
+        "plan_id": plan["id"],
+        "station": "st-1",
+        "starts_at": "2026-03-02T09:30:00Z",
+    }
+    sid2 = eapi.as_("alice", "POST", "/api/schedule", json=body).json()["id"]
+    r = eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid2})
+    assert r.status_code == 503 and "cannot record" in r.text
+    r = eapi.client.post("/api/auth/token", json={"username": "bob", "password": PASSWORD})
+    assert r.status_code == 503 and r.headers["content-type"] == "application/problem+json"  # not a bare 500
+    monkeypatch.setattr(type(writer.db), "transaction", real)  # space again
+    _flush(eapi)
+    assert writer.failing is None and eapi.client.get("/api/health").status_code == 200
+    run = eapi.as_("alice", "GET", f"/api/runs/{run_id}").json()
+    assert run["status"] == "completed" and run["samples"] == 4000  # nothing lost while it waited
+    assert eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid2}).status_code == 201

@@ -155,7 +155,7 @@ def test_admin_only_routes_forbid_clinicians(api: Api) -> None:
         "/api/clinicians",
         json={"username": "carol", "display_name": "C", "password": "long enough pw"},
     )
-    assert r.status_code == 409 and r.json()["detail"][0]["loc"][-1] == "username"
+    assert r.status_code == 409 and r.json()["errors"][0]["loc"][-1] == "username"
 
 
 def test_LOG_2_engine_commands_can_be_audited(api: Api) -> None:

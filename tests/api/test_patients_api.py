@@ -75,7 +75,7 @@ def test_Access_clinician_reaches_only_own_patients_else_404(api: Api) -> None:
 def test_only_admin_reassigns_a_patient(api: Api) -> None:
     p = new_patient(api, "alice")
     r = api.as_("alice", "PATCH", f"/api/patients/{p['id']}", json={"clinician_id": api.ids["bob"]})
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "clinician_id"
+    assert r.status_code == 422 and r.json()["errors"][0]["loc"][-1] == "clinician_id"
     r = api.as_("admin", "PATCH", f"/api/patients/{p['id']}", json={"clinician_id": api.ids["bob"]})
     assert r.status_code == 200
     assert api.as_("alice", "GET", f"/api/patients/{p['id']}").status_code == 404
@@ -92,11 +92,11 @@ def test_LIM_4_limits_above_engineering_caps_refused_422_and_audited(
     r = api.as_("alice", "POST", "/api/patients", json={**PATIENT, field: value})
     assert r.status_code == 422
     assert (
-        r.json()["detail"][0]["loc"] == ["body", field] and "engineering cap" in r.json()["detail"][0]["msg"]
+        r.json()["errors"][0]["loc"] == ["body", field] and "engineering cap" in r.json()["errors"][0]["msg"]
     )
     p = new_patient(api)
     r = api.as_("alice", "PATCH", f"/api/patients/{p['id']}", json={field: value})
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", field]
+    assert r.status_code == 422 and r.json()["errors"][0]["loc"] == ["body", field]
     assert api.as_("alice", "GET", f"/api/patients/{p['id']}").json()[field] == PATIENT[field]  # unchanged
     with api.db.read_session() as s:
         refused = list(s.scalars(select(AuditLog).where(AuditLog.action == "limits.refused")))
@@ -132,7 +132,7 @@ def test_LIM_4_limits_at_the_caps_accepted(api: Api) -> None:
 def test_Data_bad_patient_input_is_422_naming_the_field(api: Api, body: dict, field: str) -> None:
     r = api.as_("alice", "POST", "/api/patients", json={**PATIENT, **body})
     assert r.status_code == 422, r.text
-    assert field in [str(x) for x in r.json()["detail"][0]["loc"]]
+    assert field in [str(x) for x in r.json()["errors"][0]["loc"]]
 
 
 def test_Data_ids_beyond_64_bits_are_422_not_500(api: Api) -> None:
@@ -171,4 +171,4 @@ def test_LOG_1_patient_changes_audited_old_to_new(api: Api) -> None:
 def test_duplicate_code_is_409(api: Api) -> None:
     new_patient(api, suffix="dup")
     r = api.as_("alice", "POST", "/api/patients", json={**PATIENT, "code": "P-3-alice-dup"})
-    assert r.status_code == 409 and r.json()["detail"][0]["loc"][-1] == "code"
+    assert r.status_code == 409 and r.json()["errors"][0]["loc"][-1] == "code"

@@ -43,14 +43,14 @@ def test_LIM_2_plan_outside_the_patients_range_refused_not_clipped(api: Api) -> 
     p = new_patient(api, theta_max_deg=15.0)
     r = api.as_("alice", "POST", "/api/plans", json={"patient_id": p["id"], "name": "x", "blocks": [CONVEX]})
     assert r.status_code == 422
-    d = r.json()["detail"][0]
+    d = r.json()["errors"][0]
     assert d["loc"] == ["body", "blocks"] and "block 0 (convex)" in d["msg"] and "high_deg=16" in d["msg"]
 
 
 def test_plan_faster_than_the_patients_speed_limit_refused(api: Api) -> None:
     p = new_patient(api, speed_limit_deg_s=10.0)
     r = api.as_("alice", "POST", "/api/plans", json={"patient_id": p["id"], "name": "x", "blocks": [CONVEX]})
-    assert r.status_code == 422 and "speed" in r.json()["detail"][0]["msg"]
+    assert r.status_code == 422 and "speed" in r.json()["errors"][0]["msg"]
 
 
 def test_bad_blocks_are_422_naming_the_field(api: Api) -> None:
@@ -77,7 +77,7 @@ def test_semantic_block_errors_from_control_core_are_422(api: Api) -> None:
     # within the schema bounds, but control_core refuses it (convex period too short for its speed limit)
     blk = {**CONVEX, "period_s": 0.2, "speed_limit_deg_s": 20.0}
     r = api.as_("alice", "POST", "/api/plans", json={"patient_id": p["id"], "name": "x", "blocks": [blk]})
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "blocks[0]"]
+    assert r.status_code == 422 and r.json()["errors"][0]["loc"] == ["body", "blocks[0]"]
 
 
 def test_preview_samples_the_plan_and_checks_limits(api: Api) -> None:
@@ -169,11 +169,11 @@ def test_preview_of_an_unsaved_plan_refuses_bad_input_naming_the_field_and_hides
     for body, loc in cases:
         r = api.as_("alice", "POST", "/api/plans/preview", json=body)
         assert r.status_code == 422, (body, r.text)
-        assert r.json()["detail"][0]["loc"] == loc, (body, r.text)
+        assert r.json()["errors"][0]["loc"] == loc, (body, r.text)
     plan = new_plan(api, p["id"])  # the stored plan's preview of unsaved blocks too (was a 500 past 55 h)
     forever = [{"kind": "stepped_square", "low_deg": 1.0, "levels_deg": [2.0] * 100, "hold_s": 3600.0}]
     r = api.as_("alice", "POST", f"/api/plans/{plan['id']}/preview", json={"blocks": forever})
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "blocks"]
+    assert r.status_code == 422 and r.json()["errors"][0]["loc"] == ["body", "blocks"]
 
 
 def test_proposed_version_accept_and_reject(api: Api) -> None:

@@ -74,7 +74,7 @@ def test_two_stations_share_patients_and_refuse_each_others_overlaps(pg_schema_u
             api_a.as_("alice", "POST", "/api/schedule", json={**book, "station": "st-a"}).status_code == 201
         )
         r = api_b.as_("alice", "POST", "/api/schedule", json={**book, "station": "st-b"})
-        assert r.status_code == 409 and r.json()["detail"][0]["loc"][-1] == "patient_id"
+        assert r.status_code == 409 and r.json()["errors"][0]["loc"][-1] == "patient_id"
         assert api_b.as_("bob", "GET", f"/api/patients/{p['id']}").status_code == 404
         assert (
             api_b.as_("alice", "PATCH", f"/api/patients/{p['id']}", json={"p_max_bar": 6.5}).status_code

@@ -29,9 +29,9 @@ def test_schedule_and_overlap_refused_on_station_and_patient(api: Api) -> None:
     r = _book(api, p1["id"], plan1["id"], "2026-03-02T09:00:00Z", duration_s=600)
     assert r.status_code == 201 and r.json()["ends_at"] == "2026-03-02T09:10:00Z"
     r = _book(api, p2["id"], plan2["id"], "2026-03-02T09:05:00Z")  # same station
-    assert r.status_code == 409 and r.json()["detail"][0]["loc"][-1] == "station"
+    assert r.status_code == 409 and r.json()["errors"][0]["loc"][-1] == "station"
     r = _book(api, p1["id"], plan1["id"], "2026-03-02T09:05:00Z", station="st-2")  # same patient
-    assert r.status_code == 409 and r.json()["detail"][0]["loc"][-1] == "patient_id"
+    assert r.status_code == 409 and r.json()["errors"][0]["loc"][-1] == "patient_id"
     assert _book(api, p2["id"], plan2["id"], "2026-03-02T09:10:00Z").status_code == 201  # back to back
     assert _book(api, p2["id"], plan2["id"], "2026-03-02T09:05:00+01:00", station="st-3").status_code == 201
 
@@ -63,18 +63,18 @@ def test_aborted_session_frees_its_slot_for_a_redo_a_completed_one_keeps_it(api:
     done = _book(api, p2["id"], plan2["id"], "2026-03-02T10:00:00Z", duration_s=600).json()["id"]
     _ran(api, done, "completed")
     r = _book(api, p1["id"], plan1["id"], "2026-03-02T10:05:00Z")
-    assert r.status_code == 409 and r.json()["detail"][0]["loc"][-1] == "station"
-    msg = r.json()["detail"][0]["msg"]
+    assert r.status_code == 409 and r.json()["errors"][0]["loc"][-1] == "station"
+    msg = r.json()["errors"][0]["msg"]
     assert f"overlaps scheduled session {done} (" in msg and "completed" in msg and "keeps its slot" in msg
     r = _book(api, p2["id"], plan2["id"], "2026-03-02T10:05:00Z", station="st-2")
-    assert r.status_code == 409 and r.json()["detail"][0]["loc"][-1] == "patient_id"
+    assert r.status_code == 409 and r.json()["errors"][0]["loc"][-1] == "patient_id"
 
 
 def test_past_far_future_and_naive_times_refused(api: Api) -> None:
     p = new_patient(api)
     plan = new_plan(api, p["id"])
     r = _book(api, p["id"], plan["id"], "2026-03-01T09:00:00Z")  # the injected clock says 2026-03-02 08:00
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "starts_at" and "past" in r.text
+    assert r.status_code == 422 and r.json()["errors"][0]["loc"][-1] == "starts_at" and "past" in r.text
     assert _book(api, p["id"], plan["id"], "2026-03-02T09:00:00").status_code == 422  # no time zone
     assert _book(api, p["id"], plan["id"], "9999-12-31T23:59:59Z").status_code == 422
     assert _book(api, p["id"], plan["id"], "2026-03-02T09:00:00Z", duration_s=1e9).status_code == 422

@@ -50,7 +50,7 @@ def test_static_files_are_served_and_revalidated(client: TestClient) -> None:
 
 def test_api_paths_never_fall_through_to_the_files(client: TestClient) -> None:
     r = client.get("/api/no-such-endpoint")
-    assert r.status_code == 404 and r.json() == {"detail": "Not Found"}
+    assert r.status_code == 404 and r.json()["detail"] == "Not Found"  # a problem (RFC 9457)
     assert client.get("/api").status_code == 404
     assert client.get("/openapi.json").status_code == 200  # the API's own routes still answer
     assert client.get("/no-such-file.js").status_code == 404

@@ -96,7 +96,8 @@ export async function call(op, { path = {}, query = null, body = undefined, raw 
   const text = r.status === 204 ? '' : await r.text();
   if (text) { try { data = JSON.parse(text); } catch { data = text; } }
   if (!r.ok) {
-    const detail = data && typeof data === 'object' && 'detail' in data ? data.detail : data;
+    // RFC 9457 problem details: the field errors when there are any (put beside their fields), else the sentence
+    const detail = data && typeof data === 'object' ? (Array.isArray(data.errors) && data.errors.length ? data.errors : data.detail) : data;
     const err = new ApiError(r.status, detail, op);
     if (r.status === 401 && !quiet401 && op !== 'POST /api/auth/login') onUnauthorised(err.message);
     throw err;
