@@ -57,8 +57,8 @@ def get_by_username(session: Session, username: str) -> Clinician | None:
     return session.scalar(select(Clinician).where(Clinician.username == username))
 
 
-def list_clinicians(session: Session) -> list[Clinician]:
-    return list(session.scalars(select(Clinician).order_by(Clinician.id)))
+def list_clinicians(session: Session, *, offset: int = 0, limit: int = 500) -> list[Clinician]:
+    return list(session.scalars(select(Clinician).order_by(Clinician.id).offset(offset).limit(limit)))
 
 
 def update_clinician(

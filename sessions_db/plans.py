@@ -86,12 +86,14 @@ def get_plan(session: Session, actor: Clinician, plan_id: int) -> Plan:
     return plan
 
 
-def list_plans(session: Session, actor: Clinician, patient_id: int | None = None) -> list[Plan]:
+def list_plans(
+    session: Session, actor: Clinician, patient_id: int | None = None, *, offset: int = 0, limit: int = 500
+) -> list[Plan]:
     pids = visible(actor).with_only_columns(Patient.id)
     q = select(Plan).where(Plan.patient_id.in_(pids)).order_by(Plan.id)
     if patient_id is not None:
         q = q.where(Plan.patient_id == patient_id)
-    return list(session.scalars(q))
+    return list(session.scalars(q.offset(offset).limit(limit)))
 
 
 def get_version(session: Session, plan: Plan, version: int) -> PlanVersion:

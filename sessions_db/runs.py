@@ -52,13 +52,13 @@ def get_run(session: Session, actor: Clinician, run_id: int) -> SessionRun:
 
 
 def list_runs(
-    session: Session, actor: Clinician, *, patient_id: int | None = None, limit: int = 500
+    session: Session, actor: Clinician, *, patient_id: int | None = None, limit: int = 500, offset: int = 0
 ) -> list[SessionRun]:
     pids = visible(actor).with_only_columns(Patient.id)
     q = select(SessionRun).where(SessionRun.patient_id.in_(pids))
     if patient_id is not None:
         q = q.where(SessionRun.patient_id == patient_id)
-    return list(session.scalars(q.order_by(SessionRun.id.desc()).limit(limit)))
+    return list(session.scalars(q.order_by(SessionRun.id.desc()).offset(offset).limit(limit)))
 
 
 def running_on(session: Session, station: str) -> SessionRun | None:

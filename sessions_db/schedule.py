@@ -162,6 +162,7 @@ def list_scheduled_rows(
     patient_id: int | None = None,
     include_cancelled: bool = False,
     limit: int = 500,
+    offset: int = 0,
 ) -> list[tuple[ScheduledSession, int, int]]:
     """``(scheduled session, plan id, plan version number)`` in time order, in one query."""
     key = (
@@ -182,6 +183,7 @@ def list_scheduled_rows(
         "station": station,
         "pid": patient_id,
         "limit": limit,
+        "offset": offset,
     }
     return [(r[0], r[1], r[2]) for r in session.execute(q, params)]
 
@@ -209,7 +211,11 @@ def _list_statement(
         q = q.where(ScheduledSession.patient_id == bindparam("pid"))
     if not with_cancelled:
         q = q.where(ScheduledSession.status != "cancelled")
-    return q.order_by(ScheduledSession.starts_at, ScheduledSession.id).limit(bindparam("limit"))
+    return (
+        q.order_by(ScheduledSession.starts_at, ScheduledSession.id)
+        .offset(bindparam("offset"))
+        .limit(bindparam("limit"))
+    )
 
 
 def cancel_scheduled(session: Session, actor: Clinician, s: ScheduledSession) -> ScheduledSession:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Query
 
 from backend.api.deps import ClinicalDep, SessionDep, id_path
 from backend.api.schemas import ClinicianCreate, ClinicianPublic, ClinicianUpdate
@@ -18,8 +18,13 @@ ClinicianId = Annotated[int, id_path("clinician id")]
 
 
 @router.get("", response_model=list[ClinicianPublic])
-def list_clinicians(admin: AdminUser, db: SessionDep) -> list[Clinician]:
-    return data.list_clinicians(db)
+def list_clinicians(
+    admin: AdminUser,
+    db: SessionDep,
+    offset: Annotated[int, Query(ge=0, le=1_000_000, description="rows to skip (oldest first)")] = 0,
+    limit: Annotated[int, Query(ge=1, le=500)] = 100,
+) -> list[Clinician]:
+    return data.list_clinicians(db, offset=offset, limit=limit)
 
 
 @router.post("", response_model=ClinicianPublic, status_code=201)

@@ -345,8 +345,31 @@ def stop_accepted(t_ns: int, reason: str, given: str | None) -> dict[str, Any]:
 # -- routes ----------------------------------------------------------------------------------------------
 
 
-@router.get("/engine")
-async def get_engine(request: Request, user: Any = Operator) -> dict[str, Any]:
+class EngineStatePublic(BaseModel):
+    """``GET /api/engine``: the engine's snapshot (documented fields; the snapshot carries more, for
+    diagnostics: timing, loop, trip, alarms, viewer, stop port, API e-stop watch, storage)."""
+
+    model_config = ConfigDict(extra="allow")
+    state: str = Field(description="idle | armed | running | paused | stopping | fault")
+    run_id: str | None = Field(None, description="the engine's run: a session run's id, or a demo run's name")
+    t_s: float | None = Field(None, description="engine time of the run [s]")
+    storage: dict[str, Any] | None = Field(
+        None, description="the clinical record's storage (see GET /api/health): ok false is an alarm"
+    )
+
+
+class DemoRunAccepted(BaseModel):
+    accepted: bool = True
+    run_id: str
+    duration_s: float = Field(description="the plan's duration [s]")
+
+
+@router.get(
+    "/engine",
+    response_model=None,
+    responses={200: {"model": EngineStatePublic, "description": "the engine's state"}},
+)
+async def get_engine(request: Request, user: Any = Operator) -> JSONResponse:
     """State, arm, rate, loop mode (and whether real-time priority was granted), timing, trip, alarms.
 
     With the clinical layer: for a logged-in clinician (the live run, angle and pressures are patient data)."""
@@ -366,7 +389,7 @@ async def get_engine(request: Request, user: Any = Operator) -> dict[str, Any]:
         from backend.api.health import storage_health
 
         out["storage"] = storage_health(clinical).model_dump()
-    return out
+    return JSONResponse(out)  # already JSON-safe (snapshot_json): no second conversion on this hot read
 
 
 _ESTOP_BODY_DOC = {
@@ -525,14 +548,14 @@ async def reset_stats(request: Request, user: Any = Operator) -> Any:
     return _accepted("reset_stats", t)
 
 
-@router.get("/engine/presets")
+@router.get("/engine/presets", response_model=dict[str, DemoPlanIn], response_model_exclude_none=True)
 def presets(user: Any = Operator) -> dict[str, Any]:
     from control_core.trajectories import paper_trajectories
 
     return {name: seq.to_dict() for name, seq in paper_trajectories().items()}
 
 
-@router.post("/engine/demo-run", status_code=202)
+@router.post("/engine/demo-run", status_code=202, response_model=DemoRunAccepted)
 def demo_run(request: Request, body: DemoRunIn, user: Any = Operator) -> Any:
     """Start a plan on the simulated arm (usable without the clinical API): a preset or a wire-form plan."""
     from backend.engine import PatientLimits

@@ -34,11 +34,13 @@ def list_events(
     db: SessionDep,
     unacknowledged: bool = False,
     limit: Annotated[int, Query(ge=1, le=1000)] = 200,
+    offset: Annotated[int, Query(ge=0, le=1_000_000, description="rows to skip (newest first)")] = 0,
 ) -> list[SafetyEvent]:
     q = _visible_events(user)
     if unacknowledged:
         q = q.where(SafetyEvent.acknowledged_at.is_(None))
-    return list(db.scalars(q.order_by(SafetyEvent.at.desc(), SafetyEvent.id.desc()).limit(limit)))
+    q = q.order_by(SafetyEvent.at.desc(), SafetyEvent.id.desc()).offset(offset).limit(limit)
+    return list(db.scalars(q))
 
 
 @router.post("/{event_id}/ack", response_model=SafetyEventPublic)

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Query, Response
 from sqlalchemy import select
 
 from backend.api.deps import ClinicalDep, ClinicalState, EngineDep, SessionDep
-from backend.api.schemas import AuditPublic, Health, StorageHealth
+from backend.api.schemas import AuditPublic, Health, StorageHealth, UtcTime
 from backend.auth import AdminUser
 from sessions_db.models import AuditLog
 
@@ -99,11 +99,25 @@ def audit_log(
     db: SessionDep,
     entity: Annotated[str | None, Query(min_length=1, max_length=32)] = None,
     entity_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
+    action: Annotated[str | None, Query(min_length=1, max_length=64, description="e.g. auth.login")] = None,
+    since: Annotated[
+        UtcTime | None, Query(description="at or after this time (ISO 8601 with offset)")
+    ] = None,
+    until: Annotated[UtcTime | None, Query(description="before this time (ISO 8601 with offset)")] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 200,
+    offset: Annotated[int, Query(ge=0, le=100_000_000, description="rows to skip (newest first)")] = 0,
 ) -> list[AuditLog]:
+    """The audit log, newest first, a page at a time (``offset`` + ``limit``), filtered by record, action
+    and time."""
     q = select(AuditLog)
     if entity is not None:
         q = q.where(AuditLog.entity == entity)
     if entity_id is not None:
         q = q.where(AuditLog.entity_id == entity_id)
-    return list(db.scalars(q.order_by(AuditLog.id.desc()).limit(limit)))
+    if action is not None:
+        q = q.where(AuditLog.action == action)
+    if since is not None:
+        q = q.where(AuditLog.at >= since)
+    if until is not None:
+        q = q.where(AuditLog.at < until)
+    return list(db.scalars(q.order_by(AuditLog.id.desc()).offset(offset).limit(limit)))

@@ -115,9 +115,10 @@ class ApiHeaders:
 def install(app: Any, settings: Any) -> None:
     """Add the middleware (outermost last: the proxy rewrite runs first, then the headers, the limit) and
     the error handlers (``backend.api.errors``: one problem shape for every error)."""
-    from backend.api import errors
+    from backend.api import contract, errors
 
     errors.install(app)
+    contract.install(app)
     app.add_middleware(BodyLimit, max_bytes=int(getattr(settings, "max_body_bytes", 1_048_576)))
     app.add_middleware(ApiHeaders)
     proxies = list(getattr(settings, "trusted_proxies", ()) or ())

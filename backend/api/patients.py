@@ -101,6 +101,7 @@ def patient_events(
     user: CurrentUser,
     db: SessionDep,
     limit: Annotated[int, Query(ge=1, le=1000)] = 200,
+    offset: Annotated[int, Query(ge=0, le=1_000_000, description="rows to skip (newest first)")] = 0,
 ) -> list[SafetyEvent]:
     from sqlalchemy import select
 
@@ -108,7 +109,8 @@ def patient_events(
     q = (
         select(SafetyEvent)
         .where(SafetyEvent.patient_id == patient_id)
-        .order_by(SafetyEvent.at.desc())
+        .order_by(SafetyEvent.at.desc(), SafetyEvent.id.desc())
+        .offset(offset)
         .limit(limit)
     )
     return list(db.scalars(q))

@@ -67,9 +67,13 @@ def plan_public(plan: Plan) -> PlanPublic:
 
 @router.get("", response_model=list[PlanPublic])
 def list_plans(
-    user: CurrentUser, db: SessionDep, patient_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None
+    user: CurrentUser,
+    db: SessionDep,
+    patient_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
+    offset: Annotated[int, Query(ge=0, le=1_000_000, description="rows to skip (oldest first)")] = 0,
+    limit: Annotated[int, Query(ge=1, le=500)] = 100,
 ) -> list[PlanPublic]:
-    return [plan_public(p) for p in data.list_plans(db, user, patient_id)]
+    return [plan_public(p) for p in data.list_plans(db, user, patient_id, offset=offset, limit=limit)]
 
 
 @router.post("", response_model=PlanPublic, status_code=201)

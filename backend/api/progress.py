@@ -9,6 +9,7 @@ from fastapi.responses import HTMLResponse, Response
 
 from backend import reports
 from backend.api.deps import NowDep, SessionDep, id_path
+from backend.api.schemas import ProgressReport
 from backend.auth import CurrentUser
 from sessions_db.patients import get_patient
 
@@ -22,7 +23,7 @@ REPORT_CSP = (
 PatientId = Annotated[int, id_path("patient id")]
 
 
-@router.get("/{patient_id}/progress")
+@router.get("/{patient_id}/progress", response_model=ProgressReport)
 def progress_json(patient_id: PatientId, user: CurrentUser, db: SessionDep, now: NowDep) -> dict[str, Any]:
     """Range over sessions, error and assistance trends, adherence and safety events."""
     return reports.progress(db, get_patient(db, user, patient_id), now)

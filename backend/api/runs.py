@@ -59,8 +59,10 @@ def list_runs(
     db: SessionDep,
     patient_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 200,
+    offset: Annotated[int, Query(ge=0, le=1_000_000, description="rows to skip (newest first)")] = 0,
 ) -> list[RunPublic]:
-    return [run_public(r) for r in data.list_runs(db, user, patient_id=patient_id, limit=limit)]
+    rows = data.list_runs(db, user, patient_id=patient_id, limit=limit, offset=offset)
+    return [run_public(r) for r in rows]
 
 
 @router.post("", response_model=RunPublic, status_code=201)

@@ -56,14 +56,23 @@ async def list_schedule(
     station: Annotated[str | None, Query(min_length=1, max_length=32)] = None,
     patient_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
     include_cancelled: bool = False,
+    offset: Annotated[int, Query(ge=0, le=1_000_000, description="rows to skip (in time order)")] = 0,
+    limit: Annotated[int, Query(ge=1, le=500)] = 500,
 ) -> Response:
     def build(db: Session) -> Entry:
         rows = data.list_scheduled_rows(
-            db, user, day=day, station=station, patient_id=patient_id, include_cancelled=include_cancelled
+            db,
+            user,
+            day=day,
+            station=station,
+            patient_id=patient_id,
+            include_cancelled=include_cancelled,
+            offset=offset,
+            limit=limit,
         )
         return Entry(SCHEDULE_JSON.dump_json([scheduled_public(s, db, (pl, v)) for s, pl, v in rows]))
 
-    key = ("schedule", scope(user), day, station, patient_id, include_cancelled)
+    key = ("schedule", scope(user), day, station, patient_id, include_cancelled, offset, limit)
     return clinical.read_cache.read(key, build).response()
 
 

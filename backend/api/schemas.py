@@ -362,7 +362,7 @@ class PreviewResponse(BaseModel):
     theta_deg: list[float]
     dtheta_deg_s: list[float]
     block_index: list[int]
-    range_deg: tuple[float, float]
+    range_deg: list[float] = Field(min_length=2, max_length=2, description="[lowest, highest] angle [deg]")
     peak_speed_deg_s: float
     within_limits: bool
     problem: str | None = Field(description="the first limit the plan breaks, naming the block and field")
@@ -490,6 +490,37 @@ class AuditPublic(Public):
     entity_id: int | None
     old: dict[str, Any] | None
     new: dict[str, Any] | None
+
+
+class ProgressSession(BaseModel):
+    run_id: int
+    started_at: str | None
+    status: str
+    plan_id: int
+    version: int
+    duration_s: float | None
+    range_min_deg: float | None
+    range_max_deg: float | None
+    rmse_deg: float | None
+    steady_state_error_deg: float | None
+    assistance_share: float | None
+    peak_pressure_bar: float | None
+    samples: int
+    samples_lost: int | None
+    telemetry_complete: bool | None = Field(description="false: samples were lost, whatever the status")
+
+
+class ProgressReport(BaseModel):
+    """A patient's progress over their sessions (``GET /api/patients/{id}/progress``; .csv and .html too)."""
+
+    patient: dict[str, Any] = Field(description="id, code, affected_side, limits")
+    generated_at: str
+    sessions: list[ProgressSession]
+    range: dict[str, float | None]
+    error: dict[str, float | None]
+    assistance: dict[str, float | None]
+    adherence: dict[str, float | int | None]
+    safety_events: dict[str, Any]
 
 
 class StorageHealth(BaseModel):
