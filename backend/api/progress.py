@@ -29,7 +29,13 @@ def progress_json(patient_id: PatientId, user: CurrentUser, db: SessionDep, now:
     return reports.progress(db, get_patient(db, user, patient_id), now)
 
 
-@router.get("/{patient_id}/progress.csv", response_class=Response)
+@router.get(
+    "/{patient_id}/progress.csv",
+    response_class=Response,
+    responses={
+        200: {"description": "one row per session", "content": {"text/csv": {"schema": {"type": "string"}}}}
+    },
+)
 def progress_csv(patient_id: PatientId, user: CurrentUser, db: SessionDep, now: NowDep) -> Response:
     p = get_patient(db, user, patient_id)
     return Response(

@@ -201,7 +201,16 @@ def run_metrics(run_id: RunId, user: CurrentUser, db: SessionDep) -> list[BlockM
     return data.block_metrics(db, data.get_run(db, user, run_id).id)
 
 
-@router.get("/{run_id}/telemetry.csv", response_class=StreamingResponse)
+@router.get(
+    "/{run_id}/telemetry.csv",
+    response_class=StreamingResponse,
+    responses={
+        200: {
+            "description": "the run's telemetry, one row per sample",
+            "content": {"text/csv": {"schema": {"type": "string"}}},
+        }
+    },
+)
 def telemetry_csv(
     run_id: RunId,
     user: CurrentUser,

@@ -428,3 +428,93 @@ def test_storage_trouble_degrades_health_keeps_the_data_and_frees_the_station_wh
     run = eapi.as_("alice", "GET", f"/api/runs/{run_id}").json()
     assert run["status"] == "completed" and run["samples"] == 4000  # nothing lost while it waited
     assert eapi.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid2}).status_code == 201
+
+
+# -- the contract ----------------------------------------------------------------------------------------
+
+
+def test_openapi_declares_security_error_problems_links_and_paging() -> None:
+    from backend.app import create_app
+
+    doc = create_app(Settings(viser_port=0)).openapi()
+    assert set(doc["components"]["securitySchemes"]) == {"bearerAuth", "cookieAuth"}
+    assert "HTTPValidationError" not in doc["components"]["schemas"]
+    problem_ref = {"$ref": "#/components/schemas/Problem"}
+    for path, item in doc["paths"].items():
+        for method, op in item.items():
+            responses = op["responses"]
+            assert any(k.startswith("2") for k in responses), (method, path)
+            ok = next(k for k in responses if k.startswith("2"))
+            assert responses[ok].get("content") or ok == "204" or method == "post", (method, path)
+            for status, r in responses.items():
+                if status[0] in "45" and (path, status) != ("/api/health", "503"):  # health: its own body
+                    assert r["content"]["application/problem+json"]["schema"] == problem_ref, (
+                        method,
+                        path,
+                        status,
+                    )
+            if path.startswith(
+                ("/api/patients", "/api/plans", "/api/runs", "/api/audit", "/api/engine/pause")
+            ):
+                assert op["security"] == [{"bearerAuth": []}, {"cookieAuth": []}], (method, path)
+                assert {"401", "403"} <= set(responses), (method, path)
+    assert {"401", "403"}.isdisjoint(doc["paths"]["/api/engine/estop"]["post"]["responses"])
+    assert "429" in doc["paths"]["/api/auth/token"]["post"]["responses"]
+    assert "503" in doc["paths"]["/api/health"]["get"]["responses"]
+    assert "413" in doc["paths"]["/api/patients"]["post"]["responses"]
+    link = doc["paths"]["/api/patients"]["post"]["responses"]["201"]["links"]["GetPatient"]
+    assert link["parameters"] == {"patient_id": "$response.body#/id"}
+    assert doc["paths"]["/api/engine"]["get"]["responses"]["200"]["content"]["application/json"]["schema"]
+    for path in (
+        "/api/audit",
+        "/api/events",
+        "/api/runs",
+        "/api/patients",
+        "/api/plans",
+        "/api/schedule",
+        "/api/clinicians",
+    ):
+        names = {p["name"] for p in doc["paths"][path]["get"]["parameters"]}
+        assert {"limit", "offset"} <= names, path
+    range_deg = doc["components"]["schemas"]["PreviewResponse"]["properties"]["range_deg"]
+    assert range_deg["type"] == "array" and "prefixItems" not in range_deg
+
+
+def test_every_error_is_a_problem(api: Api) -> None:
+    r = api.client.get("/api/patients")
+    assert r.status_code == 401 and r.headers["content-type"] == "application/problem+json"
+    assert r.headers["www-authenticate"] == "Bearer"
+    assert r.json() == {
+        "type": "about:blank",
+        "title": "Unauthorized",
+        "status": 401,
+        "detail": "not logged in",
+    }
+    r = api.as_("alice", "GET", "/api/patients/12345")
+    assert r.status_code == 404 and r.json()["errors"][0]["loc"] == ["path", "patient_id"]
+    r = api.as_("alice", "POST", "/api/patients", json={"code": "x"})
+    body = r.json()
+    assert r.status_code == 422 and body["title"] == "Unprocessable Entity" and len(body["errors"]) > 3
+    assert {e["loc"][-1] for e in body["errors"]} >= {"display_name", "theta_max_deg"}
+    assert api.as_("alice", "GET", "/api/audit").json()["status"] == 403
+    assert api.client.get("/api/nowhere").json()["status"] == 404
+
+
+def test_audit_log_pages_and_filters_by_action_and_time(api: Api) -> None:
+    for user in ("alice", "alice", "alice", "bob"):
+        new_patient(api, user)
+    rows = api.as_("admin", "GET", "/api/audit", params={"action": "patient.create"}).json()
+    assert len(rows) == 4
+    page = api.as_(
+        "admin", "GET", "/api/audit", params={"action": "patient.create", "limit": 2, "offset": 2}
+    ).json()
+    assert [r["id"] for r in page] == [r["id"] for r in rows[2:4]]
+    cut = rows[1]["at"]  # newest first
+    later = api.as_("admin", "GET", "/api/audit", params={"action": "patient.create", "since": cut}).json()
+    assert [r["id"] for r in later] == [r["id"] for r in rows[:2]]
+    earlier = api.as_("admin", "GET", "/api/audit", params={"action": "patient.create", "until": cut}).json()
+    assert [r["id"] for r in earlier] == [r["id"] for r in rows[2:]]
+    assert (
+        api.as_("admin", "GET", "/api/audit", params={"since": "9999-12-31T23:59:59-12:00"}).status_code
+        == 422
+    )
