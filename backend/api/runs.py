@@ -72,7 +72,11 @@ def start_run(
     """Start a scheduled session on this station's engine (the engine must be idle or armed).
 
     A session starts at most ``early_start_min`` (a setting, 15 min by default) before its booked time:
-    earlier answers 409. It may start late (a patient who comes late still has their session)."""
+    earlier answers 409. It may start late (a patient who comes late still has their session).
+
+    While it runs, a supervising client must send ``POST /api/engine/heartbeat`` (or ``{"type":
+    "heartbeat"}`` on ``WS /api/live``) at least every ``heartbeat_timeout_s`` (2 s by default): without it
+    the run stops (WDG-4). No session starts while the station cannot record (storage trouble: 503)."""
     scheduled = get_scheduled(db, user, body.scheduled_session_id)
     if engine is None:
         raise Conflict("station", "no engine runs in this server")
