@@ -518,3 +518,19 @@ def test_audit_log_pages_and_filters_by_action_and_time(api: Api) -> None:
         api.as_("admin", "GET", "/api/audit", params={"since": "9999-12-31T23:59:59-12:00"}).status_code
         == 422
     )
+
+
+def test_health_reports_a_nearly_full_disk_before_any_write_fails(api: Api, monkeypatch: Any) -> None:
+    from collections import namedtuple
+
+    import backend.api.health
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(
+        backend.api.health.shutil, "disk_usage", lambda _p: usage(10**9, 10**9 - 2**20, 2**20)
+    )
+    r = api.client.get("/api/health")
+    assert r.status_code == 503 and "1 MiB free" in r.json()["storage"]["error"]
+    monkeypatch.undo()  # space again
+    r = api.client.get("/api/health")
+    assert r.status_code == 200, r.text
