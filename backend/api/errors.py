@@ -64,7 +64,10 @@ def problem(
 
 
 def field_error(status: int, loc: list[Any], msg: str, typ: str) -> JSONResponse:
-    return problem(status, msg, [{"loc": loc, "msg": msg, "type": typ}])
+    """A problem naming one field: ``detail`` is ``"<field>: <msg>"``, ``errors`` its one entry."""
+    field = str(loc[-1]) if loc else ""
+    detail = msg if not field or msg.startswith(field) else f"{field}: {msg}"
+    return problem(status, detail, [{"loc": loc, "msg": msg, "type": typ}])
 
 
 async def _validation(_request: Request, exc: Exception) -> JSONResponse:

@@ -173,4 +173,10 @@ def test_every_server_of_the_product_uses_the_early_estop_protocol(monkeypatch) 
     seen: dict[str, Any] = {}
     monkeypatch.setattr(uvicorn, "run", lambda app, **kw: seen.update(kw))
     run_server(object(), "127.0.0.1", 8000, log_level="info")  # type: ignore[arg-type]
-    assert seen == {"host": "127.0.0.1", "port": 8000, "http": EarlyEStopProtocol, "log_level": "info"}
+    assert seen == {
+        "host": "127.0.0.1",
+        "port": 8000,
+        "http": EarlyEStopProtocol,
+        "log_level": "info",
+        "proxy_headers": False,  # X-Forwarded-For is the app's to read, from its configured proxies only
+    }
