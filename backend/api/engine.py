@@ -460,11 +460,24 @@ async def rearm(request: Request, body: RearmIn | None = None, user: Any = Opera
 
 @router.post("/engine/heartbeat", status_code=202, response_model=Accepted)
 async def heartbeat(request: Request, user: Any = Operator) -> Any:
-    """The supervising dashboard is alive (WDG-4: a running session stops when these stop)."""
+    """The supervising dashboard is alive (WDG-4: a running session stops when these stop).
+
+    Audited once per clinician and run (``engine.supervise``: who supervised which run), not each beat."""
     from backend.engine.commands import Heartbeat
 
+    engine = _engine(request)
     t = time.monotonic_ns()
-    _submit(_engine(request), Heartbeat())
+    _submit(engine, Heartbeat())
+    if user is not None:
+        run_id = getattr(engine.progress(), "run_id", None)
+        seen = getattr(request.app.state, "supervisors", None)
+        if seen is None:
+            seen = request.app.state.supervisors = set()
+        if run_id is not None and (user.id, str(run_id)) not in seen:
+            if len(seen) >= 1024:
+                seen.clear()
+            seen.add((user.id, str(run_id)))
+            await _audit(request, "supervise", user, {"run_id": str(run_id)})
     return _accepted("heartbeat", t)
 
 

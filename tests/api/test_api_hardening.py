@@ -534,3 +534,24 @@ def test_health_reports_a_nearly_full_disk_before_any_write_fails(api: Api, monk
     monkeypatch.undo()  # space again
     r = api.client.get("/api/health")
     assert r.status_code == 200, r.text
+
+
+def test_LOG_2_who_supervises_a_run_is_audited_once_not_every_heartbeat(
+    station: tuple[Api, StationEngine],
+) -> None:
+    from sqlalchemy import select
+
+    from sessions_db.models import AuditLog
+
+    a, eng = station
+    _, _, sid = new_scheduled(a)
+    run_id = a.as_("alice", "POST", "/api/runs", json={"scheduled_session_id": sid}).json()["id"]
+    for _ in range(5):
+        assert a.as_("alice", "POST", "/api/engine/heartbeat").status_code == 202
+    assert a.as_("admin", "POST", "/api/engine/heartbeat").status_code == 202
+    with a.db.read_session() as s:
+        rows = s.scalars(
+            select(AuditLog).where(AuditLog.action == "engine.supervise").order_by(AuditLog.id)
+        ).all()
+        got = [(r.actor_id, r.new["run_id"]) for r in rows]
+    assert got == [(a.ids["alice"], str(run_id)), (a.ids["admin"], str(run_id))]
