@@ -7,7 +7,8 @@ bounded before they are parsed, and the headers every API answer carries.
 * Bodies: a request whose ``Content-Length`` is above ``max_body_bytes`` answers 413 without its body
   being read; a body sent without a length (chunked) is read up to the limit and answers 413 past it.
   The e-stop (``POST /api/engine/estop``) is exempt: it is never refused (STOP-1) and reads at most
-  1 KiB of its body itself.
+  1 KiB of its body itself. A stop (``POST /api/engine/stop``) with a body above the limit is not refused
+  either: it runs as if no body was sent (the default reason).
 * Headers: every ``/api`` answer carries ``Cache-Control: no-store`` (patient data is not kept by
   browsers or proxies) and ``X-Content-Type-Options: nosniff``, unless the route set its own.
 """
@@ -22,6 +23,9 @@ from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
 #: Routes whose body is read by the route itself, bounded, and that are never refused.
 BODY_EXEMPT = frozenset({"/api/engine/estop"})
+#: Routes that are never refused for their body either: one above the limit is dropped unread, and the
+#: route runs as if none was sent (a stop with its default reason, STOP-1).
+BODY_DROPPED = frozenset({"/api/engine/stop"})
 API_HEADERS = ((b"cache-control", b"no-store"), (b"x-content-type-options", b"nosniff"))
 
 
@@ -65,10 +69,13 @@ class BodyLimit:
                 except ValueError:
                     return await _send_problem(send, 400, "Bad Request", "Content-Length is not a number")
         too_large = f"the request body is larger than {self.max_bytes} bytes"
-        if length is not None:
-            if length > self.max_bytes:
-                return await _send_problem(send, 413, "Content Too Large", too_large)
+        if length is not None and length <= self.max_bytes:
             return await self.app(scope, receive, send)
+        dropped = scope["path"] in BODY_DROPPED and scope["method"] == "POST"
+        if length is not None:
+            if dropped:
+                return await self._without_body(scope, send)
+            return await _send_problem(send, 413, "Content Too Large", too_large)
         if scope["method"] in ("GET", "HEAD", "OPTIONS", "DELETE"):
             return await self.app(scope, receive, send)
         # no length given: count what arrives, and refuse past the limit before the route sees it all
@@ -81,6 +88,8 @@ class BodyLimit:
                 break
             seen += len(message.get("body", b""))
             if seen > self.max_bytes:
+                if dropped:
+                    return await self._without_body(scope, send)
                 return await _send_problem(send, 413, "Content Too Large", too_large)
             if not message.get("more_body", False):
                 break
@@ -89,6 +98,20 @@ class BodyLimit:
             return messages.pop(0) if messages else await receive()
 
         await self.app(scope, replay, send)
+
+    async def _without_body(self, scope: Scope, send: Send) -> None:
+        """Run the route with no body at all (its length header dropped too); the unread body is not read."""
+        headers = [(k, v) for k, v in scope["headers"] if k not in (b"content-length", b"transfer-encoding")]
+        sent = False
+
+        async def empty() -> Message:
+            nonlocal sent
+            if sent:
+                return {"type": "http.disconnect"}
+            sent = True
+            return {"type": "http.request", "body": b"", "more_body": False}
+
+        await self.app({**scope, "headers": headers}, empty, send)
 
 
 class ApiHeaders:

@@ -111,6 +111,27 @@ def test_STOP_1_an_estop_with_a_large_body_is_never_refused(station: tuple[Api, 
     r = a.client.post("/api/engine/estop", content=b"{" + b" " * (2 * 1024 * 1024) + b"}")
     assert r.status_code == 202 and r.json()["command"] == "estop"
     assert type(eng.commands[-1]).__name__ == "EStop"
+    eng.state = "running"
+    r = a.client.post("/api/engine/stop", content=b'{"reason": "' + b"x" * (2 * 1024 * 1024) + b'"}')
+    assert r.status_code == 202 and r.json()["command"] == "stop"  # taken, with its default reason
+    assert type(eng.commands[-1]).__name__ == "Stop" and eng.commands[-1].reason == "clinician"
+
+    def chunks() -> Any:
+        for _ in range(40):
+            yield b"x" * 65536
+
+    assert a.client.post("/api/engine/stop", content=chunks()).status_code == 202
+
+    def small() -> Any:
+        yield b'{"reason": "api"}'
+
+    assert (
+        a.client.post(
+            "/api/engine/stop", content=small(), headers={"content-type": "application/json"}
+        ).status_code
+        == 202
+    )
+    assert eng.commands[-1].reason == "api"  # a chunked stop within the limit keeps its reason
 
 
 def test_demo_run_counts_blocks_before_building_any(
