@@ -57,10 +57,13 @@ def record_failure(
     longest = 0.0
     for key, rule in rules.items():
         key = key[:KEY_MAX]
-        row = session.get(LoginThrottle, key)
-        if row is None:
-            row = LoginThrottle(key=key, failures=0, last_failed_at=now, blocked_until=now)
-            session.add(row)
+        _insert_missing(session, key, now)
+        row = session.scalars(
+            select(LoginThrottle)
+            .where(LoginThrottle.key == key)
+            .with_for_update()
+            .execution_options(populate_existing=True)
+        ).one()
         row.failures += 1
         row.last_failed_at = now
         delay = rule.delay_s(row.failures)
@@ -68,6 +71,17 @@ def record_failure(
         longest = max(longest, delay)
     session.flush()
     return longest
+
+
+def _insert_missing(session: Session, key: str, now: dt.datetime) -> None:
+    """The key's row, inserted unless there is one: two stations failing the same key at once both count
+    (no duplicate-key error), the row then locked for the update on PostgreSQL."""
+    if session.get_bind().dialect.name == "postgresql":
+        from sqlalchemy.dialects.postgresql import insert
+    else:
+        from sqlalchemy.dialects.sqlite import insert
+    values = {"key": key, "failures": 0, "last_failed_at": now, "blocked_until": now}
+    session.execute(insert(LoginThrottle).values(**values).on_conflict_do_nothing(index_elements=["key"]))
 
 
 def clear(session: Session, key: str) -> None:
