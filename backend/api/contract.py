@@ -105,7 +105,7 @@ def build(app: FastAPI) -> dict[str, Any]:
             if (m, route.path_format) not in _NEVER_REFUSED:
                 if clinical and calls & _LOGIN_DEPENDENCIES:
                     op["security"] = [{"bearerAuth": []}, {"cookieAuth": []}]
-                    statuses |= {401, 403}
+                    statuses |= {401, 403, 404}  # 404: any id given (path, query or body) may not be visible
                 if route.dependant.path_params:
                     statuses.add(404)
                 if route.dependant.body_params or route.dependant.query_params or route.dependant.path_params:
@@ -113,7 +113,7 @@ def build(app: FastAPI) -> dict[str, Any]:
                 if m in ("post", "put", "patch", "delete"):
                     statuses |= {409, 413, 503}
                 if route.path_format.startswith("/api/auth/"):
-                    statuses.add(429)
+                    statuses |= {401, 429}
             else:
                 op["security"] = [{}, {"bearerAuth": []}, {"cookieAuth": []}]  # a login is optional
             if "422" in responses:

@@ -1,4 +1,5 @@
-"""Schemathesis over the clinical API's OpenAPI schema: a bounded number of cases, 0 server errors.
+"""Schemathesis over the clinical API's OpenAPI schema: a bounded number of cases, 0 server errors, and
+every answer as the schema documents it (status, content type, headers, body).
 
 Every operation is fuzzed (positive and negative data) as the admin (who may reach everything) through
 the ASGI app, on a database seeded with a patient, a plan, a booking and a finished run so that valid ids
@@ -15,6 +16,7 @@ import schemathesis
 from apikit import CONVEX, FakeClock, make_api, new_patient, new_plan
 from fake_engine import FakeEngine
 from hypothesis import HealthCheck, given, settings
+from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from backend.settings import Settings
 
@@ -57,6 +59,7 @@ def test_Data_openapi_fuzz_no_server_errors(tmp_path) -> None:
             warnings.simplefilter("ignore")
             schema = schemathesis.openapi.from_asgi("/openapi.json", api.app)
         failures: list[str] = []
+        contract: list[str] = []
         calls: list[int] = []
         ops = 0
         for result in schema.get_all_operations():
@@ -78,6 +81,14 @@ def test_Data_openapi_fuzz_no_server_errors(tmp_path) -> None:
                     warnings.simplefilter("ignore")
                     response = case.call(headers=headers)
                 calls.append(response.status_code)
+                try:  # every check: documented status, content type and headers, response schema; but
+                    # the business rules (engineering caps, password policy, plan geometry, a booking in
+                    # the past) refuse some schema-valid values with a 422 naming the field, by design
+                    case.validate_response(response, excluded_checks=[positive_data_acceptance])
+                except (Exception, BaseExceptionGroup) as exc:  # noqa: BLE001 - collected, reported below
+                    text = str(exc) + "".join(str(e) for e in getattr(exc, "exceptions", ()))
+                    what = next((ln.strip() for ln in text.splitlines() if ln.strip().startswith("- ")), text[:120])
+                    contract.append(f"{case.method} {op.path} -> {response.status_code}: {what}")
                 if response.status_code >= 500:
                     failures.append(
                         f"{case.method} {case.formatted_path} -> {response.status_code}: "
@@ -89,6 +100,7 @@ def test_Data_openapi_fuzz_no_server_errors(tmp_path) -> None:
         assert sum(200 <= c < 300 for c in calls) > ops  # not only refusals: valid requests got through
         print(f"schemathesis: {ops} operations, {len(calls)} cases, statuses {sorted(set(calls))}")
         assert failures == [], "\n".join(failures[:20])
+        assert contract == [], "\n".join(sorted(set(contract)))
     finally:
         with pytest.raises(StopIteration):
             next(gen)
