@@ -87,8 +87,10 @@ def test_Data_openapi_fuzz_no_server_errors(tmp_path) -> None:
                     case.validate_response(response, excluded_checks=[positive_data_acceptance])
                 except (Exception, BaseExceptionGroup) as exc:  # noqa: BLE001 - collected, reported below
                     text = str(exc) + "".join(str(e) for e in getattr(exc, "exceptions", ()))
-                    what = next((ln.strip() for ln in text.splitlines() if ln.strip().startswith("- ")), text[:120])
-                    contract.append(f"{case.method} {op.path} -> {response.status_code}: {what}")
+                    what = next(
+                        (ln.strip() for ln in text.splitlines() if ln.strip().startswith("- ")), text[:120]
+                    )
+                    contract.append(f"{case.method} {case.operation.path} -> {response.status_code}: {what}")
                 if response.status_code >= 500:
                     failures.append(
                         f"{case.method} {case.formatted_path} -> {response.status_code}: "
