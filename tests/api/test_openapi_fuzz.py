@@ -106,3 +106,43 @@ def test_Data_openapi_fuzz_no_server_errors(tmp_path) -> None:
     finally:
         with pytest.raises(StopIteration):
             next(gen)
+
+
+def test_Data_openapi_stateful_links_no_server_errors(tmp_path) -> None:
+    """The stateful phase: schemathesis follows the schema's links (a created record to its read) in
+    sequences of calls, as the admin, checking every answer against the schema."""
+    gen = make_api(Settings(data_dir=tmp_path, station="st-1", early_start_min=90.0), FakeClock())
+    api = next(gen)
+    try:
+        new_plan(api, new_patient(api)["id"], blocks=[CONVEX])
+        headers = api.h("admin")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            schema = schemathesis.openapi.from_asgi("/openapi.json", api.app)
+        steps: list[int] = []
+
+        class Workflow(schema.as_state_machine()):  # type: ignore[misc]
+            def get_call_kwargs(self, case):  # noqa: ANN001, ANN202
+                return {"headers": headers}
+
+            def validate_response(self, response, case, **kwargs):  # noqa: ANN001, ANN003, ANN202
+                steps.append(response.status_code)
+                assert response.status_code < 500, (case.method, case.path, response.text[:200])
+                case.validate_response(response, excluded_checks=[positive_data_acceptance])
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            Workflow.run(
+                settings=settings(
+                    max_examples=8,
+                    stateful_step_count=4,
+                    deadline=None,
+                    database=None,
+                    derandomize=True,
+                    suppress_health_check=list(HealthCheck),
+                )
+            )
+        assert steps and any(200 <= c < 300 for c in steps)
+    finally:
+        with pytest.raises(StopIteration):
+            next(gen)
