@@ -198,3 +198,14 @@ def test_served_app_leaves_forwarded_headers_to_the_app(monkeypatch: pytest.Monk
     monkeypatch.setattr(uvicorn, "run", lambda app, **kw: seen.update(kw))
     run_server(object(), "127.0.0.1", 8000)  # type: ignore[arg-type]
     assert seen["proxy_headers"] is False
+
+
+def test_trusted_proxies_setting_names_a_bad_entry(monkeypatch: pytest.MonkeyPatch) -> None:
+    from backend.settings import load_settings
+
+    monkeypatch.setenv("REHAB_TRUSTED_PROXIES", '["10.0.0.1", "192.168.0.0/16"]')
+    assert load_settings().trusted_proxies == ("10.0.0.1", "192.168.0.0/16")
+    with pytest.raises(ValueError, match="REHAB_TRUSTED_PROXIES.*'proxy.local' is not an IP address"):
+        load_settings(trusted_proxies=["proxy.local"])
+    with pytest.raises(ValueError, match="REHAB_EARLY_START_MIN"):
+        load_settings(early_start_min=-1)
