@@ -177,6 +177,9 @@ def create_app(
     from backend import web  # the dashboard: web/ at /, mounted after every API router
 
     web.mount(app)
+    from backend.api import middleware  # body limit, API headers, the client address behind a proxy
+
+    middleware.install(app, settings)
     return app
 
 
@@ -212,6 +215,7 @@ def run_server(app: FastAPI, host: str, port: int, **uvicorn_options: Any) -> No
     if settings is not None:  # the settings' logging, uvicorn's loggers through the same handler
         logs.configure_from(settings)
         uvicorn_options.setdefault("log_level", settings.log_level.lower())
-        uvicorn_options.setdefault("proxy_headers", True)
-        uvicorn_options.setdefault("forwarded_allow_ips", settings.forwarded_allow_ips)
+    # X-Forwarded-For is read by the app, from its configured proxies only (backend.api.middleware):
+    # uvicorn's own default would believe it from any loopback client.
+    uvicorn_options.setdefault("proxy_headers", False)
     uvicorn.run(app, host=host, port=port, log_config=None, **uvicorn_options)

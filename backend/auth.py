@@ -11,17 +11,20 @@
 * Sessions are revocable (log-out, password change, deactivation) and end after ``inactivity_logout_min``
   without a request (the clock is injected, see ``ClinicalState.clock``). ``last_seen_at`` is written at
   most every ``TOUCH_EVERY_S`` so reads stay read-only; the inactivity bound is exact to that interval.
-* Log-ins are rate-limited per user name and per client address (:class:`LoginLimiter`).
+* Log-ins are throttled per user name + client address and per client address with growing delays,
+  shared through the database (:class:`LoginThrottle`); the client address is the TCP peer's unless it is
+  a configured proxy (``trusted_proxies``). Hashes run at most ``login_hash_concurrency`` at a time, in a
+  worker thread, never inside a database transaction (:class:`HashGate`).
 * Nothing here logs or audits a password, a token or a patient identifier (LOG-3).
 """
 
 from __future__ import annotations
 
 import asyncio
-import collections
 import datetime as dt
 import hashlib
 import hmac
+import ipaddress
 import logging
 import math
 import secrets
@@ -31,13 +34,15 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
 
+import anyio
+import anyio.to_thread
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 from fastapi import Depends, HTTPException, Request, status
 from starlette.concurrency import run_in_threadpool
 
 from backend.api.deps import UNSAFE_METHODS, ClinicalState
-from sessions_db import audit
+from sessions_db import audit, throttle
 from sessions_db.clinicians import lookup_login, revoke_auth_session, touch_auth_session
 from sessions_db.models import Clinician
 
@@ -72,6 +77,36 @@ def verify_password(password_hash: str | None, password: str) -> bool:
         return False
 
 
+PASSWORD_MIN, PASSWORD_MAX = 10, 256
+#: Passwords of ten or more characters that lists of leaked passwords start with (compared lower-case).
+COMMON_PASSWORDS = frozenset(
+    {
+        "1234567890", "12345678910", "0123456789", "0987654321", "1111111111", "123456789a", "a123456789",
+        "1q2w3e4r5t", "q1w2e3r4t5", "1qaz2wsx3edc", "zaq12wsxcde", "qwertyuiop", "qwerty1234", "qwerty12345",
+        "qwerty123456", "asdfghjkl1", "password12", "password123", "password1234", "password!!", "passw0rd123",
+        "p@ssw0rd123", "iloveyou123", "welcome123", "welcome1234", "letmein123", "changeme123", "trustno1234",
+        "sunshine123", "football123", "baseball123", "superman123", "princess123", "dragon12345",
+        "monkey12345", "abcdefghij", "abc1234567", "abcd123456", "administrator", "admin12345",
+        "admin123456", "rehab12345", "rehabpam123", "hospital123", "clinic12345",
+    }
+)  # fmt: skip
+
+
+def password_problem(password: str, username: str) -> str | None:
+    """Why ``password`` is not acceptable for ``username`` (None: it is): at least ten characters, not
+    the user name, not a character or two repeated, not one of the commonest passwords."""
+    if not PASSWORD_MIN <= len(password) <= PASSWORD_MAX:
+        return f"the password must have {PASSWORD_MIN} to {PASSWORD_MAX} characters"
+    low = password.lower()
+    if username and username.lower() in (low, low[::-1]):
+        return "the password must not be the user name"
+    if len(set(low)) < 4:
+        return "the password must not be one character or a few repeated"
+    if low in COMMON_PASSWORDS:
+        return "this password is one of the commonest: choose another"
+    return None
+
+
 def new_token() -> tuple[str, str]:
     """A fresh random token and the SHA-256 hex digest that the database stores."""
     token = secrets.token_urlsafe(32)
@@ -82,40 +117,73 @@ def sha256(token: str) -> str:
     return hashlib.sha256(token.encode()).hexdigest()
 
 
-class LoginLimiter:
-    """Failed log-ins per user name and per client address in a sliding window (thread-safe)."""
+def client_address(request: Request) -> str:
+    """The client's address: the TCP peer's, or, from a configured proxy only, the one it forwarded
+    (``trusted_proxies``: the app's proxy-headers middleware rewrites the peer before this runs)."""
+    host = request.client.host if request.client else ""
+    try:
+        return str(ipaddress.ip_address(host))
+    except ValueError:
+        return host[:64] or "?"
 
-    def __init__(self, per_user: int = 5, per_address: int = 20, window_s: float = 900.0) -> None:
-        self.per_user, self.per_address, self.window_s = per_user, per_address, window_s
-        self._fail: dict[str, collections.deque[float]] = collections.defaultdict(collections.deque)
-        self._lock = threading.Lock()
 
-    def _recent(self, key: str, now_s: float) -> collections.deque[float]:
-        q = self._fail[key]
-        while q and q[0] <= now_s - self.window_s:
-            q.popleft()
-        return q
+#: Five failed log-ins of one account from one address are free, twenty of any accounts from one address;
+#: each failure past that doubles the wait before the next try from there (1 s, 2 s, 4 s, ..., 15 min).
+PER_ACCOUNT = throttle.Rule(free=5)
+PER_ADDRESS = throttle.Rule(free=20)
 
-    def retry_after_s(self, username: str, address: str, now: dt.datetime) -> float:
-        """0 when a log-in may be tried now, else the seconds until it may."""
-        t = now.timestamp()
-        with self._lock:
-            waits = []
-            for key, limit in ((f"u:{username.lower()}", self.per_user), (f"a:{address}", self.per_address)):
-                q = self._recent(key, t)
-                if len(q) >= limit:
-                    waits.append(q[0] + self.window_s - t)
-            return max(waits, default=0.0)
 
-    def failed(self, username: str, address: str, now: dt.datetime) -> None:
-        t = now.timestamp()
-        with self._lock:
-            self._fail[f"u:{username.lower()}"].append(t)
-            self._fail[f"a:{address}"].append(t)
+class LoginThrottle:
+    """Growing delays after failed log-ins, per user name + client address and per client address, kept in
+    the database (``sessions_db.throttle``) so the stations of one database share them.
 
-    def succeeded(self, username: str) -> None:
-        with self._lock:
-            self._fail.pop(f"u:{username.lower()}", None)
+    A wrong password from one address never delays the right one from another: an attacker can slow
+    their own tries, not lock a clinician out. The per-address key bounds guessing across user names.
+    """
+
+    def __init__(
+        self,
+        per_account: throttle.Rule = PER_ACCOUNT,
+        per_address: throttle.Rule = PER_ADDRESS,
+        forget_after_s: float = 86_400.0,
+    ) -> None:
+        self.per_account, self.per_address, self.forget_after_s = per_account, per_address, forget_after_s
+
+    @staticmethod
+    def keys(username: str, address: str) -> tuple[str, str]:
+        return f"u:{username.lower()}|a:{address}", f"a:{address}"
+
+    def wait_s(self, session: Any, username: str, address: str, now: dt.datetime) -> float:
+        return throttle.wait_s(session, self.keys(username, address), now, self.forget_after_s)
+
+    def failed(self, session: Any, username: str, address: str, now: dt.datetime) -> float:
+        account, addr = self.keys(username, address)
+        rules = {account: self.per_account, addr: self.per_address}
+        return throttle.record_failure(session, rules, now, self.forget_after_s)
+
+    def succeeded(self, session: Any, username: str, address: str) -> None:
+        throttle.clear(session, self.keys(username, address)[0])
+
+
+class HashGate:
+    """At most ``concurrency`` password hashes at once, each in a worker thread off the event loop, and
+    at most ``max_waiting`` log-ins queued for one: a flood of log-ins slows log-ins, not the rest."""
+
+    def __init__(self, concurrency: int = 1, max_waiting: int = 32) -> None:
+        self.concurrency, self.max_waiting = concurrency, max_waiting
+        self._limiter: anyio.CapacityLimiter | None = None
+
+    @property
+    def limiter(self) -> anyio.CapacityLimiter:
+        if self._limiter is None:  # created on the event loop that uses it
+            self._limiter = anyio.CapacityLimiter(self.concurrency)
+        return self._limiter
+
+    def full(self) -> bool:
+        return self.limiter.statistics().tasks_waiting >= self.max_waiting
+
+    async def run(self, fn: Callable[..., Any], *args: Any) -> Any:
+        return await anyio.to_thread.run_sync(fn, *args, limiter=self.limiter)
 
 
 @dataclass(frozen=True)

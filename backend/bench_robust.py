@@ -26,7 +26,7 @@ ROWS = (
 )
 
 
-def _client(scheduler: str | None, workers: int):  # type: ignore[no-untyped-def]
+def _client(scheduler: str | None, workers: int) -> tuple[Any, Any]:
     from dask.distributed import Client, LocalCluster
 
     if scheduler:

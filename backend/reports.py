@@ -33,6 +33,9 @@ COLUMNS = (
     "steady_state_error_deg",
     "assistance_share",
     "peak_pressure_bar",
+    "samples",
+    "samples_lost",
+    "telemetry_complete",
 )
 MEASURED = ("completed", "interrupted", "stopped", "stopped_by_safety")
 
@@ -74,6 +77,10 @@ def progress(session: Session, patient: Patient, now: dt.datetime) -> dict[str, 
                 "steady_state_error_deg": _r(run.steady_state_error_deg),
                 "assistance_share": _r(run.assistance_share),
                 "peak_pressure_bar": _r(run.peak_pressure_bar),
+                "samples": run.samples,
+                "samples_lost": run.samples_lost,
+                # false: samples were lost, whatever the status says (never a clean "completed")
+                "telemetry_complete": run.telemetry_complete,
             }
         )
     measured = [s for s in sessions if s["status"] in MEASURED and s["range_max_deg"] is not None]
@@ -200,6 +207,8 @@ def to_html(report: dict[str, Any], patient_name: str) -> str:
     outside = {k: v for k, v in outside.items() if v}
 
     def cell(s: dict[str, Any], c: str) -> str:
+        if c == "status" and s.get("telemetry_complete") is False:
+            return e(f"{s[c]} (telemetry gap: {s['samples_lost']} samples lost)")
         x = s[c]
         if c == "started_at" and x:
             x = x[:16].replace("T", " ")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextvars
 import difflib
+import ipaddress
 import json
 import logging
 import os
@@ -90,11 +91,6 @@ class Settings(BaseSettings):
         "text",
         description="text: one readable line per record; json: one JSON object per line (a log shipper)",
     )
-    forwarded_allow_ips: str = Field(
-        "127.0.0.1",
-        description="Addresses of reverse proxies whose X-Forwarded-For/-Proto headers are trusted "
-        "(comma-separated, '*' for any); the dashboard's secure cookies need the proxy's https",
-    )
     metrics: bool = Field(
         True, description="Serve Prometheus metrics at GET /metrics (loop, trips, API, telemetry)"
     )
@@ -123,6 +119,32 @@ class Settings(BaseSettings):
         if path.suffix.lower() == ".json":
             return init_settings, env_settings, JsonConfigSettingsSource(settings_cls, json_file=path)
         return init_settings, env_settings, TomlConfigSettingsSource(settings_cls, toml_file=path)
+
+    # ---- the clinical API under abuse: proxies, log-ins, request bodies, bookings (docs/api.md) ----
+    trusted_proxies: tuple[str, ...] = Field(
+        (),
+        description="Addresses or networks (CIDR) of reverse proxies whose X-Forwarded-For is believed; "
+        "none by default (the client address is the TCP peer's)",
+    )
+    login_hash_concurrency: int = Field(
+        1, ge=1, le=8, description="Password hashes computed at once (each Argon2id: 64 MiB, ~1 s)"
+    )
+    max_body_bytes: int = Field(
+        1_048_576, ge=4096, le=67_108_864, description="Largest request body accepted (413 above)"
+    )
+    early_start_min: float = Field(
+        15.0, ge=0.0, le=240.0, description="A booked session may start at most this early [min]"
+    )
+
+    @field_validator("trusted_proxies")
+    @classmethod
+    def _proxies(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        for item in v:
+            try:
+                ipaddress.ip_network(item, strict=False)
+            except ValueError:
+                raise ValueError(f"{item!r} is not an IP address or network") from None
+        return v
 
     @field_validator("arm")
     @classmethod

@@ -18,7 +18,7 @@ SPACE: dict[str, tuple[float, float, bool]] = {
 }
 
 
-def _evaluate(plant_dict: dict[str, Any], law: dict[str, float]) -> dict[str, Any]:
+def _evaluate(plant_dict: dict[str, Any], law: dict[str, Any]) -> dict[str, Any]:
     from control_core.calibration import ScheduleLaw
     from control_core.plant import PlantParams
     from control_core.robustness import evaluate_plant

@@ -173,7 +173,7 @@ class Calibration:
         if unknown:
             raise ValueError(f"unknown calibration field(s) {unknown}")
         kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
-        return cls(**kw)
+        return cls(**kw)  # type: ignore[arg-type]
 
     def feedforward(self) -> ModelFeedforward:
         return ModelFeedforward(
@@ -329,7 +329,7 @@ def estimate(data: CalibrationData, elbow: ElbowParams | None = None, skip_s: fl
         g_cos_nm=gc,
         k_lin_nm_per_rad=kl,
         c0_nm=c0,
-        holding_angles_deg=angles,  # type: ignore[arg-type]
+        holding_angles_deg=angles,
         holding_torque_nm=tuple(hold),  # type: ignore[arg-type]
         holding_se_nm=hold_se,
         gravity_nm=float(math.hypot(a1, a2)),
@@ -384,7 +384,7 @@ def scheduled_controller(
     from control_core.controllers.joint import ARM_CMAC
 
     preview = min(0.2, law.preview_scale * cal.loop_lag_s)
-    cm = {
+    cm: dict[str, Any] = {
         "eta": ARM_CMAC["eta"] * rho * lam * law.eta_scale,
         "kp_eps": ARM_CMAC["kp_eps"] * lam**2,
         "kd_eps": ARM_CMAC["kd_eps"] * lam,

@@ -282,6 +282,7 @@ def simulate_session(
     out = np.zeros((n, len(CHANNELS)))
     n_delay = int(round(plant.link_delay_s / dt_s))
     stats = np.zeros(STATS_LEN)
+    hist, cs, co, meas6, meas, cols, ref_i = closed_loop_scratch()
     closed_loop_k(
         ref,
         dt_s,
@@ -293,7 +294,13 @@ def simulate_session(
         w2,
         s,
         out,
-        *closed_loop_scratch(),
+        hist,
+        cs,
+        co,
+        meas6,
+        meas,
+        cols,
+        ref_i,
         n_delay,
         np.zeros((n_delay + 1, 2)),
         stats,

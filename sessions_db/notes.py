@@ -250,5 +250,5 @@ def gas_t_score(goals: list[TherapyGoal], rho: float = GAS_RHO) -> float | None:
         return None
     sw = sum(w for w, _ in rated)
     sw2 = sum(w * w for w, _ in rated)
-    swx = sum(w * x for w, x in rated)  # type: ignore[operator]
+    swx = sum(w * x for w, x in rated)  # type: ignore[operator,misc]
     return round(50.0 + 10.0 * swx / math.sqrt((1.0 - rho) * sw2 + rho * sw * sw), 1)

@@ -30,6 +30,7 @@ from sessions_db.plans import build_sequence
 from sessions_db.session_metrics import compute
 from sessions_db.telemetry import ENCODING, encode_chunk
 
+ENERGISED_STATES = (2.0, 3.0)  # telemetry ``state``: running, paused (backend.engine.layout.STATE_NAMES)
 POST_MORTEM_SEQ = -1  # the fault record's last seconds of loop data (FLT-3)
 #: Run outcomes that store a safety event (with the trip's alarm when a trip caused them).
 EVENT_STATUSES = ("stopped_by_safety", "aborted")
@@ -128,7 +129,8 @@ def _fault_dict(fr: Any) -> dict[str, Any] | None:
     return jsonable({k: getattr(fr, k, None) for k in keys})
 
 
-def compute_and_store_metrics(session: Session, run: SessionRun) -> None:
+def compute_and_store_metrics(session: Session, run: SessionRun) -> dict[str, Any]:
+    """Compute and store the run's metrics from its stored telemetry; that telemetry."""
     v = session.get(PlanVersion, run.plan_version_id)
     patient = session.get(Patient, run.patient_id)
     assert v is not None and patient is not None
@@ -139,6 +141,44 @@ def compute_and_store_metrics(session: Session, run: SessionRun) -> None:
         seq = None
     blocks, summary = compute(tel, seq, patient.p_max_bar)
     runs.store_metrics(session, run, blocks, summary)
+    return tel
+
+
+def _periods(timing: dict[str, Any]) -> int | None:
+    """The loop's count of the run's energised (running or paused) periods, one telemetry row each."""
+    n = timing.get("periods")
+    if (
+        isinstance(n, bool)
+        or not isinstance(n, int | float | np.integer | np.floating)
+        or not math.isfinite(n)
+    ):
+        return None
+    return int(n) if 0 <= n < 2**31 else None
+
+
+def _account(run: SessionRun, tel: dict[str, Any], timing: dict[str, Any]) -> None:
+    """The run's expected samples and end time, from the loop's count and the stored telemetry.
+
+    The loop records one row per energised period (``timing_summary.periods``) and a few rows around
+    them (armed, stopping), all stored with the run: expected = those periods + the stored rows that are
+    not energised, so ``samples_lost`` is the energised rows that never reached the database. The run
+    ended when the later of its periods and its stored data ends (the outcome itself may be stored late:
+    after a backlog of telemetry, or once storage works again)."""
+    t = np.asarray(tel.get("t_s", ()), float)
+    state = np.asarray(tel.get("state", ()), float)
+    periods = _periods(timing)
+    if periods is not None:
+        around = int(state.size - np.isin(state, ENERGISED_STATES).sum()) if state.size == t.size else 0
+        run.samples_expected = periods + around
+    ends = []
+    rate = timing.get("rate_hz")
+    if run.started_at is not None:
+        if periods is not None and isinstance(rate, int | float) and rate > 0:
+            ends.append(run.started_at + dt.timedelta(seconds=periods / float(rate)))
+        if t.size and math.isfinite(t[-1]) and 0 <= t[-1] < 10 * 86_400:
+            ends.append(run.started_at + dt.timedelta(seconds=float(t[-1])))
+    if ends:
+        run.ended_at = max(ends)
 
 
 def apply_outcome(
@@ -155,12 +195,13 @@ def apply_outcome(
     if run is None or run.status != "running":
         return None
     fr = getattr(outcome, "fault_record", None)
+    timing = dict(outcome.timing_summary or {})
     runs.finish_run(
         session,
         run,
         status=outcome.status,
-        ended_at=utcnow(),
-        timing_summary=jsonable(dict(outcome.timing_summary or {})),
+        ended_at=utcnow(),  # until the data below says when it ended
+        timing_summary=jsonable(timing),
         cmac_weights=weights_to_bytes(getattr(outcome, "cmac_weights", None)),
         fault_record=_fault_dict(fr),
     )
@@ -178,7 +219,8 @@ def apply_outcome(
             )
         )
     session.flush()
-    compute_and_store_metrics(session, run)
+    tel = compute_and_store_metrics(session, run)
+    _account(run, tel, timing)
     if outcome.status in EVENT_STATUSES:
         _store_run_event(session, run, outcome, station=station, trips=trips)
     if outcome.status == "completed":
@@ -261,10 +303,22 @@ def recover_interrupted(session: Session, station: str | None) -> list[int]:
     return ids
 
 
+def _during(run: SessionRun, at: dt.datetime) -> bool:
+    """Whether an alarm at ``at`` belongs to ``run``: the run is active, or it ended no earlier. The
+    engine names its last run in the alarms it raises while idle afterwards (an e-stop pressed between
+    sessions): those are the station's events, not that patient's."""
+    if run.status == "running":
+        return True
+    return (
+        run.ended_at is not None and (run.started_at is None or run.started_at <= at) and at <= run.ended_at
+    )
+
+
 def store_alarm(
     session: Session, alarm: Any, *, station: str, trips: TripEvents | None = None
 ) -> SafetyEvent | None:
-    """An engine ``Alarm`` (priority, UTC time, cause code, run) as a safety event (ALM-1).
+    """An engine ``Alarm`` (priority, UTC time, cause code, run) as a safety event (ALM-1); one raised
+    while no run of the station is active is a station event (no run, no patient).
 
     None when ``trips`` shows the alarm already stored, with the outcome of the run its trip ended."""
     if _event_of(session, trips, alarm) is not None:
@@ -274,7 +328,8 @@ def store_alarm(
         run = session.get(SessionRun, int(alarm.run_id)) if alarm.run_id is not None else None
     except (TypeError, ValueError):
         run = None
-    if run is not None:
+    at = _utc(alarm.utc) or utcnow()
+    if run is not None and _during(run, at):
         run_id, patient_id = run.id, run.patient_id
     ev = runs.add_safety_event(
         session,
@@ -285,7 +340,7 @@ def store_alarm(
         message=_alarm_message(alarm),
         run_id=run_id,
         patient_id=patient_id,
-        at=_utc(alarm.utc) or utcnow(),
+        at=at,
     )
     if trips is not None:
         trips.put(alarm, ev.id)

@@ -103,7 +103,9 @@ def test_study_out_naming_a_file(tmp_path: Path, ok: Path, capsys: pytest.Captur
 
 
 def test_tune_and_bench_check_their_output_first(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert "is a directory" in refused(["tune", "--trials", "1", "--storage", f"sqlite:///{tmp_path}"], capsys)
+    assert "is a directory" in refused(
+        ["tune", "--trials", "1", "--storage", f"sqlite:///{tmp_path}"], capsys
+    )
     assert "is a directory" in refused(["bench", "cli", "--json", tmp_path], capsys)
 
 

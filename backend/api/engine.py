@@ -40,6 +40,8 @@ if TYPE_CHECKING:
     from backend.engine.commands import Command
     from backend.engine.contract import EngineHandle
 
+from backend.api.schemas import Angle, Blocks, Strict
+
 router = APIRouter(prefix="/api", tags=["engine"])
 
 MAX_RUN_ID = 64
@@ -55,9 +57,9 @@ def _engine(request: Request) -> EngineHandle:
 
 
 def _err(status: int, field: str, msg: str, typ: str = "value_error") -> JSONResponse:
-    return JSONResponse(
-        status_code=status, content={"detail": [{"loc": ["body", field], "msg": msg, "type": typ}]}
-    )
+    from backend.api.errors import field_error
+
+    return field_error(status, ["body", field], msg, typ)
 
 
 _PLAIN = (str, int, bool, type(None))
@@ -152,8 +154,7 @@ def _submit(engine: EngineHandle, cmd: Command) -> None:
 # -- schemas ---------------------------------------------------------------------------------------------
 
 
-class LimitsIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class LimitsIn(Strict):
     theta_min_deg: float = Field(0.0, ge=-30.0, le=150.0)
     theta_max_deg: float = Field(40.0, ge=-30.0, le=150.0)
     speed_limit_deg_s: float = Field(200.0, ge=1.0, le=600.0)
@@ -161,14 +162,21 @@ class LimitsIn(BaseModel):
     tracking_error_max_deg: float = Field(10.0, ge=0.5, le=45.0)
 
 
-class DemoRunIn(BaseModel):
+class DemoPlanIn(Strict):
+    """A plan in wire form (``Sequence.to_dict``): its blocks are typed and counted (at most 100, each
+    list in them bounded) before any block is built."""
+
+    blocks: Blocks
+    start_deg: Angle | None = None
+
+
+class DemoRunIn(Strict):
     """A plan on the simulated arm: a paper preset by name, or a plan in the wire format (``Sequence.to_dict``)."""
 
-    model_config = ConfigDict(extra="forbid")
     preset: str | None = Field(
         None, max_length=64, description="a name from control_core.trajectories.paper_trajectories()"
     )
-    plan: dict[str, Any] | None = Field(
+    plan: DemoPlanIn | None = Field(
         None, description="a Sequence in wire form: {'blocks': [...], 'start_deg': ...}"
     )
     limits: LimitsIn = Field(default_factory=lambda: LimitsIn.model_validate({}))
@@ -293,13 +301,11 @@ async def _estop_body(request: Request) -> bytes | None:
     return buf
 
 
-class StopIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class StopIn(Strict):
     reason: str = Field("clinician", max_length=16)
 
 
-class RearmIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class RearmIn(Strict):
     user: str | None = Field(
         None,
         min_length=1,
@@ -331,9 +337,34 @@ def stop_accepted(t_ns: int, reason: str, given: str | None) -> dict[str, Any]:
 # -- routes ----------------------------------------------------------------------------------------------
 
 
-@router.get("/engine")
-async def get_engine(request: Request) -> dict[str, Any]:
-    """State, arm, rate, loop mode (and whether real-time priority was granted), timing, trip, alarms."""
+class EngineStatePublic(BaseModel):
+    """``GET /api/engine``: the engine's snapshot (documented fields; the snapshot carries more, for
+    diagnostics: timing, loop, trip, alarms, viewer, stop port, storage)."""
+
+    model_config = ConfigDict(extra="allow")
+    state: str = Field(description="idle | armed | running | paused | stopping | fault")
+    run_id: str | None = Field(None, description="the engine's run: a session run's id, or a demo run's name")
+    t_s: float | None = Field(None, description="engine time of the run [s]")
+    storage: dict[str, Any] | None = Field(
+        None, description="the clinical record's storage (see GET /api/health): ok false is an alarm"
+    )
+
+
+class DemoRunAccepted(BaseModel):
+    accepted: bool = True
+    run_id: str
+    duration_s: float = Field(description="the plan's duration [s]")
+
+
+@router.get(
+    "/engine",
+    response_model=None,
+    responses={200: {"model": EngineStatePublic, "description": "the engine's state"}},
+)
+async def get_engine(request: Request, user: Any = Operator) -> JSONResponse:
+    """State, arm, rate, loop mode (and whether real-time priority was granted), timing, trip, alarms.
+
+    With the clinical layer: for a logged-in clinician (the live run, angle and pressures are patient data)."""
     out = dict(snapshot_json(_engine(request), request.app.state))
     view = getattr(request.app.state, "viewer", None)
     out["viewer"] = (
@@ -343,7 +374,12 @@ async def get_engine(request: Request) -> dict[str, Any]:
     )
     stop_port = getattr(request.app.state, "stop_port", None)
     out["stop_port"] = stop_port.describe() if stop_port is not None else None
-    return out
+    clinical = getattr(request.app.state, "clinical", None)
+    if clinical is not None:  # storage trouble is an alarm the therapist sees beside the engine's
+        from backend.api.health import storage_health
+
+        out["storage"] = storage_health(clinical).model_dump()
+    return JSONResponse(out)  # already JSON-safe (snapshot_json): no second conversion on this hot read
 
 
 _ESTOP_BODY_DOC = {
@@ -413,35 +449,94 @@ async def rearm(request: Request, body: RearmIn | None = None, user: Any = Opera
 
 @router.post("/engine/heartbeat", status_code=202, response_model=Accepted)
 async def heartbeat(request: Request, user: Any = Operator) -> Any:
-    """The supervising dashboard is alive (WDG-4: a running session stops when these stop)."""
+    """The supervising dashboard is alive (WDG-4: a running session stops when these stop).
+
+    Audited once per clinician and run (``engine.supervise``: who supervised which run), not each beat."""
     from backend.engine.commands import Heartbeat
 
+    engine = _engine(request)
     t = time.monotonic_ns()
-    _submit(_engine(request), Heartbeat())
+    _submit(engine, Heartbeat())
+    if user is not None:
+        run_id = getattr(engine.progress(), "run_id", None)
+        seen = getattr(request.app.state, "supervisors", None)
+        if seen is None:
+            seen = request.app.state.supervisors = set()
+        if run_id is not None and (user.id, str(run_id)) not in seen:
+            if len(seen) >= 1024:
+                seen.clear()
+            seen.add((user.id, str(run_id)))
+            await _audit(request, "supervise", user, {"run_id": str(run_id)})
     return _accepted("heartbeat", t)
+
+
+def _run_owner(request: Request, run_id: Any) -> int | None:
+    """Who started the engine's run: the clinical run's ``started_by``, or the demo run's sender."""
+    owners = getattr(request.app.state, "demo_run_owners", {})
+    if run_id in owners:
+        return owners[run_id]
+    clinical = getattr(request.app.state, "clinical", None)
+    try:
+        rid = int(run_id)
+    except (TypeError, ValueError):
+        return None
+    if clinical is None or not 1 <= rid <= 2**31 - 1:
+        return None
+    from sessions_db.models import SessionRun
+
+    with clinical.db.read_session() as s:
+        run = s.get(SessionRun, rid)
+        return run.started_by if run is not None else None
+
+
+async def _refuse_unless_owner(request: Request, engine: Any, user: Any) -> JSONResponse | None:
+    """403 unless ``user`` started the running session or is an admin (engine-only apps: no users)."""
+    if user is None or user.role == "admin":
+        return None
+    owner = await run_in_threadpool(_run_owner, request, engine.progress().run_id)
+    if owner is not None and owner != user.id:
+        return _err(
+            403,
+            "run",
+            "only the clinician who started this session, or an admin, pauses or resumes it",
+            "forbidden",
+        )
+    return None
 
 
 @router.post("/engine/pause", status_code=202, response_model=Accepted)
 async def pause(request: Request, user: Any = Operator) -> Any:
+    """Pause the running session (the clinician who started it, or an admin; audited, LOG-2)."""
     from backend.engine.commands import Pause
 
     engine = _engine(request)
-    if engine.progress().state != "running":
+    progress = engine.progress()
+    if progress.state != "running":
         return _err(409, "state", "only a running session is paused", "conflict")
+    refused = await _refuse_unless_owner(request, engine, user)
+    if refused is not None:
+        return refused
     t = time.monotonic_ns()
     _submit(engine, Pause())
+    await _audit(request, "pause", user, {"run_id": str(progress.run_id)})
     return _accepted("pause", t)
 
 
 @router.post("/engine/resume", status_code=202, response_model=Accepted)
 async def resume(request: Request, user: Any = Operator) -> Any:
+    """Resume the paused session (the clinician who started it, or an admin; audited, LOG-2)."""
     from backend.engine.commands import Resume
 
     engine = _engine(request)
-    if engine.progress().state != "paused":
+    progress = engine.progress()
+    if progress.state != "paused":
         return _err(409, "state", "only a paused session is resumed", "conflict")
+    refused = await _refuse_unless_owner(request, engine, user)
+    if refused is not None:
+        return refused
     t = time.monotonic_ns()
     _submit(engine, Resume())
+    await _audit(request, "resume", user, {"run_id": str(progress.run_id)})
     return _accepted("resume", t)
 
 
@@ -455,14 +550,14 @@ async def reset_stats(request: Request, user: Any = Operator) -> Any:
     return _accepted("reset_stats", t)
 
 
-@router.get("/engine/presets")
-def presets() -> dict[str, Any]:
+@router.get("/engine/presets", response_model=dict[str, DemoPlanIn], response_model_exclude_none=True)
+def presets(user: Any = Operator) -> dict[str, Any]:
     from control_core.trajectories import paper_trajectories
 
     return {name: seq.to_dict() for name, seq in paper_trajectories().items()}
 
 
-@router.post("/engine/demo-run", status_code=202)
+@router.post("/engine/demo-run", status_code=202, response_model=DemoRunAccepted)
 def demo_run(request: Request, body: DemoRunIn, user: Any = Operator) -> Any:
     """Start a plan on the simulated arm (usable without the clinical API): a preset or a wire-form plan."""
     from backend.engine import PatientLimits
@@ -483,7 +578,8 @@ def demo_run(request: Request, body: DemoRunIn, user: Any = Operator) -> Any:
         seq = named[body.preset]
     else:
         try:
-            seq = sequence_from_dict(body.plan)
+            assert body.plan is not None  # DemoRunIn requires a preset or a plan
+            seq = sequence_from_dict(body.plan.model_dump(exclude_none=True))
         except (ValueError, TypeError) as exc:
             return _err(422, "plan", str(exc))
     try:
@@ -499,6 +595,13 @@ def demo_run(request: Request, body: DemoRunIn, user: Any = Operator) -> Any:
     except ValueError as exc:
         return _err(422, "plan", str(exc))
     _submit(engine, Start())
+    if user is not None:  # who may pause and resume it
+        owners = getattr(request.app.state, "demo_run_owners", None)
+        if owners is None:
+            owners = request.app.state.demo_run_owners = {}
+        while len(owners) >= 64:
+            owners.pop(next(iter(owners)))
+        owners[run_id] = user.id
     return {"accepted": True, "run_id": run_id, "duration_s": float(getattr(seq, "duration_s", 0.0))}
 
 

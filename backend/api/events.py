@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Query
-from sqlalchemy import select
+from sqlalchemy import or_, select
 
 from backend.api.deps import NowDep, SessionDep, id_path
 from backend.api.schemas import SafetyEventPublic
@@ -20,9 +20,12 @@ EventId = Annotated[int, id_path("safety event id")]
 
 
 def _visible_events(user):  # noqa: ANN001, ANN202
+    """Events of the caller's patients, and the station's own (no patient: an e-stop between sessions)."""
     pids = visible(user).with_only_columns(Patient.id)
     q = select(SafetyEvent)
-    return q if user.role == "admin" else q.where(SafetyEvent.patient_id.in_(pids))
+    if user.role == "admin":
+        return q
+    return q.where(or_(SafetyEvent.patient_id.in_(pids), SafetyEvent.patient_id.is_(None)))
 
 
 @router.get("", response_model=list[SafetyEventPublic])
@@ -31,11 +34,13 @@ def list_events(
     db: SessionDep,
     unacknowledged: bool = False,
     limit: Annotated[int, Query(ge=1, le=1000)] = 200,
+    offset: Annotated[int, Query(ge=0, le=1_000_000, description="rows to skip (newest first)")] = 0,
 ) -> list[SafetyEvent]:
     q = _visible_events(user)
     if unacknowledged:
         q = q.where(SafetyEvent.acknowledged_at.is_(None))
-    return list(db.scalars(q.order_by(SafetyEvent.at.desc(), SafetyEvent.id.desc()).limit(limit)))
+    q = q.order_by(SafetyEvent.at.desc(), SafetyEvent.id.desc()).offset(offset).limit(limit)
+    return list(db.scalars(q))
 
 
 @router.post("/{event_id}/ack", response_model=SafetyEventPublic)

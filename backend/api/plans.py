@@ -67,9 +67,13 @@ def plan_public(plan: Plan) -> PlanPublic:
 
 @router.get("", response_model=list[PlanPublic])
 def list_plans(
-    user: CurrentUser, db: SessionDep, patient_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None
+    user: CurrentUser,
+    db: SessionDep,
+    patient_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
+    offset: Annotated[int, Query(ge=0, le=1_000_000, description="rows to skip (oldest first)")] = 0,
+    limit: Annotated[int, Query(ge=1, le=500)] = 100,
 ) -> list[PlanPublic]:
-    return [plan_public(p) for p in data.list_plans(db, user, patient_id)]
+    return [plan_public(p) for p in data.list_plans(db, user, patient_id, offset=offset, limit=limit)]
 
 
 @router.post("", response_model=PlanPublic, status_code=201)
@@ -205,7 +209,7 @@ def preview_of(
         theta_deg=np.round(s.theta_deg, 4).tolist(),
         dtheta_deg_s=np.round(s.dtheta_deg_s, 4).tolist(),
         block_index=s.block_index.tolist(),
-        range_deg=(lo, hi),
+        range_deg=[lo, hi],
         peak_speed_deg_s=seq.peak_speed_deg_s(),
         within_limits=problem is None,
         problem=problem,

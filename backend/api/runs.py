@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import datetime as dt
 import io
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, Annotated, Any
@@ -15,6 +16,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend.api.deps import ClinicalDep, EngineDep, NowDep, SessionDep, id_path
+from backend.api.health import storage_health
 from backend.api.read_cache import Entry, json_response, scope
 from backend.api.schemas import BlockMetricPublic, RunCreate, RunPublic, RunStop
 from backend.auth import CurrentUser
@@ -33,6 +35,7 @@ if TYPE_CHECKING:
 router = APIRouter(prefix="/api/runs", tags=["runs"])
 RunId = Annotated[int, id_path("session run id")]
 RUN_JSON = TypeAdapter(RunPublic)
+EARLY_START_MIN = 15.0  # the setting's default (backend.settings.Settings.early_start_min)
 
 
 def _live(engine: EngineHandle | None, run: SessionRun) -> dict[str, Any] | None:
@@ -59,15 +62,24 @@ def list_runs(
     db: SessionDep,
     patient_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 200,
+    offset: Annotated[int, Query(ge=0, le=1_000_000, description="rows to skip (newest first)")] = 0,
 ) -> list[RunPublic]:
-    return [run_public(r) for r in data.list_runs(db, user, patient_id=patient_id, limit=limit)]
+    rows = data.list_runs(db, user, patient_id=patient_id, limit=limit, offset=offset)
+    return [run_public(r) for r in rows]
 
 
 @router.post("", response_model=RunPublic, status_code=201)
 def start_run(
     body: RunCreate, user: CurrentUser, db: SessionDep, clinical: ClinicalDep, engine: EngineDep, now: NowDep
 ) -> RunPublic:
-    """Start a scheduled session on this station's engine (the engine must be idle or armed)."""
+    """Start a scheduled session on this station's engine (the engine must be idle or armed).
+
+    A session starts at most ``early_start_min`` (a setting, 15 min by default) before its booked time:
+    earlier answers 409. It may start late (a patient who comes late still has their session).
+
+    While it runs, a supervising client must send ``POST /api/engine/heartbeat`` (or ``{"type":
+    "heartbeat"}`` on ``WS /api/live``) at least every ``heartbeat_timeout_s`` (2 s by default): without it
+    the run stops (WDG-4). No session starts while the station cannot record (storage trouble: 503)."""
     scheduled = get_scheduled(db, user, body.scheduled_session_id)
     if engine is None:
         raise Conflict("station", "no engine runs in this server")
@@ -76,6 +88,17 @@ def start_run(
             "station",
             f"the session is scheduled on station {scheduled.station!r}; "
             f"this server is station {clinical.station!r}",
+        )
+    storage = storage_health(clinical)
+    if not storage.ok:  # a session now would not be recorded
+        raise HTTPException(503, detail=f"the station cannot record a session now: {storage.error}")
+    early_min = float(getattr(clinical.settings, "early_start_min", EARLY_START_MIN))
+    earliest = scheduled.starts_at - dt.timedelta(minutes=early_min)
+    if now < earliest:
+        raise Conflict(
+            "scheduled_session_id",
+            f"this session is booked for {scheduled.starts_at:%Y-%m-%d %H:%M} UTC and may start from "
+            f"{earliest:%H:%M} UTC (at most {early_min:g} min early)",
         )
     state = engine.progress().state
     if state not in ("idle", "armed"):
@@ -221,7 +244,16 @@ def csv_columns(ch: dict[str, np.ndarray]) -> tuple[list[str], list[list[str]]]:
     return names, cols
 
 
-@router.get("/{run_id}/telemetry.csv", response_class=StreamingResponse)
+@router.get(
+    "/{run_id}/telemetry.csv",
+    response_class=StreamingResponse,
+    responses={
+        200: {
+            "description": "the run's telemetry, one row per sample",
+            "content": {"text/csv": {"schema": {"type": "string"}}},
+        }
+    },
+)
 def telemetry_csv(
     run_id: RunId,
     user: CurrentUser,

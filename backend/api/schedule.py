@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 
 from backend.api.deps import ClinicalDep, NowDep, SessionDep, id_path
 from backend.api.read_cache import Entry, scope
-from backend.api.schemas import ScheduledCreate, ScheduledPublic
+from backend.api.schemas import Day, ScheduledCreate, ScheduledPublic
 from backend.auth import CurrentUser
 from sessions_db import plans
 from sessions_db import schedule as data
@@ -52,18 +52,27 @@ def scheduled_public(
 async def list_schedule(
     user: CurrentUser,
     clinical: ClinicalDep,
-    day: Annotated[dt.date | None, Query(description="UTC day, YYYY-MM-DD")] = None,
+    day: Annotated[Day | None, Query(description="UTC day, YYYY-MM-DD")] = None,
     station: Annotated[str | None, Query(min_length=1, max_length=32)] = None,
     patient_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
     include_cancelled: bool = False,
+    offset: Annotated[int, Query(ge=0, le=1_000_000, description="rows to skip (in time order)")] = 0,
+    limit: Annotated[int, Query(ge=1, le=500)] = 500,
 ) -> Response:
     def build(db: Session) -> Entry:
         rows = data.list_scheduled_rows(
-            db, user, day=day, station=station, patient_id=patient_id, include_cancelled=include_cancelled
+            db,
+            user,
+            day=day,
+            station=station,
+            patient_id=patient_id,
+            include_cancelled=include_cancelled,
+            offset=offset,
+            limit=limit,
         )
         return Entry(SCHEDULE_JSON.dump_json([scheduled_public(s, db, (pl, v)) for s, pl, v in rows]))
 
-    key = ("schedule", scope(user), day, station, patient_id, include_cancelled)
+    key = ("schedule", scope(user), day, station, patient_id, include_cancelled, offset, limit)
     return clinical.read_cache.read(key, build).response()
 
 

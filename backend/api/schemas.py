@@ -8,9 +8,18 @@ is audited, LIM-4); the caps themselves are in ``sessions_db.limits``.
 from __future__ import annotations
 
 import datetime as dt
+import re
 from typing import Annotated, Any, Literal
 
-from pydantic import AwareDatetime, BaseModel, ConfigDict, Field
+from pydantic import (
+    AfterValidator,
+    AwareDatetime,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    field_validator,
+)
 
 from sessions_db.limits import PLAUSIBLE_ANGLE_DEG, PLAUSIBLE_PRESSURE_BAR, PLAUSIBLE_SPEED_DEG_S
 
@@ -20,10 +29,60 @@ Angle = Annotated[float, Field(ge=-PLAUSIBLE_ANGLE_DEG, le=PLAUSIBLE_ANGLE_DEG, 
 Speed = Annotated[float, Field(gt=0, le=PLAUSIBLE_SPEED_DEG_S, description="deg/s")]
 Pressure = Annotated[float, Field(gt=0, le=PLAUSIBLE_PRESSURE_BAR, description="bar")]
 Station = Annotated[str, Field(min_length=1, max_length=32, pattern=r"^[A-Za-z0-9_.\-]+$")]
+#: Dates and times the API takes are within these years: arithmetic on them (a day's end, a booking's end,
+#: a time zone's offset) never leaves Python's date range.
+FIRST_DAY, LAST_DAY = dt.date(1970, 1, 1), dt.date(9998, 12, 31)
+_ISO_DAY = re.compile(r"^\d{4}-\d{2}-\d{2}$")
+
+
+def _iso_day(v: Any) -> Any:
+    if isinstance(v, dt.date):
+        return v
+    if not isinstance(v, str) or not _ISO_DAY.match(v):
+        raise ValueError("must be a day written YYYY-MM-DD")
+    return v
+
+
+def _utc_time(v: dt.datetime) -> dt.datetime:
+    try:
+        utc = v.astimezone(dt.UTC)
+    except OverflowError:
+        raise ValueError("is out of range") from None
+    if not FIRST_DAY <= utc.date() <= LAST_DAY:
+        raise ValueError(f"must be between {FIRST_DAY} and {LAST_DAY}")
+    return utc
+
+
+#: A UTC day (``YYYY-MM-DD`` only: no timestamps, no other forms), 1970-01-01 to 9998-12-31.
+Day = Annotated[dt.date, BeforeValidator(_iso_day), Field(ge=FIRST_DAY, le=LAST_DAY)]
+#: A time with its UTC offset, returned in UTC, 1970-01-01 to 9998-12-31.
+UtcTime = Annotated[AwareDatetime, Field(strict=False), AfterValidator(_utc_time)]
+
+
+def _no_nul(value: Any) -> Any:
+    if isinstance(value, str):
+        if "\x00" in value:
+            raise ValueError("must not contain NUL characters")
+    elif isinstance(value, list | tuple):
+        for v in value:
+            _no_nul(v)
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            _no_nul(k)
+            _no_nul(v)
+    return value
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """Every request body: unknown fields refused, no conversions (no booleans or strings as numbers, no
+    numbers as booleans; times are the one exception, as JSON has no time type), no NUL in any text."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    @field_validator("*", mode="after")
+    @classmethod
+    def _text_without_nul(cls, value: Any) -> Any:
+        return _no_nul(value)
 
 
 class Public(BaseModel):
@@ -36,6 +95,15 @@ class Public(BaseModel):
 class LoginRequest(Strict):
     username: str = Field(min_length=1, max_length=64)
     password: str = Field(min_length=1, max_length=256)
+
+
+class PasswordChange(Strict):
+    current_password: str = Field(min_length=1, max_length=256)
+    new_password: str = Field(
+        min_length=1,
+        max_length=256,
+        description="10 to 256 characters, not the user name, not a few characters repeated, not a common one",
+    )
 
 
 class ClinicianPublic(Public):
@@ -294,7 +362,7 @@ class PreviewResponse(BaseModel):
     theta_deg: list[float]
     dtheta_deg_s: list[float]
     block_index: list[int]
-    range_deg: tuple[float, float]
+    range_deg: list[float] = Field(min_length=2, max_length=2, description="[lowest, highest] angle [deg]")
     peak_speed_deg_s: float
     within_limits: bool
     problem: str | None = Field(description="the first limit the plan breaks, naming the block and field")
@@ -322,7 +390,7 @@ class ScheduledBase(Strict):
         None, description="default: the active one"
     )
     station: Station
-    starts_at: AwareDatetime
+    starts_at: UtcTime
     duration_s: float | None = Field(None, ge=10.0, le=4 * 3600.0, description="default: the plan's + 60 s")
 
 
@@ -362,8 +430,17 @@ class RunPublic(Public):
     station: str
     status: str
     started_at: dt.datetime | None
-    ended_at: dt.datetime | None
-    samples: int
+    ended_at: dt.datetime | None = Field(
+        description="when the run's data ends (an interrupted run: its last sample)"
+    )
+    samples: int = Field(description="samples stored")
+    samples_expected: int | None = Field(
+        None, description="samples the loop recorded (one per period); null: not known (an interrupted run)"
+    )
+    samples_lost: int | None = Field(None, description="samples recorded but not stored; null: not known")
+    telemetry_complete: bool | None = Field(
+        None, description="every recorded sample stored; false: the run's data has a gap, whatever its status"
+    )
     range_min_deg: float | None
     range_max_deg: float | None
     rmse_deg: float | None
@@ -415,9 +492,52 @@ class AuditPublic(Public):
     new: dict[str, Any] | None
 
 
+class ProgressSession(BaseModel):
+    run_id: int
+    started_at: str | None
+    status: str
+    plan_id: int
+    version: int
+    duration_s: float | None
+    range_min_deg: float | None
+    range_max_deg: float | None
+    rmse_deg: float | None
+    steady_state_error_deg: float | None
+    assistance_share: float | None
+    peak_pressure_bar: float | None
+    samples: int
+    samples_lost: int | None
+    telemetry_complete: bool | None = Field(description="false: samples were lost, whatever the status")
+
+
+class ProgressReport(BaseModel):
+    """A patient's progress over their sessions (``GET /api/patients/{id}/progress``; .csv and .html too)."""
+
+    patient: dict[str, Any] = Field(description="id, code, affected_side, limits")
+    generated_at: str
+    sessions: list[ProgressSession]
+    range: dict[str, float | None]
+    error: dict[str, float | None]
+    assistance: dict[str, float | None]
+    adherence: dict[str, float | int | None]
+    safety_events: dict[str, Any]
+
+
+class StorageHealth(BaseModel):
+    ok: bool = Field(description="the clinical record can be written")
+    error: str | None = Field(None, description="why not: the last storage error, or too little free space")
+    failing_for_s: float | None = Field(None, description="how long writes have been failing [s]")
+    pending_chunks: int = Field(0, description="telemetry chunks waiting to be stored")
+    pending_outcomes: int = Field(0, description="run outcomes and alarms waiting to be stored")
+    free_bytes: int | None = Field(None, description="free space for the SQLite file (null: PostgreSQL)")
+
+
 class Health(BaseModel):
+    """200 when the station can record a session; 503 (same body) when it cannot."""
+
     status: Literal["ok", "degraded"]
     database: str
     engine: str | None
     station: str
     telemetry: dict[str, float] | None = None
+    storage: StorageHealth | None = None

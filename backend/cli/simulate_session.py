@@ -9,6 +9,7 @@ import argparse
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 COLUMNS = ("t_s", "theta_d_deg", "theta_deg", "p1_cmd_bar", "p2_cmd_bar", "p1_bar", "p2_bar", "guard_level")
 MAX_PLAN_S = 3600.0
@@ -32,7 +33,7 @@ def register(modes: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     s.set_defaults(handler=run)
 
 
-def _read_plan(path: Path):  # type: ignore[no-untyped-def]
+def _read_plan(path: Path) -> Any:
     from control_core import trajectories as T
 
     try:
@@ -89,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"cannot write {args.output}: {exc.strerror}") from None
     w = slice(int(1.2 / 1e-3), None)
     m = M.tracking_metrics(r["t_s"][w], r["theta_d_deg"][w], r["theta_deg"][w], unit="deg")
-    shown = {k: v for k, v in m.items() if isinstance(v, float) and math.isfinite(v)}
+    shown: dict[str, Any] = {k: v for k, v in m.items() if isinstance(v, float) and math.isfinite(v)}
     shown["guard"] = (
         "tripped" if r.guard_trip_s is not None else ("softened" if r.guard_softened_s else "quiet")
     )

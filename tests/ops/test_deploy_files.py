@@ -58,7 +58,7 @@ def test_the_proxy_forwards_what_the_server_trusts() -> None:
     for header in ("X-Forwarded-For", "X-Forwarded-Proto", "Upgrade", "Host"):
         assert f"proxy_set_header {header}" in conf
     assert "proxy_pass http://127.0.0.1:8000" in conf
-    assert "forwarded_allow_ips" in GUIDE and "forwarded_allow_ips" in Settings.model_fields
+    assert "trusted_proxies" in GUIDE and "trusted_proxies" in Settings.model_fields
 
 
 COMMANDS = sorted(set(re.findall(r"(?:bin/|`|^)rehab ((?:[a-z][a-z-]*)(?: (?:[a-z][a-z-]*))?)", GUIDE, re.M)))

@@ -60,7 +60,7 @@ class StubEngine:
 @pytest.fixture
 def served(tmp_path: Path) -> Iterator[tuple[TestClient, StubEngine]]:
     engine = StubEngine()
-    settings = load_settings(data_dir=tmp_path, viser_port=0, stop_port=-1, api_estop_watch=False)
+    settings = load_settings(data_dir=tmp_path, viser_port=0, stop_port=-1)
     app = create_app(settings, engine_factory=lambda _s: engine, viewer=False)
     with TestClient(app) as client:
         yield client, engine

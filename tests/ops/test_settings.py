@@ -82,13 +82,13 @@ def test_unsupported_database_urls_are_refused(url: str) -> None:
 def test_an_unknown_rehab_variable_is_warned_with_the_closest_name(
     monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
-    monkeypatch.setenv("REHAB_MISSED_DEADLINE_LIMT", "20")
+    monkeypatch.setenv("REHAB_OUTAGE_BUDGET_MSS", "20")
     monkeypatch.setenv("REHAB_TEST_POSTGRES_URL", "postgresql://x")  # the suite's own: no warning
     with caplog.at_level(logging.WARNING, logger="rehab.settings"):
         s = load_settings()
-    assert s.missed_deadline_limit == 3
+    assert s.outage_budget_ms == Settings().outage_budget_ms
     (line,) = [r.getMessage() for r in caplog.records if r.name == "rehab.settings"]
-    assert "REHAB_MISSED_DEADLINE_LIMT" in line and "did you mean REHAB_MISSED_DEADLINE_LIMIT" in line
+    assert "REHAB_OUTAGE_BUDGET_MSS" in line and "did you mean REHAB_OUTAGE_BUDGET_MS" in line
     assert unknown_variables({"REHAB_PORT": "1", "PATH": "/bin"}) == []
 
 

@@ -338,6 +338,8 @@ class LiveServer:
             REHAB_PORT=str(self.port),
             REHAB_VISER_PORT=str(self.viser_port),
             REHAB_STATION=STATION,
+            # the tests book sessions up to two hours ahead and start them at once
+            REHAB_EARLY_START_MIN="240",
             PYTHONUNBUFFERED="1",
         )
         env.pop("REHAB_DATABASE_URL", None)
