@@ -1,7 +1,8 @@
 """``rehab device-emulator --port P``: a simulated valve/sensor board speaking the UDP device protocol.
 
-It vents both muscles by itself when no valid command frame arrives for 50 ms (WDG-2, cannot be disabled).
-Events (bound port, watchdog vents) are printed as JSON lines on stdout.
+It obeys one host at a time (FLT-4) and vents both muscles by itself when no valid command frame arrives
+for 50 ms (WDG-2, cannot be disabled). Events (bound port, claims, releases, watchdog vents) are printed
+as JSON lines on stdout.
 """
 
 from __future__ import annotations
@@ -19,6 +20,13 @@ def _fraction(text: str) -> float:
     return v
 
 
+def _delay_ms(text: str) -> float:
+    v = float(text)
+    if not 0.0 <= v <= 1000.0:
+        raise argparse.ArgumentTypeError(f"{text} is outside [0, 1000] ms")
+    return v
+
+
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     p = sub.add_parser(
         "device-emulator",
@@ -30,12 +38,25 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--rate", type=float, default=1000.0, help="device rate [Hz] (default 1000)")
     p.add_argument("--loss", type=_fraction, default=0.0, help="fraction of sent frames lost")
     p.add_argument("--rx-loss", type=_fraction, default=0.0, help="fraction of received frames lost")
-    p.add_argument("--latency-ms", type=float, default=0.0, help="added latency of sent frames [ms]")
+    p.add_argument(
+        "--latency-ms", type=_delay_ms, default=0.0, help="constant added latency of sent frames [ms]"
+    )
+    p.add_argument(
+        "--rx-latency-ms",
+        type=_delay_ms,
+        default=0.0,
+        help="constant added latency of received frames [ms]",
+    )
     p.add_argument("--duplicate", type=_fraction, default=0.0, help="fraction of sent frames duplicated")
     p.add_argument(
         "--corrupt", type=_fraction, default=0.0, help="fraction of sent frames with a flipped bit"
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the fault injection")
+    p.add_argument(
+        "--no-realtime",
+        action="store_true",
+        help="do not ask for SCHED_FIFO (default: asked for, as the engine's loop does; refused quietly)",
+    )
     p.add_argument(
         "--seconds", type=float, default=None, help="stop after this long (default: run until killed)"
     )
@@ -53,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
         loss=args.loss,
         rx_loss=args.rx_loss,
         latency_s=args.latency_ms / 1e3,
+        rx_latency_s=args.rx_latency_ms / 1e3,
         duplicate=args.duplicate,
         corrupt=args.corrupt,
         seed=args.seed,
@@ -63,6 +85,14 @@ def run(args: argparse.Namespace) -> int:
     if args.seconds is not None:
         threading.Timer(args.seconds, stop.set).start()
     with contextlib.suppress(KeyboardInterrupt):
-        dev.serve(args.port, args.host, stop, ready=lambda port: emit({"event": "listening", "port": port}))
+        dev.serve(
+            args.port,
+            args.host,
+            stop,
+            ready=lambda port: emit(
+                {"event": "listening", "port": port, "epoch": f"{dev.epoch:016x}", "scheduling": dev.realtime}
+            ),
+            realtime=not args.no_realtime,
+        )
     emit({"event": "stopped", **dev.stats})
     return 0

@@ -438,7 +438,13 @@ class Engine:
             trip=host.trip_info(),
             counters=counters,
             last_stop=last_stop,
+            device_link=_device_link(host.arm),
         )
+
+
+def _device_link(arm: Any) -> dict[str, Any] | None:
+    status = getattr(arm, "link_status", None)
+    return status() if status is not None else None
 
 
 def _segment(seg: Any) -> tuple[int | None, int | None]:

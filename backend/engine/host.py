@@ -256,7 +256,11 @@ class LoopHost:
         # WDG-3: k periods, but never less than 1.5 samples of a sensor slower than the loop (mocap at 500 Hz
         # under a 2 kHz loop would otherwise look stale every other period)
         sample_s = float(getattr(self.arm, "sample_period_s", 0.0) or 0.0)
-        L[L_STALE_PERIODS] = max(self._defaults["stale"], math.ceil(1.5 * sample_s / self.dt_s - 1e-9))
+        # a networked device's data age includes what its link's sampling adds (NetworkArm.age_allowance_s)
+        allowance = math.ceil(float(getattr(self.arm, "age_allowance_s", 0.0) or 0.0) / self.dt_s - 1e-9)
+        L[L_STALE_PERIODS] = (
+            max(self._defaults["stale"], math.ceil(1.5 * sample_s / self.dt_s - 1e-9)) + allowance
+        )
         L[L_MISS_LIMIT] = self._defaults["miss"]
         L[L_P_HW_CAP] = P_HW_CAP_BAR
         L[L_STUCK_S] = 0.5

@@ -122,3 +122,4 @@ class EngineSnapshot(EngineProgress):
     trip: dict[str, Any] | None
     counters: dict[str, int]
     last_stop: dict[str, Any] | None = field(default=None)
+    device_link: dict[str, Any] | None = field(default=None)  # a networked device's link and claim

@@ -65,15 +65,20 @@ def test_sequence_numbers_wrap():
 # -- emulator logic with explicit times (no sleeping) ------------------------------------------------------
 
 
-def cmd(seq, p1=1.0, p2=1.0):
-    return P.encode(P.CMD, seq, 0, (p1, p2))
+def cmd(seq, p1=1.0, p2=1.0, epoch=1):
+    return P.encode(P.CMD, seq, 0, (p1, p2), epoch=epoch)
+
+
+def vent(seq, epoch=1):
+    return P.encode(P.VENT, seq, 0, epoch=epoch)
 
 
 def test_WDG_2_device_vents_by_itself_within_50ms_of_the_last_valid_command():
     events = []
     dev = DeviceEmulator(1000.0, on_event=events.append)
     t = 10.0
-    dev.receive(cmd(1), ("h", 1), t)
+    dev.receive(vent(1), ("h", 1), t)  # a new holder vents first
+    dev.receive(cmd(2), ("h", 1), t)
     assert not dev.vented
     k = 0
     while not dev.vented:
@@ -82,13 +87,14 @@ def test_WDG_2_device_vents_by_itself_within_50ms_of_the_last_valid_command():
     vent_t = t + k * dev.dt
     assert vent_t - t <= WATCHDOG_S + 1e-9
     assert vent_t - t >= WATCHDOG_S - 2 * dev.dt
-    assert events[-1]["event"] == "watchdog_vent" and dev.latched
+    assert [e["event"] for e in events if e["event"] != "claimed"][0] == "watchdog_vent" and dev.latched
 
 
 def test_WDG_2_corrupt_or_out_of_range_commands_do_not_feed_the_watchdog():
     dev = DeviceEmulator(1000.0)
-    dev.receive(cmd(1), ("h", 1), 0.0)
-    bad = bytearray(cmd(2))
+    dev.receive(vent(1), ("h", 1), 0.0)
+    dev.receive(cmd(2), ("h", 1), 0.0)
+    bad = bytearray(cmd(3))
     bad[30] ^= 0xFF
     for i in range(60):
         now = i * 1e-3
@@ -101,23 +107,28 @@ def test_WDG_2_corrupt_or_out_of_range_commands_do_not_feed_the_watchdog():
 
 def test_WDG_2_watchdog_vent_is_latched_until_a_vent_frame():
     dev = DeviceEmulator(1000.0)
-    dev.receive(cmd(1), ("h", 1), 0.0)
-    for i in range(60):
+    dev.receive(vent(1), ("h", 1), 0.0)
+    dev.receive(cmd(2), ("h", 1), 0.0)
+    for i in range(45):
         dev.tick(i * 1e-3)
-    assert dev.latched
-    dev.receive(cmd(2), ("h", 1), 0.07)
+        dev.receive(P.encode(P.HEARTBEAT, 3 + i, 0), ("h", 1), i * 1e-3)  # keeps the claim, not the valves
+    for i in range(45, 60):
+        dev.tick(i * 1e-3)
+    assert dev.latched and dev.owner_epoch == 1
+    dev.receive(cmd(100), ("h", 1), 0.059)
     assert dev.vented  # commands ignored while latched
-    dev.receive(P.encode(P.VENT, 3, 0), ("h", 1), 0.071)
-    dev.receive(cmd(4), ("h", 1), 0.072)
+    dev.receive(vent(101), ("h", 1), 0.06)
+    dev.receive(cmd(102), ("h", 1), 0.061)
     assert not dev.vented and not dev.latched
 
 
 def test_duplicated_and_replayed_frames_are_dropped():
     dev = DeviceEmulator(1000.0)
+    dev.receive(vent(4), ("h", 1), 0.0)
     dev.receive(cmd(5), ("h", 1), 0.0)
     dev.receive(cmd(5), ("h", 1), 0.0)
     dev.receive(cmd(3), ("h", 1), 0.0)
-    assert dev.stats["rx_ok"] == 1 and dev.stats["rx_stale"] == 2
+    assert dev.stats["rx_ok"] == 2 and dev.stats["rx_stale"] == 2
 
 
 # -- NetworkArm against the emulator over loopback ---------------------------------------------------------
