@@ -122,10 +122,12 @@ class NetworkArm(ArmBase):
         assert self.sock is not None
         deadline = time.monotonic() + self.claim_timeout_s
         next_tx = 0.0
-        while self.claim == "waiting":
+        # BUSY answers are waited through until the deadline: the holder may be this host's dead
+        # predecessor, whose claim lapses 50 ms after its last frame
+        while self.claim != "held":
             now = time.monotonic()
             if now >= deadline:
-                return  # no answer (yet): nothing is driven until fresh measurements arrive
+                break  # no answer (yet): nothing is driven until fresh measurements arrive
             if now >= next_tx:
                 self._send(P.VENT)
                 next_tx = now + CLAIM_RESEND_S
