@@ -299,9 +299,16 @@ def test_WDG_3_device_restart_reports_the_device_vented_once():
             stop_process(emu)
             emu, _ = start_emulator_process("--port", str(port))
             flags = []
-            assert wait_for(lambda: flags.append(arm.read().flags) or arm.stats["device_restarts"], 2.0)
-            arm.vent()
-            flags += [arm.read().flags for _ in range(3)]
+
+            def period():  # as the loop does: read, then vent (which claims the new device)
+                flags.append(arm.read().flags)
+                arm.vent()
+                return arm.stats["device_restarts"]
+
+            assert wait_for(period, 2.0)
+            for _ in range(3):
+                period()
+                time.sleep(0.002)
         assert sum(1 for f in flags if f & FLAG_DEVICE_VENTED) == 1
     finally:
         stop_process(emu)
