@@ -22,7 +22,7 @@ _DONE = False
 
 #: backend modules outside the engine whose kernels call the engine's (``core.clock_ns``, ``core.fence``) or
 #: freeze its layout constants: their caches go stale the same way
-KERNEL_USERS = ("api/estop_watch.py", "bench_loop.py")
+KERNEL_USERS = ("api/estop_watch.py", "bench_loop.py", "arms/udp_link.py")
 
 
 def _sources() -> list[pathlib.Path]:

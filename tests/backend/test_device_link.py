@@ -3,6 +3,7 @@ emulator's watchdog under load (WDG-2)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import subprocess
@@ -394,11 +395,34 @@ def test_FLT_2_link_error_while_refused():
 
 # -- the emulator's watchdog on a loaded machine -------------------------------------------------------------
 
-LOAD = "while True: pass"
+LOAD = "import time\nend = time.monotonic() + 60\nwhile time.monotonic() < end: pass"  # ends by itself
+
+
+class Lines:
+    """A process's JSON lines, read by a thread: every wait has a timeout."""
+
+    def __init__(self, stream):
+        import queue
+
+        self.q: queue.Queue = queue.Queue()
+        threading.Thread(target=self._run, args=(stream,), daemon=True).start()
+
+    def _run(self, stream):
+        with contextlib.suppress(ValueError, OSError):  # the stream closed under it: the test is over
+            for line in stream:
+                self.q.put(json.loads(line))
+
+    def until(self, event, timeout=10.0):
+        deadline = time.monotonic() + timeout
+        while True:
+            ev = self.q.get(timeout=max(0.0, deadline - time.monotonic()))
+            if ev.get("event") == event:
+                return ev
 
 
 def test_WDG_2_emulator_vents_within_55ms_of_host_death_under_load():
     emu, port = start_emulator_process()
+    lines = Lines(emu.stdout)
     load = [subprocess.Popen([PY, "-c", LOAD]) for _ in range(3)]  # more busy processes than cores
     host = None
     took = []
@@ -406,17 +430,13 @@ def test_WDG_2_emulator_vents_within_55ms_of_host_death_under_load():
         for _ in range(5):
             host = subprocess.Popen([PY, "-c", HOST_SNIPPET, str(port)], stdout=subprocess.PIPE, text=True)
             assert host.stdout.readline().strip() == "ready"  # type: ignore[union-attr]
-            while True:  # the new host holds the device and its valves follow
-                ev = json.loads(emu.stdout.readline())  # type: ignore[union-attr]
-                if ev["event"] == "claimed":
-                    break
+            lines.until("claimed")  # the new host holds the device and its valves follow
             time.sleep(0.2)
             t_kill = time.monotonic()  # CLOCK_MONOTONIC: the emulator's clock too
             host.send_signal(signal.SIGKILL)
             host.wait(5)
             host.stdout.close()  # type: ignore[union-attr]
-            while ev.get("event") != "watchdog_vent":
-                ev = json.loads(emu.stdout.readline())  # type: ignore[union-attr]
+            ev = lines.until("watchdog_vent")
             took.append((ev["t"] - t_kill) * 1e3)
             assert ev["since_last_cmd_ms"] <= 50.0 + 5.0
     finally:
