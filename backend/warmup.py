@@ -29,6 +29,9 @@ def compile_kernels() -> float:
     from backend.engine.keep_awake import spin_until_set
 
     spin_until_set(np.ones(1, dtype=np.int64))
+    from backend.arms.udp_link import compile_link
+
+    compile_link()
     return time.perf_counter() - t0
 
 

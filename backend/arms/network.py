@@ -115,6 +115,9 @@ class NetworkArm(ArmBase):
         another host holds it; a device that does not answer yet is waited for by the freshness check."""
         if self.sock is not None:
             return
+        problem = U.self_test()
+        if problem is not None:  # never drive a device through a codec that disagrees with the protocol
+            raise RuntimeError(f"the device link's compiled codec failed its self-test: {problem}")
         fam = socket.AF_INET6 if ":" in self.addr[0] else socket.AF_INET
         s = socket.socket(fam, socket.SOCK_DGRAM)
         s.setblocking(False)

@@ -532,3 +532,110 @@ def run_udp(
         if act != 0:
             return act, i + 1
     return 0, n_max
+
+
+# -- checks ----------------------------------------------------------------------------------------------------
+def self_test() -> str | None:
+    """The compiled codec against the reference (``protocol.py``) on a few frames, before a link is used:
+    None when they agree, else what differs. Guards against stale compiled code reaching the valves."""
+    from backend.arms import protocol as P
+
+    a = new_arrays()
+    rx, tx, F, FV, d8, d8u = a["rx"], a["tx"], a["F"], a["FV"], a["d8"], a["d8u"]
+    epoch = 0xF1E2D3C4B5A69788
+    ref = P.encode(
+        P.MEAS,
+        0xFFFFFFFE,
+        123_456_789_012,
+        (12.5, 0.01, -0.02, 1.5, 2.25),
+        ack_seq=7,
+        flags=P.DEV_VALVES_ENABLED,
+        epoch=epoch,
+        peer_epoch=5,
+        echo_t_ns=99,
+        echo_hold_ns=1_000_000,
+    )
+    rx[: len(ref)] = np.frombuffer(ref, np.uint8)
+    kind = decode(rx, len(ref), F, FV, d8, d8u)
+    want = [P.MEAS, 0xFFFFFFFE, 123_456_789_012, 7, P.DEV_VALVES_ENABLED, to_i64(epoch), 5, 99, 1_000_000]
+    if kind != 0 or list(F) != want or tuple(FV) != (12.5, 0.01, -0.02, 1.5, 2.25):
+        return f"compiled decode disagrees with the protocol (kind {kind}, fields {list(F)})"
+    bad = bytearray(ref)
+    bad[30] ^= 0x10
+    rx[: len(bad)] = np.frombuffer(bytes(bad), np.uint8)
+    if decode(rx, len(bad), F, FV, d8, d8u) != 1 + KINDS.index("crc"):
+        return "compiled decode accepted a corrupt frame"
+    n = encode(tx, CMD, 3, 42, 2, 0, to_i64(epoch), 9, 8, 7, 1.25, 3.5, d8, d8u)
+    try:
+        f = P.decode(bytes(tx[:n]))
+    except P.FrameError as exc:
+        return f"compiled encode made a frame the protocol refuses: {exc}"
+    if (f.type, f.seq, f.t_ns, f.ack_seq, f.epoch, f.peer_epoch, f.echo_t_ns, f.echo_hold_ns, f.values) != (
+        CMD,
+        3,
+        42,
+        2,
+        epoch,
+        9,
+        8,
+        7,
+        (1.25, 3.5),
+    ):
+        return f"compiled encode disagrees with the protocol ({f})"
+    return None
+
+
+def compile_link() -> None:
+    """Compile (or load from the cache) the link's kernels and the compiled period, touching no socket."""
+    from backend.engine.host import LoopHost
+
+    if self_test() is not None:
+        return  # reported where a link is opened
+    a = new_arrays()
+    LS = a["LS"]
+    LS[LS_FD] = -1  # send and recv fail at once: nothing leaves this process
+    send_frame(LS, a["tx"], VENT, 0.0, 0.0, a["d8"], a["d8u"], a["ts"])
+    drain(LS, a["LV"], a["rx"], a["F"], a["FV"], a["d8"], a["d8u"], a["ts"])
+
+    class _NoArm:
+        device_range_deg = (-10.0, 60.0)
+
+    h = LoopHost(_NoArm(), heartbeat_required=False)
+    from control_core.controllers.cmac import COLS_MAX
+    from control_core.controllers.joint import CS_LEN, OUT_LEN
+
+    ir = np.zeros(NIR, dtype=np.int64)
+    w = np.zeros(1)
+    run_udp(
+        0,
+        h.S,
+        h.K,
+        h.MB,
+        h.L,
+        h.plan,
+        h.HS,
+        h.G,
+        h.GSTAGE,
+        h.M,
+        h.U,
+        h.RING,
+        h.H,
+        h.ts,
+        ir,
+        LS,
+        a["LV"],
+        a["rx"],
+        a["tx"],
+        a["F"],
+        a["FV"],
+        a["d8"],
+        a["d8u"],
+        np.zeros(CS_LEN),
+        w,
+        w,
+        np.zeros(1),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros(COLS_MAX),
+        np.zeros(OUT_LEN),
+    )

@@ -11,11 +11,15 @@ import sys
 import threading
 import time
 
+import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from test_engine_network import HOST_SNIPPET, start_emulator_process, stop_process
 
 from backend.api.engine import snapshot_json
 from backend.arms import protocol as P
+from backend.arms import udp_link as U
 from backend.arms.base import FLAG_DEVICE_VENTED, FLAG_LINK_ERROR
 from backend.arms.emulator import WATCHDOG_S, DeviceEmulator
 from backend.arms.network import DeviceClaimed, NetworkArm
@@ -449,3 +453,77 @@ def test_WDG_2_emulator_vents_within_55ms_of_host_death_under_load():
         stop_process(emu)
     print("host death -> vent [ms]:", [round(t, 1) for t in took])
     assert max(took) <= 55.0, took
+
+
+# -- the compiled link against the reference codec ------------------------------------------------------------
+
+
+def compiled_kind(data: bytes):
+    a = U.new_arrays()
+    a["rx"][: len(data)] = np.frombuffer(data, np.uint8)
+    k = U.decode(a["rx"], len(data), a["F"], a["FV"], a["d8"], a["d8u"])
+    return ("ok" if k == 0 else U.KINDS[k - 1]), a
+
+
+def reference_kind(data: bytes):
+    try:
+        return "ok", P.decode(data)
+    except P.FrameError as exc:
+        return exc.kind, None
+
+
+GOOD = [
+    P.encode(
+        P.MEAS, 7, 9, (1.0, 2.0, 3.0, 4.0, 5.0), 3, 1, epoch=A, peer_epoch=B, echo_t_ns=5, echo_hold_ns=6
+    ),
+    P.encode(P.BUSY, 8, 10, epoch=A, peer_epoch=B),
+    P.encode(P.CMD, 9, 11, (1.5, 2.5), epoch=B),
+]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(GOOD), st.integers(0, 200), st.integers(0, 7), st.integers(-4, 4))
+def test_FLT_2_compiled_decode_agrees_with_the_protocol_on_damaged_frames(good, i, bit, cut):
+    data = bytearray(good)
+    if i < len(data):
+        data[i] ^= 1 << bit
+    if cut < 0:
+        data = data[:cut]
+    elif cut > 0:
+        data += bytes(cut)
+    kind, a = compiled_kind(bytes(data))
+    ref, f = reference_kind(bytes(data))
+    assert kind == ref
+    if f is not None:
+        assert U.to_u64(int(a["F"][U.F_EPOCH])) == f.epoch and int(a["F"][U.F_SEQ]) == f.seq
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=140))
+def test_FLT_2_compiled_decode_agrees_with_the_protocol_on_any_bytes(data):
+    assert compiled_kind(data)[0] == reference_kind(data)[0]
+
+
+def test_compiled_codec_self_test_passes():
+    assert U.self_test() is None
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_both_loop_drivers_run_a_session_on_the_networked_device(compiled):
+    emu, port = start_emulator_process()
+    try:
+        eng = engine_for(port, compiled=compiled)
+        with eng:
+            assert eng.snapshot().loop["loop_mode"] == ("compiled-nogil" if compiled else "python")
+            assert wait_for(lambda: fresh(eng), 5.0)
+            eng.submit(LoadPlan("drivers-1", PLAN, LIMITS))
+            eng.submit(Start())
+            assert wait_for(lambda: eng.snapshot().state == "running", 5.0), eng.snapshot().trip
+            n0 = eng.snapshot().counters["arm_tx"]
+            time.sleep(0.5)
+            s = eng.snapshot()
+            assert s.state == "running", s.trip
+        assert s.counters["arm_tx"] - n0 > 300  # one frame a period
+        assert s.last_sample["p1_cmd_bar"] > 0.0 or s.last_sample["p2_cmd_bar"] > 0.0  # commanding
+    finally:
+        stop_process(emu)

@@ -270,7 +270,7 @@ def test_WDG_3_emulator_killed_mid_session_trips_within_the_freshness_bound():
         got: list = []
         with eng:
             eng.add_session_listener(got.append)
-            assert eng.snapshot().loop["loop_mode"] == "python"
+            assert eng.snapshot().loop["loop_mode"] == "compiled-nogil"  # the link's I/O is compiled too
             assert wait_for(lambda: eng.snapshot().counters.get("arm_rx_ok", 0) > 50, 5.0)
             plan = Sequence([Hold(angle_deg=5.0, duration_s=20.0, speed_limit_deg_s=60.0)])
             eng.submit(LoadPlan("net-1", plan, PatientLimits(-5.0, 40.0, 200.0, 6.0)))
@@ -285,11 +285,11 @@ def test_WDG_3_emulator_killed_mid_session_trips_within_the_freshness_bound():
         trip = snap.trip
         assert trip["cause"] == "sensor_stale", trip
         assert got[0].status == "stopped_by_safety" and got[0].fault_record.cause == "sensor_stale"
-        # the check runs every period, so the age at the trip is just past k*T (k = 50, T = 1 ms), plus
-        # however long the loop itself was held up in that last stretch (a Python driver on a busy box)
+        # the check runs every period, so the age at the trip is just past (k + 2)*T (k = 50, T = 1 ms, and
+        # the link's own 2 periods), plus however long the loop itself was held up in that last stretch
         rec = got[0].fault_record.channels
         stall_s = float(rec["lateness_us"][-200:].max()) * 1e-6
-        assert 50e-3 < trip["value"] <= 50e-3 + 3e-3 + stall_s, (trip, stall_s)
+        assert 52e-3 < trip["value"] <= 52e-3 + 3e-3 + stall_s, (trip, stall_s)
     finally:
         stop_process(emu)
     assert isinstance(emu.returncode, int)
