@@ -297,3 +297,15 @@ class NetworkArm(ArmBase):
             sc["cout"],
         )
         return int(act), int(k)
+
+
+def check_device_free(host: str, port: int, claim_timeout_s: float = CLAIM_TIMEOUT_S) -> None:
+    """Before a server starts (``rehab serve``): raise ``ValueError`` with one line if the device at
+    ``udp://host:port`` is driven by another host (FLT-4). A free device is claimed and released (it is
+    vented and stays so); one that does not answer is left to the engine's freshness check."""
+    arm = NetworkArm(host, port, claim_timeout_s=claim_timeout_s)
+    try:
+        arm.open()
+    except DeviceClaimed as exc:
+        raise ValueError(str(exc)) from None
+    arm.close()

@@ -49,6 +49,11 @@ def run(args: argparse.Namespace) -> int:
     from backend.app import create_app, run_server
 
     check_port_free(settings.host, settings.stop_port)
+    if settings.arm.startswith("udp://"):  # FLT-4: one host per device, refused here in one line
+        from backend.arms.network import check_device_free
+
+        dev_host, _, dev_port = settings.arm[len("udp://") :].rpartition(":")
+        check_device_free(dev_host.strip("[]"), int(dev_port))
 
     app = create_app(settings, clinical=not args.no_clinical)
     run_server(app, settings.host, settings.port, log_level="info", access_log=not args.no_access_log)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_engine_network import HOST_SNIPPET, start_emulator_process, stop_process
+from test_engine_network import HOST_SNIPPET, REHAB, start_emulator_process, stop_process
 
 from backend.api.engine import snapshot_json
 from backend.arms import protocol as P
@@ -525,5 +525,23 @@ def test_both_loop_drivers_run_a_session_on_the_networked_device(compiled):
             assert s.state == "running", s.trip
         assert s.counters["arm_tx"] - n0 > 300  # one frame a period
         assert s.last_sample["p1_cmd_bar"] > 0.0 or s.last_sample["p2_cmd_bar"] > 0.0  # commanding
+    finally:
+        stop_process(emu)
+
+
+def test_FLT_4_rehab_serve_refuses_a_claimed_device_in_one_line(tmp_path):
+    emu, port = start_emulator_process()
+    try:
+        with Holder(port):
+            r = subprocess.run(
+                [PY, "-c", REHAB, "serve", "--arm", f"udp://127.0.0.1:{port}", "--no-clinical"]
+                + ["--viser-port", "0", "--stop-port", "-1", "--data-dir", str(tmp_path)],
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
+        assert r.returncode == 2, r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and "driven by another host" in lines[0] and "Traceback" not in r.stderr
     finally:
         stop_process(emu)
