@@ -192,6 +192,8 @@ class DeviceEmulator:
                 st["rx_before_vent"] += 1  # a new owner vents first: motion never resumes by itself
                 return
             self.cmd = (p1, p2)
+            if self.vented:
+                self._event(event="valves_enabled", t=now)
             self.vented = False
 
     def _vent_now(self) -> None:

@@ -434,7 +434,7 @@ def test_WDG_2_emulator_vents_within_55ms_of_host_death_under_load():
         for _ in range(5):
             host = subprocess.Popen([PY, "-c", HOST_SNIPPET, str(port)], stdout=subprocess.PIPE, text=True)
             assert host.stdout.readline().strip() == "ready"  # type: ignore[union-attr]
-            lines.until("claimed")  # the new host holds the device and its valves follow
+            lines.until("valves_enabled")  # the new host holds the device and its valves follow
             time.sleep(0.2)
             t_kill = time.monotonic()  # CLOCK_MONOTONIC: the emulator's clock too
             host.send_signal(signal.SIGKILL)
