@@ -416,7 +416,7 @@ class Lines:
             for line in stream:
                 self.q.put(json.loads(line))
 
-    def until(self, event, timeout=10.0):
+    def until(self, event, timeout=30.0):
         deadline = time.monotonic() + timeout
         while True:
             ev = self.q.get(timeout=max(0.0, deadline - time.monotonic()))

@@ -87,7 +87,8 @@ def test_WDG_2_device_vents_by_itself_within_50ms_of_the_last_valid_command():
     vent_t = t + k * dev.dt
     assert vent_t - t <= WATCHDOG_S + 1e-9
     assert vent_t - t >= WATCHDOG_S - 2 * dev.dt
-    assert [e["event"] for e in events if e["event"] != "claimed"][0] == "watchdog_vent" and dev.latched
+    seen = [e["event"] for e in events if e["event"] not in ("claimed", "valves_enabled")]
+    assert seen[0] == "watchdog_vent" and dev.latched
 
 
 def test_WDG_2_corrupt_or_out_of_range_commands_do_not_feed_the_watchdog():
