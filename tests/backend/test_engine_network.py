@@ -243,6 +243,10 @@ from backend.arms.network import NetworkArm
 
 arm = NetworkArm("127.0.0.1", int(sys.argv[1]))
 arm.open()
+while arm.claim != "held":  # on a loaded machine the claim's answer may come after open's wait
+    arm.vent()
+    arm.read()
+    time.sleep(0.005)
 print("ready", flush=True)
 while True:
     arm.command(1.5, 1.5)
