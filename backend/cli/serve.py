@@ -55,6 +55,11 @@ def run(args: argparse.Namespace) -> int:
     logs.configure_from(settings)
     clinical = not args.no_clinical
     preflight(settings, clinical=clinical)
+    if settings.arm.startswith("udp://"):  # FLT-4: one host per device, refused here in one line
+        from backend.arms.network import check_device_free
+
+        dev_host, _, dev_port = settings.arm[len("udp://") :].rpartition(":")
+        check_device_free(dev_host.strip("[]"), int(dev_port))
     # one server per data directory, taken before anything else the app does (crash recovery included):
     # a second server is refused here, in one line, without touching the first one's runs (FLT-4)
     with contextlib.ExitStack() as locks:
