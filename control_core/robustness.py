@@ -201,7 +201,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         s[f"{key}_within"] = (
             sum(1 for x in v if x <= (10.0 if "holding" in key else 15.0)) / len(v) if v else math.nan
         )
-    # the names the consumers read
+    # the bench's JSON keys (what a dashboard or a CI job reads)
     s["sse_p95_deg"], s["sse_worst_deg"] = s["sse_deg_p95"], s["sse_deg_worst"]
     s["rmse_1hz_p95_deg"], s["rmse_1hz_worst_deg"] = s["rmse_1hz_deg_p95"], s["rmse_1hz_deg_worst"]
     s["rmse_2hz_p95_deg"], s["rmse_2hz_worst_deg"] = s["rmse_2hz_deg_p95"], s["rmse_2hz_deg_worst"]

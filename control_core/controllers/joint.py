@@ -74,7 +74,7 @@ class Command:
 CMAC_INPUTS = ("reference", "paper")
 
 
-# The arm's CMAC and PID settings, from a random search with local refinement over the issue's accuracy
+# The arm's CMAC and PID settings, from a random search with local refinement over the nominal accuracy
 # targets (control_core.tuning; docs/results.md "Tuning"). Every target is met here, fig. 15 for each of six
 # noise seeds; the margins are thin (5 % on fig. 15's band, 9 % on the 10-cycle ratio), and ±15 % on most
 # single settings misses one of those two.

@@ -383,7 +383,7 @@ def test_WDG_1_the_outage_cap_is_bounded():
     assert host.timing_summary(session=True)["outage_budget_ms"] == pytest.approx(3.0)
     from backend.settings import load_settings
 
-    with pytest.raises(ValueError, match="REHAB_OUTAGE_BUDGET_MS"):
+    with pytest.raises(ValueError, match="outage_budget_ms .*less than or equal to 45"):
         load_settings(outage_budget_ms=60.0)
 
 

@@ -71,9 +71,9 @@ def test_trapezoid_2_6hz_lag_and_overshoot() -> None:
     assert float(steps["overshoot"].max()) == r.metrics["overshoot_deg"]
 
 
-def test_fig15_study_disturbance_is_a_real_one_and_scales_with_its_torque() -> None:
-    """The study's 1 N·m step (about the link's own gravity torque) moves the arm visibly, and about
-    1/0.3 times as far as the nominal targets' 0.3 N·m (the loop is close to linear there)."""
+def test_fig15_study_disturbance_is_a_real_one_and_grows_with_its_torque() -> None:
+    """The study's 1 N·m step (about the link's own gravity torque) moves the arm visibly: more than
+    three times as far as the nominal targets' 0.3 N·m, which the loop keeps inside 0.2°."""
     from control_core.tuning import fig15_disturbance
 
     m = S.STUDIES["fig15"]().metrics
@@ -81,7 +81,8 @@ def test_fig15_study_disturbance_is_a_real_one_and_scales_with_its_torque() -> N
     big = m["disturbance_disturbance_peak_error_deg"]
     small = fig15_disturbance(ControllerParams(), 0)["disturbance_peak_error_deg"]
     assert 0.5 < big < 2.0
-    assert big / small == pytest.approx(1.0 / 0.3, rel=0.35)
+    assert small < 0.2 < 0.5 < big
+    assert big > 3.0 * small
 
 
 def test_fig15_recovery_holds_whatever_the_sensor_noise() -> None:
