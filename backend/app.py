@@ -211,7 +211,7 @@ def run_server(app: FastAPI, host: str, port: int, **uvicorn_options: Any) -> No
     """Serve ``app`` with uvicorn until interrupted. Every server of the product starts here."""
     import uvicorn
 
-    settings = getattr(app.state, "settings", None)
+    settings = getattr(getattr(app, "state", None), "settings", None)
     if settings is not None:  # the settings' logging, uvicorn's loggers through the same handler
         logs.configure_from(settings)
         uvicorn_options.setdefault("log_level", settings.log_level.lower())

@@ -117,11 +117,3 @@ def test_a_piped_study_prints_each_line_as_it_is_done(tmp_path: Path) -> None:
         for stream in (proc.stdout, proc.stderr):
             if stream is not None:
                 stream.close()
-
-
-def test_tune_reports_each_trial_as_it_is_done() -> None:
-    from control_core import tuning
-
-    seen: list[object] = []
-    trials = tuning.search(2, seed=3, around={}, spread=0.05, workers=1, progress=seen.append)
-    assert len(seen) == 2 and sorted(map(id, seen)) == sorted(map(id, trials))

@@ -49,23 +49,26 @@ def run(args: argparse.Namespace) -> int:
         data_dir=args.data_dir,
     )
     from backend import logs
-    from backend.cli.common import preflight
+    from backend.cli.common import check_data_dir, preflight
     from backend.host_lock import DataDirLock, StationClaim
 
     logs.configure_from(settings)
     clinical = not args.no_clinical
-    preflight(settings, clinical=clinical)
-    if settings.arm.startswith("udp://"):  # FLT-4: one host per device, refused here in one line
-        from backend.arms.network import check_device_free
-
-        dev_host, _, dev_port = settings.arm[len("udp://") :].rpartition(":")
-        check_device_free(dev_host.strip("[]"), int(dev_port))
     # one server per data directory, taken before anything else the app does (crash recovery included):
     # a second server is refused here, in one line, without touching the first one's runs (FLT-4)
     with contextlib.ExitStack() as locks:
         held: tuple[object, ...] = ()
         if clinical:
+            check_data_dir(Path(settings.data_dir))  # a file, read-only: one line before the lock's own
             data_lock = locks.enter_context(DataDirLock(settings.data_dir))
+        # ports, device, database: only once this server owns the data directory
+        preflight(settings, clinical=clinical)
+        if settings.arm.startswith("udp://"):  # FLT-4: one host per device, refused here in one line
+            from backend.arms.network import check_device_free
+
+            dev_host, _, dev_port = settings.arm[len("udp://") :].rpartition(":")
+            check_device_free(dev_host.strip("[]"), int(dev_port))
+        if clinical:  # the station, once the database is known to answer
             claim = StationClaim(settings.sqlalchemy_url(), settings.station).acquire()
             locks.callback(claim.release)
             held = (data_lock, claim)

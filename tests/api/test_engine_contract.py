@@ -38,6 +38,7 @@ def test_the_protocol_names_what_the_api_uses() -> None:
         "arm_name",
         "live",
         "progress",
+        "request_estop",
         "snapshot",
         "start",
         "stop",

@@ -205,7 +205,7 @@ def test_trusted_proxies_setting_names_a_bad_entry(monkeypatch: pytest.MonkeyPat
 
     monkeypatch.setenv("REHAB_TRUSTED_PROXIES", '["10.0.0.1", "192.168.0.0/16"]')
     assert load_settings().trusted_proxies == ("10.0.0.1", "192.168.0.0/16")
-    with pytest.raises(ValueError, match="REHAB_TRUSTED_PROXIES.*'proxy.local' is not an IP address"):
+    with pytest.raises(ValueError, match="trusted_proxies.*'proxy.local' is not an IP address"):
         load_settings(trusted_proxies=["proxy.local"])
-    with pytest.raises(ValueError, match="REHAB_EARLY_START_MIN"):
+    with pytest.raises(ValueError, match="early_start_min"):
         load_settings(early_start_min=-1)

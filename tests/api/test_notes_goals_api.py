@@ -68,7 +68,7 @@ def test_bad_note_input_is_refused_naming_the_field_and_nothing_is_stored(
     p = new_patient(api, "alice")
     r = api.as_("alice", "POST", f"/api/patients/{p['id']}/notes", json=body)
     assert r.status_code == 422, r.text
-    assert any(field in [str(x) for x in d["loc"]] for d in r.json()["detail"]), r.json()
+    assert any(field in [str(x) for x in d["loc"]] for d in r.json()["errors"]), r.json()
     assert api.as_("alice", "GET", f"/api/patients/{p['id']}/notes").json() == []
 
 

@@ -69,7 +69,7 @@ def test_a_plan_is_stored_only_if_the_engine_can_run_it(api: Api) -> None:
     longer = hour + [{"kind": "hold", "angle_deg": 5.0, "duration_s": 1800.0}]
     r = api.as_("alice", "POST", "/api/plans", json={"patient_id": p["id"], "name": "x", "blocks": longer})
     assert r.status_code == 422
-    assert r.json()["detail"][0]["loc"] == ["body", "blocks"] and "more than 3600 s" in r.text
+    assert r.json()["errors"][0]["loc"] == ["body", "blocks"] and "more than 3600 s" in r.text
     with pytest.raises(ValueError, match="above the maximum 3600 s"):
         sample_plan(build_sequence(longer), 0.5)
 

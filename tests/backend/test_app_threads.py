@@ -51,7 +51,7 @@ def test_the_running_threads_of_a_started_app_match_the_architecture_table(tmp_p
         conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)  # one kept-alive stop-port client
         conn.request("GET", "/api/engine/estop")
         assert conn.getresponse().status == 405
-        assert client.get("/api/engine").status_code == 200
+        assert client.get("/api/health").status_code in (200, 503)  # the API's event loop answers
         started = [t.name for t in threading.enumerate() if t.ident not in before]
         conn.close()
     # the test client's own event-loop thread stands in for uvicorn's main thread

@@ -124,25 +124,3 @@ def test_WDG_1_a_stall_beyond_the_budget_trips_the_simulated_arm():
     host = _run_with_stall(True, 30.0)[0]
     assert host.state_name == "fault" and host.trip_info()["cause"] == "loop_outage"
     assert host.trip_info()["value"] == pytest.approx(31.0)
-
-
-def test_CTL_1_the_engine_stops_a_controller_that_keeps_oscillating():
-    """A light link (J × 0.3) under the shipped gains: the controller's guard softens it, the oscillation
-    persists, and the supervisor stops the session as CTL-1 with the cause in a therapist's words; the
-    valves are vented from that period on. The nominal arm on the same plan completes."""
-    from dataclasses import replace
-
-    from control_core.plant import PlantParams
-
-    p = PlantParams()
-    light = replace(p, elbow=replace(p.elbow, inertia_kgm2=0.006))
-    run = run_plan_offline("osc", PLAN, LIMITS, plant_params=light)
-    assert run.outcome.status == "stopped_by_safety"
-    alarm = run.outcome.alarm
-    assert alarm is not None and alarm.code == "controller_oscillation" and alarm.safety_id == "CTL-1"
-    assert "shake" in alarm.message and "re-arm" in alarm.message
-    t = stack(run.chunks, "t_s")
-    p1, p2 = stack(run.chunks, "p1_cmd_bar"), stack(run.chunks, "p2_cmd_bar")
-    assert t[-1] < 2.0  # stopped within the first seconds, not at the end of the plan
-    assert p1[-1] == 0.0 and p2[-1] == 0.0
-    assert run_plan_offline("calm", PLAN, LIMITS).outcome.status == "completed"

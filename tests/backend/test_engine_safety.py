@@ -43,6 +43,7 @@ from backend.engine.layout import (
     S_STOP_LAT_NS,
     S_STOP_SEEN_NS,
     S_THD,
+    U_GUARD,
 )
 from backend.engine.types import PatientLimits
 
@@ -721,3 +722,42 @@ def test_STOP_1_request_estop_is_never_refused_by_a_full_mailbox_and_names_a_bad
     k = arm.k
     assert_trip_vents(host, arm, k + 1, "estop")
     assert host.trip_info()["value"] == ESTOP_SOURCES.index("hardware")
+
+
+class GuardTrips(HoldController):
+    """HoldController whose instability guard reports a trip from its ``at``-th step on (CTL-1)."""
+
+    def __init__(self, at: int):
+        super().__init__(1.0, 1.0)
+        self.at = at
+
+    def step(self, M, thd, dthd, ddthd, dt_s, U):
+        super().step(M, thd, dthd, ddthd, dt_s, U)
+        U[U_GUARD] = 2.0 if self.steps >= self.at else 0.0
+
+
+def test_CTL_1_the_supervisor_stops_a_session_whose_controller_keeps_oscillating():
+    """The controller's guard (control_core.controllers.guard) reports a trip: the supervisor vents in
+    that period, latches the fault as controller_oscillation (CTL-1) and tells the therapist in plain
+    words what happened and what to do."""
+    host, arm = make_host(controller=GuardTrips(at=12))
+    start_running(host)
+    host.run_periods(20)
+    assert host.state_name == "fault" and host.trip_info()["cause"] == "controller_oscillation"
+    assert host.outcomes[-1].status == "stopped_by_safety"
+    alarm = host.alarm_list[-1]
+    assert alarm.safety_id == "CTL-1" and "shake" in alarm.message and "re-arm" in alarm.message
+    assert all(o.vented for o in arm.outputs[-5:])
+
+
+def test_CTL_1_a_softened_controller_runs_on():
+    """Level 1 (learning frozen, gains lowered) is the controller's own business: no trip."""
+
+    class Softened(HoldController):
+        def step(self, M, thd, dthd, ddthd, dt_s, U):
+            super().step(M, thd, dthd, ddthd, dt_s, U)
+            U[U_GUARD] = 1.0
+
+    host, _ = make_host(controller=Softened(1.0, 1.0))
+    start_running(host, periods=30)
+    assert host.state_name == "running"

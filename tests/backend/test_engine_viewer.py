@@ -154,4 +154,4 @@ def test_invalid_setting_stops_startup_with_one_line_naming_it():
     )
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and "REHAB_CONTROL_RATE_HZ" in lines[0]
+    assert len(lines) == 1 and "control_rate_hz" in lines[0] and "greater than or equal to 100" in lines[0]
