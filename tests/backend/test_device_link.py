@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from starlette.datastructures import State
 from test_engine_network import HOST_SNIPPET, REHAB, start_emulator_process, stop_process
 
 from backend.api.engine import snapshot_json
@@ -204,7 +205,7 @@ def test_WDG_3_a_constant_link_delay_shows_in_the_age_of_the_data(delay_ms):
 
 
 def engine_for(port, **kw):
-    settings = load_settings(arm=f"udp://127.0.0.1:{port}", viser_port=0, missed_deadline_limit=20)
+    settings = load_settings(arm=f"udp://127.0.0.1:{port}", viser_port=0)
     return Engine(settings, lambda: NetworkArm("127.0.0.1", port, **kw), heartbeat_required=False)
 
 
@@ -373,7 +374,7 @@ def test_FLT_4_a_device_taken_by_another_host_shows_in_the_engine_and_trips():
             eng = engine_for(port, claim_timeout_s=0.0)
             with eng:
                 assert wait_for(lambda: eng.snapshot().device_link["claim"] == "refused", 2.0)
-                out = snapshot_json(eng)
+                out = snapshot_json(eng, State())
                 assert "driven by another host" in out["device_link"]["message"]
                 eng.submit(LoadPlan("claimed-1", PLAN, LIMITS))
                 snap = wait_for(lambda: (s := eng.snapshot()).state == "fault" and s, 2.0)
