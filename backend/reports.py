@@ -240,7 +240,7 @@ def to_html(report: dict[str, Any], patient_name: str) -> str:
 
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>Progress report {e(p["code"])}</title>
-<link rel="icon" href="/favicon.svg" type="image/svg+xml">
+<link rel="icon" href="data:,">
 <style>
 body{{font-family:system-ui,sans-serif;margin:2em;color:#111}} h1{{font-size:1.4em}}
 table{{border-collapse:collapse;font-size:.8em;width:100%}} td,th{{border:1px solid #bbb;padding:2px 4px;text-align:right;overflow-wrap:anywhere}}

@@ -133,7 +133,7 @@ class Settings(BaseSettings):
         1_048_576, ge=4096, le=67_108_864, description="Largest request body accepted (413 above)"
     )
     early_start_min: float = Field(
-        15.0, ge=0.0, le=240.0, description="A booked session may start at most this early [min]"
+        15.0, ge=0.0, le=1440.0, description="A booked session may start at most this early [min]"
     )
 
     @field_validator("trusted_proxies")

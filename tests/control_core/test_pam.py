@@ -324,8 +324,10 @@ def test_compiled_kernel_equals_reference_path() -> None:
     out = [np.empty_like(t) for _ in range(4)]
     simulate_pam_k(t, u, True, 1e-4, pp, out[0], out[1])
     py(t, u, True, 1e-4, pp, out[2], out[3])
-    np.testing.assert_allclose(out[0], out[2], rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(out[1], out[3], rtol=1e-12, atol=1e-13)
+    # LLVM's libm and CPython's differ in the last bits on some CPUs, and 3000 integration steps grow
+    # that; a wrong branch or term in either path differs by millimetres, far above these bounds
+    np.testing.assert_allclose(out[0], out[2], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(out[1], out[3], rtol=1e-9, atol=1e-10)
 
 
 # --- end stops, zero-order hold, determinism -----------------------------------------------------------

@@ -38,12 +38,23 @@ def artifacts() -> Path:
     return d
 
 
+#: Why the live server did not start, once it has failed: every later browser test (and every rerun)
+#: fails at once with the same reason instead of waiting for another start-up timeout.
+_start_failure: list[str] = []
+
+
 @pytest.fixture(scope="session")
 def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[webkit.LiveServer]:
+    if _start_failure:
+        pytest.fail(f"the live server did not start earlier in this run: {_start_failure[0]}")
     data = tmp_path_factory.mktemp("web-data")
     srv = webkit.LiveServer(data, data / "server.log")
     srv.seeded = webkit.seed(srv.database_url, history=200)  # type: ignore[attr-defined]
-    srv.start()
+    try:
+        srv.start()
+    except RuntimeError as exc:
+        _start_failure.append(str(exc)[:2000])
+        raise
     try:
         yield srv
     finally:

@@ -20,7 +20,6 @@ import re
 import statistics
 import time
 
-import httpx
 import pytest
 import webkit
 from playwright.sync_api import expect
@@ -133,16 +132,16 @@ def test_bench_first_paint_live_plot_and_report(browser, live_server, ids, capsy
         page.evaluate("() => document.getElementById('viewer-on').click()")  # the 3D view off
     _live_window(page, frames=30)  # let the frame's process go first
     fig["live_3d_off"] = _live_window(page)
-    e = httpx.get(f"{live_server.url}/api/engine").json()
+    e = live_server.engine()
     fig["session_state_after_both"] = e["state"] + (
         f" ({e['trip']['cause']}, {e['trip']['safety_id']})" if e["trip"] else ""
     )
-    httpx.post(f"{live_server.url}/api/engine/stop", json={"reason": "api"})
+    live_server.operator().post("/api/engine/stop", json={"reason": "api"})
     expect(page.locator("#live-state")).to_have_attribute(
         "data-state", re.compile("idle|fault"), timeout=15000
     )
-    if httpx.get(f"{live_server.url}/api/engine").json()["state"] == "fault":
-        httpx.post(f"{live_server.url}/api/engine/rearm", json={"user": "bench"})
+    if live_server.engine()["state"] == "fault":
+        live_server.operator().post("/api/engine/rearm", json={"user": "bench"})
     b.show_3d(False)
 
     # -- report of 200 sessions ------------------------------------------------------------------------

@@ -1,11 +1,15 @@
 """The screenshots of docs/clinician-guide.md, made from the running server with its demo data at every
-run of the browser tests (so the guide never shows a page that no longer looks like that), and a check that
-every picture the guide shows was made here."""
+run of the browser tests, and a check that every picture the guide shows was made here at the size the
+guide has it. They are written beside the other test artefacts; ``REHAB_GUIDE_SHOTS=write`` writes them
+into docs/clinician-guide/ instead (to refresh the guide after the pages changed)."""
 
 from __future__ import annotations
 
+import os
 import re
+import struct
 import time
+from pathlib import Path
 
 import pytest
 import webkit
@@ -15,7 +19,10 @@ from test_dashboard import book, engine_idle, new_patient, new_plan  # noqa: F40
 pytestmark = [pytest.mark.browser, pytest.mark.flaky(reruns=2)]
 
 GUIDE = webkit.REPO / "docs" / "clinician-guide.md"
-SHOTS = webkit.REPO / "docs" / "clinician-guide"
+GUIDE_SHOTS = webkit.REPO / "docs" / "clinician-guide"
+SHOTS = (
+    GUIDE_SHOTS if os.environ.get("REHAB_GUIDE_SHOTS") == "write" else webkit.ARTIFACTS / "clinician-guide"
+)
 
 
 def test_clinician_guide_screenshots_are_made_from_the_demo(browser, live_server, ids) -> None:
@@ -68,5 +75,14 @@ def test_clinician_guide_screenshots_are_made_from_the_demo(browser, live_server
     shown = re.findall(r"\]\((clinician-guide/[\w-]+\.png)\)", GUIDE.read_text(encoding="utf-8"))
     assert shown, "the guide shows no screenshot"
     for rel in shown:
-        f = GUIDE.parent / rel
-        assert f.is_file() and f.stat().st_mtime >= t0 - 1, f"{rel} was not made by this test"
+        made, kept = SHOTS / Path(rel).name, GUIDE.parent / rel
+        assert made.is_file() and made.stat().st_mtime >= t0 - 1, f"{rel} was not made by this test"
+        assert kept.is_file(), f"the guide shows {rel}, which is not in docs/ (REHAB_GUIDE_SHOTS=write)"
+        assert png_size(made) == png_size(kept), f"{rel} is no longer the size the guide shows"
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    """A PNG's width and height (its IHDR chunk)."""
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
+    return struct.unpack(">II", head[16:24])

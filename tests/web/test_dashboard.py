@@ -88,7 +88,7 @@ def new_plan(api: httpx.Client, patient_id: int, blocks: list[dict], name: str =
 def wait_engine(srv: webkit.LiveServer, states: tuple[str, ...], timeout_s: float = 20.0) -> dict:
     deadline = time.monotonic() + timeout_s
     while True:
-        e = httpx.get(f"{srv.url}/api/engine", timeout=5).json()
+        e = srv.engine()
         if e["state"] in states or time.monotonic() > deadline:
             return e
         time.sleep(0.1)
@@ -97,12 +97,12 @@ def wait_engine(srv: webkit.LiveServer, states: tuple[str, ...], timeout_s: floa
 @pytest.fixture(autouse=True)
 def engine_idle(live_server: webkit.LiveServer) -> None:
     """Each test starts with the engine idle (an earlier failure may have left it latched)."""
-    e = httpx.get(f"{live_server.url}/api/engine", timeout=5).json()
+    e = live_server.engine()
     if e["state"] in ("running", "paused"):
-        httpx.post(f"{live_server.url}/api/engine/stop", json={"reason": "api"}, timeout=5)
+        live_server.operator().post("/api/engine/stop", json={"reason": "api"}, timeout=5)
         e = wait_engine(live_server, ("idle", "fault", "armed"))
     if e["state"] == "fault":
-        httpx.post(f"{live_server.url}/api/engine/rearm", json={"user": "test-setup"}, timeout=5)
+        live_server.operator().post("/api/engine/rearm", json={"user": "test-setup"}, timeout=5)
         wait_engine(live_server, ("idle", "armed"))
 
 
@@ -279,7 +279,7 @@ def test_schedule_move_and_run_a_short_session_to_completion(browser, live_serve
         cause = (run["fault_record"] or {}).get("safety_id")
         assert run["status"] == "stopped_by_safety" and cause == "WDG-1", run
         print(f"attempt {attempt}: the loop missed its deadlines (WDG-1) on this machine; booking again")
-        httpx.post(f"{live_server.url}/api/engine/rearm", json={"user": "test"})
+        live_server.operator().post("/api/engine/rearm", json={"user": "test"})
         wait_engine(live_server, ("idle", "armed"))
         sched = book(api, p["id"], plan["id"], minutes_ahead=300 + 20 * attempt)
     expect(page.locator("#live-ended")).to_contain_text("completed")
@@ -327,7 +327,7 @@ def test_estop_during_a_session_latches_vented_shows_the_alarm_then_rearm(browse
     expect(state).to_have_attribute("data-state", "fault", timeout=5000)
     expect(state).to_contain_text("latched")
     expect(state).to_contain_text("vented")
-    e = httpx.get(f"{live_server.url}/api/engine").json()
+    e = live_server.engine()
     assert e["state"] == "fault" and e["trip"] is not None
     assert e["last_sample"]["p1_cmd_bar"] == 0.0 and e["last_sample"]["p2_cmd_bar"] == 0.0
     expect(page.locator("#alarms [data-kind='engine']")).to_contain_text("vented")
@@ -347,7 +347,7 @@ def test_estop_during_a_session_latches_vented_shows_the_alarm_then_rearm(browse
     page.get_by_role("button", name="Re-arm").click()
     expect(state).to_have_attribute("data-state", re.compile("idle|armed"), timeout=5000)
     expect(page.locator("#alarms [data-kind='engine']")).to_have_count(0)
-    assert httpx.get(f"{live_server.url}/api/engine").json()["state"] in ("idle", "armed")
+    assert live_server.engine()["state"] in ("idle", "armed")
     b.shot("live-rearmed")
 
 
@@ -482,7 +482,7 @@ def test_live_page_embeds_the_3d_view_from_the_reported_port(browser, live_serve
         print(
             f"attempt {attempt}: the loop missed its deadlines on this machine ({e['trip']}); playing again"
         )
-        httpx.post(f"{live_server.url}/api/engine/rearm", json={"user": "test"})
+        live_server.operator().post("/api/engine/rearm", json={"user": "test"})
         wait_engine(live_server, ("idle", "armed"))
         b.goto(f"#/plan/{plan['id']}", "plan")
     b.shot("plan-playback-3d", full_page=False)

@@ -186,3 +186,14 @@ def test_index_html_loads_only_local_assets_and_the_schema_is_json() -> None:
     for ref in re.findall(r"""(?:src|href)=["']([^"'#]+)["']""", html):
         assert "://" not in ref and (WEB / ref).is_file(), ref
     assert json.loads((WEB / "api-schema.json").read_text(encoding="utf-8"))["operations"]
+
+
+def test_every_cause_the_engine_reports_has_a_therapists_text() -> None:
+    from backend.engine.layout import TRIP_NAMES
+
+    src = (WEB / "js" / "causes.js").read_text(encoding="utf-8")
+    known = set(re.findall(r"^  (\w+): ", src, re.M))
+    missing = sorted(set(TRIP_NAMES.values()) - {"none"} - known)
+    assert not missing, f"web/js/causes.js has no text for the engine's causes {missing}"
+    stale = sorted(known - set(TRIP_NAMES.values()))
+    assert not stale, f"web/js/causes.js explains causes the engine no longer reports: {stale}"

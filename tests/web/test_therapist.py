@@ -8,7 +8,6 @@ import datetime as dt
 import re
 import time
 
-import httpx
 import pytest
 import webkit
 from playwright.sync_api import expect
@@ -143,7 +142,7 @@ def test_plan_playback_has_a_stop_that_ends_it_without_latching(browser, live_se
         if e["state"] == "running":
             break
         assert (e["trip"] or {}).get("safety_id") == "WDG-1" and attempt < 2, e["trip"]
-        httpx.post(f"{live_server.url}/api/engine/rearm", json={"user": "test"})
+        live_server.operator().post("/api/engine/rearm", json={"user": "test"})
         wait_engine(live_server, ("idle", "armed"))
         b.goto("#/today", "today")
         b.goto(f"#/plan/{plan['id']}", "plan")

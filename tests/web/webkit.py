@@ -329,6 +329,7 @@ class LiveServer:
         self.proc: subprocess.Popen[bytes] | None = None
         self.startup_s = 0.0
         self.clients: list[httpx.Client] = []
+        self._operator: httpx.Client | None = None
 
     def start(self, timeout_s: float = 240.0) -> None:
         env = dict(os.environ)
@@ -338,8 +339,9 @@ class LiveServer:
             REHAB_PORT=str(self.port),
             REHAB_VISER_PORT=str(self.viser_port),
             REHAB_STATION=STATION,
-            # the tests book sessions up to two hours ahead and start them at once
-            REHAB_EARLY_START_MIN="240",
+            # the tests book sessions up to ten hours ahead (one robot: slots must not overlap) and
+            # start them at once
+            REHAB_EARLY_START_MIN="720",
             PYTHONUNBUFFERED="1",
         )
         env.pop("REHAB_DATABASE_URL", None)
@@ -353,17 +355,37 @@ class LiveServer:
             start_new_session=True,
         )
         t0 = time.monotonic()
+        client: httpx.Client | None = None
         while time.monotonic() - t0 < timeout_s:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"the server exited ({self.proc.returncode}): {self.log_tail()}")
             with contextlib.suppress(httpx.HTTPError):
-                r = httpx.get(f"{self.url}/api/engine", timeout=2.0)
-                if r.status_code == 200 and r.json().get("loop", {}).get("running"):
-                    self.startup_s = time.monotonic() - t0
-                    return
+                # the health probe needs no log-in; the loop's state is behind it
+                if client is None and httpx.get(f"{self.url}/api/health", timeout=2.0).status_code == 200:
+                    client = self.api()
+                if client is not None:
+                    r = client.get("/api/engine", timeout=2.0)
+                    if r.status_code != 200:
+                        self.stop()
+                        raise RuntimeError(f"GET /api/engine answered {r.status_code}: {r.text}")
+                    if r.json().get("loop", {}).get("running"):
+                        self.startup_s = time.monotonic() - t0
+                        return
             time.sleep(0.2)
         self.stop()
         raise RuntimeError(f"the server did not start in {timeout_s:.0f} s: {self.log_tail()}")
+
+    def engine(self) -> dict[str, Any]:
+        """``GET /api/engine`` as alice (the engine's state needs a log-in)."""
+        r = self.operator().get("/api/engine", timeout=5.0)
+        r.raise_for_status()
+        return r.json()  # type: ignore[no-any-return]
+
+    def operator(self) -> httpx.Client:
+        """One logged-in client kept for the engine's commands (stop, re-arm) the tests send."""
+        if self._operator is None:
+            self._operator = self.api()
+        return self._operator
 
     def log_tail(self, n: int = 3000) -> str:
         try:
@@ -375,6 +397,7 @@ class LiveServer:
         for c in self.clients:
             c.close()
         self.clients.clear()
+        self._operator = None
         proc = self.proc
         if proc is None:
             return

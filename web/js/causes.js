@@ -9,7 +9,7 @@ const CAUSES = {
   pressure_out_of_range: 'a muscle pressure left its safe range',
   tracking_error: 'the arm did not follow the plan (tracking error too large)',
   sensor_stale: 'the angle sensor stopped reporting',
-  missed_deadlines: 'the control computer fell behind (missed control periods)',
+  loop_outage: 'the control computer fell behind for longer than the arm may go uncontrolled',
   heartbeat_lost: 'the dashboard supervising the session stopped answering',
   nonfinite_measurement: 'a sensor gave an invalid reading',
   nonfinite_command: 'the controller computed an invalid command',
@@ -18,6 +18,7 @@ const CAUSES = {
   control_exception: 'the controller failed',
   device_link_error: 'the connection to the device failed',
   device_vented: 'the device vented by itself',
+  controller_oscillation: 'the arm kept oscillating after the controller softened its gains',
 };
 
 export function causeText(code) {
