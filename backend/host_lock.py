@@ -178,3 +178,49 @@ class StationClaim:
         engine, self._engine = self._engine, None
         if engine is not None:
             engine.dispose()
+
+
+def servers_using(url: str) -> list[str]:
+    """The servers serving a station on the database ``url`` now, one description each (empty: none).
+
+    A restore must not replace a database under a running server: its open connections would go on
+    writing into the old file (SQLite) or fail mid-session (PostgreSQL). The stations' claims
+    (:class:`StationClaim`) say who is there: a held ``flock`` beside the SQLite file, an advisory lock on
+    PostgreSQL.
+    """
+    from sqlalchemy.engine import make_url
+
+    u = make_url(url)
+    if u.get_backend_name() == "sqlite":
+        if not u.database or u.database == ":memory:":
+            return []
+        path = Path(u.database).resolve()
+        found = []
+        for lock in sorted(path.parent.glob(f"{path.name}.station-*.lock")):
+            fd = _flock(lock)
+            if fd is None:
+                station = lock.name[len(f"{path.name}.station-") : -len(".lock")]
+                found.append(f"station {station!r}{_holder(lock)}")
+            else:
+                os.close(fd)  # closing the descriptor drops the lock just taken
+        return found
+    if u.get_backend_name() == "postgresql":
+        from sqlalchemy import create_engine, text
+
+        from sessions_db.db import normalise_url
+
+        engine = create_engine(normalise_url(url), pool_size=1, max_overflow=0)
+        try:
+            with engine.connect() as conn:
+                rows = conn.execute(
+                    text(
+                        "SELECT l.pid, a.client_addr FROM pg_locks l "
+                        "JOIN pg_stat_activity a ON a.pid = l.pid "
+                        "WHERE l.locktype = 'advisory' AND l.granted "
+                        "AND l.database = (SELECT oid FROM pg_database WHERE datname = current_database())"
+                    )
+                ).all()
+        finally:
+            engine.dispose()
+        return [f"a server (database session {pid}, from {addr or 'this host'})" for pid, addr in rows]
+    return []

@@ -7,8 +7,10 @@ call ``pg_dump``/``pg_restore`` (the PostgreSQL client tools). See docs/deployme
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
+from typing import Any
 
 from backend.cli.common import add_settings_options, open_database, settings_from
 
@@ -136,7 +138,7 @@ def run_backup(args: argparse.Namespace) -> int:
 
 
 def run_restore(args: argparse.Namespace) -> int:
-    from sessions_db.maintenance import restore_postgres, restore_sqlite, sqlite_file
+    from sessions_db.maintenance import restore_postgres, sqlite_file
 
     settings = settings_from(args)
     url = settings.sqlalchemy_url()
@@ -144,11 +146,28 @@ def run_restore(args: argparse.Namespace) -> int:
         raise ValueError("restore replaces every record of the database by the backup's: add --yes")
     if not args.backup.is_file():
         raise ValueError(f"backup {args.backup} is not a file")
+    from backend.host_lock import DataDirLock, HostBusy, servers_using
+
     target = sqlite_file(url)
-    if target is None:
-        restore_postgres(args.backup, url)
-        print(f"restored {args.backup} into the PostgreSQL database")
-        return 0
+    # a server starting on this data directory mid-restore would open the half-written file: hold the
+    # directory (refused at once if a server holds it now), then look for servers elsewhere on the database
+    in_data_dir = target is not None and target.parent.resolve() == settings.data_dir.resolve()
+    with DataDirLock(settings.data_dir) if in_data_dir else contextlib.nullcontext():
+        busy = servers_using(url)
+        if busy:
+            raise HostBusy(
+                f"the database is in use by {', '.join(busy)}: stop every server on it before restoring"
+            )
+        if target is None:
+            restore_postgres(args.backup, url)
+            print(f"restored {args.backup} into the PostgreSQL database")
+            return 0
+        return _restore_sqlite(args, settings, target)
+
+
+def _restore_sqlite(args: argparse.Namespace, settings: Any, target: Path) -> int:
+    from sessions_db.maintenance import restore_sqlite
+
     saved = None
     if target.exists() and target.stat().st_size > 0:
         try:

@@ -334,3 +334,36 @@ def test_rehab_db_upgrade_sql_prints_the_migrations(
     code, out, err = rehab(["db", "upgrade", "--sql", "--data-dir", str(tmp_path)], capsys, monkeypatch)
     assert code == 0, err
     assert "CREATE TABLE clinicians" in out and not (tmp_path / "rehab.sqlite3").exists()
+
+
+@pytest.mark.parametrize("held_by", ["data directory", "station claim"])
+def test_restore_is_refused_while_a_server_uses_the_database_and_changes_nothing(
+    held_by: str, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from backend.host_lock import DataDirLock, StationClaim
+
+    d = ["--data-dir", str(tmp_path)]
+    assert rehab(["admin", "create", "chief", "--password-stdin", *d], capsys, monkeypatch, SECRET)[0] == 0
+    backup_file = tmp_path / "b" / "empty.sqlite3"
+    assert rehab(["db", "backup", "--out", str(backup_file), *d], capsys, monkeypatch)[0] == 0
+    assert rehab(["admin", "create", "second", "--password-stdin", *d], capsys, monkeypatch, SECRET)[0] == 0
+    url = f"sqlite:///{(tmp_path / 'rehab.sqlite3').resolve()}"
+    # what a running `rehab serve` holds: its data directory, its station's claim beside the database
+    held = DataDirLock(tmp_path) if held_by == "data directory" else StationClaim(url, "ward-2")
+    held.acquire()
+    try:
+        code, _, err = rehab(["db", "restore", str(backup_file), "--yes", *d], capsys, monkeypatch)
+        line = one_line_error(code, err)
+        assert ("in use by another server" in line) if held_by == "data directory" else ("'ward-2'" in line)
+        assert str(os.getpid()) in line  # the holder named
+    finally:
+        held.release()
+    with sqlite3.connect(tmp_path / "rehab.sqlite3") as conn:
+        names = {r[0] for r in conn.execute("SELECT username FROM clinicians")}
+    assert names == {"chief", "second"}
+    assert not list(tmp_path.glob("backups/*before-restore*"))  # refused before it touched anything
+    # the server gone, the same restore goes through
+    code, out, err = rehab(["db", "restore", str(backup_file), "--yes", *d], capsys, monkeypatch)
+    assert code == 0, err
+    with sqlite3.connect(tmp_path / "rehab.sqlite3") as conn:
+        assert {r[0] for r in conn.execute("SELECT username FROM clinicians")} == {"chief"}

@@ -166,3 +166,23 @@ def test_two_servers_on_one_database(
                 proc.wait()
             if proc.stdout is not None:
                 proc.stdout.close()
+
+
+def test_a_restore_is_refused_while_a_server_serves_a_station_on_the_database(
+    pg_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from backend.host_lock import StationClaim
+
+    db = ["--database-url", pg_url, "--data-dir", str(tmp_path)]
+    assert rehab(["admin", "create", "chief", "--password-stdin", *db], monkeypatch, capsys, SECRET)[0] == 0
+    out_file = tmp_path / "station.pgdump"
+    assert rehab(["db", "backup", "--out", str(out_file), *db], monkeypatch, capsys)[0] == 0
+    claim = StationClaim(pg_url, "ward-3").acquire()  # what a running server holds
+    try:
+        code, _, err = rehab(["db", "restore", str(out_file), "--yes", *db], monkeypatch, capsys)
+        assert code == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+        assert "in use by a server" in err and "stop every server" in err
+    finally:
+        claim.release()
+    code, out, err = rehab(["db", "restore", str(out_file), "--yes", *db], monkeypatch, capsys)
+    assert code == 0, err
