@@ -28,7 +28,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -654,6 +654,7 @@ def identify_pam(
     diff_step: float = 1e-4,
     pressure_in_loop: bool = True,
     workers: int | None = None,
+    progress: Callable[[int, float], None] | None = None,
 ) -> IdentResult:
     """Fit m̃, ζ, k, k_h, c_h (2N+3 parameters) of eq. 8-9 to the records by output error.
 
@@ -666,7 +667,8 @@ def identify_pam(
         else ``paper-table1``'s). dt_max_s: the simulation substep (as ``simulate_pam``; the fitted
         model is exact for the kernel at this step). diff_step: the forward-difference step in
         log-parameter space. workers: threads for the Jacobian columns (the kernel releases the GIL;
-        default: up to 2).
+        default: up to 2). progress: called once an iteration with its number (1, 2, ...; at most
+        ``max_nfev``) and the cost at the iterate (a progress bar's hook).
     """
     if not datasets:
         raise ValueError("identify_pam needs at least one identification record")
@@ -716,8 +718,13 @@ def identify_pam(
             cache[key] = residuals(theta)
         return cache[key]
 
+    iterations = [0]
+
     def jac(theta: np.ndarray) -> np.ndarray:
         r0 = fun(theta)
+        iterations[0] += 1  # least_squares asks for one Jacobian an iteration
+        if progress is not None:
+            progress(iterations[0], 0.5 * float(r0 @ r0))
         steps = diff_step * np.maximum(1.0, np.abs(theta))
 
         def column(j: int) -> np.ndarray:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -151,10 +152,21 @@ def run(args: argparse.Namespace) -> int:
     if args.params is None and args.force_map is None:
         print("note: no --params/--force-map given; the force map and limits are paper-table1's")
     in_loop = not args.pressure_converted
-    result = identify_pam(
-        ident, order=args.order, template=template, dt_max_s=args.dt_max_s, max_nfev=args.max_nfev,
-        pressure_in_loop=in_loop,
-    )  # fmt: skip
+    from tqdm import tqdm
+
+    # iterations, bounded by the evaluations allowed; the bar ends early when the fit converges
+    with tqdm(
+        total=args.max_nfev, desc="fit", unit="it", file=sys.stderr, mininterval=0.5, leave=False
+    ) as bar:
+
+        def progress(iteration: int, cost: float) -> None:
+            bar.update(iteration - bar.n)
+            bar.set_postfix(cost=f"{cost:.3g}", refresh=False)
+
+        result = identify_pam(
+            ident, order=args.order, template=template, dt_max_s=args.dt_max_s, max_nfev=args.max_nfev,
+            pressure_in_loop=in_loop, progress=progress,
+        )  # fmt: skip
     vfits = [
         evaluate(result.params, d, "validation", dt_max_s=args.dt_max_s, pressure_in_loop=in_loop)
         for d in valid

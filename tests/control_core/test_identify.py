@@ -65,6 +65,16 @@ def test_recovers_order2_noise_free() -> None:
     assert r.params.fa_coef == DMSP2.fa_coef and r.params.contraction_max_m == DMSP2.contraction_max_m
 
 
+def test_progress_hook_sees_every_iteration_and_the_cost_falls() -> None:
+    seen: list[tuple[int, float]] = []
+    r = identify_pam(
+        _ident(DMSP2, 2.0), order=2, template=DMSP2, dt_max_s=DT, progress=lambda i, c: seen.append((i, c))
+    )
+    assert [i for i, _ in seen] == list(range(1, len(seen) + 1)) and r.njev == len(seen)
+    assert seen[-1][1] < 1e-3 * seen[0][1]  # the trust region accepts only improving steps
+    assert seen[-1][1] == pytest.approx(r.cost, rel=1e-6, abs=1e-15)
+
+
 def test_recovers_order4_dmsp_noise_free_from_knowledge_guided_start() -> None:
     data = _ident(DMSP, 6.0)
     start = knowledge_guided_start(data, 4, DMSP)
