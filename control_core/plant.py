@@ -187,10 +187,6 @@ class PlantParams:
         return cls(**kw)
 
 
-def load_plant(path: str) -> PlantParams:
-    return PlantParams.from_dict(_pam.read_param_file(path))
-
-
 def pack_plant(p: PlantParams) -> np.ndarray:
     v = np.zeros(PLANT_PACKED_LEN)
     v[PO_ELBOW:PO_BIC] = pack_elbow(p.elbow)

@@ -6,7 +6,6 @@ It supports both loop drivers: the compiled one (``run_compiled``: plant and con
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -38,7 +37,6 @@ class SimulatedArm(ArmBase):
         self.device_range_deg = (float(e.theta_min_deg), float(e.theta_max_deg))
         self.sample_rate_hz = float(self.params.sensors.mocap_rate_hz)
         self.sample_period_s = 1.0 / self.sample_rate_hz
-        self._last_target = math.nan
         self._ir: np.ndarray | None = None
         self._ctl: Any = None
         self._scratch: dict[str, np.ndarray] = {}
@@ -54,9 +52,6 @@ class SimulatedArm(ArmBase):
 
     def vent(self) -> None:
         self.plant.step(0.0, 0.0, self.dt)
-
-    def set_target(self, theta_deg: float) -> None:
-        self._last_target = theta_deg
 
     # -- compiled driver -------------------------------------------------------------------------
     def install_controller(self, host: Any, controller: Any) -> None:

@@ -19,7 +19,7 @@ governor whose rate and acceleration are limited, starting from the measured ang
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -236,9 +236,6 @@ class ControllerParams:
             object.__setattr__(self, "cmac1", default_cmac(self.elbow, 0, self.cmac_inputs))
         if self.cmac2 is None:
             object.__setattr__(self, "cmac2", default_cmac(self.elbow, 1, self.cmac_inputs))
-
-    def with_(self, **changes: Any) -> ControllerParams:
-        return replace(self, **changes)
 
 
 # packed controller parameters
