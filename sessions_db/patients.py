@@ -6,15 +6,17 @@ may not see is reported exactly like one that does not exist (``NotFound``).
 
 from __future__ import annotations
 
+import datetime as dt
+from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import Select, bindparam, select
+from sqlalchemy import Select, bindparam, func, or_, select
 from sqlalchemy.orm import Session
 
 from sessions_db import audit
 from sessions_db.errors import Conflict, Invalid, NotFound
 from sessions_db.limits import Limits, check_limits
-from sessions_db.models import SIDES, Clinician, Patient, utcnow
+from sessions_db.models import SIDES, Clinician, Patient, SafetyEvent, ScheduledSession, SessionRun, utcnow
 
 FIELDS = (
     "clinician_id",
@@ -105,3 +107,127 @@ def update_patient(session: Session, actor: Clinician, p: Patient, changes: dict
             session, actor_id=actor.id, action=action, entity="patient", entity_id=p.id, old=o, new=n
         )
     return p
+
+
+#: What a patient's row in the list says of them (``status`` of :func:`overview`):
+#: ``attention``: a safety event not yet acknowledged; ``new``: no session run yet; ``active``: a session
+#: in the last :data:`ACTIVE_DAYS` days or one booked; ``inactive``: neither.
+OVERVIEW_STATUSES = ("attention", "new", "active", "inactive")
+ACTIVE_DAYS = 30
+MAX_OVERVIEW = 5000  # patients one list is computed over (a clinic's whole roll, several times over)
+
+
+@dataclass(frozen=True)
+class PatientRow:
+    """One patient in the list: the patient, their last and next session, and what needs doing."""
+
+    patient: Patient
+    last_run_at: dt.datetime | None
+    last_run_status: str | None
+    next_session_at: dt.datetime | None
+    runs_recent: int
+    open_alarms: int
+    status: str
+
+
+def overview(
+    session: Session,
+    actor: Clinician,
+    now: dt.datetime,
+    *,
+    q: str | None = None,
+    status: str | None = None,
+    side: str | None = None,
+    offset: int = 0,
+    limit: int = 100,
+) -> tuple[int, list[PatientRow]]:
+    """The patients ``actor`` may see, with their last and next session and status, filtered (``q``: part of
+    the code or name, any case; ``status``: one of :data:`OVERVIEW_STATUSES`; ``side``), the ones needing
+    attention first, then by their next session, then by code. Returns (how many match, the page)."""
+    if status is not None and status not in OVERVIEW_STATUSES:
+        raise Invalid("status", f"status={status!r} must be one of {', '.join(OVERVIEW_STATUSES)}")
+    if side is not None and side not in SIDES:
+        raise Invalid("side", f"side={side!r} must be left or right")
+    pq = visible(actor)
+    if q:
+        needle = q.lower()
+        pq = pq.where(
+            or_(
+                func.lower(Patient.code).contains(needle, autoescape=True),
+                func.lower(Patient.display_name).contains(needle, autoescape=True),
+            )
+        )
+    if side is not None:
+        pq = pq.where(Patient.affected_side == side)
+    patients = list(session.scalars(pq.order_by(Patient.id).limit(MAX_OVERVIEW)))
+    ids = [p.id for p in patients]
+    if not ids:
+        return 0, []
+    last_at = dict(
+        session.execute(
+            select(SessionRun.patient_id, func.max(SessionRun.started_at))
+            .where(SessionRun.patient_id.in_(ids), SessionRun.started_at.is_not(None))
+            .group_by(SessionRun.patient_id)
+        ).all()
+    )
+    last_status: dict[int, str] = {}
+    if last_at:
+        latest = (
+            select(SessionRun.patient_id, func.max(SessionRun.started_at).label("at"))
+            .where(SessionRun.patient_id.in_(ids), SessionRun.started_at.is_not(None))
+            .group_by(SessionRun.patient_id)
+            .subquery()
+        )
+        for pid, st in session.execute(
+            select(SessionRun.patient_id, SessionRun.status)
+            .join(
+                latest,
+                (SessionRun.patient_id == latest.c.patient_id) & (SessionRun.started_at == latest.c.at),
+            )
+            .order_by(SessionRun.id)
+        ):
+            last_status[pid] = st  # the newest run's id wins a tie of start times
+    since = now - dt.timedelta(days=ACTIVE_DAYS)
+    recent = dict(
+        session.execute(
+            select(SessionRun.patient_id, func.count())
+            .where(SessionRun.patient_id.in_(ids), SessionRun.started_at >= since)
+            .group_by(SessionRun.patient_id)
+        ).all()
+    )
+    booked = dict(
+        session.execute(
+            select(ScheduledSession.patient_id, func.min(ScheduledSession.starts_at))
+            .where(
+                ScheduledSession.patient_id.in_(ids),
+                ScheduledSession.status == "scheduled",
+                ScheduledSession.ends_at >= now,
+            )
+            .group_by(ScheduledSession.patient_id)
+        ).all()
+    )
+    alarms = dict(
+        session.execute(
+            select(SafetyEvent.patient_id, func.count())
+            .where(SafetyEvent.patient_id.in_(ids), SafetyEvent.acknowledged_at.is_(None))
+            .group_by(SafetyEvent.patient_id)
+        ).all()
+    )
+    rows = []
+    for p in patients:
+        n_alarms, n_recent, nxt = alarms.get(p.id, 0), recent.get(p.id, 0), booked.get(p.id)
+        if n_alarms:
+            state = "attention"
+        elif p.id not in last_at:
+            state = "new"
+        elif n_recent or nxt is not None:
+            state = "active"
+        else:
+            state = "inactive"
+        if status is None or state == status:
+            rows.append(
+                PatientRow(p, last_at.get(p.id), last_status.get(p.id), nxt, n_recent, n_alarms, state)
+            )
+    far = dt.datetime.max.replace(tzinfo=dt.UTC)
+    rows.sort(key=lambda r: (r.status != "attention", r.next_session_at or far, r.patient.code))
+    return len(rows), rows[offset : offset + limit]

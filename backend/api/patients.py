@@ -6,7 +6,7 @@ audited in its own transaction (LIM-4) since the change itself is rolled back.
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query, Response
 from pydantic import TypeAdapter
@@ -14,7 +14,14 @@ from sqlalchemy.orm import Session
 
 from backend.api.deps import ClinicalDep, NowDep, SessionDep, id_path
 from backend.api.read_cache import Entry, scope
-from backend.api.schemas import PatientCreate, PatientPublic, PatientUpdate, SafetyEventPublic
+from backend.api.schemas import (
+    PatientCreate,
+    PatientOverview,
+    PatientPublic,
+    PatientRowPublic,
+    PatientUpdate,
+    SafetyEventPublic,
+)
 from backend.auth import CurrentUser
 from sessions_db import audit
 from sessions_db import patients as data
@@ -49,6 +56,25 @@ async def list_patients(
     limit: Annotated[int, Query(ge=1, le=500)] = 100,
 ) -> list[Patient]:
     return data.list_patients(db, user, offset=offset, limit=limit)
+
+
+@router.get("/overview", response_model=PatientOverview)
+def patient_overview(
+    user: CurrentUser,
+    db: SessionDep,
+    now: NowDep,
+    q: Annotated[
+        str | None, Query(min_length=1, max_length=100, description="part of the code or name")
+    ] = None,
+    status: Annotated[Literal["attention", "new", "active", "inactive"] | None, Query()] = None,
+    side: Annotated[Literal["left", "right"] | None, Query()] = None,
+    offset: Annotated[int, Query(ge=0, le=1_000_000)] = 0,
+    limit: Annotated[int, Query(ge=1, le=500)] = 100,
+) -> PatientOverview:
+    """The patient list: each patient with their last and next session and status, those needing
+    attention first, then by their next session; filtered by text, status and affected side."""
+    total, rows = data.overview(db, user, now, q=q, status=status, side=side, offset=offset, limit=limit)
+    return PatientOverview(total=total, items=[PatientRowPublic.model_validate(r) for r in rows])
 
 
 @router.post("", response_model=PatientPublic, status_code=201)

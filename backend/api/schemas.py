@@ -201,6 +201,25 @@ class PatientPublic(Public):
     updated_at: dt.datetime
 
 
+class PatientRowPublic(Public):
+    """A patient in the list: their last and next session and what needs doing (``status``: attention = a
+    safety event not acknowledged, new = never treated, active = treated in the last 30 days or booked,
+    inactive = neither)."""
+
+    patient: PatientPublic
+    last_run_at: dt.datetime | None
+    last_run_status: str | None
+    next_session_at: dt.datetime | None
+    runs_recent: int = Field(description="sessions started in the last 30 days")
+    open_alarms: int = Field(description="safety events not yet acknowledged")
+    status: Literal["attention", "new", "active", "inactive"]
+
+
+class PatientOverview(BaseModel):
+    total: int = Field(description="patients matching the filters (the page holds at most `limit`)")
+    items: list[PatientRowPublic]
+
+
 # -- plan blocks (the wire vocabulary of control_core.trajectories) --------------------------------------
 
 Freq = Annotated[float, Field(ge=1e-3, le=10.0, description="Hz")]

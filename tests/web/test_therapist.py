@@ -515,3 +515,49 @@ def test_STOP_1_3d_view_stays_visible_during_a_session_the_plot_keeps_drawing_an
     assert e["last_sample"]["p1_cmd_bar"] == 0.0 and e["last_sample"]["p2_cmd_bar"] == 0.0
     page.get_by_role("button", name="Re-arm").click()
     wait_engine(live_server, ("idle", "armed"), timeout_s=10)
+
+
+def test_patient_list_shows_last_and_next_session_status_and_filters_in_both_languages(
+    browser, live_server, ids
+) -> None:
+    b, page = browser, browser.page
+    api = live_server.api("alice")
+    fresh = new_patient(api, "LIST")  # never treated: "new"
+    b.login()
+    b.wait_page("today")
+    page.locator("#nav").get_by_role("link", name="Patients").click()
+    b.wait_page("patients")
+    rows = page.locator("#patient-list tbody tr[data-patient]")
+    hist = page.locator(f"#patient-list tr[data-patient='{ids['hist']}']")
+    expect(hist).to_be_visible()
+    expect(hist).to_contain_text("History Patient")
+    expect(hist.locator("td").nth(4)).not_to_contain_text("never treated")  # a last session, with its status
+    expect(page.locator(f"#patient-list tr[data-patient='{ids['other']}']")).to_have_count(0)  # bob's
+    b.shot("patient-list")
+    # the status filter: only never-treated patients, the fresh one among them
+    page.get_by_label("Status").select_option("new")
+    expect(page.locator(f"#patient-list tr[data-patient='{fresh['id']}']")).to_be_visible()
+    expect(hist).to_have_count(0)
+    statuses = rows.evaluate_all("rs => [...new Set(rs.map((r) => r.dataset.status))]")
+    assert statuses == ["new"], statuses
+    expect(page.locator(f"#patient-list tr[data-patient='{fresh['id']}']")).to_contain_text("never treated")
+    page.get_by_label("Status").select_option("")
+    # the search: part of the code, any case
+    page.get_by_label("Search patients").fill(fresh["code"].lower())
+    expect(rows).to_have_count(1)
+    expect(rows.first).to_have_attribute("data-patient", str(fresh["id"]))
+    page.get_by_label("Search patients").fill("no such patient at all")
+    expect(page.locator("#patient-list")).to_contain_text("No patient matches.")
+    # German: the list's words and the status names
+    page.get_by_label("Language").select_option("de")
+    b.wait_page("patients")
+    expect(page.get_by_role("heading", level=1)).to_have_text("Patienten")
+    expect(page.locator("#patient-list thead")).to_contain_text("Letzte Sitzung")
+    expect(page.locator("#patient-list thead")).to_contain_text("Nächste Sitzung")
+    expect(hist.locator("[class~='badge']").last).to_have_text(
+        re.compile("aktiv|inaktiv|braucht Aufmerksamkeit")
+    )
+    b.goto("#/today", "today")
+    expect(page.locator("#today-patients")).to_have_text("Patienten")
+    page.get_by_label("Sprache").select_option("en")
+    b.wait_page("today")

@@ -13,6 +13,7 @@ window.__rehab = { ctx, link, marks: {} };
 const ROUTES = [
   [/^#\/login$/, 'login'],
   [/^#\/(today)?$/, 'today'],
+  [/^#\/patients$/, 'patients'],
   [/^#\/patient\/new$/, 'patient-new'],
   [/^#\/patient\/(\d+)$/, 'patient'],
   [/^#\/plan\/new\/(\d+)$/, 'plan-new'],
@@ -23,7 +24,7 @@ const ROUTES = [
   [/^#\/report\/(\d+)$/, 'report'],
 ];
 const MODULES = {
-  login: './pages/login.js', today: './pages/today.js', 'patient-new': './pages/patient.js',
+  login: './pages/login.js', today: './pages/today.js', patients: './pages/patients.js', 'patient-new': './pages/patient.js',
   patient: './pages/patient.js', 'plan-new': './pages/plan.js', plan: './pages/plan.js',
   schedule: './pages/schedule.js', live: './pages/live.js', run: './pages/run.js', report: './pages/report.js',
 };

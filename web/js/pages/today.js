@@ -1,11 +1,14 @@
 import { call } from '../api.js';
-import { h, badge, clock, dayKey, field } from '../dom.js';
+import { h, badge, clock, dayKey, debounce, field } from '../dom.js';
 import { patientsById, scheduleOfDay, patientLabel } from './common.js';
+import { patientHead, patientRows } from './patients.js';
 import { t } from '../i18n.js';
+
+const TODAY_ROWS = 12;
 
 export async function render(main, _params, ctx) {
   const today = dayKey(new Date());
-  const [{ list, byId }, sessions] = await Promise.all([patientsById(), scheduleOfDay(today)]);
+  const [{ byId }, sessions] = await Promise.all([patientsById(), scheduleOfDay(today)]);
   // only what today's sessions need: the runs of the sessions already started (the newest runs: they
   // started today) and the names of their plans
   const started = sessions.filter((s) => s.status !== 'scheduled' && s.status !== 'cancelled').length;
@@ -42,29 +45,28 @@ export async function render(main, _params, ctx) {
       }))));
   }
 
-  const search = h('input', { type: 'search', placeholder: 'code or name', autocomplete: 'off' });
+  // the patient list's first rows (attention first, then the next booked); the whole list: #/patients
+  const search = h('input', { type: 'search', placeholder: t('patients.searchHint'), autocomplete: 'off', maxlength: 100 });
   const tbody = h('tbody');
-  const paint = () => {
-    const q = search.value.trim().toLowerCase();
-    tbody.replaceChildren(...list.filter((p) => !q || p.code.toLowerCase().includes(q) || p.display_name.toLowerCase().includes(q))
-      .map((p) => h('tr', {},
-        h('td', {}, h('a', { href: `#/patient/${p.id}` }, p.code)),
-        h('td', {}, p.display_name),
-        h('td', {}, p.affected_side),
-        h('td', { class: 'num' }, `${p.theta_min_deg}–${p.theta_max_deg}°`),
-        h('td', {}, h('a', { href: `#/report/${p.id}` }, 'Progress')))));
-    if (!tbody.children.length) tbody.append(h('tr', {}, h('td', { colspan: 5, class: 'muted' }, q ? 'No patient matches.' : 'No patients yet.')));
+  const total = h('span', { class: 'muted' });
+  const paint = async () => {
+    const q = search.value.trim();
+    const page = await call('GET /api/patients/overview', { query: { q: q || undefined, limit: TODAY_ROWS } });
+    if (q !== search.value.trim()) return; // typed on meanwhile: that answer paints
+    tbody.replaceChildren(...patientRows(page.items, { compact: true }));
+    if (!page.total) tbody.append(h('tr', {}, h('td', { colspan: 6, class: 'muted' }, q ? t('patients.noMatch') : t('patients.noneYet'))));
+    total.textContent = page.total > page.items.length ? t('patients.count', { shown: page.items.length, total: page.total }) : '';
   };
-  search.addEventListener('input', paint);
-  paint();
+  search.addEventListener('input', debounce(() => paint().catch((e) => { total.textContent = e.message; }), 200));
+  await paint();
   const pats = h('section', { class: 'panel', 'aria-labelledby': 'today-patients' },
-    h('div', { class: 'row' }, h('h2', { id: 'today-patients' }, 'Patients'), h('span', { class: 'spacer' }),
-      h('a', { class: 'button primary', href: '#/patient/new' }, 'New patient')),
-    field('Search patients', search),
-    h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, 'Code'), h('th', {}, 'Name'), h('th', {}, 'Side'),
-      h('th', { class: 'num' }, 'Allowed range'), h('th', {}, ''))), tbody));
+    h('div', { class: 'row' }, h('h2', { id: 'today-patients' }, t('patients.title')), h('span', { class: 'spacer' }),
+      h('a', { class: 'button', href: '#/patients' }, t('patients.all')),
+      h('a', { class: 'button primary', href: '#/patient/new' }, t('patients.new'))),
+    field(t('patients.search'), search),
+    h('table', {}, patientHead({ compact: true }), tbody), total);
 
-  main.append(h('div', { class: 'pagehead' }, h('h1', {}, 'Today'),
+  main.append(h('div', { class: 'pagehead' }, h('h1', {}, t('today.title')),
     h('span', { class: 'muted' }, new Date().toLocaleDateString(undefined, { weekday: 'long', year: 'numeric', month: 'long', day: 'numeric' }))),
   h('div', { class: 'grid2' }, sched, pats));
 }
