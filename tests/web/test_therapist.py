@@ -356,6 +356,10 @@ def test_language_switch_german_catalogue_numbers_and_dates_then_english(browser
     )
     assert got[:3] == ["2,3", "0,00", "12,5 %"], got
     assert "März" in got[3] or "03.2026" in got[3], got
+    b.goto("#/schedule", "schedule")
+    expect(page.get_by_role("heading", level=1)).to_have_text("Terminplan")
+    expect(page.get_by_role("button", name="Sitzung buchen")).to_be_visible()
+    expect(page.get_by_label("Dauer [s]")).to_be_visible()
     b.goto("#/live", "live")
     expect(page.get_by_role("button", name="Wieder freigeben", exact=True)).to_be_hidden()
     expect(page.locator("#live-state")).to_have_text(re.compile("Bereit|Scharf|Verbindung"))

@@ -2,7 +2,8 @@
 // (the API has no move: the dashboard cancels the booking and books the same plan version at the new time,
 // re-booking the old slot if the new one is refused), cancel one.
 import { call, ApiError } from '../api.js';
-import { h, field, clock, dayKey, toast, badge, clear } from '../dom.js';
+import { h, field, clock, dayKey, toast, badge, clear, when, statusText } from '../dom.js';
+import { t, dateFmt } from '../i18n.js';
 import { patientsById, scheduleOfDay, patientLabel } from './common.js';
 import { showErrors } from '../forms.js';
 
@@ -51,36 +52,36 @@ export async function render(main, _params, ctx) {
   };
 
   // -- controls -------------------------------------------------------------------------------------------
-  const viewSel = h('select', { id: 'sched-view' }, h('option', { value: 'day' }, 'Day (all stations)'), h('option', { value: 'week' }, 'Week (one station)'));
+  const viewSel = h('select', { id: 'sched-view' }, h('option', { value: 'day' }, t('sched.viewDay')), h('option', { value: 'week' }, t('sched.viewWeek')));
   viewSel.value = state.view;
   const dayIn = h('input', { type: 'date', id: 'sched-day', value: state.day });
   const stationIn = h('input', { id: 'sched-station', value: state.station, list: 'stations', maxlength: 32 });
   const stationsList = h('datalist', { id: 'stations' });
-  const prev = h('button', { type: 'button', 'aria-label': 'Previous' }, '‹');
-  const next = h('button', { type: 'button', 'aria-label': 'Next' }, '›');
-  const todayBtn = h('button', { type: 'button' }, 'Today');
+  const prev = h('button', { type: 'button', 'aria-label': t('sched.prev') }, '‹');
+  const next = h('button', { type: 'button', 'aria-label': t('sched.next') }, '›');
+  const todayBtn = h('button', { type: 'button' }, t('sched.today'));
   const cal = h('div', { id: 'calendar', 'aria-live': 'polite' });
   const details = h('section', { class: 'panel', 'aria-labelledby': 'sel-h', id: 'slot-details' });
 
   // -- create form ------------------------------------------------------------------------------------------
-  const pSel = h('select', { name: 'patient_id', required: true }, h('option', { value: '' }, 'choose a patient'),
+  const pSel = h('select', { name: 'patient_id', required: true }, h('option', { value: '' }, t('sched.choosePatientOpt')),
     patients.map((p) => h('option', { value: p.id }, patientLabel(p))));
-  const planSel = h('select', { name: 'plan_id', required: true }, h('option', { value: '' }, 'choose a patient first'));
+  const planSel = h('select', { name: 'plan_id', required: true }, h('option', { value: '' }, t('sched.choosePatientFirst')));
   const verSel = h('select', { name: 'version' });
   const cStation = h('input', { name: 'station', value: state.station, list: 'stations', required: true, maxlength: 32 });
   const cDay = h('input', { name: 'day', type: 'date', value: state.day, required: true });
   const nowRounded = new Date(Math.ceil(Date.now() / 300000) * 300000 + 60000);
   const cTime = h('input', { name: 'time', type: 'time', value: hm(nowRounded), required: true, step: 60 });
   const cDur = h('input', { name: 'duration_s', type: 'number', min: 10, max: 14400, step: 'any', placeholder: 'plan + 60 s' });
-  const F = { patient_id: field('Patient', pSel), plan_id: field('Plan', planSel), version: field('Version', verSel),
-    station: field('Station', cStation), day: field('Day', cDay), starts_at: field('Time', cTime),
-    duration_s: field('Duration [s]', cDur, { hint: 'empty: the plan\'s duration + 60 s' }) };
+  const F = { patient_id: field(t('sched.patient'), pSel), plan_id: field(t('sched.plan'), planSel), version: field(t('sched.version'), verSel),
+    station: field(t('sched.station'), cStation), day: field(t('sched.day'), cDay), starts_at: field(t('sched.time'), cTime),
+    duration_s: field(t('sched.duration'), cDur, { hint: t('sched.durationHint') }) };
   const cErr = h('p', { class: 'formerr', role: 'alert' });
   const fillPlans = async (planId = null) => {
     clear(planSel); clear(verSel);
-    if (!pSel.value) { planSel.append(h('option', { value: '' }, 'choose a patient first')); return; }
+    if (!pSel.value) { planSel.append(h('option', { value: '' }, t('sched.choosePatientFirst'))); return; }
     const plans = await plansOf(Number(pSel.value));
-    if (!plans.length) planSel.append(h('option', { value: '' }, 'this patient has no plan'));
+    if (!plans.length) planSel.append(h('option', { value: '' }, t('sched.noPlan')));
     for (const p of plans) planSel.append(h('option', { value: p.id }, `${p.name} (active v${p.active_version ?? '–'})`));
     if (planId) planSel.value = String(planId);
     fillVersions();
@@ -89,27 +90,27 @@ export async function render(main, _params, ctx) {
     clear(verSel);
     const plans = pSel.value ? await plansOf(Number(pSel.value)) : [];
     const plan = plans.find((p) => String(p.id) === planSel.value);
-    verSel.append(h('option', { value: '' }, 'the active version'));
+    verSel.append(h('option', { value: '' }, t('sched.activeVersion')));
     if (plan) for (const v of plan.versions) if (['active', 'proposed', 'superseded'].includes(v.status)) verSel.append(h('option', { value: v.version }, `v${v.version} (${v.status})`));
   };
   pSel.addEventListener('change', () => fillPlans());
   planSel.addEventListener('change', fillVersions);
   const createForm = h('form', { class: 'panel', novalidate: true, 'aria-labelledby': 'new-h', id: 'new-session' },
-    h('h2', { id: 'new-h' }, 'New session'), h('div', { class: 'fields' }, Object.values(F)), cErr,
-    h('div', { class: 'row end' }, h('button', { type: 'submit', class: 'primary' }, 'Book session')));
+    h('h2', { id: 'new-h' }, t('sched.newSession')), h('div', { class: 'fields' }, Object.values(F)), cErr,
+    h('div', { class: 'row end' }, h('button', { type: 'submit', class: 'primary' }, t('sched.book'))));
   createForm.addEventListener('submit', async (ev) => {
     ev.preventDefault();
     cErr.textContent = '';
     for (const w of Object.values(F)) w.setError('');
-    if (!pSel.value) { F.patient_id.setError('Choose a patient.'); pSel.focus(); return; }
-    if (!planSel.value) { F.plan_id.setError('Choose a plan.'); planSel.focus(); return; }
+    if (!pSel.value) { F.patient_id.setError(t('sched.errPatient')); pSel.focus(); return; }
+    if (!planSel.value) { F.plan_id.setError(t('sched.errPlan')); planSel.focus(); return; }
     const body = { patient_id: Number(pSel.value), plan_id: Number(planSel.value), station: cStation.value.trim(),
       starts_at: localIso(cDay.value, cTime.value) };
     if (verSel.value) body.version = Number(verSel.value);
     if (cDur.value) body.duration_s = Number(cDur.value);
     try {
       const s = await call('POST /api/schedule', { body });
-      toast(`Booked ${clock(s.starts_at)}–${clock(s.ends_at)} on ${s.station}.`);
+      toast(t('sched.booked', { from: clock(s.starts_at), to: clock(s.ends_at), st: s.station }));
       state.day = cDay.value; dayIn.value = state.day; state.selected = s.id;
       await paint();
     } catch (e) { cErr.textContent = showErrors(e, F).join(' '); }
@@ -125,13 +126,13 @@ export async function render(main, _params, ctx) {
     sessions = per.flat();
     const stations = [...new Set([ctx.station, state.station, ...sessions.map((s) => s.station)].filter(Boolean))].sort();
     stationsList.replaceChildren(...stations.map((s) => h('option', { value: s })));
-    const cols = state.view === 'week' ? days.map((d) => ({ key: d, title: new Date(`${d}T12:00:00`).toLocaleDateString(undefined, { weekday: 'short', day: 'numeric', month: 'short' }), items: sessions.filter((s) => dayKey(new Date(s.starts_at)) === d) }))
-      : stations.map((st) => ({ key: st, title: `${st}${st === ctx.station ? ' (this station)' : ''}`, items: sessions.filter((s) => s.station === st) }));
+    const cols = state.view === 'week' ? days.map((d) => ({ key: d, title: dateFmt({ weekday: 'short', day: 'numeric', month: 'short' }).format(new Date(`${d}T12:00:00`)), items: sessions.filter((s) => dayKey(new Date(s.starts_at)) === d) }))
+      : stations.map((st) => ({ key: st, title: st === ctx.station ? t('sched.thisStation', { st }) : st, items: sessions.filter((s) => s.station === st) }));
     let h0 = 7; let h1 = 19;
     for (const s of sessions) { const a = new Date(s.starts_at); const b = new Date(s.ends_at); h0 = Math.min(h0, a.getHours()); h1 = Math.max(h1, b.getHours() + 1); }
     h1 = Math.min(24, h1);
     const height = (h1 - h0) * PX_PER_H;
-    const grid = h('div', { class: 'cal', role: 'region', 'aria-label': state.view === 'week' ? `Week of ${days[0]} on ${state.station}` : `${state.day}, all stations` });
+    const grid = h('div', { class: 'cal', role: 'region', 'aria-label': state.view === 'week' ? t('sched.weekLabel', { day: days[0], st: state.station }) : t('sched.dayLabel', { day: state.day }) });
     grid.style.gridTemplateColumns = `56px repeat(${cols.length}, minmax(0, 1fr))`;
     grid.append(h('div', { class: 'colhead' }, ''), ...cols.map((c) => h('div', { class: 'colhead' }, c.title)));
     const hours = h('div', { class: 'hours' });
@@ -145,7 +146,7 @@ export async function render(main, _params, ctx) {
       for (const { s, top, ht, lane, lanes } of layOut(c.items, h0)) {
         const p = byId.get(s.patient_id);
         const slot = h('button', { type: 'button', class: `slot ${s.status}`, 'data-slot': s.id, 'aria-pressed': String(state.selected === s.id),
-          'aria-label': `${clock(s.starts_at)} to ${clock(s.ends_at)}, ${patientLabel(p)}, ${s.station}, ${s.status}`,
+          'aria-label': t('sched.slotLabel', { from: clock(s.starts_at), to: clock(s.ends_at), patient: patientLabel(p), st: s.station, status: statusText(s.status) }),
           onclick: () => { state.selected = s.id; paint(); } }, `${clock(s.starts_at)} ${p ? p.code : s.patient_id}`);
         slot.style.top = `${top}px`; slot.style.height = `${ht}px`;
         // overlapping items side by side: lane `lane` of `lanes` across the column
@@ -164,8 +165,8 @@ export async function render(main, _params, ctx) {
   const paintDetails = () => {
     clear(details);
     const s = sessions.find((x) => x.id === state.selected);
-    details.append(h('h2', { id: 'sel-h' }, 'Selected session'));
-    if (!s) { details.append(h('p', { class: 'muted' }, 'Choose a session in the calendar to move or cancel it.')); return; }
+    details.append(h('h2', { id: 'sel-h' }, t('sched.selected')));
+    if (!s) { details.append(h('p', { class: 'muted' }, t('sched.chooseSlot'))); return; }
     const p = byId.get(s.patient_id);
     const st = new Date(s.starts_at);
     const mDay = h('input', { type: 'date', value: dayKey(st) });
@@ -174,16 +175,16 @@ export async function render(main, _params, ctx) {
     const err = h('p', { class: 'formerr', role: 'alert' });
     const canChange = s.status === 'scheduled';
     details.append(
-      h('dl', { class: 'kv' }, h('dt', {}, 'Patient'), h('dd', {}, h('a', { href: `#/patient/${s.patient_id}` }, patientLabel(p))),
-        h('dt', {}, 'When'), h('dd', {}, `${st.toLocaleDateString()} ${clock(s.starts_at)}–${clock(s.ends_at)}`),
-        h('dt', {}, 'Station'), h('dd', {}, s.station), h('dt', {}, 'Plan'), h('dd', {}, `plan ${s.plan_id}, version ${s.version}`),
-        h('dt', {}, 'Status'), h('dd', {}, badge(s.status))),
+      h('dl', { class: 'kv' }, h('dt', {}, t('sched.patient')), h('dd', {}, h('a', { href: `#/patient/${s.patient_id}` }, patientLabel(p))),
+        h('dt', {}, t('sched.when')), h('dd', {}, `${dateFmt({ dateStyle: 'medium' }).format(st)} ${clock(s.starts_at)}–${clock(s.ends_at)}`),
+        h('dt', {}, t('sched.station')), h('dd', {}, s.station), h('dt', {}, t('sched.plan')), h('dd', {}, t('sched.planVersion', { plan: s.plan_id, v: s.version })),
+        h('dt', {}, t('sched.status')), h('dd', {}, badge(s.status))),
       canChange ? h('form', { novalidate: true, onsubmit: (ev) => { ev.preventDefault(); moveTo(s, mDay.value, mTime.value, mStation.value.trim(), err); } },
-        h('h3', {}, 'Move'), h('div', { class: 'fields' }, field('New day', mDay), field('New time', mTime), field('Station', mStation)), err,
-        h('div', { class: 'row' }, h('button', { type: 'submit', class: 'primary' }, 'Move session'),
-          h('button', { type: 'button', class: 'danger', onclick: () => cancel(s, err) }, 'Cancel session'),
-          s.station === ctx.station ? h('a', { class: 'button', href: `#/live?scheduled=${s.id}` }, 'Run on this station') : ''))
-        : h('p', { class: 'muted' }, 'A started or cancelled session cannot be moved.'));
+        h('h3', {}, t('sched.move')), h('div', { class: 'fields' }, field(t('sched.newDay'), mDay), field(t('sched.newTime'), mTime), field(t('sched.station'), mStation)), err,
+        h('div', { class: 'row' }, h('button', { type: 'submit', class: 'primary' }, t('sched.moveBtn')),
+          h('button', { type: 'button', class: 'danger', onclick: () => cancel(s, err) }, t('sched.cancelBtn')),
+          s.station === ctx.station ? h('a', { class: 'button', href: `#/live?scheduled=${s.id}` }, t('today.run')) : ''))
+        : h('p', { class: 'muted' }, t('sched.cannotMove')));
   };
 
   const moveTo = async (s, day, time, station, err) => {
@@ -209,18 +210,18 @@ export async function render(main, _params, ctx) {
       if (!cancelled) await call('POST /api/schedule/{scheduled_id}/cancel', { path: { scheduled_id: s.id } });
       state.selected = moved.id;
       state.day = day; dayIn.value = day;
-      toast(`Moved to ${new Date(moved.starts_at).toLocaleString()} on ${moved.station}.`);
+      toast(t('sched.moved', { when: when(moved.starts_at), st: moved.station }));
     } catch (e) {
-      err.textContent = `Not moved: ${e instanceof ApiError ? e.message : e}`;
+      err.textContent = t('sched.notMoved', { why: e instanceof ApiError ? e.message : String(e) });
       await paint();
       const again = document.querySelector('#slot-details .formerr');
-      if (again) again.textContent = `Not moved: ${e.message}`;
+      if (again) again.textContent = t('sched.notMoved', { why: e.message });
       return;
     }
     await paint();
   };
   const cancel = async (s, err) => {
-    try { await call('POST /api/schedule/{scheduled_id}/cancel', { path: { scheduled_id: s.id } }); toast('Session cancelled.'); state.selected = null; await paint(); }
+    try { await call('POST /api/schedule/{scheduled_id}/cancel', { path: { scheduled_id: s.id } }); toast(t('sched.cancelled')); state.selected = null; await paint(); }
     catch (e) { err.textContent = e.message; }
   };
 
@@ -230,9 +231,9 @@ export async function render(main, _params, ctx) {
   todayBtn.addEventListener('click', () => { dayIn.value = dayKey(new Date()); paint(); });
   for (const el of [viewSel, dayIn, stationIn]) el.addEventListener('change', paint);
 
-  main.append(h('div', { class: 'pagehead' }, h('h1', {}, 'Schedule')), stationsList,
-    h('div', { class: 'panel row' }, field('View', viewSel, { cls: 'field inline' }), field('Day', dayIn, { cls: 'field inline' }),
-      field('Station (week view)', stationIn, { cls: 'field inline' }), prev, todayBtn, next),
+  main.append(h('div', { class: 'pagehead' }, h('h1', {}, t('sched.title'))), stationsList,
+    h('div', { class: 'panel row' }, field(t('sched.view'), viewSel, { cls: 'field inline' }), field(t('sched.day'), dayIn, { cls: 'field inline' }),
+      field(t('sched.stationWeek'), stationIn, { cls: 'field inline' }), prev, todayBtn, next),
     h('div', { class: 'split' }, h('div', {}, cal), h('div', {}, details, createForm)));
   await paint();
 }
