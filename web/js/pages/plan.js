@@ -3,15 +3,14 @@
 // limits, re-run as fields change, also before the plan is first saved), API
 // validation errors beside the field they name, and playback of the plan on the simulated arm (3D view).
 import { call, component, blockKinds, ApiError } from '../api.js';
-import { h, field, toast, debounce, fmt, clear } from '../dom.js';
+import { h, field, toast, debounce, fmt, clear, statusText } from '../dom.js';
 import { schemaField, showErrors, label } from '../forms.js';
 import { plot, axis, series, COLORS } from '../charts.js';
 import { link, viewerUrl, MOVING } from '../live.js';
 import { plain, plainField } from '../messages.js';
 import { t } from '../i18n.js';
 
-const KIND_NAMES = { convex: 'Convex (fig. 17c/d)', stepped_square: 'Stepped square (fig. 17b)', trapezoid: 'Trapezoid (fig. 17a)',
-  saturated_sinusoid: 'Saturated sinusoid (fig. 13/14)', sinusoid: 'Sinusoid (fig. 10-12)', range_extension: 'Range extension (§5.2)', hold: 'Hold' };
+const kindName = (kind) => { const k = `plan.kind.${kind}`; const s = t(k); return s !== k ? s : kind; };
 const PARAMS = ['low_deg', 'high_deg', 'center_deg', 'amplitude_deg', 'base_high_deg', 'extended_high_deg', 'angle_deg',
   'levels_deg', 'frequency_hz', 'period_s', 'cycles', 'cycles_per_step', 'hold_s', 'hold_fraction', 'ramp_fraction',
   'saturation', 'duration_s', 'after_sessions', 'max_steady_state_error_deg', 'max_assistance_share', 'extend_deg',
@@ -81,7 +80,7 @@ export async function render(main, params, ctx) {
   syncRule();
 
   // -- blocks ---------------------------------------------------------------------------------------------
-  const blocksEl = h('div', { class: 'blocks', 'aria-label': 'Blocks' });
+  const blocksEl = h('div', { class: 'blocks', 'aria-label': t('plan.blocks') });
   let blockFields = []; // per block: {key: wrapper}
   const collect = () => blocks.map((b, i) => {
     const out = { kind: b.kind };
@@ -102,12 +101,12 @@ export async function render(main, params, ctx) {
       for (const k of keys) fields[k] = schemaField(comp, k, b[k], { required: req.has(k), hint: hintFor(k) });
       blockFields.push(fields);
       const n = blocks.length;
-      const title = `${i + 1}. ${KIND_NAMES[b.kind] || b.kind}`;
-      blocksEl.append(h('article', { class: 'block', 'data-block': i, 'aria-label': `Block ${i + 1}: ${b.kind}` },
+      const title = `${i + 1}. ${kindName(b.kind)}`;
+      blocksEl.append(h('article', { class: 'block', 'data-block': i, 'aria-label': t('plan.blockLabel', { n: i + 1, kind: b.kind }) },
         h('header', {}, h('h3', {}, title),
-          h('button', { type: 'button', 'aria-label': `Move block ${i + 1} up`, disabled: i === 0, 'data-act': 'up', onclick: () => move(i, -1) }, '↑'),
-          h('button', { type: 'button', 'aria-label': `Move block ${i + 1} down`, disabled: i === n - 1, 'data-act': 'down', onclick: () => move(i, 1) }, '↓'),
-          h('button', { type: 'button', class: 'danger', 'aria-label': `Remove block ${i + 1}`, disabled: n === 1, 'data-act': 'remove', onclick: () => remove(i) }, 'Remove')),
+          h('button', { type: 'button', 'aria-label': t('plan.moveUp', { n: i + 1 }), disabled: i === 0, 'data-act': 'up', onclick: () => move(i, -1) }, '↑'),
+          h('button', { type: 'button', 'aria-label': t('plan.moveDown', { n: i + 1 }), disabled: i === n - 1, 'data-act': 'down', onclick: () => move(i, 1) }, '↓'),
+          h('button', { type: 'button', class: 'danger', 'aria-label': t('plan.removeN', { n: i + 1 }), disabled: n === 1, 'data-act': 'remove', onclick: () => remove(i) }, t('plan.remove'))),
         h('div', { class: 'fields' }, Object.values(fields))));
     });
     if (focusSel) { const el = blocksEl.querySelector(focusSel); if (el) el.focus(); }
@@ -125,19 +124,19 @@ export async function render(main, params, ctx) {
     paintBlocks(`[data-block="${Math.max(0, i - 1)}"] input`);
     schedulePreview();
   };
-  const addKind = h('select', { id: 'add-kind' }, ORDER.filter((k) => kinds[k]).map((k) => h('option', { value: k }, KIND_NAMES[k] || k)));
+  const addKind = h('select', { id: 'add-kind' }, ORDER.filter((k) => kinds[k]).map((k) => h('option', { value: k }, kindName(k))));
   const addBtn = h('button', { type: 'button', onclick: () => {
     blocks = collect();
     blocks.push(defaultBlock(addKind.value, patient));
     paintBlocks(`[data-block="${blocks.length - 1}"] input`);
     schedulePreview();
-  } }, 'Add block');
+  } }, t('plan.addBlock'));
   blocksEl.addEventListener('input', () => schedulePreview());
   paintBlocks();
 
   // -- preview ----------------------------------------------------------------------------------------------
   const status = h('p', { class: 'preview-status', role: 'status', 'aria-live': 'polite', id: 'preview-status' });
-  const plotBox = h('div', { class: 'plot-box', id: 'preview-plot', role: 'img', 'aria-label': 'Preview of the desired angle and speed over time' });
+  const plotBox = h('div', { class: 'plot-box', id: 'preview-plot', role: 'img', 'aria-label': t('plan.previewLabel') });
   const facts = h('dl', { class: 'kv', id: 'preview-facts' });
   let u = null;
   let previewSeq = 0;
@@ -198,9 +197,9 @@ export async function render(main, params, ctx) {
         disposers.push(() => u.rehabDispose());
       } else u.setData(data);
       facts.replaceChildren(
-        h('dt', {}, 'Duration'), h('dd', {}, `${fmt(r.duration_s, 1)} s`),
-        h('dt', {}, 'Range'), h('dd', {}, `${fmt(r.range_deg[0])} to ${fmt(r.range_deg[1])} ° (allowed ${L.theta_min_deg} to ${L.theta_max_deg} °)`),
-        h('dt', {}, 'Peak speed'), h('dd', {}, `${fmt(r.peak_speed_deg_s)} °/s (cap ${L.speed_limit_deg_s} °/s)`));
+        h('dt', {}, t('plan.duration')), h('dd', {}, `${fmt(r.duration_s, 1)} s`),
+        h('dt', {}, t('plan.range')), h('dd', {}, t('plan.rangeValue', { lo: fmt(r.range_deg[0]), hi: fmt(r.range_deg[1]), min: L.theta_min_deg, max: L.theta_max_deg })),
+        h('dt', {}, t('plan.peakSpeed')), h('dd', {}, t('plan.peakSpeedValue', { v: fmt(r.peak_speed_deg_s), cap: L.speed_limit_deg_s })));
       if (r.within_limits) { status.className = 'preview-status ok'; status.textContent = t('preview.ok'); }
       else {
         const all = [r.problem || '', ...(await blockProblems(body))].filter(Boolean);
@@ -233,11 +232,11 @@ export async function render(main, params, ctx) {
 
   // -- 3D playback on the simulated arm (POST /api/engine/demo-run: the live engine's code, no session) ----
   let loadingViewer = false;
-  const viewerBox = h('div', { class: 'viewer-off', id: 'plan-viewer' }, 'The 3D arm plays the plan here (simulated arm, no session is recorded).');
+  const viewerBox = h('div', { class: 'viewer-off', id: 'plan-viewer' }, t('plan.viewerHint'));
   const playBtn = h('button', { type: 'button', onclick: async () => {
     const e = link.engine;
-    if (!e || e.arm !== 'sim') { toast('Playback needs the simulated arm: this station drives a real device.'); return; }
-    if (!['idle', 'armed'].includes(e.state)) { toast(`The engine is ${e.state}: playback needs it idle.`); return; }
+    if (!e || e.arm !== 'sim') { toast(t('plan.needsSim')); return; }
+    if (!['idle', 'armed'].includes(e.state)) { toast(t('plan.needsIdle', { state: statusText(e.state) })); return; }
     try {
       // load the 3D view first, with the arm at rest: loading it holds this page for a moment, which must
       // not delay the heartbeat (WDG-4) of the playback
@@ -252,9 +251,9 @@ export async function render(main, params, ctx) {
       }
       await call('POST /api/engine/demo-run', { body: { plan: { blocks: collect(), start_deg: null },
         limits: { theta_min_deg: L.theta_min_deg, theta_max_deg: L.theta_max_deg, speed_limit_deg_s: L.speed_limit_deg_s, p_max_bar: Math.min(L.p_max_bar, 6) } } });
-      toast('Playing the plan on the simulated arm (no session is recorded).');
+      toast(t('plan.playing'));
     } catch (err) { loadingViewer = false; paintPlay(); toast(err.message); }
-  } }, 'Play on the simulated arm (3D)');
+  } }, t('plan.play'));
   // Stop ends the playback as the live page's Stop does (stop port first, then the acknowledged REST stop):
   // both muscles vent, the engine goes back to idle, nothing latches (the E-STOP stays for emergencies)
   const playStopBtn = h('button', { type: 'button', id: 'play-stop', disabled: true, onclick: async () => {
@@ -262,10 +261,10 @@ export async function render(main, params, ctx) {
     try {
       link.stopFast('clinician');
       await call('POST /api/engine/stop', { body: { reason: 'clinician' } });
-      toast('Playback stopped: both muscles vent.');
+      toast(t('plan.playStopped'));
     } catch (err) { toast(err.message); }
     link.poll();
-  } }, 'Stop');
+  } }, t('plan.stop'));
   const paintPlay = () => {
     const st = link.state;
     playStopBtn.disabled = !['running', 'paused'].includes(st);
@@ -276,14 +275,14 @@ export async function render(main, params, ctx) {
 
   // -- save -------------------------------------------------------------------------------------------------
   const formErr = h('p', { class: 'formerr', role: 'alert', id: 'plan-error' });
-  const saveBtn = h('button', { type: 'submit', class: 'primary' }, creating ? 'Create plan' : 'Save as new version');
+  const saveBtn = h('button', { type: 'submit', class: 'primary' }, creating ? t('plan.create') : t('plan.saveVersion'));
   const form = h('form', { novalidate: true, class: 'panel' },
     h('div', { class: 'fields' }, nameF, noteF),
-    h('h2', {}, 'Blocks'), blocksEl,
-    h('div', { class: 'row gap-top' }, field('Block kind to add', addKind, { cls: 'field inline' }), addBtn),
-    h('h2', { class: 'gap-top' }, h('label', { for: 'rule-on', class: 'h2label' }, ruleOn, ' Progression rule')),
-    h('p', { class: 'hint' }, 'After the given number of completed sessions under both thresholds, a version with a wider range is proposed for you to accept.'),
-    ruleBox, formErr, h('div', { class: 'row end' }, h('a', { href: `#/patient/${patient.id}` }, 'Cancel'), saveBtn));
+    h('h2', {}, t('plan.blocks')), blocksEl,
+    h('div', { class: 'row gap-top' }, field(t('plan.kindToAdd'), addKind, { cls: 'field inline' }), addBtn),
+    h('h2', { class: 'gap-top' }, h('label', { for: 'rule-on', class: 'h2label' }, ruleOn, ` ${t('plan.rule')}`)),
+    h('p', { class: 'hint' }, t('plan.ruleHint')),
+    ruleBox, formErr, h('div', { class: 'row end' }, h('a', { href: `#/patient/${patient.id}` }, t('plan.cancel')), saveBtn));
   form.addEventListener('submit', async (ev) => {
     ev.preventDefault();
     formErr.textContent = '';
@@ -296,12 +295,12 @@ export async function render(main, params, ctx) {
     try {
       if (creating) {
         const p = await call('POST /api/plans', { body: { ...body, patient_id: patient.id, name: nameF.get() } });
-        toast(`Plan created (version ${p.active_version}).`);
+        toast(t('plan.created', { v: p.active_version }));
         ctx.navigate(`#/plan/${p.id}`);
       } else {
         if (nameF.get() && nameF.get() !== plan.name) await call('PATCH /api/plans/{plan_id}', { path: { plan_id: plan.id }, body: { name: nameF.get() } });
         const v = await call('POST /api/plans/{plan_id}/versions', { path: { plan_id: plan.id }, body });
-        toast(`Saved as version ${v.version} (active).`);
+        toast(t('plan.saved', { v: v.version }));
         ctx.navigate(`#/plan/${plan.id}`);
       }
     } catch (e) {
@@ -317,21 +316,21 @@ export async function render(main, params, ctx) {
         if (top === 'name') { nameF.setError(plainField(f)); continue; }
         if (!markProblem(f.msg)) left.push(plain(f.msg)); else continue;
       }
-      formErr.textContent = left.length ? left.join(' ') : (e.fields && e.fields().length ? 'Correct the marked fields.' : e.message);
+      formErr.textContent = left.length ? left.join(' ') : (e.fields && e.fields().length ? t('plan.correctFields') : e.message);
       const bad = form.querySelector('[aria-invalid="true"]');
       if (bad) bad.focus();
     } finally { saveBtn.disabled = false; }
   });
 
   main.append(
-    h('div', { class: 'pagehead' }, h('h1', {}, creating ? 'New plan' : `Plan: ${plan.name}`),
-      h('span', { class: 'muted' }, `${patient.display_name} (${patient.code}) · allowed ${patient.theta_min_deg} to ${patient.theta_max_deg} °, ≤ ${patient.speed_limit_deg_s} °/s`),
-      plan ? h('span', { class: 'muted' }, fromVersion ? `· editing proposal v${fromVersion.version}` : `· from version ${base ? base.version : '–'}`) : '',
-      h('span', { class: 'spacer' }), h('a', { href: `#/patient/${patient.id}` }, 'Back to the patient')),
+    h('div', { class: 'pagehead' }, h('h1', {}, creating ? t('plan.new') : t('plan.title', { name: plan.name })),
+      h('span', { class: 'muted' }, t('plan.patientLine', { name: patient.display_name, code: patient.code, lo: patient.theta_min_deg, hi: patient.theta_max_deg, cap: patient.speed_limit_deg_s })),
+      plan ? h('span', { class: 'muted' }, fromVersion ? `· ${t('plan.editingProposal', { v: fromVersion.version })}` : `· ${t('plan.fromVersion', { v: base ? base.version : '–' })}`) : '',
+      h('span', { class: 'spacer' }), h('a', { href: `#/patient/${patient.id}` }, t('plan.back'))),
     h('div', { class: 'editor' }, form,
       h('div', { class: 'sticky' },
-        h('section', { class: 'panel', 'aria-labelledby': 'pv-h' }, h('h2', { id: 'pv-h' }, 'Preview: θd(t) and speed'), status, plotBox, facts),
-        h('section', { class: 'panel' }, h('div', { class: 'row' }, h('h2', {}, '3D playback'), h('span', { class: 'spacer' }), playBtn, playStopBtn), viewerBox))));
+        h('section', { class: 'panel', 'aria-labelledby': 'pv-h' }, h('h2', { id: 'pv-h' }, t('plan.preview')), status, plotBox, facts),
+        h('section', { class: 'panel' }, h('div', { class: 'row' }, h('h2', {}, t('plan.playback')), h('span', { class: 'spacer' }), playBtn, playStopBtn), viewerBox))));
   await runPreview();
   return () => disposers.forEach((d) => d());
 }
