@@ -62,14 +62,22 @@ def cycle_rmse(err: np.ndarray, f_hz: float) -> np.ndarray:
     return np.sqrt(np.mean(err[: k * n].reshape(k, n) ** 2, axis=1))
 
 
-def sustained_oscillation_s(r: SimResult, band_hz: float = 5.0, pp_bar: float = 2.0) -> float:
+def sustained_oscillation_s(
+    r: SimResult, band_hz: float = 5.0, pp_bar: float = 2.0, skip_s: float = RUN_IN * DT
+) -> float:
     """The longest stretch [s] over which a muscle's command swings more than ``pp_bar`` peak-to-peak
-    in its content above ``band_hz`` (peak-to-peak over a sliding 0.2 s window)."""
+    in its content above ``band_hz`` (peak-to-peak over consecutive 0.2 s windows), after the first
+    ``skip_s`` (the soft start and the approach to the first set-point, the run-in the other figures skip
+    too: a start-up transient is not an oscillation)."""
     sos = signal.butter(2, band_hz, btype="highpass", fs=1.0 / DT, output="sos")
     longest = 0.0
     w = int(round(0.2 / DT))
     for key in ("p1_cmd_bar", "p2_cmd_bar"):
-        h = signal.sosfilt(sos, r[key])
+        x = r[key][int(round(skip_s / DT)) :]
+        if x.size == 0:
+            continue
+        # the filter starts settled at the first command watched: its level is not a step
+        h = signal.sosfilt(sos, x, zi=signal.sosfilt_zi(sos) * x[0])[0]
         n = h.size // w
         if n == 0:
             continue

@@ -183,3 +183,14 @@ def test_link_delay_delays_the_commands_by_whole_periods() -> None:
     # the valves see nothing for the first 5 periods, then the same arm responds later
     assert b["p1_bar"][4] == 0.0 and a["p1_bar"][4] > 0.0
     assert not np.allclose(a["theta_deg"], b["theta_deg"])
+
+
+def test_sustained_oscillation_counts_what_lasts_not_the_start_up_or_the_base_pressure() -> None:
+    t = np.arange(0.0, 6.0, 1e-3)
+    base = np.full_like(t, 2.0)  # a constant level from t = 0: nothing swings
+    burst = base + np.where(t < 1.0, 1.5 * np.sin(2 * np.pi * 20 * t), 0.0)  # the soft start and approach
+    lasting = base + np.where((t >= 2.0) & (t < 4.0), 1.5 * np.sin(2 * np.pi * 20 * t), 0.0)
+    for cmd, want in ((base, 0.0), (burst, 0.0), (lasting, 2.0)):
+        r = {"p1_cmd_bar": cmd, "p2_cmd_bar": 4.0 - cmd}
+        got = sustained_oscillation_s(r)  # type: ignore[arg-type]
+        assert got == want if want == 0.0 else abs(got - want) <= 0.2 + 1e-9, (want, got)
