@@ -56,54 +56,127 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def run(seconds: float, json_path: str | None, *, trials: int | None = None, rps: float = 600.0) -> dict:
+ARMS = ("sim", "udp")
+
+
+def run(
+    seconds: float,
+    json_path: str | None,
+    *,
+    trials: int | None = None,
+    rps: float = 600.0,
+    arm: str = "sim",
+) -> dict:
     if not 1.0 <= seconds <= 3600.0:
         raise ValueError(f"--seconds={seconds} is outside [1, 3600]")
     n_trials = trials if trials is not None else (1000 if seconds >= 600 else 100)
     if not 0 <= n_trials <= 100_000:
         raise ValueError(f"--trials={n_trials} is outside [0, 100000]")
-    from backend.warmup import compile_kernels
-
-    compile_kernels()  # as in bench_api: the server then starts from the kernel cache
-    port, vport = _free_port(), _free_port()
-    tmp = tempfile.mkdtemp(prefix="rehab-bench-")
-    env = dict(os.environ, REHAB_DATA_DIR=tmp, REHAB_HEARTBEAT_TIMEOUT_S="2.0")
-    log = open(os.path.join(tmp, "server.log"), "w")  # noqa: SIM115 - closed below
-    server = subprocess.Popen(
-        [
-            sys.executable,
-            "-c",
-            REHAB,
-            "serve",
-            "--port",
-            str(port),
-            "--viser-port",
-            str(vport),
-            "--no-access-log",
-            "--no-clinical",  # the engine's own endpoints, which an engine-only app serves without logins
-        ],
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        env=env,
-    )
-    probe = platform_probe(min(10.0, seconds))
-    try:
+    check_arm(arm)
+    with served(arm) as srv:
+        probe = platform_probe(min(10.0, seconds))
         with measuring_switch_interval():  # the e-stop sender must not wait 5 ms for this process's GIL
-            figures = asyncio.run(_bench(port, vport, seconds, n_trials, rps))
+            figures = asyncio.run(_bench(srv.port, srv.vport, seconds, n_trials, rps))
         figures["platform_probe"] = probe
-    finally:
-        server.terminate()
-        try:
-            server.wait(15)
-        except subprocess.TimeoutExpired:
-            server.kill()
-        log.close()
-    figures["server_log"] = os.path.join(tmp, "server.log")
+        figures.update(srv.describe())
     _print(figures)
     if json_path:
         with open(json_path, "w") as f:
             json.dump(figures, f, indent=2)
     return figures
+
+
+def check_arm(arm: str) -> None:
+    if arm not in ARMS:
+        raise ValueError(f"--arm={arm!r} is not one of {', '.join(ARMS)}")
+
+
+class Served:
+    """A ``rehab serve`` child process (engine endpoints, the 3D view, no access log) on free ports, on
+    the simulated arm or on a ``rehab device-emulator`` child process (``arm="udp"``)."""
+
+    def __init__(self, arm: str) -> None:
+        self.arm = arm
+        self.port, self.vport = _free_port(), _free_port()
+        self.tmp = tempfile.mkdtemp(prefix="rehab-bench-")
+        self.log_path = os.path.join(self.tmp, "server.log")
+        self.emulator: Any = None
+        self.server: subprocess.Popen | None = None
+        self._log: Any = None
+
+    def start(self) -> None:
+        from backend.warmup import compile_kernels
+
+        compile_kernels()  # as in bench_api: the server then starts from the kernel cache
+        arm_spec = "sim"
+        if self.arm == "udp":
+            from backend.bench_device import EmulatorProcess
+
+            self.emulator = EmulatorProcess()
+            arm_spec = f"udp://127.0.0.1:{self.emulator.port}"
+        env = dict(os.environ, REHAB_DATA_DIR=self.tmp, REHAB_HEARTBEAT_TIMEOUT_S="2.0")
+        self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in stop()
+        self.server = subprocess.Popen(
+            [
+                sys.executable,
+                "-c",
+                REHAB,
+                "serve",
+                "--port",
+                str(self.port),
+                "--viser-port",
+                str(self.vport),
+                "--arm",
+                arm_spec,
+                "--no-access-log",
+                "--no-clinical",  # the engine's own endpoints, which an engine-only app serves without logins
+            ],
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
+
+    def stop(self) -> None:
+        """Stop the server, then the emulator (always both, whatever failed before)."""
+        try:
+            if self.server is not None and self.server.poll() is None:
+                self.server.terminate()
+                try:
+                    self.server.wait(15)
+                except subprocess.TimeoutExpired:
+                    self.server.kill()
+                    self.server.wait(5)
+        finally:
+            if self._log is not None:
+                self._log.close()
+            if self.emulator is not None:
+                self.emulator.close()
+
+    def describe(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"arm": self.arm, "server_log": self.log_path}
+        if self.emulator is not None:
+            out["emulator_scheduling"] = self.emulator.scheduling
+            out["emulator_events"] = _event_counts(self.emulator.drain())
+        return out
+
+
+def _event_counts(events: list[dict[str, Any]]) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for ev in events:
+        name = str(ev.get("event"))
+        counts[name] = counts.get(name, 0) + 1
+    return counts
+
+
+@contextlib.contextmanager
+def served(arm: str) -> Any:
+    """:class:`Served`, started, and stopped on the way out (an error or Ctrl-C included)."""
+    srv = Served(arm)
+    try:
+        srv.start()
+        yield srv
+    finally:
+        srv.stop()
 
 
 def platform_probe(seconds: float) -> dict:
@@ -154,6 +227,7 @@ def platform_probe(seconds: float) -> dict:
 
 def _print(fig: dict) -> None:
     keys = (
+        "arm",
         "rate_hz",
         "lateness_p50_us",
         "lateness_p99_us",
@@ -186,73 +260,105 @@ def _print(fig: dict) -> None:
         print(f"{k:30s} {fig.get(k)}")
 
 
+async def wait_up(c: Any, timeout_s: float = 180.0) -> None:
+    """Until ``GET /api/engine`` answers 200 (the server compiles and starts its loop first)."""
+    import httpx
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            if (await c.get("/api/engine")).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        if time.monotonic() > deadline:
+            raise RuntimeError("the server did not come up (see its log)")
+        await asyncio.sleep(0.2)
+
+
+class Load:
+    """The target load beside the loop: ``rps`` requests/s of ``GET /api/engine`` over 12 keep-alive
+    connections, ``ws_clients`` WebSocket clients reading ``/api/live`` (sending the dashboard heartbeat)
+    and one client holding the viser view open. ``counts``: requests, errors, live samples received."""
+
+    WORKERS = 12
+
+    def __init__(self, port: int, vport: int, rps: float, ws_clients: int = 5) -> None:
+        self.port, self.vport, self.rps, self.ws_clients = port, vport, rps, ws_clients
+        self.counts = {"requests": 0, "errors": 0, "ws_samples": 0}
+        self._stop = asyncio.Event()
+        self._tasks: list[asyncio.Task] = []
+
+    async def _load(self, worker_rate: float) -> None:
+        # bench_http's client, not httpx: httpx's own CPU per request capped the rate offered
+        (engine_get,) = get_requests(f"127.0.0.1:{self.port}", {}, ["/api/engine"])
+        counts, port = self.counts, self.port
+        period = 1.0 / worker_rate
+        nxt = time.monotonic()
+        conn = await Conn.open("127.0.0.1", port)
+        while not self._stop.is_set():
+            try:
+                status = await asyncio.wait_for(conn.get(engine_get), 5.0)
+                counts["requests"] += 1
+                if status != 200:
+                    counts["errors"] += 1
+            except ERRORS:
+                counts["errors"] += 1
+                conn.close()
+                conn = await Conn.open("127.0.0.1", port)
+            nxt += period
+            delay = nxt - time.monotonic()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            else:
+                nxt = time.monotonic()
+        conn.close()
+
+    async def _ws_client(self) -> None:
+        import websockets
+
+        async with websockets.connect(f"ws://127.0.0.1:{self.port}/api/live") as ws:
+            last_hb = 0.0
+            while not self._stop.is_set():
+                with contextlib.suppress(TimeoutError):
+                    msg = await asyncio.wait_for(ws.recv(), 0.5)
+                    self.counts["ws_samples"] += len(json.loads(msg)["samples"])
+                if time.monotonic() - last_hb > 0.2:
+                    await ws.send(json.dumps({"type": "heartbeat"}))
+                    last_hb = time.monotonic()
+
+    async def _viser_client(self) -> None:
+        import websockets
+
+        with contextlib.suppress(Exception):
+            async with websockets.connect(f"ws://127.0.0.1:{self.vport}", max_size=None) as ws:
+                while not self._stop.is_set():
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(ws.recv(), 0.5)
+
+    def start(self) -> None:
+        self._tasks = [asyncio.create_task(self._load(self.rps / self.WORKERS)) for _ in range(self.WORKERS)]
+        self._tasks += [asyncio.create_task(self._ws_client()) for _ in range(self.ws_clients)]
+        self._tasks.append(asyncio.create_task(self._viser_client()))
+
+    async def stop(self) -> None:
+        self._stop.set()
+        for t in self._tasks:
+            t.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        self._tasks = []
+
+
 async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: float) -> dict:
     import httpx
-    import websockets
 
     base = f"http://127.0.0.1:{port}"
     async with httpx.AsyncClient(base_url=base, timeout=10.0, limits=httpx.Limits(max_connections=16)) as c:
-        deadline = time.monotonic() + 180.0
-        while True:
-            try:
-                if (await c.get("/api/engine")).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("the server did not come up (see its log)")
-            await asyncio.sleep(0.2)
+        await wait_up(c)
         snap = (await c.get("/api/engine")).json()
-        stop = asyncio.Event()
-        counts = {"requests": 0, "errors": 0, "ws_samples": 0}
-
-        (engine_get,) = get_requests(f"127.0.0.1:{port}", {}, ["/api/engine"])
-
-        async def load(worker_rate: float) -> None:
-            # bench_http's client, not httpx: httpx's own CPU per request capped the rate offered
-            period = 1.0 / worker_rate
-            nxt = time.monotonic()
-            conn = await Conn.open("127.0.0.1", port)
-            while not stop.is_set():
-                try:
-                    status = await asyncio.wait_for(conn.get(engine_get), 5.0)
-                    counts["requests"] += 1
-                    if status != 200:
-                        counts["errors"] += 1
-                except ERRORS:
-                    counts["errors"] += 1
-                    conn.close()
-                    conn = await Conn.open("127.0.0.1", port)
-                nxt += period
-                delay = nxt - time.monotonic()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-                else:
-                    nxt = time.monotonic()
-            conn.close()
-
-        async def ws_client() -> None:
-            async with websockets.connect(f"ws://127.0.0.1:{port}/api/live") as ws:
-                last_hb = 0.0
-                while not stop.is_set():
-                    with contextlib.suppress(TimeoutError):
-                        msg = await asyncio.wait_for(ws.recv(), 0.5)
-                        counts["ws_samples"] += len(json.loads(msg)["samples"])
-                    if time.monotonic() - last_hb > 0.2:
-                        await ws.send(json.dumps({"type": "heartbeat"}))
-                        last_hb = time.monotonic()
-
-        async def viser_client() -> None:
-            with contextlib.suppress(Exception):
-                async with websockets.connect(f"ws://127.0.0.1:{vport}", max_size=None) as ws:
-                    while not stop.is_set():
-                        with contextlib.suppress(TimeoutError):
-                            await asyncio.wait_for(ws.recv(), 0.5)
-
-        workers = 12
-        tasks = [asyncio.create_task(load(rps / workers)) for _ in range(workers)]
-        tasks += [asyncio.create_task(ws_client()) for _ in range(5)]
-        tasks.append(asyncio.create_task(viser_client()))
+        load = Load(port, vport, rps)
+        counts = load.counts
+        load.start()
         await asyncio.sleep(1.0)
 
         # -- 1. sessions under load for `seconds` (a trip is counted, re-armed and a new session started) ---
@@ -372,10 +478,7 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
                 await c.post("/api/engine/rearm", json={"user": "bench"})
             await _wait_state(c, "idle", 5.0, raise_=False)
         sender.close()
-        stop.set()
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
+        await load.stop()
         final = (await c.get("/api/engine")).json()
     loop = final.get("loop", {})
     return {

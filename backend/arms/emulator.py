@@ -13,7 +13,9 @@ either end is recognised at once). Each measurement echoes the holder's newest `
 device had held it, so the host bounds the data's age.
 
 Fault injection (for tests): loss, constant latency, duplication and corruption of the frames it sends,
-loss and constant latency of the frames it receives, from a seeded generator.
+loss and constant latency of the frames it receives, from a seeded generator; and the board's hardware
+e-stop (:meth:`DeviceEmulator.request_hardware_estop`, SIGUSR1 to ``rehab device-emulator``), which vents
+and latches as a watchdog vent does, so the host sees the device vented by itself.
 
 The protocol logic (:meth:`DeviceEmulator.receive`, :meth:`DeviceEmulator.tick`) takes explicit times,
 so the watchdog is tested without sleeping; :meth:`DeviceEmulator.serve` is the real-time socket loop.
@@ -81,6 +83,7 @@ class DeviceEmulator:
         self.cmd = (0.0, 0.0)
         self.vented = True
         self.latched = False
+        self._hw_estop = False  # a hardware e-stop asked for (from a signal handler), served next period
         self.last_cmd_t: float | None = None
         # the claim (FLT-4): the host (its epoch and address) this device obeys, and when it last spoke
         self.owner_epoch = 0
@@ -108,6 +111,7 @@ class DeviceEmulator:
             "tx_corrupted": 0,
             "tx_duplicated": 0,
             "watchdog_vents": 0,
+            "hardware_estops": 0,
             "claims": 0,
             "releases": 0,
             "claims_lapsed": 0,
@@ -215,6 +219,8 @@ class DeviceEmulator:
     def tick(self, now: float) -> None:
         """One device period at time ``now`` [s]: watchdog, plant step, measurement out."""
         self.deliver(now)
+        if self._hw_estop:
+            self.hardware_estop(now)
         self.check_watchdog(now)
         self._lapse(now)
         p1, p2 = (0.0, 0.0) if self.vented else self.cmd
@@ -246,6 +252,18 @@ class DeviceEmulator:
         since = None if self.last_cmd_t is None else (now - self.last_cmd_t) * 1e3
         self._event(event="watchdog_vent", t=now, since_last_cmd_ms=since)
         return True
+
+    def request_hardware_estop(self) -> None:
+        """Press the board's e-stop: served at the next period (safe to call from a signal handler)."""
+        self._hw_estop = True
+
+    def hardware_estop(self, now: float) -> None:
+        """The board's e-stop: vent both muscles and latch, as a watchdog vent (reported as
+        ``DEV_WATCHDOG_VENTED`` until the host sends a VENT frame)."""
+        self._hw_estop = False
+        self.vented, self.latched, self.cmd = True, True, (0.0, 0.0)
+        self.stats["hardware_estops"] += 1
+        self._event(event="hardware_estop", t=now)
 
     def _frame(
         self,

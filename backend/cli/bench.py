@@ -1,4 +1,5 @@
-"""``rehab bench [core|loop|api]``: benchmarks that print figures (never timed unit tests)."""
+"""``rehab bench [core|loop|api|cli|robust|sessions|faults]``: benchmarks that print figures (never timed
+unit tests)."""
 
 from __future__ import annotations
 
@@ -8,14 +9,15 @@ import argparse
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     p = sub.add_parser(
         "bench",
-        help="benchmarks: core (control_core), loop (live engine), api (REST), cli (start-up), robust (plant population)",
+        help="benchmarks: core (control_core), loop (live engine), api (REST), cli (start-up), robust (plant "
+        "population), sessions (whole sessions and how they ended), faults (injected faults and their trips)",
         description="Print benchmark figures; --json writes them to a file.",
     )
     p.add_argument(
         "which",
         nargs="?",
         default="core",
-        choices=["core", "loop", "api", "cli", "robust"],
+        choices=["core", "loop", "api", "cli", "robust", "sessions", "faults"],
         help="what to measure",
     )
     p.add_argument("--json", dest="json_path", default=None, help="write the figures to this JSON file")
@@ -35,6 +37,23 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
         help="loop: stop figures per stop path; a trial that gives none is tried again, up to 2 attempts "
         "per figure (default 1000 for >= 600 s, else 100)",
     )
+    p.add_argument(
+        "--arm",
+        default="sim",
+        choices=["sim", "udp"],
+        help="loop, sessions, faults: the simulated arm, or a device emulator the bench starts on loopback "
+        "and stops (udp)",
+    )
+    p.add_argument(
+        "--runs",
+        type=int,
+        default=None,
+        help="sessions: how many sessions (default 10); faults: injections of each kind (default 10)",
+    )
+    p.add_argument(
+        "--minutes", type=float, default=10.0, help="sessions: each session's length [min] (default 10)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="sessions, faults: no progress bar on stderr")
     p.add_argument("--plants", type=int, default=200, help="robust: how many plants (default 200)")
     p.add_argument("--seed", type=int, default=0, help="robust: the population's seed (default 0)")
     p.add_argument(
@@ -58,12 +77,24 @@ def run(args: argparse.Namespace) -> int:
         check_writable_file(args.json_path, "--json file")  # before the benchmark, not after it
     if args.rps is not None and not 10.0 <= args.rps <= 5000.0:
         raise ValueError(f"--rps={args.rps} is outside [10, 5000] requests/s")
+    if args.which == "sessions":
+        from backend.bench_sessions import check_options
+
+        check_options(args.runs if args.runs is not None else 10, args.minutes)
+    if args.which == "faults":
+        from backend.bench_faults import check_runs
+
+        check_runs(args.runs if args.runs is not None else 10)
     starts = {
         "core": "bench core: control_core's kernels (compiles them first when the cache is cold)",
         "loop": f"bench loop: a 10 s platform probe, then {args.seconds:g} s of sessions beside an API load, "
         "then the stop trials",
         "api": "bench api: a server on the simulated arm, then the REST load",
         "cli": "bench cli: rehab --help and --version in fresh interpreters",
+        "robust": "bench robust: the plant population",
+        "sessions": f"bench sessions: {args.runs or 10} sessions of {args.minutes:g} min on the {args.arm} arm "
+        "beside the API load",
+        "faults": f"bench faults: each fault kind {args.runs or 10} times on the {args.arm} arm",
     }
     print(starts[args.which] + " ...", flush=True)
     if args.which == "core":
@@ -75,7 +106,27 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--seconds={args.seconds} is outside [1, 3600]")
         from backend import bench_loop
 
-        bench_loop.run(args.seconds, args.json_path, trials=args.trials, rps=args.rps or 600.0)
+        bench_loop.run(args.seconds, args.json_path, trials=args.trials, rps=args.rps or 600.0, arm=args.arm)
+    elif args.which == "sessions":
+        from backend import bench_sessions
+
+        bench_sessions.run(
+            args.runs if args.runs is not None else 10,
+            args.minutes,
+            args.json_path,
+            arm=args.arm,
+            rps=args.rps or 600.0,
+            progress=not args.no_progress,
+        )
+    elif args.which == "faults":
+        from backend import bench_faults
+
+        bench_faults.run(
+            args.runs if args.runs is not None else 10,
+            args.json_path,
+            arm=args.arm,
+            progress=not args.no_progress,
+        )
     elif args.which == "robust":
         from backend import bench_robust
 

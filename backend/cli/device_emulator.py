@@ -1,8 +1,9 @@
 """``rehab device-emulator --port P``: a simulated valve/sensor board speaking the UDP device protocol.
 
 It obeys one host at a time (FLT-4) and vents both muscles by itself when no valid command frame arrives
-for 50 ms (WDG-2, cannot be disabled). Events (bound port, claims, releases, watchdog vents) are printed
-as JSON lines on stdout.
+for 50 ms (WDG-2, cannot be disabled). SIGUSR1 presses the board's hardware e-stop (vented and latched,
+as a watchdog vent). Events (bound port, claims, releases, watchdog vents, e-stops) are printed as JSON
+lines on stdout.
 """
 
 from __future__ import annotations
@@ -93,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
     )
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGUSR1, lambda *_: dev.request_hardware_estop())
     if args.seconds is not None:
         threading.Timer(args.seconds, stop.set).start()
     with contextlib.suppress(KeyboardInterrupt):
