@@ -497,9 +497,6 @@ def _restarts(k: int, tick: Callable[[], None]) -> tuple[dict[str, Any], list[st
             "runs": k,
             "target_ms": RESTART_TARGET_MS[name],
             "within_target": sum(1 for x in v if x <= RESTART_TARGET_MS[name]),
-            "missed": [
-                m.split(": ", 1)[1] for m in missed if m.split(": ", 1)[0] == name.split("_watchdog")[0]
-            ],
         }
         for name, v in res.items()
     }, missed
