@@ -17,9 +17,28 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 REHAB = "import sys; from backend.cli import main; sys.exit(main(sys.argv[1:]))"
+
+
+def _interrupted(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """While a benchmark's children run: SIGTERM (``kill``, ``timeout``) raises the KeyboardInterrupt of
+    Ctrl-C in the main thread, so the ``finally`` blocks that stop them run. Elsewhere: nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.signal(signal.SIGTERM, _interrupted)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
 
 
 class EmulatorError(RuntimeError):

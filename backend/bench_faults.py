@@ -514,7 +514,12 @@ def run(runs: int, json_path: str | None, *, arm: str = "sim", progress: bool = 
     kinds = SIM_FAULTS if arm == "sim" else UDP_FAULTS
     steps = runs * len(kinds) + (runs if arm == "udp" else 0)
     figures: dict[str, Any] = {"arm": arm, "runs": runs, "faults": {}, "restarts": {}}
-    with tqdm(total=steps, desc="faults", unit="run", file=sys.stderr, disable=not progress) as bar:
+    from backend.bench_device import sigterm_as_interrupt
+
+    with (
+        sigterm_as_interrupt(),
+        tqdm(total=steps, desc="faults", unit="run", file=sys.stderr, disable=not progress) as bar,
+    ):
         for fault in kinds:
             bar.set_postfix_str(fault)
             inject = _inject_sim if arm == "sim" else _inject_udp

@@ -170,13 +170,17 @@ def _event_counts(events: list[dict[str, Any]]) -> dict[str, int]:
 
 @contextlib.contextmanager
 def served(arm: str) -> Any:
-    """:class:`Served`, started, and stopped on the way out (an error or Ctrl-C included)."""
-    srv = Served(arm)
-    try:
-        srv.start()
-        yield srv
-    finally:
-        srv.stop()
+    """:class:`Served`, started, and stopped on the way out (an error, Ctrl-C or SIGTERM included: in
+    the main thread SIGTERM is turned into the KeyboardInterrupt of Ctrl-C while the children run)."""
+    from backend.bench_device import sigterm_as_interrupt
+
+    with sigterm_as_interrupt():
+        srv = Served(arm)
+        try:
+            srv.start()
+            yield srv
+        finally:
+            srv.stop()
 
 
 def platform_probe(seconds: float) -> dict:
@@ -288,6 +292,7 @@ class Load:
         self.counts = {"requests": 0, "errors": 0, "ws_samples": 0}
         self._stop = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
+        self._conns: set[Conn] = set()
 
     async def _load(self, worker_rate: float) -> None:
         # bench_http's client, not httpx: httpx's own CPU per request capped the rate offered
@@ -296,16 +301,22 @@ class Load:
         period = 1.0 / worker_rate
         nxt = time.monotonic()
         conn = await Conn.open("127.0.0.1", port)
+        self._conns.add(conn)
         while not self._stop.is_set():
             try:
-                status = await asyncio.wait_for(conn.get(engine_get), 5.0)
+                async with asyncio.timeout(5.0):
+                    status = await conn.get(engine_get)
                 counts["requests"] += 1
                 if status != 200:
                     counts["errors"] += 1
             except ERRORS:
                 counts["errors"] += 1
                 conn.close()
+                self._conns.discard(conn)
+                if self._stop.is_set():
+                    return
                 conn = await Conn.open("127.0.0.1", port)
+                self._conns.add(conn)
             nxt += period
             delay = nxt - time.monotonic()
             if delay > 0:
@@ -341,12 +352,17 @@ class Load:
         self._tasks += [asyncio.create_task(self._ws_client()) for _ in range(self.ws_clients)]
         self._tasks.append(asyncio.create_task(self._viser_client()))
 
-    async def stop(self) -> None:
+    async def stop(self, timeout_s: float = 15.0) -> None:
+        """Stop every client (cancelled; waited for at most ``timeout_s``). Safe to call again."""
         self._stop.set()
-        for t in self._tasks:
+        tasks, self._tasks = self._tasks, []
+        for conn in list(self._conns):  # a request in flight ends at once (its connection closed)
+            conn.close()
+        self._conns.clear()
+        for t in tasks:
             t.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
-        self._tasks = []
+        if tasks:
+            await asyncio.wait(tasks, timeout=timeout_s)
 
 
 async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: float) -> dict:
@@ -359,127 +375,134 @@ async def _bench(port: int, vport: int, seconds: float, n_trials: int, rps: floa
         load = Load(port, vport, rps)
         counts = load.counts
         load.start()
-        await asyncio.sleep(1.0)
+        try:
+            await asyncio.sleep(1.0)
 
-        # -- 1. sessions under load for `seconds` (a trip is counted, re-armed and a new session started) ---
-        cycles = int(math.ceil(seconds * 0.5)) + 1
-        plan = {
-            "blocks": [
-                {
-                    "kind": "sinusoid",
-                    "center_deg": 20.0,
-                    "amplitude_deg": 15.0,
-                    "frequency_hz": 0.5,
-                    "cycles": cycles,
-                    "repetitions": 1,
-                    "speed_limit_deg_s": 60.0,
-                }
-            ],
-            "start_deg": None,
-        }
-        trips: list[dict] = []
-        sessions: list[dict] = []
-        await c.post("/api/engine/reset-stats")
-        t_reset = time.monotonic()  # the loop applies the reset within a period of this answer
-        await asyncio.sleep(0.05)
-        req0, t0 = counts["requests"], time.monotonic()
-        ws0 = counts["ws_samples"]
-        t_end = t0 + seconds
-        while time.monotonic() < t_end:
-            r = await c.post(
-                "/api/engine/demo-run",
-                json={"plan": plan, "limits": LIMITS, "run_id": f"bench-session-{len(sessions)}"},
-            )
-            if r.status_code != 202:
-                raise RuntimeError(f"demo-run refused: {r.text}")
-            await _wait_state(c, "running", 10.0, raise_=False)
-            snap = (await c.get("/api/engine")).json()
+            # -- 1. sessions under load for `seconds` (a trip is counted, re-armed and a new session started) ---
+            cycles = int(math.ceil(seconds * 0.5)) + 1
+            plan = {
+                "blocks": [
+                    {
+                        "kind": "sinusoid",
+                        "center_deg": 20.0,
+                        "amplitude_deg": 15.0,
+                        "frequency_hz": 0.5,
+                        "cycles": cycles,
+                        "repetitions": 1,
+                        "speed_limit_deg_s": 60.0,
+                    }
+                ],
+                "start_deg": None,
+            }
+            trips: list[dict] = []
+            sessions: list[dict] = []
+            await c.post("/api/engine/reset-stats")
+            t_reset = time.monotonic()  # the loop applies the reset within a period of this answer
+            await asyncio.sleep(0.05)
+            req0, t0 = counts["requests"], time.monotonic()
+            ws0 = counts["ws_samples"]
+            t_end = t0 + seconds
             while time.monotonic() < t_end:
-                await asyncio.sleep(0.25)
-                s = (await c.get("/api/engine")).json()
-                if s["state"] != "running":
-                    break
-                snap = s
-            sessions.append((snap.get("timing") or {}).get("session") or {})
-            s = (await c.get("/api/engine")).json()
-            if s["state"] == "fault" or (s["state"] != "running" and time.monotonic() < t_end):
-                trips.append(s.get("trip") or {"state": s["state"]})
-            await _recover(c)
-        final_window = (await c.get("/api/engine")).json()
-        t1 = t_window_end = time.monotonic()
-        api_rps = (counts["requests"] - req0) / (t1 - t0)
-        ws_rate = (counts["ws_samples"] - ws0) / (t1 - t0) / 5
-        window = final_window["timing"]
-        longest = max(sessions, key=lambda x: x.get("periods", 0)) if sessions else {}
-
-        # -- 2. stop and e-stop trials under load ----------------------------------------------------------
-        periods: list[float] = []
-        short = {
-            "blocks": [
-                {
-                    "kind": "hold",
-                    "angle_deg": 3.0,
-                    "duration_s": 5.0,
-                    "repetitions": 1,
-                    "speed_limit_deg_s": 60.0,
-                }
-            ],
-            "start_deg": None,
-        }
-        # the trials rotate over three paths: an e-stop on the API port, an e-stop on the stop port
-        # (outside the event loop) and a stop on the stop port, each sent from a thread of its own so
-        # that this process's busy event loop is not in the figure
-        port_info = (await c.get("/api/engine")).json().get("stop_port") or {}
-        sender = _StopSender(port, port_info.get("port"))
-        paths = TRIAL_PATHS if sender.stop_port else TRIAL_PATHS[:1]
-        lat_by: dict[str, list[float]] = {p: [] for p in TRIAL_PATHS}
-        lat_ms, lat_port_ms, lat_port_stop_ms = (lat_by[p] for p in TRIAL_PATHS)
-        # where each trial's time went: request -> submitted (server side), submitted -> vented (the loop)
-        split_by: dict[str, list[tuple[float, float]]] = {p: [] for p in TRIAL_PATHS}
-        # trials that gave no figure, by why: a stop that never showed as vented must not vanish
-        skipped = {"run_refused": 0, "not_running_in_5s": 0, "no_vent_seen": 0}
-        attempts = {p: 0 for p in paths}
-        while (
-            path := next_trial_path(paths, {p: len(lat_by[p]) for p in paths}, attempts, n_trials)
-        ) is not None:
-            attempts[path] += 1
-            estop = path != "port_stop"
-            r = await c.post(
-                "/api/engine/demo-run",
-                json={"plan": short, "limits": LIMITS, "run_id": f"bench-stop-{sum(attempts.values())}"},
-            )
-            if r.status_code != 202:
-                skipped["run_refused"] += 1
-                await _recover(c)
-                continue
-            if not await _wait_state(c, "running", 5.0, raise_=False):
-                skipped["not_running_in_5s"] += 1
-                await _recover(c)
-                continue
-            t_send = await asyncio.to_thread(sender.send, path)
-            ended = ("fault",) if estop else ("stopping", "idle")
-            s = None
-            for _ in range(500):
-                s = (await c.get("/api/engine")).json()
-                ls = s.get("last_stop") or {}
-                if s["state"] in ended and ls.get("submitted_ns", 0) >= t_send - 1 and ls.get("vented_ns", 0):
-                    break
-                await asyncio.sleep(0.005)
-            ls = (s or {}).get("last_stop") or {}
-            if ls.get("vented_ns") and ls.get("submitted_ns", 0) >= t_send - 1:
-                lat_by[path].append((ls["vented_ns"] - t_send) / 1e6)
-                split_by[path].append(
-                    ((ls["submitted_ns"] - t_send) / 1e6, (ls["vented_ns"] - ls["submitted_ns"]) / 1e6)
+                r = await c.post(
+                    "/api/engine/demo-run",
+                    json={"plan": plan, "limits": LIMITS, "run_id": f"bench-session-{len(sessions)}"},
                 )
-                periods.append((ls["vented_ns"] - ls["seen_ns"]) / 1e6)  # T = 1 ms
-            else:
-                skipped["no_vent_seen"] += 1
-            if estop:
-                await c.post("/api/engine/rearm", json={"user": "bench"})
-            await _wait_state(c, "idle", 5.0, raise_=False)
-        sender.close()
-        await load.stop()
-        final = (await c.get("/api/engine")).json()
+                if r.status_code != 202:
+                    raise RuntimeError(f"demo-run refused: {r.text}")
+                await _wait_state(c, "running", 10.0, raise_=False)
+                snap = (await c.get("/api/engine")).json()
+                while time.monotonic() < t_end:
+                    await asyncio.sleep(0.25)
+                    s = (await c.get("/api/engine")).json()
+                    if s["state"] != "running":
+                        break
+                    snap = s
+                sessions.append((snap.get("timing") or {}).get("session") or {})
+                s = (await c.get("/api/engine")).json()
+                if s["state"] == "fault" or (s["state"] != "running" and time.monotonic() < t_end):
+                    trips.append(s.get("trip") or {"state": s["state"]})
+                await _recover(c)
+            final_window = (await c.get("/api/engine")).json()
+            t1 = t_window_end = time.monotonic()
+            api_rps = (counts["requests"] - req0) / (t1 - t0)
+            ws_rate = (counts["ws_samples"] - ws0) / (t1 - t0) / 5
+            window = final_window["timing"]
+            longest = max(sessions, key=lambda x: x.get("periods", 0)) if sessions else {}
+
+            # -- 2. stop and e-stop trials under load ----------------------------------------------------------
+            periods: list[float] = []
+            short = {
+                "blocks": [
+                    {
+                        "kind": "hold",
+                        "angle_deg": 3.0,
+                        "duration_s": 5.0,
+                        "repetitions": 1,
+                        "speed_limit_deg_s": 60.0,
+                    }
+                ],
+                "start_deg": None,
+            }
+            # the trials rotate over three paths: an e-stop on the API port, an e-stop on the stop port
+            # (outside the event loop) and a stop on the stop port, each sent from a thread of its own so
+            # that this process's busy event loop is not in the figure
+            port_info = (await c.get("/api/engine")).json().get("stop_port") or {}
+            sender = _StopSender(port, port_info.get("port"))
+            paths = TRIAL_PATHS if sender.stop_port else TRIAL_PATHS[:1]
+            lat_by: dict[str, list[float]] = {p: [] for p in TRIAL_PATHS}
+            lat_ms, lat_port_ms, lat_port_stop_ms = (lat_by[p] for p in TRIAL_PATHS)
+            # where each trial's time went: request -> submitted (server side), submitted -> vented (the loop)
+            split_by: dict[str, list[tuple[float, float]]] = {p: [] for p in TRIAL_PATHS}
+            # trials that gave no figure, by why: a stop that never showed as vented must not vanish
+            skipped = {"run_refused": 0, "not_running_in_5s": 0, "no_vent_seen": 0}
+            attempts = {p: 0 for p in paths}
+            while (
+                path := next_trial_path(paths, {p: len(lat_by[p]) for p in paths}, attempts, n_trials)
+            ) is not None:
+                attempts[path] += 1
+                estop = path != "port_stop"
+                r = await c.post(
+                    "/api/engine/demo-run",
+                    json={"plan": short, "limits": LIMITS, "run_id": f"bench-stop-{sum(attempts.values())}"},
+                )
+                if r.status_code != 202:
+                    skipped["run_refused"] += 1
+                    await _recover(c)
+                    continue
+                if not await _wait_state(c, "running", 5.0, raise_=False):
+                    skipped["not_running_in_5s"] += 1
+                    await _recover(c)
+                    continue
+                t_send = await asyncio.to_thread(sender.send, path)
+                ended = ("fault",) if estop else ("stopping", "idle")
+                s = None
+                for _ in range(500):
+                    s = (await c.get("/api/engine")).json()
+                    ls = s.get("last_stop") or {}
+                    if (
+                        s["state"] in ended
+                        and ls.get("submitted_ns", 0) >= t_send - 1
+                        and ls.get("vented_ns", 0)
+                    ):
+                        break
+                    await asyncio.sleep(0.005)
+                ls = (s or {}).get("last_stop") or {}
+                if ls.get("vented_ns") and ls.get("submitted_ns", 0) >= t_send - 1:
+                    lat_by[path].append((ls["vented_ns"] - t_send) / 1e6)
+                    split_by[path].append(
+                        ((ls["submitted_ns"] - t_send) / 1e6, (ls["vented_ns"] - ls["submitted_ns"]) / 1e6)
+                    )
+                    periods.append((ls["vented_ns"] - ls["seen_ns"]) / 1e6)  # T = 1 ms
+                else:
+                    skipped["no_vent_seen"] += 1
+                if estop:
+                    await c.post("/api/engine/rearm", json={"user": "bench"})
+                await _wait_state(c, "idle", 5.0, raise_=False)
+            sender.close()
+            await load.stop()
+            final = (await c.get("/api/engine")).json()
+        finally:
+            await load.stop()  # also when a step failed: no load task outlives the run
     loop = final.get("loop", {})
     return {
         # the loop over the whole window under load (every period: sessions, re-arms, hand-overs)
