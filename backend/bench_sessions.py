@@ -1,9 +1,10 @@
-"""``rehab bench sessions --runs N --minutes M [--arm sim|udp] [--json FILE]``: whole therapy sessions on
-the live engine under the target load, and how each one ended.
+"""``rehab bench sessions --runs N --minutes M [--json FILE]``: whole therapy sessions on the live engine
+under the target load, and how each one ended.
 
-The server (``rehab serve``, engine endpoints, the 3D view on) runs as a child process, on the simulated
-arm or on a ``rehab device-emulator`` the bench starts on loopback (``--arm udp``), and stops with the
-bench, also on an error or Ctrl-C. Beside it the load of ``rehab bench loop`` (``--rps`` requests/s over
+The server (``rehab serve``, engine endpoints, the 3D view on) runs as a child process on the simulated
+arm and stops with the bench, also on an error, Ctrl-C or SIGTERM. (The engine-only server starts plans
+on the simulated arm only; sessions on a networked device go through the clinical API. The device link's
+faults and recovery are ``rehab bench faults --arm udp``.) Beside it the load of ``rehab bench loop`` (``--rps`` requests/s over
 keep-alive connections, 5 WebSocket clients on ``/api/live`` sending the dashboard heartbeat, the 3D
 view open). Each of the ``N`` sessions plays :func:`session_plan` (``M`` minutes: a gentle sinusoid, a
 convex plan, then a wider and faster sinusoid, all inside the benchmark patient's 0-40 deg at 60 deg/s)
@@ -221,6 +222,11 @@ def run(
 ) -> dict[str, Any]:
     check_options(runs, minutes)
     check_arm(arm)
+    if arm != "sim":
+        raise ValueError(
+            "--arm udp: 'bench sessions' runs demo plans, which the engine starts on the simulated arm only; "
+            "use 'bench faults --arm udp' for the device link"
+        )
     with served(arm) as srv, measuring_switch_interval():
         figures = asyncio.run(_sessions(srv.port, srv.vport, runs, minutes, rps, progress))
         figures.update(srv.describe())

@@ -95,6 +95,8 @@ def test_a_reset_of_the_statistics_starts_the_probe_afresh():
         (["bench", "sessions", "--minutes", "nan"], "--minutes=nan is outside"),
         (["bench", "faults", "--runs", "-3"], "--runs=-3 is outside [1, 1000]"),
         (["bench", "loop", "--arm", "can"], "invalid choice: 'can'"),
+        (["bench", "loop", "--arm", "udp"], "the engine starts on the simulated arm only"),
+        (["bench", "sessions", "--arm", "udp"], "use 'bench faults --arm udp'"),
     ],
 )
 def test_bench_sessions_and_faults_refuse_bad_options(argv, needle, capsys):
