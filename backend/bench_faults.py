@@ -205,7 +205,8 @@ class _Session:
         self.n += 1
         self.eng.submit(LoadPlan(f"bench-fault-{self.n}", _plan(), _limits()))
         self.eng.submit(Start())
-        return bool(_wait(lambda: self.eng.snapshot().state == "running", timeout_s))
+        state = _wait(lambda: (st := self.eng.snapshot().state) in ("running", "fault") and st, timeout_s)
+        return state == "running"
 
     def limits(self) -> tuple[float, int, float]:
         """The running session's period [ms], stale bound [periods] and outage budget [ms]."""
@@ -403,7 +404,28 @@ def _inject_udp(fault: str, k: int, tick: Callable[[], None]) -> dict[str, Any]:
     return out
 
 
-def _restart_round(port: int, emu: Any, res: dict[str, list[float]], missed: list[str]) -> Any:
+def _start_within(eng: Any, ses: _Session, timeout_s: float) -> tuple[bool, str]:
+    """Fresh data, then a session running, tried again after a trip until ``timeout_s``: (ran, the trips
+    before it, e.g. ``speed_above_limit (LIM-3) x2``: an arm still falling after its device vented)."""
+    deadline = time.monotonic() + timeout_s
+    trips: dict[str, int] = {}
+    while time.monotonic() < deadline:
+        if _wait(lambda: _fresh(eng), max(0.0, deadline - time.monotonic())) and ses.start(
+            max(0.1, min(5.0, deadline - time.monotonic()))
+        ):
+            break
+        trip = eng.snapshot().trip
+        name = f"{trip['cause']} ({trip['safety_id']})" if trip else "not running"
+        trips[name] = trips.get(name, 0) + 1
+        ses.recover()
+    else:
+        return False, ", ".join(f"{k} x{n}" for k, n in trips.items()) or "no fresh data"
+    return True, ", ".join(f"{k} x{n}" for k, n in trips.items())
+
+
+def _restart_round(
+    port: int, emu: Any, res: dict[str, list[float]], missed: list[str], settled: list[str]
+) -> Any:
     """One round of the recovery figures; the emulator now running (a new one after its restart)."""
     from backend.bench_device import EmulatorProcess
 
@@ -462,10 +484,13 @@ def _restart_round(port: int, emu: Any, res: dict[str, list[float]], missed: lis
         eng = _udp_engine(port)
         with eng:
             ses = _Session(eng)
-            if _wait(lambda: _fresh(eng), 5.0) and ses.start():
+            ok, refused = _start_within(eng, ses, 5.0)
+            if ok:
                 res["host_killed_restart"].append(round((time.monotonic() - t_kill) * 1e3, 1))
+                if refused:
+                    settled.append(refused)
             else:
-                missed.append("host_killed_restart: the new host ran no session within 5 s")
+                missed.append(f"host_killed_restart: the new host ran no session within 5 s ({refused})")
             ses.recover()
     finally:
         if host.poll() is None:
@@ -477,16 +502,18 @@ def _restart_round(port: int, emu: Any, res: dict[str, list[float]], missed: lis
 
 
 def _restarts(k: int, tick: Callable[[], None]) -> tuple[dict[str, Any], list[str]]:
+    # the notes: figures not measured, and sessions refused before the arm came to rest
     """The link's recovery on the networked device, ``k`` times each (see the module's text)."""
     from backend.bench_device import EmulatorProcess
 
     res: dict[str, list[float]] = {name: [] for name in RESTARTS}
     missed: list[str] = []
+    settled: list[str] = []  # sessions that ran only after the arm came to rest (the trips before them)
     emu = EmulatorProcess()
     try:
         port = emu.port
         for _ in range(k):
-            emu = _restart_round(port, emu, res, missed)
+            emu = _restart_round(port, emu, res, missed, settled)
             tick()
     finally:
         emu.close()
@@ -499,7 +526,7 @@ def _restarts(k: int, tick: Callable[[], None]) -> tuple[dict[str, Any], list[st
             "within_target": sum(1 for x in v if x <= RESTART_TARGET_MS[name]),
         }
         for name, v in res.items()
-    }, missed
+    }, missed + [f"host_killed_restart: ran after {s}" for s in settled]
 
 
 def run(runs: int, json_path: str | None, *, arm: str = "sim", progress: bool = True) -> dict[str, Any]:
@@ -540,9 +567,9 @@ def print_table(fig: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    console = Console(width=120, markup=False, highlight=False)
+    console = Console(width=140, markup=False, highlight=False)
     t = Table(title=f"faults injected on the {fig['arm']} arm, {fig['runs']} times each")
-    for col in ("fault", "expected trip", "within bound", "detection ms (median / max)", "bound ms", "trips"):
+    for col in ("fault", "expected trip", "within bound", "detected ms, median / max", "bound ms", "trips"):
         t.add_column(col)
     for name, f in fig["faults"].items():
         det = f["detection_ms"]
@@ -571,4 +598,4 @@ def print_table(fig: dict[str, Any]) -> None:
             )
         console.print(r)
         for m in fig.get("restarts_missed") or ():
-            console.print(f"not measured: {m}")
+            console.print(f"note: {m}")
