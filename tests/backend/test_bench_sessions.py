@@ -135,6 +135,7 @@ def test_bench_sessions_plays_a_short_session_and_reports_how_it_ended(tmp_path,
     assert fig["arm"] == "sim"
     table = capsys.readouterr().out
     assert "bench-session-0" in table and run["outcome"] in table and "outside probe" in table
+    assert not [c for c in children() if " serve " in c]  # the server it started is gone
 
 
 def test_bench_faults_injects_each_sim_fault_and_reports_its_trip(tmp_path):
@@ -193,3 +194,33 @@ def test_a_bench_on_the_udp_arm_stops_the_server_and_the_emulator_when_interrupt
         raise KeyboardInterrupt
     assert server.poll() is not None and emu.proc.poll() is not None
     assert udp_port_free(emu.port)
+    assert not [c for c in children() if " serve " in c or "device-emulator" in c]
+
+
+def children() -> list[str]:
+    """This process's child processes (their command lines), from /proc."""
+    import os
+    from pathlib import Path
+
+    me, out = os.getpid(), []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[1]) == me and fields[0] != "Z":
+                out.append((stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode())
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
+def test_WDG_2_bench_faults_on_the_device_emulator_reports_each_fault_and_the_links_recovery(tmp_path):
+    out = tmp_path / "faults-udp.json"
+    bench_faults.run(1, str(out), arm="udp", progress=False)
+    saved = json.loads(out.read_text())
+    assert set(saved["faults"]) == set(bench_faults.UDP_FAULTS)
+    for name, f in saved["faults"].items():
+        assert f["runs"] == 1 and sum(f["causes"].values()) == 1, (name, f)
+    assert set(saved["restarts"]) == set(bench_faults.RESTARTS)
+    for name, r in saved["restarts"].items():
+        assert r["runs"] == 1 and len(r["ms"]) <= 1 and r["target_ms"] > 0, (name, r)
+    assert not [c for c in children() if "device-emulator" in c]  # every emulator it started is gone
