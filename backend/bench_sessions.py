@@ -243,8 +243,10 @@ async def _sessions(
     import httpx
     from tqdm import tqdm
 
-    seconds = minutes * 60.0
-    plan = session_plan(seconds)
+    from control_core.trajectories import sequence_from_dict
+
+    plan = session_plan(minutes * 60.0)
+    seconds = float(sequence_from_dict(plan).duration_s)  # at least one cycle of each block: a bit longer
     async with httpx.AsyncClient(
         base_url=f"http://127.0.0.1:{port}", timeout=10.0, limits=httpx.Limits(max_connections=16)
     ) as c:
@@ -286,7 +288,7 @@ async def _sessions(
                     if budget_ms:
                         budget_s = probe.gaps.budget_s = float(budget_ms) * 1e-3
                 started = time.monotonic()
-                shown = 0.0
+                shown = 0  # whole seconds shown on the bar for this session
                 give_up = started + duration + 60.0
                 end = None
                 while time.monotonic() < give_up:
@@ -297,9 +299,9 @@ async def _sessions(
                         end = (ls, s.get("trip"))
                         break
                     ran = min(time.monotonic() - started, seconds)
-                    bar.update(round(ran - shown, 2))
-                    shown = ran
-                bar.update(round(max(0.0, seconds - shown), 2))
+                    bar.update(int(ran) - shown)
+                    shown = int(ran)
+                bar.update(max(0, round(seconds) - shown))
                 ls, trip = end if end is not None else ({}, None)
                 outcome = classify(ls.get("status"), trip)
                 results.append(
@@ -395,8 +397,8 @@ def print_table(fig: dict[str, Any]) -> None:
     console.print(summary)
     if fig.get("probe_gaps_between_sessions"):
         console.print(
-            f"(the probe also saw {fig['probe_gaps_between_sessions']} gaps between sessions: the loop's "
-            "hand-overs with the arm vented, which are no outages)"
+            f"gaps the probe saw between sessions: {fig['probe_gaps_between_sessions']} (the loop's "
+            "hand-overs with the arm vented, no outages)"
         )
 
 
