@@ -43,14 +43,28 @@ MAX_MOTION_S = 30.0
 NOMINAL_LAG_S = 0.018
 SWITCHING_VALVE_LAG_S = 0.04
 NOMINAL_INERTIA_KGM2 = 0.0201  # ElbowParams' link plus the muscles' reflected masses at mid-range
+# a calibration is not used when its fit is this poor or this uncertain (Calibration.unusable_reason)
+MIN_FIT_R2 = 0.5
+MAX_INERTIA_REL_SE = 0.25
+MAX_HOLDING_SE_NM = 0.1
 
 
 def calibration_sequence(
-    theta_min_deg: float, theta_max_deg: float, speed_cap_deg_s: float, start_deg: float | None = None
+    theta_min_deg: float,
+    theta_max_deg: float,
+    speed_cap_deg_s: float,
+    start_deg: float | None = None,
+    *,
+    peak_share: float = 0.8,
+    approach_share: float = 1.0,
 ) -> T.Sequence:
     """The calibration's motion inside [theta_min, theta_max] at no more than ``speed_cap`` (peak speeds
-    at most 80 % of it), at most :data:`MAX_MOTION_S` long; ``start_deg``: where the arm is."""
+    at most ``peak_share`` of it, moves between blocks at ``approach_share`` of it), at most
+    :data:`MAX_MOTION_S` long; ``start_deg``: where the arm is (None: the engine approaches the first
+    set-point from wherever the arm is)."""
     check_range("speed_cap_deg_s", speed_cap_deg_s, 5.0, 600.0, "deg/s")
+    check_range("peak_share", peak_share, 0.05, 0.8)
+    check_range("approach_share", approach_share, 0.05, 1.0)
     span = theta_max_deg - theta_min_deg
     if span < 6.0:
         raise ValueError(
@@ -58,28 +72,60 @@ def calibration_sequence(
             "(at least 6 deg is needed)"
         )
     c = 0.5 * (theta_min_deg + theta_max_deg)
-    v = 0.8 * speed_cap_deg_s
-    blocks: list[T.Block] = [T.Hold(c, 1.5, speed_limit_deg_s=speed_cap_deg_s)]
+    v = peak_share * speed_cap_deg_s
+    move = approach_share * speed_cap_deg_s
+    blocks: list[T.Block] = [T.Hold(c, 1.5, speed_limit_deg_s=move)]
     a_sweep = 0.4 * span
     f_sweep = min(0.2, v / (2 * math.pi * a_sweep))
-    blocks.append(T.Sinusoid(c, a_sweep, f_sweep, cycles=1, speed_limit_deg_s=speed_cap_deg_s))
+    blocks.append(T.Sinusoid(c, a_sweep, f_sweep, cycles=1, speed_limit_deg_s=move))
     for f_hz, cycles in ((0.8, 3), (1.6, 5), (2.6, 8)):
         a = min(0.25 * span, v / (2 * math.pi * f_hz), 8.0)
-        blocks.append(T.Sinusoid(c, a, f_hz, cycles=cycles, speed_limit_deg_s=speed_cap_deg_s))
-    blocks.append(T.Hold(c, 1.0, speed_limit_deg_s=speed_cap_deg_s))
+        blocks.append(T.Sinusoid(c, a, f_hz, cycles=cycles, speed_limit_deg_s=move))
+    blocks.append(T.Hold(c, 1.0, speed_limit_deg_s=move))
     seq = T.Sequence(tuple(blocks), start_deg=start_deg)
     if seq.duration_s > MAX_MOTION_S + 10.0:
         raise ValueError(f"calibration motion would last {seq.duration_s:.0f} s")
     return seq
 
 
-def calibration_controller(base: ControllerParams | None = None) -> ControllerParams:
-    """The controller of a calibration run: PID at :data:`CALIBRATION_GAIN` of the shipped gains, no CMAC,
-    the pressure dither on."""
+def calibration_controller(
+    base: ControllerParams | None = None,
+    *,
+    kd_gain: float = CALIBRATION_GAIN,
+    dither_bar: float = DITHER_BAR,
+) -> ControllerParams:
+    """The controller of a calibration run: PID at :data:`CALIBRATION_GAIN` of the shipped kp and ki
+    (``kd_gain`` of the shipped kd), no CMAC, the pressure dither (``dither_bar``) on."""
     base = base or ControllerParams()
     g = CALIBRATION_GAIN
-    pid = replace(base.pid1, kp=ARM_PID["kp"] * g, ki=ARM_PID["ki"] * g, kd=ARM_PID["kd"] * g)
-    return replace(base, mode="pid", pid1=pid, pid2=pid, learn=False, feedforward=None, dither_bar=DITHER_BAR)
+    check_range("kd_gain", kd_gain, 0.05, 1.0)
+    pid = replace(base.pid1, kp=ARM_PID["kp"] * g, ki=ARM_PID["ki"] * g, kd=ARM_PID["kd"] * kd_gain)
+    return replace(base, mode="pid", pid1=pid, pid2=pid, learn=False, feedforward=None, dither_bar=dither_bar)
+
+
+# On the station the engine stops a run whose measured speed exceeds the patient's cap plus its margin
+# (LIM-3). The low-gain loop lets the arm stick and slip at reversals; the station's calibration
+# therefore moves at most at 40 % of the cap (50 % between blocks), keeps the shipped derivative gain
+# (damping) and dithers by ±0.1 bar. On the simulated arms (no limb, light and adult forearms, ranges
+# of 25-55° and caps of 30-90 °/s) this stays inside the cap and still finds the inertia within 10 %.
+STATION_PEAK_SHARE = 0.4
+STATION_APPROACH_SHARE = 0.5
+STATION_DITHER_BAR = 0.1
+
+
+def station_calibration(
+    theta_min_deg: float, theta_max_deg: float, speed_cap_deg_s: float, base: ControllerParams | None = None
+) -> tuple[T.Sequence, ControllerParams]:
+    """The motion and the controller of a calibration run on the station's engine (see above)."""
+    seq = calibration_sequence(
+        theta_min_deg,
+        theta_max_deg,
+        speed_cap_deg_s,
+        None,
+        peak_share=STATION_PEAK_SHARE,
+        approach_share=STATION_APPROACH_SHARE,
+    )
+    return seq, calibration_controller(base, kd_gain=1.0, dither_bar=STATION_DITHER_BAR)
 
 
 @dataclass(frozen=True)
@@ -168,12 +214,43 @@ class Calibration:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Calibration:
+        if not isinstance(d, dict):
+            raise ValueError("a calibration must be a JSON object")
         known = set(cls.__dataclass_fields__)
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown calibration field(s) {unknown}")
+        missing = sorted(k for k, f in cls.__dataclass_fields__.items() if k not in d and k != "version")
+        if missing:
+            raise ValueError(f"calibration field(s) {missing} missing")
         kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
         return cls(**kw)  # type: ignore[arg-type]
+
+    def unusable_reason(self) -> str | None:
+        """Why this calibration must not set a patient's controller (None: it may): the fit explains
+        too little of the measured torque, or the inertia or the holding torque is too uncertain."""
+        if not all(math.isfinite(float(v)) for v in (self.inertia_kgm2, self.inertia_se, self.fit_r2)):
+            return "the fit did not converge"
+        if self.inertia_kgm2 <= 0.0:
+            return "the estimated inertia is not positive"
+        if self.inertia_se > MAX_INERTIA_REL_SE * self.inertia_kgm2:
+            return (
+                f"the inertia is too uncertain (±{100 * self.inertia_se / self.inertia_kgm2:.0f} %, "
+                f"at most {100 * MAX_INERTIA_REL_SE:.0f} %)"
+            )
+        if self.fit_r2 < MIN_FIT_R2:
+            return (
+                f"the model explains only {100 * self.fit_r2:.0f} % of the measured torque "
+                f"(at least {100 * MIN_FIT_R2:.0f} % is needed)"
+            )
+        if self.holding_se_nm > MAX_HOLDING_SE_NM:
+            return f"the holding torque is too uncertain (±{self.holding_se_nm:.2f} N·m)"
+        return None
+
+    def holding_at(self, theta_deg: np.ndarray | float) -> np.ndarray:
+        """The calibrated holding torque at ``theta_deg`` [N·m]."""
+        r = np.radians(np.asarray(theta_deg, float))
+        return self.g_sin_nm * np.sin(r) + self.g_cos_nm * np.cos(r) + self.k_lin_nm_per_rad * r + self.c0_nm
 
     def feedforward(self) -> ModelFeedforward:
         return ModelFeedforward(
@@ -341,6 +418,113 @@ def estimate(data: CalibrationData, elbow: ElbowParams | None = None, skip_s: fl
         fit_r2=float(r2),
         theta_min_deg=float(np.min(data.theta_deg[keep])),
         theta_max_deg=float(np.max(data.theta_deg[keep])),
+    )
+
+
+def data_from_channels(ch: dict[str, np.ndarray]) -> CalibrationData:
+    """A calibration run's record from its stored telemetry channels (the engine's names): the rows
+    while the run was energised and running (``state`` 2)."""
+    need = ("t_s", "state", "theta_deg", "x1_m", "x2_m", "p1_bar", "p2_bar", "p1_cmd_bar", "p2_cmd_bar")
+    missing = [k for k in need if k not in ch]
+    if missing:
+        raise ValueError(f"the run's telemetry has no {', '.join(missing)}")
+    keep = np.asarray(ch["state"], float) == 2.0
+    return CalibrationData(
+        *(np.asarray(ch[k], float)[keep] for k in need if k != "state")  # type: ignore[arg-type]
+    )
+
+
+# -- does a later session still match the calibration? -------------------------------------------------
+
+# a session's holding torque may differ from the calibration's by at most this much before the product
+# warns (N·m, and as a share of the calibrated holding torque); within it: the two fits' spread on one arm
+MISMATCH_ABS_NM = 0.1
+MISMATCH_REL = 0.25
+MOVING_DEG_S = 5.0
+
+
+@dataclass(frozen=True)
+class CalibrationCheck:
+    """How a session's record compares with the calibration its controller came from. ``checked``:
+    whether the session had enough motion inside the calibrated range to tell; ``angles_deg``: where the
+    holding torque was compared; ``session_nm`` and ``calibration_nm``: the holding torque there, as the
+    session's record and as the calibration found it; ``mismatch``: the difference is past the tolerance
+    (``tolerance_nm`` at each angle)."""
+
+    checked: bool
+    mismatch: bool
+    angles_deg: tuple[float, ...] = ()
+    session_nm: tuple[float, ...] = ()
+    calibration_nm: tuple[float, ...] = ()
+    tolerance_nm: tuple[float, ...] = ()
+    reason: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+
+def check_session(
+    cal: Calibration, ch: dict[str, np.ndarray], elbow: ElbowParams | None = None
+) -> CalibrationCheck:
+    """Whether the arm and patient of a session (its telemetry channels ``ch``) still behave as ``cal``
+    found them: the torque the muscle model reads from the session's pressures, less the calibrated
+    inertia, damping and friction, fitted as a holding torque g_s sin θ + g_c cos θ, and compared with
+    the calibration's at the low end, middle and high end of the range both covered. A heavier or
+    lighter forearm, a changed tissue stiffness or a muscle whose force changed all show there."""
+    elbow = elbow or ElbowParams()
+    need = ("t_s", "state", "theta_deg", "p1_bar", "p2_bar")
+    if any(k not in ch for k in need):
+        return CalibrationCheck(False, False, reason="the session's record has no pressures or angles")
+    keep_run = np.asarray(ch["state"], float) == 2.0
+    t = np.asarray(ch["t_s"], float)[keep_run]
+    if t.size < 3000 or np.any(np.diff(t) <= 0):
+        return CalibrationCheck(False, False, reason="the session was too short to compare")
+    dt = float(np.median(np.diff(t)))
+    th_deg = np.asarray(ch["theta_deg"], float)[keep_run]
+    p1 = np.asarray(ch["p1_bar"], float)[keep_run]
+    p2 = np.asarray(ch["p2_bar"], float)[keep_run]
+    if not (np.all(np.isfinite(th_deg)) and np.all(np.isfinite(p1)) and np.all(np.isfinite(p2))):
+        return CalibrationCheck(False, False, reason="the session's record has gaps")
+    t1, t2 = muscle_torques_nm(th_deg, p1, p2, elbow)
+    lat = max(0, int(round(cal.sensor_latency_s / dt)))
+    th_f = _smooth(th_deg, dt, 12.0)[lat:]
+    tau_f = _smooth(t1 - t2, dt, 12.0)[: t.size - lat]
+    th = np.radians(th_f)
+    om = np.gradient(th, dt)
+    al = np.gradient(om, dt)
+    dyn = (
+        max(cal.inertia_kgm2, 0.0) * al
+        + cal.damping_nms_per_rad * om
+        + max(cal.coulomb_nm, 0.0) * np.tanh(om / 0.05)
+    )
+    lo_c, hi_c = cal.theta_min_deg, cal.theta_max_deg
+    skip = int(1.0 / dt)  # the soft start
+    # while the arm rests, static friction holds any torque within ±F_c: only moving samples tell
+    inside = (th_f >= lo_c - 2.0) & (th_f <= hi_c + 2.0) & (np.abs(om) > math.radians(MOVING_DEG_S))
+    inside[:skip] = False
+    if inside.sum() < 2000:
+        return CalibrationCheck(
+            False, False, reason="the session moved too little inside the calibrated range"
+        )
+    y = (tau_f - dyn)[inside]
+    X = np.column_stack((np.sin(th), np.cos(th)))[inside]
+    (gs, gc), *_ = np.linalg.lstsq(X, y, rcond=None)
+    lo = float(np.percentile(th_f[inside], 5))
+    hi = float(np.percentile(th_f[inside], 95))
+    angles = (lo, 0.5 * (lo + hi), hi) if hi - lo >= 2.0 else (0.5 * (lo + hi),)
+    r = np.radians(angles)
+    sess = gs * np.sin(r) + gc * np.cos(r)
+    calib = cal.holding_at(np.asarray(angles))
+    tol = np.maximum(MISMATCH_ABS_NM, MISMATCH_REL * np.abs(calib))
+    mismatch = bool(np.any(np.abs(sess - calib) > tol))
+    return CalibrationCheck(
+        True,
+        mismatch,
+        tuple(round(float(a), 2) for a in angles),
+        tuple(round(float(v), 4) for v in sess),
+        tuple(round(float(v), 4) for v in calib),
+        tuple(round(float(v), 4) for v in tol),
+        "",
     )
 
 
