@@ -35,6 +35,7 @@ RUN_STATUSES = ("scheduled", "running", "completed", "aborted", "stopped", "stop
 FINAL_RUN_STATUSES = ("completed", "aborted", "stopped", "stopped_by_safety", "interrupted")
 SCHEDULE_STATUSES = ("scheduled", "cancelled", "started")
 VERSION_STATUSES = ("active", "proposed", "superseded", "rejected")
+RUN_KINDS = ("therapy", "calibration")
 
 
 def utcnow() -> dt.datetime:
@@ -175,7 +176,15 @@ class SessionRun(Base):
         ForeignKey("scheduled_sessions.id"), nullable=True, unique=True
     )
     patient_id: Mapped[int] = mapped_column(ForeignKey("patients.id"), nullable=False, index=True)
-    plan_version_id: Mapped[int] = mapped_column(ForeignKey("plan_versions.id"), nullable=False)
+    # None: a calibration run, which plays no plan
+    plan_version_id: Mapped[int | None] = mapped_column(ForeignKey("plan_versions.id"), nullable=True)
+    # "therapy" (a scheduled session) or "calibration" (the arm calibrated for the patient; not therapy:
+    # reports, progress and progression leave it out)
+    kind: Mapped[str] = mapped_column(String(16), nullable=False, default="therapy", server_default="therapy")
+    # a calibration run: {"stored": bool, "version": n | "reason": text}; a therapy session: the calibration
+    # its controller came from and how the session compared with it ({"calibration_id", "version",
+    # "check": {...}, "warning": text | None}); None: neither
+    calibration_note: Mapped[dict[str, Any] | None] = mapped_column(nullable=True)
     station: Mapped[str] = mapped_column(String(32), nullable=False)
     status: Mapped[str] = mapped_column(String(24), nullable=False)
     started_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
@@ -219,6 +228,27 @@ class SessionRun(Base):
         """Whether every sample the loop recorded was stored (None: not known, e.g. interrupted)."""
         lost = self.samples_lost
         return None if lost is None else lost == 0
+
+
+class Calibration(Base):
+    """One calibration of the arm for a patient: an immutable version (1, 2, ... per patient), from a
+    completed calibration run. ``estimates``: ``control_core.calibration.Calibration.to_dict()``;
+    ``usable`` False (with ``reason``): the sessions do not use it. Never updated, never deleted: a new
+    calibration is a new version."""
+
+    __tablename__ = "calibrations"
+    __table_args__ = (UniqueConstraint("patient_id", "version", name="uq_calibrations_patient_version"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    patient_id: Mapped[int] = mapped_column(ForeignKey("patients.id"), nullable=False, index=True)
+    version: Mapped[int] = mapped_column(Integer, nullable=False)
+    station: Mapped[str] = mapped_column(String(32), nullable=False)
+    run_id: Mapped[int] = mapped_column(ForeignKey("session_runs.id"), nullable=False, unique=True)
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("clinicians.id"), nullable=True)
+    created_at: Mapped[dt.datetime] = mapped_column(nullable=False)
+    estimates: Mapped[dict[str, Any]] = mapped_column(nullable=False)
+    usable: Mapped[bool] = mapped_column(Boolean, nullable=False)
+    reason: Mapped[str] = mapped_column(String(300), nullable=False, default="")
 
 
 class BlockMetric(Base):

@@ -131,12 +131,12 @@ def _fault_dict(fr: Any) -> dict[str, Any] | None:
 
 def compute_and_store_metrics(session: Session, run: SessionRun) -> dict[str, Any]:
     """Compute and store the run's metrics from its stored telemetry; that telemetry."""
-    v = session.get(PlanVersion, run.plan_version_id)
+    v = session.get(PlanVersion, run.plan_version_id) if run.plan_version_id is not None else None
     patient = session.get(Patient, run.patient_id)
-    assert v is not None and patient is not None
+    assert patient is not None
     tel = runs.load_telemetry(session, run.id)
     try:
-        seq = build_sequence(v.blocks)
+        seq = build_sequence(v.blocks) if v is not None else None  # a calibration run plays no plan
     except ValueError:
         seq = None
     blocks, summary = compute(tel, seq, patient.p_max_bar)
@@ -226,7 +226,8 @@ def apply_outcome(
     if outcome.status == "completed":
         from sessions_db.progression import evaluate
 
-        plan = session.get(Plan, v_plan_id(session, run))
+        plan_id = v_plan_id(session, run)
+        plan = session.get(Plan, plan_id) if plan_id is not None else None
         if plan is not None:
             evaluate(session, plan)
     return run
@@ -279,6 +280,8 @@ def _store_run_event(
 
 
 def v_plan_id(session: Session, run: SessionRun) -> int | None:
+    if run.plan_version_id is None:
+        return None
     v = session.get(PlanVersion, run.plan_version_id)
     return v.plan_id if v else None
 

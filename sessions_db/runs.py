@@ -167,7 +167,11 @@ def mark_interrupted(
 def last_cmac_weights(session: Session, patient_id: int) -> bytes | None:
     return session.scalar(
         select(SessionRun.cmac_weights)
-        .where(SessionRun.patient_id == patient_id, SessionRun.cmac_weights.is_not(None))
+        .where(
+            SessionRun.patient_id == patient_id,
+            SessionRun.kind == "therapy",  # a calibration learns nothing
+            SessionRun.cmac_weights.is_not(None),
+        )
         .order_by(SessionRun.id.desc())
         .limit(1)
     )

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 from fastapi import FastAPI
 
 from backend.api import (
+    calibrations,
     clinicians,
     events,
     health,
@@ -48,7 +49,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("rehab.clinical")
 # Most-read first: routes match in the order they were added.
-ROUTERS = (health, runs, patients, progress, schedule, plans, events, login, clinicians, notes)
+ROUTERS = (health, runs, patients, progress, schedule, plans, events, login, clinicians, notes, calibrations)
 
 
 def install(app: FastAPI) -> None:
@@ -84,12 +85,19 @@ def start_database(app: FastAPI, settings: Any, *, clock: Clock | None = None) -
 
 def attach_engine(app: FastAPI, engine: EngineHandle) -> TelemetryWriter:
     """Start the telemetry writer on ``engine.telemetry`` and listen for session outcomes and alarms."""
+    from backend.calibrator import Calibrator
+
     state: ClinicalState = app.state.clinical
-    writer = TelemetryWriter(state.db, engine.telemetry, station=state.station)
+    calibrator = Calibrator(state.db, state.station, state.clock_now)
+    writer = TelemetryWriter(
+        state.db, engine.telemetry, station=state.station, on_outcome_applied=calibrator.notify
+    )
     engine.add_session_listener(writer.on_outcome)
     engine.add_alarm_listener(writer.on_alarm)
+    calibrator.start()
     writer.start()
     state.writer = writer
+    state.extras["calibrator"] = calibrator
     return writer
 
 
@@ -98,6 +106,9 @@ def detach_engine(app: FastAPI) -> None:
     if state is not None and state.writer is not None:
         state.writer.stop()
         state.writer = None
+    calibrator = state.extras.pop("calibrator", None) if state is not None else None
+    if calibrator is not None:
+        calibrator.stop()
 
 
 def stop_database(app: FastAPI) -> None:

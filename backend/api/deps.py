@@ -47,6 +47,10 @@ class ClinicalState:
     inactivity_s: float = 900.0
     extras: dict[str, Any] = field(default_factory=dict)
 
+    def clock_now(self) -> dt.datetime:
+        """The clock as it is now (tests swap ``clock`` on a running app)."""
+        return self.clock()
+
 
 async def get_clinical(request: Request) -> ClinicalState:
     return request.app.state.clinical

@@ -20,7 +20,7 @@ from backend.api.health import storage_health
 from backend.api.read_cache import Entry, json_response, scope
 from backend.api.schemas import BlockMetricPublic, RunCreate, RunPublic, RunStop
 from backend.auth import CurrentUser
-from sessions_db import audit
+from sessions_db import audit, calibrations
 from sessions_db import runs as data
 from sessions_db.errors import Conflict
 from sessions_db.models import BlockMetric, Patient, PlanVersion, SessionRun, TelemetryChunkRow
@@ -116,6 +116,7 @@ def start_run(
 
     stored = data.last_cmac_weights(db, patient.id)
     run = data.start_run(db, user, scheduled, now=now)
+    controller = _calibrated_controller(db, user.id, run, now)
     db.commit()  # the run exists (status running) before the engine sees it: a crash now leaves "interrupted"
     try:
         weights = weights_from_bytes(stored)
@@ -124,13 +125,13 @@ def start_run(
         _weights_not_used(db, user.id, run.id, str(exc), now)
     try:
         try:
-            engine.submit(LoadPlan(str(run.id), sequence, limits, cmac_weights=weights))
+            engine.submit(LoadPlan(str(run.id), sequence, limits, controller, weights))
         except WeightsDoNotFit as exc:
             # learned under another controller (a software update that changed the CMAC's grid) or
             # unreadable: they cannot seed this one, and that must not refuse the session. It starts
             # without learned feedforward, and the audit log says why.
             _weights_not_used(db, user.id, run.id, str(exc), now)
-            engine.submit(LoadPlan(str(run.id), sequence, limits))
+            engine.submit(LoadPlan(str(run.id), sequence, limits, controller))
         engine.submit(Start())
     except Exception as exc:  # noqa: BLE001 - refused by the engine: record it, answer 409
         data.finish_run(
@@ -143,6 +144,31 @@ def start_run(
         db.commit()
         raise Conflict("station", f"the engine refused the run: {exc}") from None
     return run_public(run, engine)
+
+
+def _calibrated_controller(db: Session, actor_id: int, run: SessionRun, now: Any) -> Any:
+    """The controller of the patient's newest usable calibration (noted on the run), or None: the shipped
+    controller (no calibration yet, or one whose stored estimates cannot be read: audited)."""
+    from control_core.calibration import Calibration
+
+    row = calibrations.latest(db, run.patient_id, usable_only=True)
+    if row is None:
+        return None
+    try:
+        controller = Calibration.from_dict(dict(row.estimates)).controller()
+    except (TypeError, ValueError) as exc:
+        audit.record(
+            db,
+            actor_id=actor_id,
+            action="run.calibration_not_used",
+            entity="session_run",
+            entity_id=run.id,
+            new={"calibration_id": row.id, "reason": str(exc)[:300]},
+            at=now,
+        )
+        return None
+    calibrations.used_calibration(run, row)
+    return controller
 
 
 def _weights_not_used(db: Session, actor_id: int, run_id: int, reason: str, now: Any) -> None:

@@ -426,7 +426,15 @@ class RunPublic(Public):
     id: int
     scheduled_session_id: int | None
     patient_id: int
-    plan_version_id: int
+    plan_version_id: int | None = Field(description="the plan version played; null: a calibration run")
+    kind: Literal["therapy", "calibration"] = Field(
+        "therapy", description="a therapy session, or a calibration of the arm for the patient (no plan)"
+    )
+    calibration_note: dict[str, Any] | None = Field(
+        None,
+        description="a calibration run: {stored, version | reason}; a therapy session run with a "
+        "calibration's controller: {calibration_id, version, check, warning}",
+    )
     station: str
     status: str
     started_at: dt.datetime | None
@@ -541,3 +549,57 @@ class Health(BaseModel):
     station: str
     telemetry: dict[str, float] | None = None
     storage: StorageHealth | None = None
+
+
+# -- calibrations ------------------------------------------------------------------------------------------
+
+
+class CalibrationPublic(Public):
+    """One calibration of the arm for a patient (an immutable version)."""
+
+    id: int
+    patient_id: int
+    version: int = Field(description="1, 2, ... per patient")
+    station: str
+    run_id: int = Field(description="the calibration run it came from")
+    created_by: int | None = Field(description="the clinician who started the calibration")
+    created_at: dt.datetime
+    usable: bool = Field(description="false: the sessions do not use it (see reason)")
+    reason: str = Field(description="why it is not usable (empty when it is)")
+    estimates: dict[str, Any] = Field(
+        description="the estimates and their standard errors (control_core.calibration.Calibration)"
+    )
+    summary: dict[str, str] = Field(description="the calibration in a therapist's words")
+
+
+class CalibrationRunPublic(BaseModel):
+    """The patient's last calibration run and what it gave."""
+
+    id: int
+    status: str
+    started_at: dt.datetime | None
+    ended_at: dt.datetime | None
+    estimating: bool = Field(description="the run ended and its estimate is being computed")
+    stored: bool | None = Field(description="it gave a calibration; null: not known yet")
+    version: int | None = Field(None, description="the calibration version it gave")
+    reason: str | None = Field(None, description="why it gave no calibration")
+
+
+class CalibrationWarning(BaseModel):
+    run_id: int = Field(description="the session that no longer matched")
+    at: dt.datetime | None
+    message: str
+
+
+class CalibrationStatus(BaseModel):
+    """A patient's calibration at a glance (the dashboard's Calibration section)."""
+
+    patient_id: int
+    latest: CalibrationPublic | None = Field(description="the newest calibration, usable or not")
+    in_use: CalibrationPublic | None = Field(
+        description="the newest usable calibration: the one the patient's sessions use"
+    )
+    last_run: CalibrationRunPublic | None
+    warning: CalibrationWarning | None = Field(
+        description="a session after the calibration in use no longer matched it: calibrate again"
+    )
