@@ -77,10 +77,33 @@ def alembic_config() -> Config:
     return cfg
 
 
+@contextlib.contextmanager
+def _migrating(engine: Engine) -> Iterator[Any]:
+    """One transaction for the migrations. On SQLite the foreign keys are off meanwhile (a migration that
+    copies a referenced table would otherwise fail or cascade: SQLite's procedure for changing a table)
+    and checked, whole, before the commit; a violation rolls everything back."""
+    with engine.connect() as conn:
+        sqlite_conn = conn.connection.dbapi_connection if conn.dialect.name == "sqlite" else None
+        if sqlite_conn is not None:
+            sqlite_conn.execute("PRAGMA foreign_keys=OFF")  # outside a transaction: it takes effect
+        try:
+            with conn.begin():
+                yield conn
+                if sqlite_conn is not None:
+                    bad = conn.exec_driver_sql("PRAGMA foreign_key_check").all()
+                    if bad:
+                        raise RuntimeError(
+                            f"the migration would leave {len(bad)} broken reference(s): {bad[:3]}"
+                        )
+        finally:
+            if sqlite_conn is not None:
+                sqlite_conn.execute("PRAGMA foreign_keys=ON")
+
+
 def upgrade(engine: Engine, revision: str = "head") -> None:
     """Apply the migrations up to ``revision`` (start-up runs this to ``head``)."""
     cfg = alembic_config()
-    with engine.begin() as conn:
+    with _migrating(engine) as conn:
         if conn.dialect.name == "postgresql":
             conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_MIGRATION_LOCK})
         cfg.attributes["connection"] = conn
@@ -89,7 +112,7 @@ def upgrade(engine: Engine, revision: str = "head") -> None:
 
 def downgrade(engine: Engine, revision: str = "base") -> None:
     cfg = alembic_config()
-    with engine.begin() as conn:
+    with _migrating(engine) as conn:
         cfg.attributes["connection"] = conn
         command.downgrade(cfg, revision)
 

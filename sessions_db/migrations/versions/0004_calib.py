@@ -10,8 +10,9 @@ by ``record_generation``.
 
 ``session_runs``: ``kind`` ("therapy", "calibration"), ``calibration_note`` (JSON: what a calibration
 run gave, or which calibration a session used and how it compared), and ``plan_version_id`` may be NULL
-(a calibration run plays no plan). SQLite cannot relax NOT NULL in place: the table is copied (foreign
-keys deferred until the commit), its indexes and counting triggers recreated.
+(a calibration run plays no plan). SQLite cannot relax NOT NULL in place: the table is copied (with the
+foreign keys off and checked before the commit, ``sessions_db.db.upgrade``), its partial unique index and
+counting triggers made again.
 """
 
 from __future__ import annotations
@@ -69,7 +70,6 @@ def _rebuild_session_runs(sqlite: bool, columns: tuple[str, ...], change: object
     """Apply ``change(batch_op)`` to session_runs; on SQLite, a copy of the table with its partial unique
     index and counting triggers made again."""
     if sqlite:
-        op.execute("PRAGMA defer_foreign_keys = ON")  # the copy is checked at the commit, whole
         for name, _sql in _session_run_triggers(columns):
             op.execute(f"DROP TRIGGER IF EXISTS {name}")
         op.drop_index(RUNNING_INDEX, table_name="session_runs")
