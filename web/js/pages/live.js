@@ -174,7 +174,9 @@ export async function render(main, _params, ctx) {
     stopBtn.disabled = !['running', 'paused'].includes(st);
     rearmBtn.disabled = st !== 'fault';
     rearmBtn.hidden = st !== 'fault';
-    runInfo.textContent = run ? `Session run ${run.id} · ${patientLabel(patient)}` : (e && e.run_id ? `Engine run ${e.run_id}` : t('live.no_session_on_the_engine'));
+    runInfo.textContent = run
+      ? `${run.kind === 'calibration' ? t('live.calibration_run', { id: run.id }) : `Session run ${run.id}`} · ${patientLabel(patient)}`
+      : (e && e.run_id ? `Engine run ${e.run_id}` : t('live.no_session_on_the_engine'));
   };
   schedSel.addEventListener('change', paintState);
 
@@ -186,7 +188,9 @@ export async function render(main, _params, ctx) {
       await new Promise((res) => setTimeout(res, 150));
     }
     if (run.status !== 'running') lastRun = run;
-    ended.replaceChildren(h('p', {}, t('live.session_ended'), badge(run.status), ' ', h('a', { href: `#/run/${run.id}`, id: 'live-summary-link' }, t('live.open_the_session_summary'))));
+    ended.replaceChildren(run.kind === 'calibration'
+      ? h('p', {}, t('live.calibration_ended'), badge(run.status), ' ', h('a', { href: `#/patient/${run.patient_id}`, id: 'live-calibration-link' }, t('live.open_the_calibration')))
+      : h('p', {}, t('live.session_ended'), badge(run.status), ' ', h('a', { href: `#/run/${run.id}`, id: 'live-summary-link' }, t('live.open_the_session_summary'))));
     refreshAlarms();
   };
 

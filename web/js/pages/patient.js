@@ -2,6 +2,7 @@ import { call, component } from '../api.js';
 import { h, badge, when, fmt, pct, toast } from '../dom.js';
 import { schemaField, showErrors } from '../forms.js';
 import { goalsPanel } from './notes.js';
+import { t } from '../i18n.js';
 
 const DETAIL_KEYS = ['code', 'display_name', 'affected_side', 'notes'];
 const LIMIT_KEYS = ['theta_min_deg', 'theta_max_deg', 'speed_limit_deg_s', 'p_max_bar'];
@@ -153,6 +154,50 @@ function eventsSection(events) {
         h('td', {}, e.acknowledged_at ? when(e.acknowledged_at) : 'no'))))) : h('p', { class: 'muted' }, 'None.'));
 }
 
+// Calibration: before the first session the arm is calibrated for the patient (about 30 s of gentle motion,
+// started here and followed on the live page with its stop and E-STOP); the result in a therapist's words,
+// and the warning of a later session that no longer matched it.
+const SUMMARY_KEYS = ['arm', 'holding', 'valves', 'quality'];
+function calibrationSection(patient, status, runs, ctx, rerender) {
+  const therapyRuns = runs.filter((r) => r.kind !== 'calibration');
+  const out = h('p', { class: 'formerr', role: 'alert', id: 'cal-msg' });
+  const latest = status.latest;
+  const start = h('button', { type: 'button', class: latest ? '' : 'primary', id: 'btn-calibrate', onclick: async () => {
+    out.textContent = '';
+    start.disabled = true;
+    try {
+      const run = await call('POST /api/patients/{patient_id}/calibrations', { path: { patient_id: patient.id } });
+      sessionStorage.setItem('rehab.run', String(run.id)); // the live page follows it (stop, E-STOP, heartbeats)
+      toast(t('cal.started'));
+      ctx.navigate('#/live');
+    } catch (e) { out.textContent = e.message; } finally { start.disabled = false; }
+  } }, latest ? t('cal.again') : t('cal.start'));
+  const sec = h('section', { class: 'panel', 'aria-labelledby': 'pt-cal', id: 'calibration' },
+    h('h2', { id: 'pt-cal' }, t('cal.title')));
+  if (status.warning) {
+    sec.append(h('div', { class: 'panel alarm', role: 'alert', id: 'cal-warning' }, h('b', {}, t('cal.mismatch')), ' ', status.warning.message));
+  }
+  if (!status.in_use && !therapyRuns.length) sec.append(h('p', { id: 'cal-step' }, t('cal.step')));
+  const last = status.last_run;
+  if (last && last.status === 'running') sec.append(h('p', { class: 'muted', role: 'status' }, t('cal.running'), ' ', h('a', { href: '#/live' }, t('cal.follow'))));
+  else if (last && last.estimating) {
+    sec.append(h('p', { class: 'muted', role: 'status', id: 'cal-estimating' }, t('cal.estimating')));
+    setTimeout(() => { if (document.getElementById('cal-estimating')) rerender(); }, 2000);
+  } else if (last && last.stored === false) sec.append(h('p', { class: 'muted', id: 'cal-none' }, t('cal.notStored', { reason: last.reason || '' })));
+  if (latest) {
+    sec.append(h('article', { class: 'block', 'data-calibration': latest.version },
+      h('header', {}, h('h3', {}, t('cal.version', { v: latest.version, date: when(latest.created_at) })),
+        latest.usable ? h('span', { class: 'badge completed' }, t('cal.usable')) : h('span', { class: 'badge stopped' }, t('cal.notUsable'))),
+      latest.usable ? null : h('p', { class: 'formerr' }, latest.reason),
+      h('ul', {}, SUMMARY_KEYS.filter((k) => latest.summary[k]).map((k) => h('li', {}, latest.summary[k])))));
+    if (status.in_use && status.in_use.version !== latest.version) {
+      sec.append(h('p', { class: 'muted' }, t('cal.inUse', { v: status.in_use.version, date: when(status.in_use.created_at) })));
+    }
+  } else if (!last || last.status !== 'running') sec.append(h('p', { class: 'muted' }, t('cal.none')));
+  sec.append(h('div', { class: 'row' }, start), out);
+  return sec;
+}
+
 export async function render(main, params, ctx) {
   if (ctx.page === 'patient-new') {
     main.append(h('div', { class: 'pagehead' }, h('h1', {}, 'New patient'), h('a', { href: '#/today' }, 'Back to Today')), patientForm(null, ctx));
@@ -162,17 +207,19 @@ export async function render(main, params, ctx) {
   const view = h('div');
   let goals = null; // built once the patient is known to be this clinician's
   const load = async () => {
-    const [patient, plans, runs, events] = await Promise.all([
+    const [patient, plans, runs, events, calibration] = await Promise.all([
       call('GET /api/patients/{patient_id}', { path: { patient_id: id } }),
       call('GET /api/plans', { query: { patient_id: id } }),
       call('GET /api/runs', { query: { patient_id: id, limit: 200 } }),
-      call('GET /api/patients/{patient_id}/events', { path: { patient_id: id }, query: { limit: 100 } })]);
+      call('GET /api/patients/{patient_id}/events', { path: { patient_id: id }, query: { limit: 100 } }),
+      call('GET /api/patients/{patient_id}/calibrations/status', { path: { patient_id: id } })]);
     goals = goals || goalsPanel(id);
     view.replaceChildren(
       h('div', { class: 'pagehead' }, h('h1', {}, `${patient.display_name}`), h('span', { class: 'muted' }, `${patient.code} · ${patient.affected_side} arm`),
         h('span', { class: 'spacer' }), h('a', { class: 'button', href: `#/report/${id}` }, 'Progress report')),
       h('div', { class: 'grid2' }, h('div', {}, patientForm(patient, ctx), eventsSection(events)),
-        h('div', {}, plansSection(patient, plans, ctx, load), goals, historySection(runs))));
+        h('div', {}, calibrationSection(patient, calibration, runs, ctx, load), plansSection(patient, plans, ctx, load), goals,
+          historySection(runs.filter((r) => r.kind !== 'calibration')))));
   };
   await load();
   main.append(view);
