@@ -57,7 +57,7 @@ def progress(session: Session, patient: Patient, now: dt.datetime) -> dict[str, 
     q = (
         select(SessionRun, PlanVersion.plan_id, PlanVersion.version)
         .join(PlanVersion, SessionRun.plan_version_id == PlanVersion.id)
-        .where(SessionRun.patient_id == patient.id)
+        .where(SessionRun.patient_id == patient.id, SessionRun.kind == "therapy")  # not calibrations
         .order_by(SessionRun.started_at, SessionRun.id)
     )
     sessions: list[dict[str, Any]] = []

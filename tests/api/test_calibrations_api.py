@@ -195,6 +195,9 @@ def test_later_sessions_use_the_calibrated_controller_and_the_same_arm_gives_no_
     assert note["check"]["checked"] is True and note["check"]["mismatch"] is False and note["warning"] is None
     status = sapi.as_("alice", "GET", f"/api/patients/{p['id']}/calibrations/status").json()
     assert status["warning"] is None
+    # the progress report counts the therapy sessions, not the calibration
+    prog = sapi.as_("alice", "GET", f"/api/patients/{p['id']}/progress").json()
+    assert [s["run_id"] for s in prog["sessions"]] == [first["id"], run["id"]]
 
 
 def test_a_session_on_a_heavier_forearm_warns_to_calibrate_again(sapi: Api, sim: SimEngine) -> None:
