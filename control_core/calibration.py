@@ -429,9 +429,7 @@ def data_from_channels(ch: dict[str, np.ndarray]) -> CalibrationData:
     if missing:
         raise ValueError(f"the run's telemetry has no {', '.join(missing)}")
     keep = np.asarray(ch["state"], float) == 2.0
-    return CalibrationData(
-        *(np.asarray(ch[k], float)[keep] for k in need if k != "state")  # type: ignore[arg-type]
-    )
+    return CalibrationData(*(np.asarray(ch[k], float)[keep] for k in need if k != "state"))
 
 
 # -- does a later session still match the calibration? -------------------------------------------------
