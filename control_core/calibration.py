@@ -107,7 +107,7 @@ def calibration_controller(
 # (LIM-3). The low-gain loop lets the arm stick and slip at reversals; the station's calibration
 # therefore moves at most at 40 % of the cap (50 % between blocks), keeps the shipped derivative gain
 # (damping) and dithers by ±0.1 bar. On the simulated arms (no limb, light and adult forearms, ranges
-# of 25-55° and caps of 30-90 °/s) this stays inside the cap and still finds the inertia within 10 %.
+# of 25-40° and caps of 30-60 °/s) this stays inside the cap and still finds the inertia within 15 %.
 STATION_PEAK_SHARE = 0.4
 STATION_APPROACH_SHARE = 0.5
 STATION_DITHER_BAR = 0.1
