@@ -97,3 +97,43 @@ def test_run_through_the_real_engine_completes_with_metrics(tmp_path) -> None:
         header = lines[0].split(",")
         names = {row.split(",")[header.index("state_name")] for row in lines[1:]}
         assert "running" in names and names <= {"idle", "armed", "running", "paused", "stopping"}, names
+
+
+def test_a_calibration_on_the_real_engine_is_estimated_and_stored(tmp_path) -> None:
+    """The calibration run through the whole station: the loop thread plays it under the supervisor with
+    heartbeats, the writer stores it, the calibrator estimates it off both and stores version 1."""
+    from backend.app import create_app
+    from control_core.calibration import Calibration, calibration_truth
+    from control_core.plant import PlantParams
+
+    settings = Settings(data_dir=tmp_path, station="st-1", viser_port=0)
+    app = create_app(settings, viewer=False)
+    with TestClient(app) as client:
+        api = Api(client, app, FakeClock())
+        with api.db.transaction() as s:
+            create_clinician(
+                s,
+                username="alice",
+                display_name="A",
+                password_hash=backend.auth.hash_password(apikit.PASSWORD),
+            )
+        p = api.as_("alice", "POST", "/api/patients", json=PATIENT).json()
+        api.as_("alice", "POST", "/api/engine/heartbeat")
+        r = api.as_("alice", "POST", f"/api/patients/{p['id']}/calibrations")
+        assert r.status_code == 201, r.text
+        run = r.json()
+        deadline = time.monotonic() + 120
+        while run["status"] == "running" and time.monotonic() < deadline:
+            api.as_("alice", "POST", "/api/engine/heartbeat")  # the supervising client (WDG-4)
+            time.sleep(0.1)  # a real-time run on a real loop thread: poll its state
+            run = api.as_("alice", "GET", f"/api/runs/{run['id']}").json()
+        assert app.state.clinical.writer.flush(10.0)
+        assert app.state.clinical.extras["calibrator"].flush(60.0)
+        run = api.as_("alice", "GET", f"/api/runs/{run['id']}").json()
+        assert run["status"] == "completed", (run["status"], run["fault_record"])
+        assert run["kind"] == "calibration" and run["calibration_note"]["stored"] is True
+        cal = api.as_("alice", "GET", f"/api/patients/{p['id']}/calibrations/latest").json()
+        assert cal["version"] == 1 and cal["usable"] is True, cal["reason"]
+        est = Calibration.from_dict(cal["estimates"])
+        truth = calibration_truth(PlantParams(), est.holding_angles_deg)
+        assert abs(est.inertia_kgm2 / truth["inertia_model_frame_kgm2"] - 1.0) < 0.2
