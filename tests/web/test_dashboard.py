@@ -524,3 +524,31 @@ def test_log_off_after_inactivity_without_input(browser, live_server) -> None:
     expect(page.locator("#login-msg")).to_have_text("You were logged off after inactivity: log in again.")
     r = httpx.get(f"{live_server.url}/api/auth/me", cookies={"rehab_session": cookie})
     assert r.status_code == 401  # the server session is revoked, not only forgotten by the page
+
+
+def test_calibrate_the_arm_from_the_patient_page_and_see_the_result(browser, live_server) -> None:
+    """Before the first session the patient's page asks for a calibration; its button starts one that the
+    live page follows (stop, E-STOP, heartbeats) and, once estimated, the page shows it in words."""
+    b, page = browser, browser.page
+    api = live_server.api("alice")
+    p = new_patient(api, "CAL-01", speed_limit_deg_s=60.0)
+    b.login()
+    b.wait_page("today")
+    b.goto(f"#/patient/{p['id']}", "patient")
+    expect(page.locator("#cal-step")).to_contain_text(
+        "calibrate the arm for this patient (about 30 s of gentle motion)"
+    )
+    page.get_by_role("button", name="Calibrate the arm").click()
+    b.wait_page("live")
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=10000)
+    expect(page.locator("#live-run")).to_contain_text(re.compile(r"Calibration run \d+"))
+    expect(page.locator("#live-calibration-link")).to_be_visible(timeout=90000)
+    run = api.get("/api/runs", params={"patient_id": p["id"]}).json()[0]
+    assert run["kind"] == "calibration" and run["status"] == "completed", run  # a WDG-1 stop is retried
+    page.locator("#live-calibration-link").click()
+    b.wait_page("patient")
+    expect(page.locator("[data-calibration='1']")).to_contain_text("holding the arm takes", timeout=30000)
+    expect(page.locator("[data-calibration='1']")).to_contain_text("usable")
+    expect(page.locator("#cal-step")).to_have_count(0)
+    expect(page.locator("#btn-calibrate")).to_have_text("Calibrate again")
+    b.shot("patient-calibrated")
