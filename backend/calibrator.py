@@ -117,11 +117,12 @@ class Calibrator:
             run = s.get(SessionRun, run_id)
             if run is None or run.status == "running":
                 return
-            kind, note = run.kind, run.calibration_note
+            kind, note, status = run.kind, run.calibration_note, run.status
         if kind == "calibration" and note is None:
             self._estimate(run_id)
         elif (
             kind == "therapy"
+            and status == "completed"  # a stopped session may have moved too little to tell
             and isinstance(note, dict)
             and "calibration_id" in note
             and note.get("check") is None
