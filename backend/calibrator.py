@@ -144,7 +144,7 @@ class Calibrator:
         if status != "completed":
             cause = fault.get("cause")
             reason = WHY_NOT.get(status, f"the calibration ended {status}")
-            if cause and status != "stopped":
+            if cause and status in ("stopped_by_safety", "aborted"):
                 reason += f" ({fault.get('safety_id') or ''} {cause})".replace("( ", "(")
             reason += ": no calibration was stored"
         elif complete is False:
