@@ -17,6 +17,8 @@ counting triggers made again.
 
 from __future__ import annotations
 
+from typing import Any
+
 import sqlalchemy as sa
 from alembic import op
 
@@ -52,6 +54,49 @@ BUMP = "BEGIN UPDATE record_generation SET n = n + 1; END"
 RUNNING_INDEX = "ux_session_runs_station_running"
 
 
+def _session_runs_table(with_calibration: bool) -> sa.Table:
+    """session_runs as migration 0003_api left it (``with_calibration``: as this migration leaves it), for
+    the SQLite copy without reflecting the table (``alembic upgrade head --sql`` has no database)."""
+    cols: list[sa.Column[Any]] = [
+        sa.Column("id", sa.Integer(), primary_key=True),
+        sa.Column(
+            "scheduled_session_id", sa.Integer(), sa.ForeignKey("scheduled_sessions.id"), nullable=True
+        ),
+        sa.Column("patient_id", sa.Integer(), sa.ForeignKey("patients.id"), nullable=False),
+        sa.Column(
+            "plan_version_id", sa.Integer(), sa.ForeignKey("plan_versions.id"), nullable=with_calibration
+        ),
+        sa.Column("station", sa.String(length=32), nullable=False),
+        sa.Column("status", sa.String(length=24), nullable=False),
+        sa.Column("started_at", sa.DateTime(), nullable=True),
+        sa.Column("ended_at", sa.DateTime(), nullable=True),
+        sa.Column("started_by", sa.Integer(), sa.ForeignKey("clinicians.id"), nullable=True),
+        sa.Column("timing_summary", sa.JSON(), nullable=True),
+        sa.Column("fault_record", sa.JSON(), nullable=True),
+        sa.Column("cmac_weights", sa.LargeBinary(), nullable=True),
+        sa.Column("samples", sa.Integer(), nullable=False),
+        sa.Column("range_min_deg", sa.Float(), nullable=True),
+        sa.Column("range_max_deg", sa.Float(), nullable=True),
+        sa.Column("rmse_deg", sa.Float(), nullable=True),
+        sa.Column("steady_state_error_deg", sa.Float(), nullable=True),
+        sa.Column("assistance_share", sa.Float(), nullable=True),
+        sa.Column("peak_pressure_bar", sa.Float(), nullable=True),
+        sa.Column("samples_expected", sa.Integer(), nullable=True),
+    ]
+    if with_calibration:
+        cols += [
+            sa.Column("kind", sa.String(length=16), nullable=False, server_default="therapy"),
+            sa.Column("calibration_note", sa.JSON(), nullable=True),
+        ]
+    return sa.Table(
+        "session_runs",
+        sa.MetaData(),
+        *cols,
+        sa.UniqueConstraint("scheduled_session_id"),
+        sa.Index("ix_session_runs_patient_id", "patient_id"),
+    )
+
+
 def _trigger(table: str, event: str, columns: tuple[str, ...] | None = None) -> tuple[str, str]:
     name = f"record_generation_{table}_{event.lower()}"
     on = event if columns is None else "UPDATE OF " + ", ".join(columns)
@@ -66,14 +111,16 @@ def _session_run_triggers(columns: tuple[str, ...]) -> list[tuple[str, str]]:
     ]
 
 
-def _rebuild_session_runs(sqlite: bool, columns: tuple[str, ...], change: object) -> None:
+def _rebuild_session_runs(sqlite: bool, columns: tuple[str, ...], change: object, before: sa.Table) -> None:
     """Apply ``change(batch_op)`` to session_runs; on SQLite, a copy of the table with its partial unique
     index and counting triggers made again."""
     if sqlite:
         for name, _sql in _session_run_triggers(columns):
             op.execute(f"DROP TRIGGER IF EXISTS {name}")
         op.drop_index(RUNNING_INDEX, table_name="session_runs")
-    with op.batch_alter_table("session_runs", recreate="always" if sqlite else "auto") as batch_op:
+    with op.batch_alter_table(
+        "session_runs", recreate="always" if sqlite else "auto", copy_from=before if sqlite else None
+    ) as batch_op:
         change(batch_op)  # type: ignore[operator]
     if sqlite:
         op.create_index(
@@ -115,7 +162,7 @@ def upgrade() -> None:
         )
         batch_op.add_column(sa.Column("calibration_note", sa.JSON(), nullable=True))  # type: ignore[attr-defined]
 
-    _rebuild_session_runs(sqlite, SESSION_RUN_COLUMNS_0003, change)
+    _rebuild_session_runs(sqlite, SESSION_RUN_COLUMNS_0003, change, _session_runs_table(False))
     if sqlite:
         for _name, sql in _session_run_triggers(SESSION_RUN_COLUMNS):
             op.execute(sql)
@@ -149,7 +196,7 @@ def downgrade() -> None:
         batch_op.drop_column("kind")  # type: ignore[attr-defined]
         batch_op.alter_column("plan_version_id", existing_type=sa.Integer(), nullable=False)  # type: ignore[attr-defined]
 
-    _rebuild_session_runs(sqlite, SESSION_RUN_COLUMNS, change)
+    _rebuild_session_runs(sqlite, SESSION_RUN_COLUMNS, change, _session_runs_table(True))
     if sqlite:
         for _name, sql in _session_run_triggers(SESSION_RUN_COLUMNS_0003):
             op.execute(sql)
