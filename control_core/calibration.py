@@ -436,9 +436,10 @@ def data_from_channels(ch: dict[str, np.ndarray]) -> CalibrationData:
 
 # a session's holding torque may differ from the calibration's by at most this much before the product
 # warns (N·m, and as a share of the calibrated holding torque); within it: the two fits' spread on one arm
-MISMATCH_ABS_NM = 0.1
-MISMATCH_REL = 0.25
+MISMATCH_ABS_NM = 0.08
+MISMATCH_REL = 0.10
 MOVING_DEG_S = 5.0
+CHECK_BAND_DEG = 5.0
 
 
 @dataclass(frozen=True)
@@ -466,9 +467,10 @@ def check_session(
 ) -> CalibrationCheck:
     """Whether the arm and patient of a session (its telemetry channels ``ch``) still behave as ``cal``
     found them: the torque the muscle model reads from the session's pressures, less the calibrated
-    inertia, damping and friction, fitted as a holding torque g_s sin θ + g_c cos θ, and compared with
-    the calibration's at the low end, middle and high end of the range both covered. A heavier or
-    lighter forearm, a changed tissue stiffness or a muscle whose force changed all show there."""
+    inertia, damping and friction, fitted as a holding torque g_s sin θ + g_c cos θ on the samples that
+    move within :data:`CHECK_BAND_DEG` of the calibrated range's middle, and compared with the
+    calibration's there. A heavier or lighter forearm, a changed tissue stiffness or a muscle whose force
+    changed all show there. A session that does not pass through the middle of the range is not checked."""
     elbow = elbow or ElbowParams()
     need = ("t_s", "state", "theta_deg", "p1_bar", "p2_bar")
     if any(k not in ch for k in need):
@@ -495,33 +497,35 @@ def check_session(
         + cal.damping_nms_per_rad * om
         + max(cal.coulomb_nm, 0.0) * np.tanh(om / 0.05)
     )
-    lo_c, hi_c = cal.theta_min_deg, cal.theta_max_deg
+    # compared where the calibration is sure: around the middle of its range, where its sinusoids dwell.
+    # Away from it a patient's own effort and tone shape the calibration's holding torque differently
+    # from a session's (the simulated mild and moderate patients: the slopes differ, the middle agrees)
+    mid = 0.5 * (cal.theta_min_deg + cal.theta_max_deg)
     skip = int(1.0 / dt)  # the soft start
     # while the arm rests, static friction holds any torque within ±F_c: only moving samples tell
-    inside = (th_f >= lo_c - 2.0) & (th_f <= hi_c + 2.0) & (np.abs(om) > math.radians(MOVING_DEG_S))
+    inside = (np.abs(th_f - mid) <= CHECK_BAND_DEG) & (np.abs(om) > math.radians(MOVING_DEG_S))
     inside[:skip] = False
-    if inside.sum() < 2000:
+    if inside.sum() < 1000:
         return CalibrationCheck(
-            False, False, reason="the session moved too little inside the calibrated range"
+            False,
+            False,
+            reason=f"the session did not move through the calibrated mid-range "
+            f"({mid - CHECK_BAND_DEG:.0f}-{mid + CHECK_BAND_DEG:.0f}°)",
         )
     y = (tau_f - dyn)[inside]
     X = np.column_stack((np.sin(th), np.cos(th)))[inside]
     (gs, gc), *_ = np.linalg.lstsq(X, y, rcond=None)
-    lo = float(np.percentile(th_f[inside], 5))
-    hi = float(np.percentile(th_f[inside], 95))
-    angles = (lo, 0.5 * (lo + hi), hi) if hi - lo >= 2.0 else (0.5 * (lo + hi),)
-    r = np.radians(angles)
-    sess = gs * np.sin(r) + gc * np.cos(r)
-    calib = cal.holding_at(np.asarray(angles))
-    tol = np.maximum(MISMATCH_ABS_NM, MISMATCH_REL * np.abs(calib))
-    mismatch = bool(np.any(np.abs(sess - calib) > tol))
+    r = math.radians(mid)
+    sess = float(gs * math.sin(r) + gc * math.cos(r))
+    calib = float(cal.holding_at(mid))
+    tol = max(MISMATCH_ABS_NM, MISMATCH_REL * abs(calib))
     return CalibrationCheck(
         True,
-        mismatch,
-        tuple(round(float(a), 2) for a in angles),
-        tuple(round(float(v), 4) for v in sess),
-        tuple(round(float(v), 4) for v in calib),
-        tuple(round(float(v), 4) for v in tol),
+        abs(sess - calib) > tol,
+        (round(mid, 2),),
+        (round(sess, 4),),
+        (round(calib, 4),),
+        (round(tol, 4),),
         "",
     )
 

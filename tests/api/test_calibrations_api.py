@@ -6,6 +6,7 @@ later sessions use its controller, and a session on an arm that changed warns.""
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import replace
 from typing import Any
 
 import apikit  # noqa: E402
@@ -16,13 +17,27 @@ from fake_engine import FakeEngine
 from backend.engine.commands import LoadPlan, Start
 from backend.settings import Settings
 from control_core.calibration import Calibration, calibration_truth
-from control_core.patient import PatientParams
+from control_core.patient import PATIENT_PRESETS
 from control_core.plant import PlantParams
 
 api, clock, settings, fast_argon2 = apikit.FIXTURES
 engine, eapi = apikit.ENGINE_FIXTURES
 
-HEAVIER_FOREARM = PlantParams(patient=PatientParams(limb_mass_kg=0.4, limb_inertia_kgm2=0.4 * 0.15**2))
+# a plan through the middle of the patient's range (0-40°), where a session is compared with the calibration
+THROUGH_MID_RANGE = [{"kind": "convex", "low_deg": 10.0, "high_deg": 30.0, "period_s": 6.0, "cycles": 3}]
+# the bench arm alone, and with a mild patient's forearm, tone and voluntary effort (control_core.patient)
+ARMS = {"bench arm": PlantParams(), "mild patient": PlantParams(patient=PATIENT_PRESETS["mild"])}
+
+
+def heavier(plant: PlantParams) -> PlantParams:
+    """``plant`` with 0.4 kg more forearm (a splint, a weight cuff) 15 cm from the elbow."""
+    pt = plant.patient
+    return replace(
+        plant,
+        patient=replace(
+            pt, limb_mass_kg=pt.limb_mass_kg + 0.4, limb_inertia_kgm2=pt.limb_inertia_kgm2 + 0.4 * 0.15**2
+        ),
+    )
 
 
 class SimEngine(FakeEngine):
@@ -174,11 +189,13 @@ def test_a_safety_stop_during_calibration_stores_nothing_and_names_the_trip(
     assert sapi.as_("alice", "GET", f"/api/patients/{p['id']}/calibrations").json() == []
 
 
+@pytest.mark.parametrize("arm", ARMS)
 def test_later_sessions_use_the_calibrated_controller_and_the_same_arm_gives_no_warning(
-    sapi: Api, sim: SimEngine
+    sapi: Api, sim: SimEngine, arm: str
 ) -> None:
+    sim.plant = ARMS[arm]
     p = new_patient(sapi)
-    plan = new_plan(sapi, p["id"])
+    plan = new_plan(sapi, p["id"], blocks=THROUGH_MID_RANGE)
     first = book_and_run(sapi, sim, p["id"], plan["id"], "2026-03-02T09:00:00Z")  # before any calibration
     load = [c for c in sim.commands if isinstance(c, LoadPlan)][-1]
     assert load.controller_params is None and first["calibration_note"] is None  # the shipped controller
@@ -200,12 +217,28 @@ def test_later_sessions_use_the_calibrated_controller_and_the_same_arm_gives_no_
     assert [s["run_id"] for s in prog["sessions"]] == [first["id"], run["id"]]
 
 
-def test_a_session_on_a_heavier_forearm_warns_to_calibrate_again(sapi: Api, sim: SimEngine) -> None:
+def test_a_session_that_stays_below_the_calibrated_mid_range_is_not_compared(
+    sapi: Api, sim: SimEngine
+) -> None:
     p = new_patient(sapi)
-    plan = new_plan(sapi, p["id"])
+    plan = new_plan(sapi, p["id"])  # convex 0.2-16°: below the calibration's middle (about 20°)
+    calibrate(sapi, sim, p["id"])
+    sim.plant = heavier(sim.plant)
+    run = book_and_run(sapi, sim, p["id"], plan["id"], "2026-03-02T09:00:00Z")
+    check = run["calibration_note"]["check"]
+    assert check["checked"] is False and check["mismatch"] is False
+    assert check["reason"].startswith("the session did not move through the calibrated mid-range")
+    assert sapi.as_("alice", "GET", f"/api/patients/{p['id']}/calibrations/status").json()["warning"] is None
+
+
+@pytest.mark.parametrize("arm", ARMS)
+def test_a_session_on_a_heavier_forearm_warns_to_calibrate_again(sapi: Api, sim: SimEngine, arm: str) -> None:
+    sim.plant = ARMS[arm]
+    p = new_patient(sapi)
+    plan = new_plan(sapi, p["id"], blocks=THROUGH_MID_RANGE)
     calibrate(sapi, sim, p["id"])
     cal = sapi.as_("alice", "GET", f"/api/patients/{p['id']}/calibrations/latest").json()
-    sim.plant = HEAVIER_FOREARM  # the arm changed since it was calibrated
+    sim.plant = heavier(ARMS[arm])  # the arm changed since it was calibrated
     run = book_and_run(sapi, sim, p["id"], plan["id"], "2026-03-02T09:00:00Z")
     assert run["status"] == "completed"
     assert run["calibration_note"]["check"]["mismatch"] is True

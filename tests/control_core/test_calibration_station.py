@@ -115,7 +115,7 @@ def test_check_session_says_when_it_cannot_tell() -> None:
     still = _session(1.0)
     still["theta_deg"] = np.full_like(still["theta_deg"], 15.0)  # a session that only holds
     c = check_session(CAL, still)
-    assert not c.checked and "moved too little" in c.reason
+    assert not c.checked and "did not move through the calibrated mid-range" in c.reason
     assert not check_session(CAL, {"t_s": np.arange(5.0)}).checked
 
 
