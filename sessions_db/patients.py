@@ -141,7 +141,8 @@ def overview(
     offset: int = 0,
     limit: int = 100,
 ) -> tuple[int, list[PatientRow]]:
-    """The patients ``actor`` may see, with their last and next session and status, filtered (``q``: part of
+    """The patients ``actor`` may see, with their last and next therapy session (calibration runs are not
+    sessions here) and status, filtered (``q``: part of
     the code or name, any case; ``status``: one of :data:`OVERVIEW_STATUSES`; ``side``), the ones needing
     attention first, then by their next session, then by code. Returns (how many match, the page)."""
     if status is not None and status not in OVERVIEW_STATUSES:
@@ -166,7 +167,11 @@ def overview(
     last_at = dict(
         session.execute(
             select(SessionRun.patient_id, func.max(SessionRun.started_at))
-            .where(SessionRun.patient_id.in_(ids), SessionRun.started_at.is_not(None))
+            .where(
+                SessionRun.patient_id.in_(ids),
+                SessionRun.kind == "therapy",
+                SessionRun.started_at.is_not(None),
+            )
             .group_by(SessionRun.patient_id)
         ).all()
     )
@@ -174,7 +179,11 @@ def overview(
     if last_at:
         latest = (
             select(SessionRun.patient_id, func.max(SessionRun.started_at).label("at"))
-            .where(SessionRun.patient_id.in_(ids), SessionRun.started_at.is_not(None))
+            .where(
+                SessionRun.patient_id.in_(ids),
+                SessionRun.kind == "therapy",
+                SessionRun.started_at.is_not(None),
+            )
             .group_by(SessionRun.patient_id)
             .subquery()
         )
@@ -191,7 +200,9 @@ def overview(
     recent = dict(
         session.execute(
             select(SessionRun.patient_id, func.count())
-            .where(SessionRun.patient_id.in_(ids), SessionRun.started_at >= since)
+            .where(
+                SessionRun.patient_id.in_(ids), SessionRun.kind == "therapy", SessionRun.started_at >= since
+            )
             .group_by(SessionRun.patient_id)
         ).all()
     )

@@ -14,14 +14,16 @@ from sessions_db.models import PlanVersion, SafetyEvent, ScheduledSession, Sessi
 api, clock, settings, fast_argon2 = apikit.FIXTURES
 
 
-def _run(api: Api, patient_id: int, plan: dict, days_ago: float, status: str = "completed") -> None:
+def _run(
+    api: Api, patient_id: int, plan: dict, days_ago: float, status: str = "completed", kind: str = "therapy"
+) -> None:
     with api.db.transaction() as s:
         v = s.scalar(select(PlanVersion).where(PlanVersion.plan_id == plan["id"]))
         at = T0 - dt.timedelta(days=days_ago)
         s.add(
             SessionRun(
-                patient_id=patient_id, plan_version_id=v.id, station="st-1", status=status,
-                started_at=at, ended_at=at + dt.timedelta(minutes=9),
+                patient_id=patient_id, plan_version_id=v.id if kind == "therapy" else None, station="st-1",
+                status=status, kind=kind, started_at=at, ended_at=at + dt.timedelta(minutes=9),
             )
         )  # fmt: skip
 
@@ -37,6 +39,8 @@ def test_the_list_says_last_and_next_session_and_status_and_filters(api: Api) ->
     _run(api, recent["id"], plans[recent["id"]], days_ago=3)
     _run(api, recent["id"], plans[recent["id"]], days_ago=1, status="stopped_by_safety")
     _run(api, lapsed["id"], plans[lapsed["id"]], days_ago=45)
+    _run(api, lapsed["id"], plans[lapsed["id"]], days_ago=2, kind="calibration")  # not a session
+    _run(api, never["id"], plans[lapsed["id"]], days_ago=1, kind="calibration")
     _run(api, booked["id"], plans[booked["id"]], days_ago=60)
     _run(api, alarm["id"], plans[alarm["id"]], days_ago=2)
     with api.db.transaction() as s:
