@@ -22,6 +22,7 @@ it into the controller the sessions use (docs/model.md, "Calibration" and "Sched
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import asdict, dataclass, replace
 from typing import Any
@@ -31,6 +32,7 @@ from scipy import optimize, signal
 
 from control_core import trajectories as T
 from control_core.controllers.joint import ARM_PID, ControllerParams, ModelFeedforward, default_cmac
+from control_core.controllers.noise import differentiator_hz, hold_periods, sensor_noise
 from control_core.elbow import ElbowParams, contractions, moment_arm_biceps
 from control_core.errors import check_range
 from control_core.pam import active_force
@@ -43,6 +45,7 @@ MAX_MOTION_S = 30.0
 NOMINAL_LAG_S = 0.018
 SWITCHING_VALVE_LAG_S = 0.04
 NOMINAL_INERTIA_KGM2 = 0.0201  # ElbowParams' link plus the muscles' reflected masses at mid-range
+STILL_S = 0.8  # the closing hold's share where the length sensors' noise is measured [s]
 # a calibration is not used when its fit is this poor or this uncertain (Calibration.unusable_reason)
 MIN_FIT_R2 = 0.5
 MAX_INERTIA_REL_SE = 0.25
@@ -186,6 +189,10 @@ class Calibration:
     theta_min_deg: float
     theta_max_deg: float
     version: int = 1
+    # the length sensors' noise while the arm held still at the end [m] and their sample rate [Hz]
+    # (NaN: not measured, e.g. a calibration stored before they were; the shipped differentiator then)
+    length_noise_m: float = math.nan
+    length_rate_hz: float = 500.0
 
     @property
     def valve_tau_mean_s(self) -> float:
@@ -220,7 +227,9 @@ class Calibration:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown calibration field(s) {unknown}")
-        missing = sorted(k for k, f in cls.__dataclass_fields__.items() if k not in d and k != "version")
+        missing = sorted(
+            k for k, f in cls.__dataclass_fields__.items() if k not in d and f.default is dataclasses.MISSING
+        )
         if missing:
             raise ValueError(f"calibration field(s) {missing} missing")
         kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
@@ -418,7 +427,19 @@ def estimate(data: CalibrationData, elbow: ElbowParams | None = None, skip_s: fl
         fit_r2=float(r2),
         theta_min_deg=float(np.min(data.theta_deg[keep])),
         theta_max_deg=float(np.max(data.theta_deg[keep])),
+        **_length_sensors(data, dt),
     )
+
+
+def _length_sensors(data: CalibrationData, dt: float) -> dict[str, float]:
+    """The length sensors' noise and sample rate from the calibration's closing hold (its last
+    :data:`STILL_S`, where the arm barely moves)."""
+    n = int(round(STILL_S / dt))
+    tail = [x[-n:] for x in (data.x1_m, data.x2_m)]
+    return {
+        "length_noise_m": float(np.mean([sensor_noise(x) for x in tail])),
+        "length_rate_hz": float(1.0 / (dt * np.mean([hold_periods(x) for x in tail]))),
+    }
 
 
 def data_from_channels(ch: dict[str, np.ndarray]) -> CalibrationData:
@@ -578,7 +599,13 @@ def scheduled_controller(
     }
     c1, c2 = (default_cmac(base.elbow, k, base.cmac_inputs, **cm) for k in (0, 1))
     ff = replace(cal.feedforward(), preview_s=preview) if law.feedforward else None
-    return replace(base, pid1=pid, pid2=pid, cmac1=c1, cmac2=c2, feedforward=ff)
+    # the differentiator as wide as the measured sensor noise allows (control_core.controllers.noise)
+    filter_hz = base.filter_hz
+    if math.isfinite(cal.length_noise_m):
+        filter_hz = min(
+            base.filter_hz, differentiator_hz(pid.kp, pid.kd, cal.length_noise_m, cal.length_rate_hz)
+        )
+    return replace(base, pid1=pid, pid2=pid, cmac1=c1, cmac2=c2, feedforward=ff, filter_hz=filter_hz)
 
 
 # -- on the simulated arm --------------------------------------------------------------------------------
@@ -614,11 +641,19 @@ def run_calibration(
     r = simulate_session(ref, plant, calibration_controller(base), voluntary=False)
     rng = np.random.default_rng(plant.seed + 7)
     sig = plant.sensors.pressure_noise_bar
+    # the lengths as their sensors read them: a noisy sample every camera frame, held until the next
+    hold = max(1, int(round(1.0 / (plant.sensors.mocap_rate_hz * 1e-3))))
+    n = len(ref)
+
+    def read_length(x: np.ndarray) -> np.ndarray:
+        frames = x[::hold] + plant.sensors.length_noise_m * rng.standard_normal(x[::hold].size)
+        return np.repeat(frames, hold)[:n]
+
     data = CalibrationData(
         r["t_s"],
         r["theta_meas_deg"],
-        r["x1_m"],
-        r["x2_m"],
+        read_length(r["x1_m"]),
+        read_length(r["x2_m"]),
         r["p1_bar"] + sig * rng.standard_normal(len(ref)),
         r["p2_bar"] + sig * rng.standard_normal(len(ref)),
         r["p1_cmd_bar"],

@@ -33,20 +33,36 @@ HIGHPASS_HZ = 5.0
 _N = 8192  # loop periods the noise gain is computed over (fixed seed: the same answer every time)
 
 
-def sensor_noise(values: np.ndarray) -> float:
-    """The noise of a sensor's readings while the arm holds still [their unit]: over the distinct samples
-    (a camera's value is held for several loop periods), the robust spread of the second differences,
-    which a slow drift does not change, divided by √6 (white noise's second difference)."""
+MAX_HOLD = 5  # loop periods a sensor's sample may be held (a 200 Hz sensor in a 1 kHz loop)
+
+
+def _mad_std(x: np.ndarray) -> float:
+    return 1.4826 * float(np.median(np.abs(x - np.median(x))))
+
+
+def _checked(values: np.ndarray) -> np.ndarray:
     v = np.asarray(values, dtype=float)
-    if v.ndim != 1 or v.size < 20 or not np.all(np.isfinite(v)):
-        raise ValueError("sensor_noise needs at least 20 finite readings")
-    fresh = np.concatenate(([0], np.flatnonzero(np.diff(v) != 0.0) + 1))
-    s = v[fresh]
-    if s.size < 10:
-        return 0.0  # the reading did not change: no noise to see (a quantised, noiseless sensor)
-    d2 = s[2:] - 2.0 * s[1:-1] + s[:-2]
-    mad = float(np.median(np.abs(d2 - np.median(d2))))
-    return 1.4826 * mad / math.sqrt(6.0)
+    if v.ndim != 1 or v.size < 20 * MAX_HOLD or not np.all(np.isfinite(v)):
+        raise ValueError(f"the noise of a sensor needs at least {20 * MAX_HOLD} finite readings")
+    return v
+
+
+def sensor_noise(values: np.ndarray) -> float:
+    """The noise of a sensor's readings while the arm holds still [their unit]: the robust spread of the
+    second differences at a lag of :data:`MAX_HOLD` periods (two independent noise samples apart,
+    however long each sample is held; a slow drift cancels), divided by √6 as for white noise."""
+    v = _checked(values)
+    lag = MAX_HOLD
+    d2 = v[2 * lag :] - 2.0 * v[lag:-lag] + v[: -2 * lag]
+    return _mad_std(d2) / math.sqrt(6.0)
+
+
+def hold_periods(values: np.ndarray) -> float:
+    """How many loop periods a sensor holds each sample (1: a fresh sample every period): readings per
+    change of the reading (a held sample repeats exactly; a noisy one never does)."""
+    v = _checked(values)
+    changes = int(np.count_nonzero(np.diff(v)))
+    return float(min(max(v.size / (changes + 1), 1.0), MAX_HOLD))
 
 
 @cache

@@ -17,6 +17,7 @@ from control_core.controllers.noise import (
     FILTER_HZ_MIN,
     command_noise_bar,
     differentiator_hz,
+    hold_periods,
     sensor_noise,
 )
 from control_core.plant import PlantParams
@@ -36,9 +37,16 @@ def test_sensor_noise_recovers_held_white_noise_under_a_slow_drift(sigma: float,
 
 
 def test_sensor_noise_of_a_still_noiseless_reading_is_zero_and_bad_input_is_refused() -> None:
-    assert sensor_noise(np.full(100, 0.01)) == 0.0
-    with pytest.raises(ValueError, match="at least 20"):
-        sensor_noise(np.array([1.0, np.nan] * 20))
+    assert sensor_noise(np.full(200, 0.01)) == 0.0
+    with pytest.raises(ValueError, match="at least 100"):
+        sensor_noise(np.array([1.0, np.nan] * 60))
+
+
+@pytest.mark.parametrize("hold", [1, 2, 4])
+def test_hold_periods_counts_the_loop_periods_a_sample_is_held(hold: int) -> None:
+    rng = np.random.default_rng(5)
+    held = np.repeat(1e-5 * rng.standard_normal(1000 // hold + 1), hold)[:1000]
+    assert hold_periods(held) == pytest.approx(hold, rel=0.02)
 
 
 def test_command_noise_is_linear_in_the_noise_and_grows_with_the_bandwidth() -> None:

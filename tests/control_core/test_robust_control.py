@@ -194,3 +194,30 @@ def test_sustained_oscillation_counts_what_lasts_not_the_start_up_or_the_base_pr
         r = {"p1_cmd_bar": cmd, "p2_cmd_bar": 4.0 - cmd}
         got = sustained_oscillation_s(r)  # type: ignore[arg-type]
         assert got == want if want == 0.0 else abs(got - want) <= 0.2 + 1e-9, (want, got)
+
+
+def test_the_calibration_measures_the_length_noise_and_narrows_the_differentiator_only_where_it_chatters() -> (
+    None
+):
+    nominal = PlantParams()
+    cal = run_calibration(nominal).calibration
+    assert cal.length_noise_m == pytest.approx(nominal.sensors.length_noise_m, rel=0.4)
+    assert cal.length_rate_hz == pytest.approx(nominal.sensors.mocap_rate_hz, rel=0.05)
+    assert cal.controller().filter_hz == ControllerParams().filter_hz  # the shipped arm keeps 83 Hz
+    s = nominal.sensors
+    noisy = replace(
+        nominal,
+        sensors=replace(s, length_noise_m=5 * s.length_noise_m, angle_noise_deg=3 * s.angle_noise_deg),
+    )
+    cal = run_calibration(noisy).calibration
+    assert cal.length_noise_m == pytest.approx(noisy.sensors.length_noise_m, rel=0.25)
+    ctrl = cal.controller()
+    assert ctrl.filter_hz < 70.0
+    ref = _sine(1.0, 12)
+    wide = simulate_session(ref, noisy, replace(ctrl, filter_hz=ControllerParams().filter_hz))
+    narrowed = simulate_session(ref, noisy, ctrl)
+    assert sustained_oscillation_s(wide) > 0.5  # the noise alone would chatter past 2 bar
+    assert sustained_oscillation_s(narrowed) == 0.0 and narrowed.guard_softened_s is None
+    rmse = lambda r: float(np.sqrt(np.mean(r.error_deg[-5000:] ** 2)))  # noqa: E731
+    assert rmse(narrowed) < 1.25 * rmse(wide)  # at little cost in tracking
+    assert Calibration.from_dict({k: v for k, v in cal.to_dict().items() if not k.startswith("length_")})
