@@ -24,6 +24,7 @@ SUBCOMMANDS = (
     "study",
     "simulate",
     "calibrate",
+    "assess",
     "plants",
     "identify",
     "tune",
