@@ -716,3 +716,65 @@ def retest_scores(
         rows.append(row)
     x = np.array(rows)
     return x, icc(x, "2,1")
+
+
+# --- the estimator against the truth ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TorqueAccuracy:
+    """The estimator on one simulated arm: RMS error [N·m] over the motion and over the holds, the truth's
+    RMS over the motion [N·m], the tolerance max(10 % of it, 0.1 N·m), and the share of samples whose
+    95 % interval holds the truth."""
+
+    rms_motion_nm: float
+    rms_hold_nm: float
+    truth_rms_nm: float
+    tolerance_nm: float
+    coverage_95: float
+
+    @property
+    def met(self) -> bool:
+        return self.rms_motion_nm <= self.tolerance_nm
+
+
+def torque_accuracy(
+    plant: PlantParams, limits: AssessmentLimits | None = None, model: TorqueModel | None = None
+) -> TorqueAccuracy:
+    """Run a check motion (holds, a slow sweep at 0.3 Hz over 70 % of the range, a faster one at 1.2 Hz,
+    the patient's full effort during the second hold) and compare the estimate with the simulated patient's torque.
+    "Motion" is every sample where the arm moves faster than 4 deg/s, "holds" the rest; 0.3 s at each end
+    (the filter's edges) are left out."""
+    lim = (limits or AssessmentLimits()).within(plant)
+    lo, hi = lim.theta_min_deg, lim.theta_max_deg
+    span = hi - lo
+    v_slow = min(SLOW_DEG_S, lim.speed_cap_deg_s)
+    r0, start = _start(plant, lim)
+    pt = pack_patient(plant.patient)
+    a1 = min(0.7 * span, 0.8 * lim.speed_cap_deg_s / (math.pi * 0.3))
+    a2 = min(0.4 * span, 0.8 * lim.speed_cap_deg_s / (math.pi * 1.2))
+    b1, b2 = lo + 0.5 * (span - a1), lo + 0.5 * (span - a2)
+    parts = [_move(r0, start, v_slow), _move(start, b1, v_slow), _hold(b1, 1.0), _wobble(b1, a1, 0.3, 1)]
+    parts += [_hold(b1, 0.5), _move(b1, b2, v_slow), _hold(b2, 2.0), _wobble(b2, a2, 1.2, 3), _hold(b2, 1.0)]
+    ref = np.concatenate(parts)
+    n = ref.shape[0]
+    effort = np.zeros(n)
+    i0 = sum(p.shape[0] for p in parts[:6])  # the patient pushes during the hold before the faster sweep
+    effort[i0 + 300 : i0 + 1700] = _effort(1400, 1.0, float(pt[PT_VOL]), 0.2)
+    _check_plan(ref, lim, parts[0].shape[0], "torque check")
+    r = run(plant, ref, effort_nm=effort, model=model)
+    e = r.estimate
+    keep = np.zeros(n, dtype=bool)
+    keep[300 : n - 300] = True
+    moving = keep & (np.abs(np.degrees(e.omega_rad_s)) > 4.0)
+    hold = keep & ~moving
+    err = e.patient_nm - r.truth_nm
+    lo95, hi95 = e.interval()
+    truth_rms = float(np.sqrt(np.mean(r.truth_nm[moving] ** 2)))
+    return TorqueAccuracy(
+        float(np.sqrt(np.mean(err[moving] ** 2))),
+        float(np.sqrt(np.mean(err[hold] ** 2))),
+        truth_rms,
+        max(0.1 * truth_rms, 0.1),
+        float(np.mean((r.truth_nm[keep] >= lo95[keep]) & (r.truth_nm[keep] <= hi95[keep]))),
+    )

@@ -18,10 +18,10 @@ patient's anthropometrics) is taken out as the device's is. θ, x_k and P_k are 
 zero-phase (offline) or causal (on-line stop rules) Butterworth low-pass; θ̇, θ̈ are derivatives of the
 filtered angle. The motion capture's latency is taken out by reading the pose signals that much later.
 
-Uncertainty (one standard deviation per sample, :attr:`TorqueEstimate.sd_nm`) is propagated from three
+Uncertainty (one standard deviation per sample, :attr:`TorqueEstimate.sd_nm`) is propagated from four
 independent sources: the pressure sensors' noise through the filter (f_a P), the force map's relative
-spread (e.g. a muscle not characterised on its own: σ_F/F), and Coulomb friction while the joint is at
-rest, when its sign is unknown (a uniform band ±F_c).
+spread (e.g. a muscle not characterised on its own: σ_F/F), Coulomb friction while the joint is at
+rest, when its sign is unknown (a uniform band ±F_c), and a constant for what the model leaves out.
 
 Torque is in the frame of the muscle model given: a muscle 10 % stronger than its parameters makes the
 muscles' torque 10 % larger than estimated. Where that matters (co-contraction, where the two muscles'
@@ -43,6 +43,10 @@ from control_core.errors import check_range
 from control_core.pam import PamParams, active_force, fa
 from control_core.plant import PlantParams
 
+# σ of a muscle's force map against the shipped preset: the population's ±15 % uniform spread
+# (control_core.population, RANGES["pam_spread"]) [-]
+NOMINAL_FORCE_MAP_SD = 0.15 / math.sqrt(3.0)
+
 
 @dataclass(frozen=True)
 class TorqueModel:
@@ -53,6 +57,8 @@ class TorqueModel:
     limb_mass_kg, limb_com_m, limb_inertia_kgm2: the patient's forearm and hand [kg, m, kg·m² about the
         elbow] (anthropometric tables from height and body mass; control_core.population).
     pose_latency_s: the motion capture's latency [s] (a calibration measures it).
+    force_map_rel_sd: σ of each muscle's force map relative to its parameters [-] (0: each muscle
+        characterised; the population's ±15 % uniform spread is 0.087).
     """
 
     elbow: ElbowParams = field(default_factory=ElbowParams)
@@ -61,6 +67,7 @@ class TorqueModel:
     limb_com_m: float = 0.15
     limb_inertia_kgm2: float = 0.0
     pose_latency_s: float = 0.0
+    force_map_rel_sd: float = 0.0
 
     def __post_init__(self) -> None:
         fs = tuple(self.force_scale)
@@ -76,6 +83,7 @@ class TorqueModel:
             ("limb_com_m", 0.0, 0.5, "m"),
             ("limb_inertia_kgm2", 0.0, 1.0, "kg·m²"),
             ("pose_latency_s", 0.0, 0.05, "s"),
+            ("force_map_rel_sd", 0.0, 0.5, ""),
         ):
             object.__setattr__(self, name, check_range(name, getattr(self, name), lo, hi, unit))
 
@@ -96,6 +104,7 @@ class TorqueModel:
             limb_com_m=pt.limb_com_m,
             limb_inertia_kgm2=pt.limb_inertia_kgm2,
             pose_latency_s=plant.sensors.mocap_latency_s,
+            force_map_rel_sd=0.0 if muscles == "own" else NOMINAL_FORCE_MAP_SD,
         )
 
 
@@ -104,21 +113,22 @@ class EstimatorSettings:
     """cutoff_hz: low-pass of angle, contractions and pressures [Hz] (4th-order Butterworth);
     zero_phase: forward-backward (offline analysis) or causal (a stop rule during a run);
     rest_speed_deg_s: below this joint speed the friction's sign is unknown [deg/s];
-    pressure_noise_bar: σ of each pressure sensor [bar]; force_map_rel_sd: σ of each muscle's force map
-    relative to its parameters [-] (0: characterised)."""
+    pressure_noise_bar: σ of each pressure sensor [bar]; model_sd_nm: σ of what the model leaves out (the
+    motion capture's sample-and-hold, the filter's smoothing of fast changes) [N·m], 0.03 from the
+    estimator's error while moving on the simulated population (docs/results.md)."""
 
     cutoff_hz: float = 8.0
     zero_phase: bool = True
     rest_speed_deg_s: float = 4.0
     pressure_noise_bar: float = 0.005
-    force_map_rel_sd: float = 0.0
+    model_sd_nm: float = 0.03
 
     def __post_init__(self) -> None:
         for name, lo, hi, unit in (
             ("cutoff_hz", 0.5, 100.0, "Hz"),
             ("rest_speed_deg_s", 0.01, 30.0, "deg/s"),
             ("pressure_noise_bar", 0.0, 1.0, "bar"),
-            ("force_map_rel_sd", 0.0, 0.5, ""),
+            ("model_sd_nm", 0.0, 1.0, "N·m"),
         ):
             object.__setattr__(self, name, check_range(name, getattr(self, name), lo, hi, unit))
 
@@ -271,10 +281,11 @@ def estimate_patient_torque(
     var = (on1 * s1 * np.asarray(fa(x1, bic)) * sp * lf) ** 2 + (
         on2 * s2 * np.asarray(fa(x2, tri)) * sp * d3
     ) ** 2
-    if st.force_map_rel_sd > 0.0:
+    if model.force_map_rel_sd > 0.0:
         f1 = s1 * np.asarray(active_force(x1, f["p1_bar"], bic))
         f2 = s2 * np.asarray(active_force(x2, f["p2_bar"], tri))
-        var = var + (st.force_map_rel_sd * on1 * f1 * lf) ** 2 + (st.force_map_rel_sd * on2 * f2 * d3) ** 2
-    var = var + np.where(moving, 0.0, (f_c * (1.0 - np.abs(om) / w_rest)) ** 2 / 3.0)
+        sf = model.force_map_rel_sd
+        var = var + (sf * on1 * f1 * lf) ** 2 + (sf * on2 * f2 * d3) ** 2
+    var = var + np.where(moving, 0.0, (f_c * (1.0 - np.abs(om) / w_rest)) ** 2 / 3.0) + st.model_sd_nm**2
     t = np.arange(n) * dt
     return TorqueEstimate(t, th, om, al, t1, t2, tau_m, needed, tau_p, np.sqrt(var))
