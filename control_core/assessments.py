@@ -37,7 +37,7 @@ from control_core.torque import EstimatorSettings, TorqueEstimate, TorqueModel, 
 DT_S = 1e-3
 ACCEL_S = 0.08  # a move's cosine acceleration (and deceleration) phase [s]
 SLOW_DEG_S = 10.0  # slow moves: below every patient's spastic threshold (20-60 deg/s in the population)
-KINDS = ("prom", "stretch", "isometric")
+KINDS = ("prom", "stretch", "isometric", "torque")
 
 
 @dataclass(frozen=True)
@@ -269,6 +269,17 @@ def run(
     return Run(res, effort, el + sp + effort, est)
 
 
+def _loop_notes(r: Run) -> tuple[str, ...]:
+    """What the closed loop did that bears on the figures."""
+    soft = r.result.guard_softened_s
+    if soft is None:
+        return ()
+    return (
+        f"the controller's instability guard softened its gains at {soft:.2f} s (the arm oscillated): "
+        "torque above the estimator's 8 Hz band is not resolved",
+    )
+
+
 # --- passive range of motion ------------------------------------------------------------------------------
 
 
@@ -304,6 +315,12 @@ def _prom_plan(
         parts += [_hold(target, 0.5), _move(target, start, 2 * v), _hold(start, 0.5)]
         at = start
     return np.concatenate(parts), moves
+
+
+def _resistance(e: TorqueEstimate, a: int, b: int, direction: int) -> np.ndarray:
+    """The patient's resistance to a move in ``direction`` (+1 flexion) over rows a..b [N·m], at least
+    what it is whatever the friction while the joint sticks (the estimate less the friction's band)."""
+    return -direction * e.patient_nm[a:b] - e.friction_band_nm[a:b]
 
 
 def _first_above(r: np.ndarray, thr: float, n_confirm: int) -> int | None:
@@ -361,7 +378,7 @@ def passive_rom(
         _check_plan(ref, lim, int(round(abs(start - r0) / v / DT_S)) + 200, "passive range of motion")
         r = run(plant, ref, model=model, zero_phase=False)
         a, b, d = moves[k]
-        res = -d * r.estimate.patient_nm[a:b]
+        res = _resistance(r.estimate, a, b, d)
         i = _first_above(res, st.stop_torque_nm, n_confirm)
         if i is not None:
             # stop: decelerate from the reference's angle where the rule fired
@@ -376,7 +393,7 @@ def passive_rom(
     notes = []
     th_f = np.degrees(r.estimate.theta_rad)
     for (a, b, d), name, limit, end in zip(moves, ("flexion", "extension"), (hi, lo), ends, strict=True):
-        res = -d * r.estimate.patient_nm[a:b]
+        res = _resistance(r.estimate, a, b, d)
         est = _crossing_angle(th_f[a:b], res, st.stop_torque_nm)
         if est is None:
             est = float(th_f[a:b].max() if d > 0 else th_f[a:b].min())
@@ -399,7 +416,7 @@ def passive_rom(
             2.0,
         )
     )
-    return Assessment("prom", tuple(findings), ref.shape[0] * DT_S, tuple(notes), {"run": r})
+    return Assessment("prom", tuple(findings), ref.shape[0] * DT_S, (*notes, *_loop_notes(r)), {"run": r})
 
 
 # --- resistance to stretch ----------------------------------------------------------------------------------
@@ -522,7 +539,13 @@ def stretch_resistance(
         "elastic torque at each speed (cruise mean): "
         + ", ".join(f"{v:g}: {x:.3f} N·m" for v, x in per_speed.items()),
     )
-    return Assessment("stretch", findings, ref.shape[0] * DT_S, notes, {"run": r, "per_speed_nm": per_speed})
+    return Assessment(
+        "stretch",
+        findings,
+        ref.shape[0] * DT_S,
+        (*notes, *_loop_notes(r)),
+        {"run": r, "per_speed_nm": per_speed},
+    )
 
 
 # --- isometric strength -----------------------------------------------------------------------------------
@@ -642,7 +665,9 @@ def isometric_strength(
     notes = (
         f"holds at {', '.join(f'{a:.1f}' for a in angles)} deg with a {st.wobble_deg:g} deg, {st.wobble_hz:g} Hz wobble",
     )
-    return Assessment("isometric", tuple(findings), ref.shape[0] * DT_S, notes, {"run": r})
+    return Assessment(
+        "isometric", tuple(findings), ref.shape[0] * DT_S, (*notes, *_loop_notes(r)), {"run": r}
+    )
 
 
 # --- together and repeated ----------------------------------------------------------------------------------
@@ -651,11 +676,17 @@ def isometric_strength(
 def assess(
     kind: str, plant: PlantParams, limits: AssessmentLimits | None = None, model: TorqueModel | None = None
 ) -> list[Assessment]:
-    """One assessment (``prom``, ``stretch``, ``isometric``) or ``all``: the passive range first, then the
-    stretch test and the holds inside the range it found (1 deg inside each end)."""
+    """One assessment (``prom``, ``stretch``, ``isometric``), the estimator's check (``torque``) or
+    ``all``: the passive range first, then the stretch test and the holds inside the range it found (1 deg
+    inside each end)."""
     lim = (limits or AssessmentLimits()).within(plant)
     if kind in KINDS:
-        fn = {"prom": passive_rom, "stretch": stretch_resistance, "isometric": isometric_strength}[kind]
+        fn = {
+            "prom": passive_rom,
+            "stretch": stretch_resistance,
+            "isometric": isometric_strength,
+            "torque": torque_check,
+        }[kind]
         return [fn(plant, lim, model=model)]  # type: ignore[operator]
     if kind != "all":
         raise ValueError(f"assessment {kind!r} is not one of {[*KINDS, 'all']}")
@@ -667,11 +698,11 @@ def assess(
         lim, theta_min_deg=max(lim.theta_min_deg, ex + 1.0), theta_max_deg=min(lim.theta_max_deg, fl - 1.0)
     )
     out = [prom]
-    for fn in (stretch_resistance, isometric_strength):
+    for name, fn in (("stretch", stretch_resistance), ("isometric", isometric_strength)):
         try:
-            out.append(fn(plant, inner, model=model))
-        except ValueError as exc:
-            out.append(Assessment(fn.__name__, (), 0.0, (f"not done: {exc}",)))
+            out.append(fn(plant, inner, model=model))  # type: ignore[operator]
+        except ValueError as exc:  # the range found is too narrow for it: said, not hidden
+            out.append(Assessment(name, (), 0.0, (f"not done: {exc}",)))
     return out
 
 
@@ -732,6 +763,7 @@ class TorqueAccuracy:
     truth_rms_nm: float
     tolerance_nm: float
     coverage_95: float
+    notes: tuple[str, ...] = ()
 
     @property
     def met(self) -> bool:
@@ -777,4 +809,26 @@ def torque_accuracy(
         truth_rms,
         max(0.1 * truth_rms, 0.1),
         float(np.mean((r.truth_nm[keep] >= lo95[keep]) & (r.truth_nm[keep] <= hi95[keep]))),
+        _loop_notes(r),
+    )
+
+
+def torque_check(
+    plant: PlantParams, limits: AssessmentLimits | None = None, model: TorqueModel | None = None
+) -> Assessment:
+    """:func:`torque_accuracy` as an assessment: the estimate's RMS error [N·m] over the motion and over
+    the holds beside a truth of 0 and the tolerance max(10 % of the truth's RMS, 0.1 N·m)."""
+    a = torque_accuracy(plant, limits, model)
+    return Assessment(
+        "torque",
+        (
+            Finding("torque_rms_error_motion_nm", "N·m", a.rms_motion_nm, 0.0, a.tolerance_nm),
+            Finding("torque_rms_error_hold_nm", "N·m", a.rms_hold_nm, 0.0, a.tolerance_nm),
+        ),
+        0.0,
+        (
+            f"patient torque RMS {a.truth_rms_nm:.3f} N·m while moving; the 95 % interval holds the truth "
+            f"in {100 * a.coverage_95:.0f} % of the samples",
+            *a.notes,
+        ),
     )

@@ -112,14 +112,16 @@ class TorqueModel:
 class EstimatorSettings:
     """cutoff_hz: low-pass of angle, contractions and pressures [Hz] (4th-order Butterworth);
     zero_phase: forward-backward (offline analysis) or causal (a stop rule during a run);
-    rest_speed_deg_s: below this joint speed the friction's sign is unknown [deg/s];
+    rest_speed_deg_s: below this joint speed the joint is taken to stick, the friction's sign unknown
+    [deg/s]; friction_cutoff_hz: the low-pass of the angle whose speed decides that [Hz];
     pressure_noise_bar: σ of each pressure sensor [bar]; model_sd_nm: σ of what the model leaves out (the
     motion capture's sample-and-hold, the filter's smoothing of fast changes) [N·m], 0.03 from the
     estimator's error while moving on the simulated population (docs/results.md)."""
 
     cutoff_hz: float = 8.0
     zero_phase: bool = True
-    rest_speed_deg_s: float = 4.0
+    rest_speed_deg_s: float = 1.0
+    friction_cutoff_hz: float = 30.0
     pressure_noise_bar: float = 0.005
     model_sd_nm: float = 0.03
 
@@ -127,6 +129,7 @@ class EstimatorSettings:
         for name, lo, hi, unit in (
             ("cutoff_hz", 0.5, 100.0, "Hz"),
             ("rest_speed_deg_s", 0.01, 30.0, "deg/s"),
+            ("friction_cutoff_hz", 0.5, 200.0, "Hz"),
             ("pressure_noise_bar", 0.0, 1.0, "bar"),
             ("model_sd_nm", 0.0, 1.0, "N·m"),
         ):
@@ -137,7 +140,9 @@ class EstimatorSettings:
 class TorqueEstimate:
     """Per sample: the filtered angle [rad] and its rates [rad/s, rad/s²]; each muscle's tension [N];
     the muscles' joint torque, the torque the motion needs (inertia, damping, friction, weights) and the
-    patient's torque [N·m], with its standard deviation [N·m]."""
+    patient's torque [N·m], with its standard deviation [N·m] and the half-width of the friction's band
+    while the joint is at rest [N·m] (a bound, not a deviation: the patient's torque is within it of the
+    estimate whatever the friction)."""
 
     t_s: np.ndarray
     theta_rad: np.ndarray
@@ -149,6 +154,7 @@ class TorqueEstimate:
     needed_nm: np.ndarray
     patient_nm: np.ndarray
     sd_nm: np.ndarray
+    friction_band_nm: np.ndarray
 
     def interval(self, z: float = 1.96) -> tuple[np.ndarray, np.ndarray]:
         """(low, high) of the ±z·σ band [N·m] (z = 1.96: 95 % for a normal error)."""
@@ -268,9 +274,15 @@ def estimate_patient_torque(
     tau_m = t1 * lf - t2 * d3
     j = e.inertia_kgm2 + model.limb_inertia_kgm2 + bic.m_eq_kg * lf**2 + tri.m_eq_kg * d3**2
     f_c = bic.zeta_n * np.abs(lf) + tri.zeta_n * d3
-    w_rest = math.radians(st.rest_speed_deg_s)
-    moving = np.abs(om) >= w_rest
-    fric = np.where(moving, f_c * np.sign(om), f_c * om / w_rest)
+    # Coulomb friction follows the instantaneous speed (an arm that sticks and slips at a slow mean speed
+    # has friction only while it slips): its sign from a wide-band speed, then the same low-pass as the
+    # other terms; where the joint is at rest the friction is unknown within ±F_c (the band)
+    om_w = np.gradient(
+        np.radians(_filter(s["theta_deg"], _butter(st.friction_cutoff_hz, dt), st.zero_phase)), dt
+    )
+    stuck = np.abs(om_w) < math.radians(st.rest_speed_deg_s)
+    fric = _filter(np.where(stuck, 0.0, f_c * np.sign(om_w)), sos, st.zero_phase)
+    band = f_c * np.clip(_filter(stuck.astype(float), sos, st.zero_phase), 0.0, 1.0)
     weight = (e.forearm_mass_kg * e.com_distance_m + model.limb_mass_kg * model.limb_com_m) * e.gravity_mps2
     grav = weight * np.sin(th + math.radians(e.beta_deg))
     needed = j * al + e.damping_nms_per_rad * om + fric + grav
@@ -286,6 +298,6 @@ def estimate_patient_torque(
         f2 = s2 * np.asarray(active_force(x2, f["p2_bar"], tri))
         sf = model.force_map_rel_sd
         var = var + (sf * on1 * f1 * lf) ** 2 + (sf * on2 * f2 * d3) ** 2
-    var = var + np.where(moving, 0.0, (f_c * (1.0 - np.abs(om) / w_rest)) ** 2 / 3.0) + st.model_sd_nm**2
+    var = var + band**2 / 3.0 + st.model_sd_nm**2
     t = np.arange(n) * dt
-    return TorqueEstimate(t, th, om, al, t1, t2, tau_m, needed, tau_p, np.sqrt(var))
+    return TorqueEstimate(t, th, om, al, t1, t2, tau_m, needed, tau_p, np.sqrt(var), band)

@@ -161,3 +161,23 @@ def test_the_nominal_muscle_model_misses_a_muscle_of_another_strength() -> None:
     own = torque_accuracy(strong, model=TorqueModel.from_plant(strong, "own"))
     assert own.met and not nominal.met
     assert nominal.rms_motion_nm > 3 * own.rms_motion_nm
+
+
+def test_friction_has_its_sign_while_moving_and_a_band_while_stuck() -> None:
+    # a constant 20 deg/s flexion, then a stop: moving, friction opposes the motion (+F_c in what the
+    # motion needs) and no band; stuck, no friction estimate and the band ±F_c
+    n = 2000
+    th = np.r_[10.0 + 20.0 * np.arange(n) * DT, np.full(n, 10.0 + 20.0 * n * DT)]
+    x1, x2 = contractions(np.radians(th), ElbowParams())
+    est = estimate_patient_torque(
+        DT, th, np.asarray(x1), np.asarray(x2), np.full(2 * n, 2.0), np.full(2 * n, 2.0)
+    )
+    e = ElbowParams()
+    f_c = e.biceps.zeta_n * moment_arm_biceps(est.theta_rad, e) + e.triceps.zeta_n * e.d3_m
+    assert est.friction_band_nm[n // 2] == pytest.approx(0.0, abs=1e-9)
+    assert est.friction_band_nm[n + n // 2] == pytest.approx(f_c[n + n // 2], rel=1e-6)
+    # what the motion needs while moving, against a still arm at that angle: + F_c + C ω
+    k = n // 2
+    still = estimate_patient_torque(DT, **_static(float(th[k]), 2.0, 2.0, n=1000))
+    c_omega = e.damping_nms_per_rad * math.radians(20.0)
+    assert est.needed_nm[k] - still.needed_nm[500] == pytest.approx(f_c[k] + c_omega, rel=0.02)
