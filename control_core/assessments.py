@@ -289,7 +289,7 @@ class PromSettings:
     confirm_s: how long the running estimate must stay above it [s]."""
 
     speed_deg_s: float = SLOW_DEG_S
-    stop_torque_nm: float = 0.4
+    stop_torque_nm: float = 1.0
     confirm_s: float = 0.03
 
     def __post_init__(self) -> None:

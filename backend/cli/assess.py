@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -117,7 +118,9 @@ def run(args: Any) -> int:
             for f in a.findings:
                 n_all += 1
                 n_met += f.met
-                tally.setdefault(f"{a.kind:10s} {f.quantity}", []).append(f.met)
+                # the holds' angles differ from plant to plant: one row for each direction
+                key = re.sub(r"_-?\d+deg_", "_each_angle_", f.quantity)
+                tally.setdefault(f"{a.kind:10s} {key}", []).append(f.met)
                 if single:
                     print(
                         f"{a.kind:10s} {f.quantity:30s} {_fmt(f.estimate)} {_fmt(f.truth)} "

@@ -3,6 +3,7 @@ what it cannot do inside the limits, and repeats across noise seeds (ICC)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -34,12 +35,13 @@ def test_passive_rom_within_2_deg(preset: str) -> None:
 
 
 def test_passive_rom_stops_at_the_resistance_not_the_limit() -> None:
-    # severe: 0.4 N·m of resistance is reached 13 deg either side of the 10 deg rest angle, well inside
-    # -5..55 deg; the arm must turn back there, not at the allowed limits
+    # severe: 1 N·m of resistance is reached 32 deg above the 10 deg rest angle, well inside -5..55 deg;
+    # the arm must turn back there (within the stop rule's lag), not at the allowed limit
     a = passive_rom(plant("severe"))
     th = a.details["run"].result["theta_deg"]
-    assert th.max() < 27.0 and th.min() > -5.5
+    assert th.max() < 46.0 and th.min() > -5.5
     assert any("flexion: stopped at" in n for n in a.notes)
+    assert a.finding("prom_flexion_deg").truth == pytest.approx(10.0 + math.degrees(1.0 / 1.775), abs=0.01)
     # the relaxed arm without stiffness goes to the limits and says so
     b = passive_rom(plant("none"))
     assert any("allowed limit 55 deg reached" in n for n in b.notes)
