@@ -392,12 +392,17 @@ def passive_rom(
     findings = []
     notes = []
     th_f = np.degrees(r.estimate.theta_rad)
-    for (a, b, d), name, limit, end in zip(moves, ("flexion", "extension"), (hi, lo), ends, strict=True):
+    for (a, b, d), name, limit, stop in zip(moves, ("flexion", "extension"), (hi, lo), ends, strict=True):
         res = _resistance(r.estimate, a, b, d)
         est = _crossing_angle(th_f[a:b], res, st.stop_torque_nm)
-        if est is None:
+        if est is None:  # the angle the arm got to
             est = float(th_f[a:b].max() if d > 0 else th_f[a:b].min())
-            notes.append(f"{name}: the allowed limit {limit:g} deg reached without the stop torque")
+            if stop is None:
+                notes.append(f"{name}: the allowed limit {limit:g} deg reached without the stop torque")
+            else:
+                notes.append(
+                    f"{name}: the offline estimate stays below the stop torque; the angle reached is given"
+                )
         if pt[PT_K] > 0.0:
             truth = math.degrees(pt[PT_REST]) + d * math.degrees((st.stop_torque_nm - spastic) / pt[PT_K])
         else:
@@ -405,8 +410,8 @@ def passive_rom(
         truth = min(max(truth, lo), hi)
         sd = float(np.median(r.estimate.sd_nm[a:b])) / max(pt[PT_K], 1e-3) * 180 / math.pi
         findings.append(Finding(f"prom_{name}_deg", "deg", est, truth, 2.0, min(sd, 90.0)))
-        if end is not None:
-            notes.append(f"{name}: stopped at {end:.1f} deg (resistance {st.stop_torque_nm:g} N·m)")
+        if stop is not None:
+            notes.append(f"{name}: stopped at {stop:.1f} deg (resistance {st.stop_torque_nm:g} N·m)")
     findings.append(
         Finding(
             "prom_range_deg",
@@ -657,8 +662,8 @@ def isometric_strength(
             Finding(
                 f"isometric_{kind}_mean_nm",
                 "N·m",
-                float(np.mean([f.estimate for f in rows])),  # type: ignore[misc]
-                float(np.mean([f.truth for f in rows])),  # type: ignore[misc]
+                float(np.mean([f.estimate for f in rows])),
+                float(np.mean([f.truth for f in rows])),
                 tol,
             )
         )
@@ -700,7 +705,7 @@ def assess(
     out = [prom]
     for name, fn in (("stretch", stretch_resistance), ("isometric", isometric_strength)):
         try:
-            out.append(fn(plant, inner, model=model))  # type: ignore[operator]
+            out.append(fn(plant, inner, model=model))
         except ValueError as exc:  # the range found is too narrow for it: said, not hidden
             out.append(Assessment(name, (), 0.0, (f"not done: {exc}",)))
     return out

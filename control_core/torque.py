@@ -230,6 +230,7 @@ def estimate_patient_torque(
     x2_m: np.ndarray,
     p1_bar: np.ndarray,
     p2_bar: np.ndarray,
+    *,
     model: TorqueModel | None = None,
     settings: EstimatorSettings | None = None,
 ) -> TorqueEstimate:
