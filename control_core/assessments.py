@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from control_core.controllers.joint import ControllerParams
 from control_core.elbow import contractions
 from control_core.errors import check_range
 from control_core.patient import PT_B, PT_K, PT_REST, PT_VOL, PT_WTH, pack_patient
@@ -243,13 +244,15 @@ def run(
     ref: np.ndarray,
     effort_nm: np.ndarray | None = None,
     model: TorqueModel | None = None,
+    controller: ControllerParams | None = None,
     zero_phase: bool = True,
 ) -> Run:
-    """Run ``ref`` (rows θ, θ̇, θ̈ [deg, deg/s, deg/s²]) with the relaxed patient plus an effort [N·m] and
-    estimate the patient's torque from what the sensors reported."""
+    """Run ``ref`` (rows θ, θ̇, θ̈ [deg, deg/s, deg/s²]) with the relaxed patient plus an effort [N·m] under
+    ``controller`` (default: the shipped one; a calibration's :meth:`Calibration.controller` for this arm)
+    and estimate the patient's torque from what the sensors reported."""
     n = ref.shape[0]
     effort = np.zeros(n) if effort_nm is None else np.asarray(effort_nm, dtype=float)
-    res = simulate_session(ref, plant, dt_s=DT_S, tau_ext_nm=effort, voluntary=False)
+    res = simulate_session(ref, plant, controller, dt_s=DT_S, tau_ext_nm=effort, voluntary=False)
     if res.guard_trip_s is not None:
         raise ValueError(
             f"the controller's instability guard stopped the run at {res.guard_trip_s:.2f} s: this arm "
@@ -350,6 +353,7 @@ def passive_rom(
     limits: AssessmentLimits | None = None,
     settings: PromSettings | None = None,
     model: TorqueModel | None = None,
+    controller: ControllerParams | None = None,
 ) -> Assessment:
     """Passive range of motion: flexion, then extension, each until the resistance reaches
     ``stop_torque_nm`` or the allowed limit. Truth: where the patient's elastic and spastic torque at the
@@ -376,7 +380,7 @@ def passive_rom(
     for k in range(2):
         ref, moves = _prom_plan(r0, start, lo, hi, v, (ends[0], ends[1]))
         _check_plan(ref, lim, int(round(abs(start - r0) / v / DT_S)) + 200, "passive range of motion")
-        r = run(plant, ref, model=model, zero_phase=False)
+        r = run(plant, ref, model=model, controller=controller, zero_phase=False)
         a, b, d = moves[k]
         res = _resistance(r.estimate, a, b, d)
         i = _first_above(res, st.stop_torque_nm, n_confirm)
@@ -386,7 +390,7 @@ def passive_rom(
             ends[k] = min(max(end, lo), hi)
     ref, moves = _prom_plan(r0, start, lo, hi, v, (ends[0], ends[1]))
     _check_plan(ref, lim, int(round(abs(start - r0) / v / DT_S)) + 200, "passive range of motion")
-    r = run(plant, ref, model=model)
+    r = run(plant, ref, model=model, controller=controller)
     pt = pack_patient(plant.patient)
     spastic = pt[PT_B] * max(0.0, math.radians(v) - pt[PT_WTH])
     findings = []
@@ -473,6 +477,7 @@ def stretch_resistance(
     limits: AssessmentLimits | None = None,
     settings: StretchSettings | None = None,
     model: TorqueModel | None = None,
+    controller: ControllerParams | None = None,
 ) -> Assessment:
     """Fast extensions (stretching the flexors) from the top to the bottom of the range at each speed,
     each followed by a slow return. The elastic torque is fitted on the slow returns (linear in θ); the
@@ -506,7 +511,7 @@ def stretch_resistance(
         parts += [back, _hold(hi, 0.5)]
     ref = np.concatenate(parts)
     _check_plan(ref, lim, int(round(abs(start - r0) / v_slow / DT_S)), "stretch test")
-    r = run(plant, ref, model=model)
+    r = run(plant, ref, model=model, controller=controller)
     e = r.estimate
     idx_slow = np.concatenate([np.arange(a, b) for a, b in slow])
     coef = np.polyfit(e.theta_rad[idx_slow], e.patient_nm[idx_slow], 1)
@@ -588,6 +593,7 @@ def isometric_strength(
     limits: AssessmentLimits | None = None,
     settings: IsometricSettings | None = None,
     model: TorqueModel | None = None,
+    controller: ControllerParams | None = None,
 ) -> Assessment:
     """At each angle: relaxed, full flexion effort, relaxed, full extension effort, relaxed, the arm held
     with a small wobble. Strength = the patient's torque above the relaxed torque at the same angle (a
@@ -644,7 +650,7 @@ def isometric_strength(
     ref = np.concatenate(parts)
     effort = np.concatenate(effort_parts)
     _check_plan(ref, lim, parts[0].shape[0], "isometric strength")
-    r = run(plant, ref, effort_nm=effort, model=model)
+    r = run(plant, ref, effort_nm=effort, model=model, controller=controller)
     e = r.estimate
     idx = np.concatenate([np.arange(a, b) for a, b in relaxed])
     coef = np.polyfit(e.theta_rad[idx], e.patient_nm[idx], 1)
@@ -679,7 +685,11 @@ def isometric_strength(
 
 
 def assess(
-    kind: str, plant: PlantParams, limits: AssessmentLimits | None = None, model: TorqueModel | None = None
+    kind: str,
+    plant: PlantParams,
+    limits: AssessmentLimits | None = None,
+    model: TorqueModel | None = None,
+    controller: ControllerParams | None = None,
 ) -> list[Assessment]:
     """One assessment (``prom``, ``stretch``, ``isometric``), the estimator's check (``torque``) or
     ``all``: the passive range first, then the stretch test and the holds inside the range it found (1 deg
@@ -692,10 +702,10 @@ def assess(
             "isometric": isometric_strength,
             "torque": torque_check,
         }[kind]
-        return [fn(plant, lim, model=model)]  # type: ignore[operator]
+        return [fn(plant, lim, model=model, controller=controller)]  # type: ignore[operator]
     if kind != "all":
         raise ValueError(f"assessment {kind!r} is not one of {[*KINDS, 'all']}")
-    prom = passive_rom(plant, lim, model=model)
+    prom = passive_rom(plant, lim, model=model, controller=controller)
     fl = prom.finding("prom_flexion_deg").estimate
     ex = prom.finding("prom_extension_deg").estimate
     assert fl is not None and ex is not None
@@ -705,7 +715,7 @@ def assess(
     out = [prom]
     for name, fn in (("stretch", stretch_resistance), ("isometric", isometric_strength)):
         try:
-            out.append(fn(plant, inner, model=model))
+            out.append(fn(plant, inner, model=model, controller=controller))
         except ValueError as exc:  # the range found is too narrow for it: said, not hidden
             out.append(Assessment(name, (), 0.0, (f"not done: {exc}",)))
     return out
@@ -776,7 +786,10 @@ class TorqueAccuracy:
 
 
 def torque_accuracy(
-    plant: PlantParams, limits: AssessmentLimits | None = None, model: TorqueModel | None = None
+    plant: PlantParams,
+    limits: AssessmentLimits | None = None,
+    model: TorqueModel | None = None,
+    controller: ControllerParams | None = None,
 ) -> TorqueAccuracy:
     """Run a check motion (holds, a slow sweep at 0.3 Hz over 70 % of the range, a faster one at 1.2 Hz,
     the patient's full effort during the second hold) and compare the estimate with the simulated patient's torque.
@@ -799,7 +812,7 @@ def torque_accuracy(
     i0 = sum(p.shape[0] for p in parts[:6])  # the patient pushes during the hold before the faster sweep
     effort[i0 + 300 : i0 + 1700] = _effort(1400, 1.0, float(pt[PT_VOL]), 0.2)
     _check_plan(ref, lim, parts[0].shape[0], "torque check")
-    r = run(plant, ref, effort_nm=effort, model=model)
+    r = run(plant, ref, effort_nm=effort, model=model, controller=controller)
     e = r.estimate
     keep = np.zeros(n, dtype=bool)
     keep[300 : n - 300] = True
@@ -819,11 +832,14 @@ def torque_accuracy(
 
 
 def torque_check(
-    plant: PlantParams, limits: AssessmentLimits | None = None, model: TorqueModel | None = None
+    plant: PlantParams,
+    limits: AssessmentLimits | None = None,
+    model: TorqueModel | None = None,
+    controller: ControllerParams | None = None,
 ) -> Assessment:
     """:func:`torque_accuracy` as an assessment: the estimate's RMS error [N·m] over the motion and over
     the holds beside a truth of 0 and the tolerance max(10 % of the truth's RMS, 0.1 N·m)."""
-    a = torque_accuracy(plant, limits, model)
+    a = torque_accuracy(plant, limits, model, controller)
     return Assessment(
         "torque",
         (

@@ -3,7 +3,8 @@
 truth and whether it is within its tolerance (control_core/assessments.py; docs/model.md, "Torque from the
 muscles and assessments"). ``torque`` checks the patient-torque estimator itself. ``--population N`` runs
 plants 0..N-1 of population 0 and prints the share within tolerance per quantity. ``--seed`` is the
-sensors' noise seed; ``--min-deg``/``--max-deg``/``--speed-cap`` the patient's allowed range and speed cap.
+sensors' noise seed; ``--min-deg``/``--max-deg``/``--speed-cap`` the patient's allowed range and speed cap;
+``--calibrate`` calibrates each arm first and assesses with its session controller.
 """
 
 from __future__ import annotations
@@ -46,6 +47,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
         help="the estimator's muscle model: each muscle's own parameters (characterised) or the nominal "
         "preset for both (default own)",
     )
+    p.add_argument(
+        "--calibrate",
+        action="store_true",
+        help="calibrate each arm first (rehab calibrate's run, inside the same range and cap) and assess "
+        "with its session controller and its measured camera latency",
+    )
     p.add_argument("--json", dest="json_path", type=Path, default=None, help="write the findings here")
     p.set_defaults(handler=run)
 
@@ -82,6 +89,19 @@ def _plants(args: Any) -> tuple[list[tuple[str, Any]], str]:
     return [(f"patient {name}", plant)], f"patient {name}"
 
 
+def _calibrated(plant: Any, limits: Any, model: Any) -> tuple[Any, Any]:
+    """The arm's calibration: its session controller, and the model with the latency it measured."""
+    from dataclasses import replace
+
+    from control_core.calibration import run_calibration
+
+    cal = run_calibration(plant, limits.theta_min_deg, limits.theta_max_deg, limits.speed_cap_deg_s)
+    if cal.guard_tripped:
+        raise ValueError("the calibration made the arm oscillate (the instability guard stopped it)")
+    c = cal.calibration
+    return replace(model, pose_latency_s=min(max(c.sensor_latency_s, 0.0), 0.05)), c.controller()
+
+
 def run(args: Any) -> int:
     from backend.cli.failures import check_writable_file
     from control_core.assessments import AssessmentLimits, assess
@@ -95,7 +115,8 @@ def run(args: Any) -> int:
         limits.within(plant)
     print(
         f"{source}, range {limits.theta_min_deg:g}..{limits.theta_max_deg:g} deg, speed cap "
-        f"{limits.speed_cap_deg_s:g} deg/s, {args.muscles} muscle model",
+        f"{limits.speed_cap_deg_s:g} deg/s, {args.muscles} muscle model"
+        + (", each arm calibrated first" if args.calibrate else ""),
         flush=True,
     )
     single = len(plants) == 1
@@ -107,7 +128,11 @@ def run(args: Any) -> int:
     n_met = n_all = 0
     for label, plant in plants:
         try:
-            results = assess(args.kind, plant, limits, TorqueModel.from_plant(plant, args.muscles))
+            model = TorqueModel.from_plant(plant, args.muscles)
+            controller = None
+            if args.calibrate:
+                model, controller = _calibrated(plant, limits, model)
+            results = assess(args.kind, plant, limits, model, controller)
         except ValueError as exc:
             if single:
                 raise
