@@ -254,9 +254,13 @@ def run(
     effort = np.zeros(n) if effort_nm is None else np.asarray(effort_nm, dtype=float)
     res = simulate_session(ref, plant, controller, dt_s=DT_S, tau_ext_nm=effort, voluntary=False)
     if res.guard_trip_s is not None:
+        why = (
+            "this arm needs its own calibration before an assessment"
+            if controller is None
+            else "the arm oscillated under the controller given"
+        )
         raise ValueError(
-            f"the controller's instability guard stopped the run at {res.guard_trip_s:.2f} s: this arm "
-            "needs its own calibration before an assessment"
+            f"the controller's instability guard stopped the run at {res.guard_trip_s:.2f} s: {why}"
         )
     th = np.radians(res["theta_deg"])
     om = np.diff(th, append=th[-1]) / DT_S

@@ -84,3 +84,10 @@ def test_assess_refuses_a_missing_plant_file_and_an_unwritable_json(
     assert "cannot read plant file" in err
     err = refused(["assess", "prom", "--json", tmp_path], capsys)
     assert "is a directory" in err
+
+
+def test_assess_after_a_calibration_uses_its_controller(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["assess", "isometric", "--patient", "mild", "--calibrate"]) == 0
+    text = capsys.readouterr().out
+    assert "each arm calibrated first" in text.splitlines()[0]
+    assert text.splitlines()[-1] == "8 of 8 within tolerance"
