@@ -142,3 +142,25 @@ def test_another_noise_seed_changes_the_numbers_not_the_verdict() -> None:
     b = isometric_strength(replace(plant("moderate"), seed=8))
     assert a.findings[0].estimate != b.findings[0].estimate
     assert all(f.met for f in a.findings + b.findings)
+
+
+def test_a_run_stopped_early_equals_the_full_run_up_to_the_stop() -> None:
+    # the range of motion's stop rule rests on this: the simulation is deterministic and causal, so a plan
+    # that turns back at a moment gives the very samples of the full plan up to that moment
+    from control_core.assessments import _hold, _move, run
+
+    p = plant("moderate")
+    full = np.concatenate([_hold(10.0, 0.5), _move(10.0, 40.0, 10.0), _hold(40.0, 0.5)])
+    stop = np.concatenate([_hold(10.0, 0.5), _move(10.0, 20.0, 10.0), _hold(20.0, 0.5)])
+    k = 500 + int(0.08 / 1e-3) + int(8.0 / 10.0 / 1e-3)  # the cruise at 10 deg/s until 10 + 8 deg
+    np.testing.assert_array_equal(full[:k], stop[:k])
+    a, b = run(p, full), run(p, stop)
+    np.testing.assert_array_equal(a.result.data[:k], b.result.data[:k])
+
+
+def test_a_run_the_instability_guard_stops_is_refused() -> None:
+    from control_core.population import sample_plants
+
+    # plant 5 of population 0 (a 26 ms valve lag and a 9 ms link delay) under the uncalibrated controller
+    with pytest.raises(ValueError, match="instability guard stopped the run at .* needs its own calibration"):
+        passive_rom(sample_plants(6, 0)[5])
