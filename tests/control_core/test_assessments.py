@@ -164,3 +164,31 @@ def test_a_run_the_instability_guard_stops_is_refused() -> None:
     # plant 5 of population 0 (a 26 ms valve lag and a 9 ms link delay) under the uncalibrated controller
     with pytest.raises(ValueError, match="instability guard stopped the run at .* needs its own calibration"):
         passive_rom(sample_plants(6, 0)[5])
+
+
+def test_the_pressures_read_are_the_sensors_own() -> None:
+    # the closed loop records the chambers' pressures; the analysis adds the pressure sensors' noise with
+    # the simulator's own draws, so it reads what the controller read
+    import math as m
+
+    from control_core.assessments import measured
+    from control_core.plant import ArmPlant
+
+    p = replace(plant("mild"), seed=11)
+    arm = ArmPlant(p)
+    read, true, t = [], [], []
+    for i in range(300):
+        meas = arm.measure()
+        s = arm.true_state()
+        read.append((meas.p1_bar, meas.p2_bar))
+        true.append((s.p1_bar, s.p2_bar))
+        t.append(i * 1e-3)
+        arm.step(2.0 + m.sin(i / 30.0), 1.5, 1e-3)
+
+    class Record:
+        def __getitem__(self, name: str) -> np.ndarray:
+            cols = {"t_s": np.array(t), "p1_bar": np.array(true)[:, 0], "p2_bar": np.array(true)[:, 1]}
+            return cols[name] if name in cols else np.zeros(len(t))
+
+    got = measured(Record(), p)  # type: ignore[arg-type]
+    np.testing.assert_allclose(np.c_[got["p1_bar"], got["p2_bar"]], np.array(read), atol=1e-12)
