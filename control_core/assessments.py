@@ -36,7 +36,9 @@ from control_core.simulate import SimResult, simulate_session
 from control_core.torque import EstimatorSettings, TorqueEstimate, TorqueModel, estimate_patient_torque
 
 DT_S = 1e-3
-ACCEL_S = 0.08  # a move's cosine acceleration (and deceleration) phase [s]
+# a move's cosine acceleration (and deceleration) phase [s]: shorter ones make the fast stretches trip
+# some calibrated arms' instability guard
+ACCEL_S = 0.15
 SLOW_DEG_S = 10.0  # slow moves: below every patient's spastic threshold (20-60 deg/s in the population)
 KINDS = ("prom", "stretch", "isometric", "torque")
 

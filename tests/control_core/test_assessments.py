@@ -152,7 +152,7 @@ def test_a_run_stopped_early_equals_the_full_run_up_to_the_stop() -> None:
     p = plant("moderate")
     full = np.concatenate([_hold(10.0, 0.5), _move(10.0, 40.0, 10.0), _hold(40.0, 0.5)])
     stop = np.concatenate([_hold(10.0, 0.5), _move(10.0, 20.0, 10.0), _hold(20.0, 0.5)])
-    k = 500 + int(0.08 / 1e-3) + int(8.0 / 10.0 / 1e-3)  # the cruise at 10 deg/s until 10 + 8 deg
+    k = 500 + int(0.15 / 1e-3) + int(8.0 / 10.0 / 1e-3)  # the cruise at 10 deg/s until 10 + 8 deg
     np.testing.assert_array_equal(full[:k], stop[:k])
     a, b = run(p, full), run(p, stop)
     np.testing.assert_array_equal(a.result.data[:k], b.result.data[:k])
