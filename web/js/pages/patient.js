@@ -17,13 +17,13 @@ function patientForm(patient, ctx) {
       { required: required.has(k), hint: '' }); // the caps are the server's (sessions_db.limits), not the schema's plausible bounds
   }
   const formErr = h('p', { class: 'formerr', role: 'alert' });
-  const save = h('button', { type: 'submit', class: 'primary' }, creating ? 'Create patient' : 'Save changes');
+  const save = h('button', { type: 'submit', class: 'primary' }, creating ? t('pt.create') : t('pt.save'));
   const form = h('form', { class: 'panel', novalidate: true, 'aria-labelledby': 'pt-details' },
-    h('h2', { id: 'pt-details' }, creating ? 'New patient' : 'Details and limits'),
+    h('h2', { id: 'pt-details' }, creating ? t('patients.new') : t('pt.details')),
     h('div', { class: 'fields' }, DETAIL_KEYS.filter((k) => k !== 'notes').map((k) => fields[k])),
     fields.notes,
-    h('h3', {}, 'Limits'),
-    h('p', { class: 'hint' }, 'Checked against the device\'s engineering caps when saved: a value above a cap is refused and logged.'),
+    h('h3', {}, t('pt.limits')),
+    h('p', { class: 'hint' }, t('pt.limitsHint')),
     h('div', { class: 'fields' }, LIMIT_KEYS.map((k) => fields[k])),
     formErr, h('div', { class: 'row end' }, save));
   form.addEventListener('submit', async (ev) => {
@@ -39,7 +39,7 @@ function patientForm(patient, ctx) {
     try {
       if (creating) {
         const p = await call('POST /api/patients', { body });
-        toast(`Patient ${p.code} created.`);
+        toast(t('pt.created', { code: p.code }));
         ctx.navigate(`#/patient/${p.id}`);
       } else {
         const changes = {};
@@ -80,45 +80,45 @@ export function blocksDiff(from, to) {
 
 function plansSection(patient, plans, ctx, rerender) {
   const sec = h('section', { class: 'panel', 'aria-labelledby': 'pt-plans' },
-    h('div', { class: 'row' }, h('h2', { id: 'pt-plans' }, 'Plans'), h('span', { class: 'spacer' }),
-      h('a', { class: 'button primary', href: `#/plan/new/${patient.id}` }, 'New plan')));
-  if (!plans.length) sec.append(h('p', { class: 'muted' }, 'No plan yet.'));
+    h('div', { class: 'row' }, h('h2', { id: 'pt-plans' }, t('pt.plans')), h('span', { class: 'spacer' }),
+      h('a', { class: 'button primary', href: `#/plan/new/${patient.id}` }, t('plan.new'))));
+  if (!plans.length) sec.append(h('p', { class: 'muted' }, t('pt.noPlan')));
   for (const plan of plans) {
     const proposed = plan.versions.filter((v) => v.status === 'proposed');
     const out = h('p', { class: 'muted', role: 'status' });
     const evaluate = h('button', { type: 'button', onclick: async () => {
       try {
         const d = await call('POST /api/plans/{plan_id}/progression', { path: { plan_id: plan.id } });
-        out.textContent = d.proposed ? `Proposed version ${d.proposed.version}: ${d.reason}` : d.reason;
+        out.textContent = d.proposed ? t('pt.proposed', { v: d.proposed.version, reason: d.reason }) : d.reason;
         if (d.proposed) rerender();
       } catch (e) { out.textContent = e.message; }
-    } }, 'Evaluate progression now');
+    } }, t('pt.evaluate'));
     const decide = (v, accept) => async () => {
       try {
         const path = { plan_id: plan.id, version: v.version };
         if (accept) await call('POST /api/plans/{plan_id}/versions/{version}/accept', { path });
         else await call('POST /api/plans/{plan_id}/versions/{version}/reject', { path });
-        toast(accept ? `Version ${v.version} accepted: it is the active version now.` : `Version ${v.version} rejected.`);
+        toast(accept ? t('pt.accepted', { v: v.version }) : t('pt.rejected', { v: v.version }));
         rerender();
       } catch (e) { out.textContent = e.message; }
     };
     sec.append(h('article', { class: 'block', 'data-plan': plan.id },
       h('header', {}, h('h3', {}, plan.name), h('span', { class: 'muted' }, `active version ${plan.active_version ?? '–'}`),
-        h('a', { class: 'button', href: `#/plan/${plan.id}` }, 'Edit plan')),
+        h('a', { class: 'button', href: `#/plan/${plan.id}` }, t('pt.editPlan'))),
       proposed.map((v) => h('div', { class: 'panel proposal', 'data-proposal': v.version },
-        h('b', {}, `Progression proposal: version ${v.version}`), ' ', h('span', {}, v.note || ''),
+        h('b', {}, t('pt.proposal', { v: v.version })), ' ', h('span', {}, v.note || ''),
         h('p', { class: 'muted' }, blocksDiff((plan.versions.find((x) => x.status === 'active') || {}).blocks, v.blocks)),
         h('div', { class: 'row' },
-          h('button', { type: 'button', class: 'primary', onclick: decide(v, true) }, 'Accept proposal'),
-          h('a', { class: 'button', href: `#/plan/${plan.id}/from/${v.version}` }, 'Edit proposal'),
-          h('button', { type: 'button', class: 'danger', onclick: decide(v, false) }, 'Reject')))),
-      h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, 'Version'), h('th', {}, 'Status'), h('th', {}, 'Blocks'),
-        h('th', {}, 'Created'), h('th', {}, 'Note'))),
+          h('button', { type: 'button', class: 'primary', onclick: decide(v, true) }, t('pt.acceptProposal')),
+          h('a', { class: 'button', href: `#/plan/${plan.id}/from/${v.version}` }, t('pt.editProposal')),
+          h('button', { type: 'button', class: 'danger', onclick: decide(v, false) }, t('pt.reject'))))),
+      h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, t('pt.thVersion')), h('th', {}, t('pt.thStatus')), h('th', {}, t('pt.thBlocks')),
+        h('th', {}, t('pt.thCreated')), h('th', {}, t('pt.thNote')))),
       h('tbody', {}, [...plan.versions].reverse().map((v) => h('tr', {},
         h('td', { class: 'num' }, `v${v.version}`), h('td', {}, badge(v.status)), h('td', {}, blocksSummary(v.blocks)),
         h('td', {}, when(v.created_at)), h('td', {}, v.note))))),
       h('div', { class: 'row' }, evaluate,
-        h('a', { class: 'button', href: `#/schedule?patient=${patient.id}&plan=${plan.id}` }, 'Schedule a session')), out));
+        h('a', { class: 'button', href: `#/schedule?patient=${patient.id}&plan=${plan.id}` }, t('pt.book'))), out));
   }
   return sec;
 }
@@ -126,17 +126,17 @@ function plansSection(patient, plans, ctx, rerender) {
 const FIRST = 20;
 function historySection(runs) {
   const body = h('tbody');
-  const more = h('button', { type: 'button', id: 'history-all' }, `Show all ${runs.length} sessions`);
+  const more = h('button', { type: 'button', id: 'history-all' }, t('pt.showAll', { n: runs.length }));
   const paint = (all) => {
     body.replaceChildren(...(all ? runs : runs.slice(0, FIRST)).map(rowOf));
     more.hidden = all || runs.length <= FIRST;
   };
   more.addEventListener('click', () => paint(true));
   paint(false);
-  return h('section', { class: 'panel', 'aria-labelledby': 'pt-history' }, h('h2', { id: 'pt-history' }, 'Session history'),
-    runs.length ? [h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, 'Started'), h('th', {}, 'Status'),
-      h('th', { class: 'num' }, 'Range [°]'), h('th', { class: 'num' }, 'RMSE [°]'), h('th', { class: 'num' }, 'Assistance'), h('th', {}, ''))), body), more]
-      : h('p', { class: 'muted' }, 'No sessions yet.'));
+  return h('section', { class: 'panel', 'aria-labelledby': 'pt-history' }, h('h2', { id: 'pt-history' }, t('pt.history')),
+    runs.length ? [h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, t('pt.thStarted')), h('th', {}, t('pt.thStatus')),
+      h('th', { class: 'num' }, t('pt.thRange')), h('th', { class: 'num' }, t('pt.thRmse')), h('th', { class: 'num' }, t('pt.thAssistance')), h('th', {}, ''))), body), more]
+      : h('p', { class: 'muted' }, t('pt.noSessions')));
 }
 
 function rowOf(r) {
@@ -144,14 +144,14 @@ function rowOf(r) {
       h('td', {}, when(r.started_at)), h('td', {}, badge(r.status)),
       h('td', { class: 'num' }, r.range_max_deg === null ? '–' : `${fmt(r.range_min_deg)}–${fmt(r.range_max_deg)}`),
       h('td', { class: 'num' }, fmt(r.rmse_deg, 2)), h('td', { class: 'num' }, pct(r.assistance_share)),
-      h('td', {}, h('a', { href: `#/run/${r.id}` }, 'Summary')));
+      h('td', {}, h('a', { href: `#/run/${r.id}` }, t('today.summary'))));
 }
 
 function eventsSection(events) {
-  return h('section', { class: 'panel', 'aria-labelledby': 'pt-events' }, h('h2', { id: 'pt-events' }, 'Safety events'),
-    events.length ? h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, 'When'), h('th', {}, 'Priority'), h('th', {}, 'Cause'), h('th', {}, 'Acknowledged'))),
+  return h('section', { class: 'panel', 'aria-labelledby': 'pt-events' }, h('h2', { id: 'pt-events' }, t('pt.events')),
+    events.length ? h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, t('pt.thWhen')), h('th', {}, t('pt.thPriority')), h('th', {}, t('pt.thCause')), h('th', {}, t('pt.thAcknowledged')))),
       h('tbody', {}, events.slice(0, FIRST).map((e) => h('tr', {}, h('td', {}, when(e.at)), h('td', {}, e.priority), h('td', {}, `${e.cause_code} · ${e.message}`),
-        h('td', {}, e.acknowledged_at ? when(e.acknowledged_at) : 'no'))))) : h('p', { class: 'muted' }, 'None.'));
+        h('td', {}, e.acknowledged_at ? when(e.acknowledged_at) : t('pt.no')))))) : h('p', { class: 'muted' }, t('pt.none')));
 }
 
 // Calibration: before the first session the arm is calibrated for the patient (about 30 s of gentle motion,
@@ -200,7 +200,7 @@ function calibrationSection(patient, status, runs, ctx, rerender) {
 
 export async function render(main, params, ctx) {
   if (ctx.page === 'patient-new') {
-    main.append(h('div', { class: 'pagehead' }, h('h1', {}, 'New patient'), h('a', { href: '#/today' }, 'Back to Today')), patientForm(null, ctx));
+    main.append(h('div', { class: 'pagehead' }, h('h1', {}, t('patients.new')), h('a', { href: '#/today' }, t('pt.backToday'))), patientForm(null, ctx));
     return;
   }
   const id = Number(params[0]);
@@ -215,8 +215,8 @@ export async function render(main, params, ctx) {
       call('GET /api/patients/{patient_id}/calibrations/status', { path: { patient_id: id } })]);
     goals = goals || goalsPanel(id);
     view.replaceChildren(
-      h('div', { class: 'pagehead' }, h('h1', {}, `${patient.display_name}`), h('span', { class: 'muted' }, `${patient.code} · ${patient.affected_side} arm`),
-        h('span', { class: 'spacer' }), h('a', { class: 'button', href: `#/report/${id}` }, 'Progress report')),
+      h('div', { class: 'pagehead' }, h('h1', {}, `${patient.display_name}`), h('span', { class: 'muted' }, t('pt.codeSide', { code: patient.code, side: t(`patients.side.${patient.affected_side}`) })),
+        h('span', { class: 'spacer' }), h('a', { class: 'button', href: `#/report/${id}` }, t('pt.report'))),
       h('div', { class: 'grid2' }, h('div', {}, patientForm(patient, ctx), eventsSection(events)),
         h('div', {}, calibrationSection(patient, calibration, runs, ctx, load), plansSection(patient, plans, ctx, load), goals,
           historySection(runs.filter((r) => r.kind !== 'calibration')))));
