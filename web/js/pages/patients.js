@@ -13,34 +13,42 @@ function lastCell(r) {
 }
 
 function statusCell(r) {
-  const b = badge(r.status);
-  if (r.open_alarms) b.append(` · ${t('patients.alarms', { n: r.open_alarms })}`);
-  return b;
+  // the alarms beside the badge, not in it: a badge does not wrap, the count may
+  return [badge(r.status), r.open_alarms ? h('div', { class: 'hint' }, t('patients.alarms', { n: r.open_alarms })) : null];
 }
 
-// The table's rows; `compact` leaves out the columns Today's page has no room for.
+// The table's rows; `compact` (Today's half-width panel): the patient in one cell, the next session and
+// the status only.
 export function patientRows(items, { compact = false } = {}) {
   return items.map((r) => {
     const p = r.patient;
+    const next = h('td', {}, r.next_session_at ? when(r.next_session_at) : h('span', { class: 'muted' }, t('patients.noneBooked')));
+    if (compact) {
+      return h('tr', { 'data-patient': p.id, 'data-status': r.status },
+        h('td', {}, h('a', { href: `#/patient/${p.id}` }, p.code), ' ', h('span', { class: 'muted' }, p.display_name)),
+        next, h('td', {}, statusCell(r)));
+    }
     return h('tr', { 'data-patient': p.id, 'data-status': r.status },
       h('td', {}, h('a', { href: `#/patient/${p.id}` }, p.code)),
       h('td', {}, p.display_name),
-      compact ? null : h('td', {}, t(`patients.side.${p.affected_side}`)),
-      compact ? null : h('td', { class: 'num' }, `${p.theta_min_deg}–${p.theta_max_deg}°`),
+      h('td', {}, t(`patients.side.${p.affected_side}`)),
+      h('td', { class: 'num' }, `${p.theta_min_deg}–${p.theta_max_deg}°`),
       h('td', {}, lastCell(r)),
-      h('td', {}, r.next_session_at ? when(r.next_session_at) : h('span', { class: 'muted' }, t('patients.noneBooked'))),
+      next,
       h('td', {}, statusCell(r)),
       h('td', {}, h('a', { href: `#/report/${p.id}` }, t('patients.progress'))));
   });
 }
 
 export function patientHead({ compact = false } = {}) {
+  if (compact) {
+    return h('thead', {}, h('tr', {}, h('th', {}, t('patients.thPatient')), h('th', {}, t('patients.thNext')),
+      h('th', {}, t('patients.thStatus'))));
+  }
   return h('thead', {}, h('tr', {},
-    h('th', {}, t('patients.thCode')), h('th', {}, t('patients.thName')),
-    compact ? null : h('th', {}, t('patients.thSide')),
-    compact ? null : h('th', { class: 'num' }, t('patients.thRange')),
-    h('th', {}, t('patients.thLast')), h('th', {}, t('patients.thNext')), h('th', {}, t('patients.thStatus')),
-    h('th', {}, '')));
+    h('th', {}, t('patients.thCode')), h('th', {}, t('patients.thName')), h('th', {}, t('patients.thSide')),
+    h('th', { class: 'num' }, t('patients.thRange')), h('th', {}, t('patients.thLast')), h('th', {}, t('patients.thNext')),
+    h('th', {}, t('patients.thStatus')), h('th', {}, '')));
 }
 
 export async function render(main) {

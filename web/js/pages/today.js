@@ -54,7 +54,7 @@ export async function render(main, _params, ctx) {
     const page = await call('GET /api/patients/overview', { query: { q: q || undefined, limit: TODAY_ROWS } });
     if (q !== search.value.trim()) return; // typed on meanwhile: that answer paints
     tbody.replaceChildren(...patientRows(page.items, { compact: true }));
-    if (!page.total) tbody.append(h('tr', {}, h('td', { colspan: 6, class: 'muted' }, q ? t('patients.noMatch') : t('patients.noneYet'))));
+    if (!page.total) tbody.append(h('tr', {}, h('td', { colspan: 3, class: 'muted' }, q ? t('patients.noMatch') : t('patients.noneYet'))));
     total.textContent = page.total > page.items.length ? t('patients.count', { shown: page.items.length, total: page.total }) : '';
   };
   search.addEventListener('input', debounce(() => paint().catch((e) => { total.textContent = e.message; }), 200));
