@@ -217,7 +217,10 @@ class Calibration:
         return tau + dead + self.sensor_latency_s + 0.001
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+        d = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+        if not math.isfinite(d["length_noise_m"]):
+            d["length_noise_m"] = None  # JSON has no NaN (a database's JSON column refuses it)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Calibration:
@@ -233,6 +236,8 @@ class Calibration:
         if missing:
             raise ValueError(f"calibration field(s) {missing} missing")
         kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+        if kw.get("length_noise_m", 0.0) is None:
+            kw["length_noise_m"] = math.nan
         return cls(**kw)  # type: ignore[arg-type]
 
     def unusable_reason(self) -> str | None:

@@ -1,6 +1,8 @@
 """The plant population, the calibration on the arm, the scheduled controller and the instability guard
 (CTL-1, CTL-2) on plants other than the nominal one."""
 
+import json
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -220,4 +222,7 @@ def test_the_calibration_measures_the_length_noise_and_narrows_the_differentiato
     assert sustained_oscillation_s(narrowed) == 0.0 and narrowed.guard_softened_s is None
     rmse = lambda r: float(np.sqrt(np.mean(r.error_deg[-5000:] ** 2)))  # noqa: E731
     assert rmse(narrowed) < 1.25 * rmse(wide)  # at little cost in tracking
-    assert Calibration.from_dict({k: v for k, v in cal.to_dict().items() if not k.startswith("length_")})
+    older = Calibration.from_dict({k: v for k, v in cal.to_dict().items() if not k.startswith("length_")})
+    assert older.controller().filter_hz == ControllerParams().filter_hz  # stored before: the shipped one
+    assert json.loads(json.dumps(older.to_dict(), allow_nan=False))["length_noise_m"] is None
+    assert math.isnan(Calibration.from_dict(older.to_dict()).length_noise_m)  # None read back as not measured
