@@ -15,7 +15,7 @@ from fastapi import APIRouter, HTTPException
 
 from backend.api.deps import ClinicalDep, EngineDep, NowDep, SessionDep, id_path
 from backend.api.health import storage_health
-from backend.api.runs import run_public
+from backend.api.runs import patient_limits, refused_by_engine, run_public
 from backend.api.schemas import (
     CalibrationPublic,
     CalibrationRunPublic,
@@ -25,7 +25,6 @@ from backend.api.schemas import (
 )
 from backend.auth import CurrentUser
 from sessions_db import calibrations as data
-from sessions_db import runs as run_data
 from sessions_db.errors import Conflict, Invalid
 from sessions_db.models import Calibration as CalibrationRow
 from sessions_db.patients import get_patient
@@ -87,27 +86,19 @@ def start_calibration(
         )
     except ValueError as exc:
         raise Invalid("patient_id", f"this patient's limits do not allow a calibration: {exc}") from None
-    from backend.engine.commands import LoadPlan, PatientLimits, Start
+    from backend.engine.commands import LoadPlan, Start
 
-    limits = PatientLimits(
-        patient.theta_min_deg, patient.theta_max_deg, patient.speed_limit_deg_s, patient.p_max_bar
-    )
+    limits = patient_limits(patient)
     run = data.start_calibration_run(db, user, patient, clinical.station, now=now)
     db.commit()  # the run exists before the engine sees it: a crash now leaves it "interrupted"
     try:
         engine.submit(LoadPlan(str(run.id), sequence, limits, controller_params=controller))
         engine.submit(Start())
     except Exception as exc:  # noqa: BLE001 - refused by the engine: record it, answer 409
-        run_data.finish_run(
-            db,
-            run,
-            status="aborted",
-            fault_record={"cause": f"engine refused the run: {exc}"},
-            actor_id=user.id,
-        )
+        refused = refused_by_engine(db, run, user.id, exc, "calibration")
         data.no_calibration(db, run, f"the engine refused the calibration ({exc}): no calibration was stored")
         db.commit()
-        raise Conflict("station", f"the engine refused the calibration: {exc}") from None
+        raise refused from None
     return run_public(run, engine)
 
 

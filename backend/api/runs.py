@@ -107,11 +107,9 @@ def start_run(
     patient = db.get(Patient, scheduled.patient_id)
     assert version is not None and patient is not None
     sequence = build_sequence(version.blocks)
-    from backend.engine.commands import LoadPlan, PatientLimits, Start
+    from backend.engine.commands import LoadPlan, Start
 
-    limits = PatientLimits(
-        patient.theta_min_deg, patient.theta_max_deg, patient.speed_limit_deg_s, patient.p_max_bar
-    )
+    limits = patient_limits(patient)
     from backend.engine.host import WeightsDoNotFit
 
     stored = data.last_cmac_weights(db, patient.id)
@@ -134,16 +132,29 @@ def start_run(
             engine.submit(LoadPlan(str(run.id), sequence, limits, controller))
         engine.submit(Start())
     except Exception as exc:  # noqa: BLE001 - refused by the engine: record it, answer 409
-        data.finish_run(
-            db,
-            run,
-            status="aborted",
-            fault_record={"cause": f"engine refused the run: {exc}"},
-            actor_id=user.id,
-        )
+        refused = refused_by_engine(db, run, user.id, exc)
         db.commit()
-        raise Conflict("station", f"the engine refused the run: {exc}") from None
+        raise refused from None
     return run_public(run, engine)
+
+
+def patient_limits(patient: Patient) -> Any:
+    """The engine's limits (``backend.engine.commands.PatientLimits``) from the patient's record."""
+    from backend.engine.commands import PatientLimits
+
+    return PatientLimits(
+        patient.theta_min_deg, patient.theta_max_deg, patient.speed_limit_deg_s, patient.p_max_bar
+    )
+
+
+def refused_by_engine(
+    db: Session, run: SessionRun, actor_id: int, exc: Exception, what: str = "run"
+) -> Conflict:
+    """A run the engine would not take, recorded as aborted (the caller commits), and the 409 to answer."""
+    data.finish_run(
+        db, run, status="aborted", fault_record={"cause": f"engine refused the run: {exc}"}, actor_id=actor_id
+    )
+    return Conflict("station", f"the engine refused the {what}: {exc}")
 
 
 def _calibrated_controller(db: Session, actor_id: int, run: SessionRun, now: Any) -> Any:
