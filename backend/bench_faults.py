@@ -172,7 +172,7 @@ def _wait(pred: Callable[[], Any], timeout_s: float, step_s: float = 0.002) -> A
 def _plan() -> Any:
     from control_core.trajectories import Hold, Sequence
 
-    return Sequence([Hold(angle_deg=20.0, duration_s=60.0, speed_limit_deg_s=60.0)])
+    return Sequence((Hold(angle_deg=20.0, duration_s=60.0, speed_limit_deg_s=60.0),))
 
 
 def _limits() -> Any:

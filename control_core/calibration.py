@@ -218,7 +218,7 @@ class Calibration:
 
     def to_dict(self) -> dict[str, Any]:
         d = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
-        if not math.isfinite(d["length_noise_m"]):
+        if not math.isfinite(self.length_noise_m):
             d["length_noise_m"] = None  # JSON has no NaN (a database's JSON column refuses it)
         return d
 
@@ -411,6 +411,7 @@ def estimate(data: CalibrationData, elbow: ElbowParams | None = None, skip_s: fl
     h = gs * np.sin(grid) + gc * np.cos(grid) + kl * grid + c0
     A = np.column_stack((np.sin(grid), np.cos(grid)))
     (a1, a2), *_ = np.linalg.lstsq(A, h, rcond=None)
+    noise_m, rate_hz = _length_sensors(data, dt)
     return Calibration(
         inertia_kgm2=J,
         inertia_se=float(se[0]),
@@ -432,19 +433,18 @@ def estimate(data: CalibrationData, elbow: ElbowParams | None = None, skip_s: fl
         fit_r2=float(r2),
         theta_min_deg=float(np.min(data.theta_deg[keep])),
         theta_max_deg=float(np.max(data.theta_deg[keep])),
-        **_length_sensors(data, dt),
+        length_noise_m=noise_m,
+        length_rate_hz=rate_hz,
     )
 
 
-def _length_sensors(data: CalibrationData, dt: float) -> dict[str, float]:
-    """The length sensors' noise and sample rate from the calibration's closing hold (its last
+def _length_sensors(data: CalibrationData, dt: float) -> tuple[float, float]:
+    """The length sensors' noise [m] and sample rate [Hz] from the calibration's closing hold (its last
     :data:`STILL_S`, where the arm barely moves)."""
     n = int(round(STILL_S / dt))
     tail = [x[-n:] for x in (data.x1_m, data.x2_m)]
-    return {
-        "length_noise_m": float(np.mean([sensor_noise(x) for x in tail])),
-        "length_rate_hz": float(1.0 / (dt * np.mean([hold_periods(x) for x in tail]))),
-    }
+    noise_m = float(np.mean([sensor_noise(x) for x in tail]))
+    return noise_m, float(1.0 / (dt * np.mean([hold_periods(x) for x in tail])))
 
 
 def data_from_channels(ch: dict[str, np.ndarray]) -> CalibrationData:
