@@ -321,7 +321,8 @@ def test_compiled_kernel_equals_reference_path() -> None:
     t = np.linspace(0.0, 0.3, 61)
     u = 3.0 * (1 - np.cos(2 * np.pi * 3 * t))
     pp = pack(DMSP)
-    out = [np.empty_like(t) for _ in range(4)]
+    # the kernel starts from the contraction in out_x[0], so both paths get the same start
+    out = [np.zeros_like(t) for _ in range(4)]
     simulate_pam_k(t, u, True, 1e-4, pp, out[0], out[1])
     py(t, u, True, 1e-4, pp, out[2], out[3])
     # LLVM's libm and CPython's differ in the last bits on some CPUs, and 3000 integration steps grow
