@@ -60,7 +60,7 @@ def run(
 
     from control_core.errors import check_int
     from control_core.population import sample_plants
-    from control_core.robustness import summarise
+    from control_core.robustness import CALIBRATION_WITHIN_PCT, summarise
 
     check_int("--plants", plants, 1, 100_000)
     check_int("--workers", workers, 1, 256)
@@ -94,13 +94,15 @@ def run(
     print(
         f"{'instability guard: trips / softened':52s} {s['guard_trips']:>20d} / {s['guard_softened']:<3d}  0"
     )
-    for label, key, lim in (
-        ("calibration: inertia error |%|", "calib_inertia_err_pct", 15),
-        ("calibration: valve time constant error |%|", "calib_valve_err_pct", 15),
-        ("calibration: holding torque error |%|", "calib_holding_err_pct", 10),
+    for label, key in (
+        ("calibration: inertia error |%|", "calib_inertia_err_pct"),
+        ("calibration: valve time constant error |%|", "calib_valve_err_pct"),
+        ("calibration: gravity torque error, % of the arm's", "calib_gravity_err_pct"),
+        ("calibration: mid-range holding torque error |%|", "calib_holding_err_pct"),
     ):
         share = s[key + "_within"]
-        within = "–" if math.isnan(share) else f"{100 * share:.0f} % within {lim} %"
+        lim = CALIBRATION_WITHIN_PCT[key]
+        within = "–" if math.isnan(share) else f"{100 * share:.0f} % within {lim:g} %"
         print(f"{label:52s} {s[key + '_p95']:>17.1f} {s[key + '_worst']:8.1f}  {within}")
     s["per_plant"] = rows
     if json_path:

@@ -680,7 +680,7 @@ def force_map_scale(plant: Any, elbow: ElbowParams | None = None) -> float:
 def calibration_truth(plant: Any, angles_deg: tuple[float, ...]) -> dict[str, Any]:
     """What a calibration of ``plant`` should find, physically and in the controller's model frame
     (divided by :func:`force_map_scale`): effective inertia at the middle angle, holding torque at each
-    angle, valve time constant (None for switching valves, which have none), dead time, sensor latency."""
+    angle, the amplitude of the arm's gravity torque (link and forearm), valve time constant (None for switching valves, which have none), dead time, sensor latency."""
     from control_core.patient import pack_patient
     from control_core.plant import gravity_torque_nm
 
@@ -695,6 +695,7 @@ def calibration_truth(plant: Any, angles_deg: tuple[float, ...]) -> dict[str, An
         passive = -ppk[3] * (r - ppk[4])  # PT_K, PT_REST
         hold.append(-(gravity_torque_nm(r, plant) + passive))
     s = force_map_scale(plant)
+    weight = (e.forearm_mass_kg * e.com_distance_m + pt.limb_mass_kg * pt.limb_com_m) * e.gravity_mps2
     model_hold = tuple(
         _model_frame_holding(plant, math.radians(a), h) for a, h in zip(angles_deg, hold, strict=True)
     )
@@ -703,6 +704,8 @@ def calibration_truth(plant: Any, angles_deg: tuple[float, ...]) -> dict[str, An
         "inertia_model_frame_kgm2": j / s,
         "holding_torque_nm": tuple(hold),
         "holding_torque_model_frame_nm": model_hold,
+        "gravity_amplitude_nm": weight,
+        "gravity_amplitude_model_frame_nm": weight / s,
         "valve_tau_s": plant.valves.tau_s if plant.valves.mode == "proportional" else None,
         "valve_mode": plant.valves.mode,
         "dead_time_s": plant.link_delay_s,

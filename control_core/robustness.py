@@ -36,6 +36,14 @@ RUN_IN = int(round(1.2 / DT))
 DISTURBANCE_NM = 1.0
 DISTURBANCE_AT_S = 5.0
 
+# a calibration figure -> the error [%] within which it counts as met (on >= 95 % of the plants)
+CALIBRATION_WITHIN_PCT = {
+    "calib_inertia_err_pct": 15.0,
+    "calib_valve_err_pct": 15.0,
+    "calib_gravity_err_pct": 10.0,
+    "calib_holding_err_pct": 10.0,
+}
+
 # figure -> (p95 target, worst target); None: no such target
 TARGETS: dict[str, tuple[float | None, float | None]] = {
     "sse_deg": (0.1, 0.2),
@@ -127,6 +135,14 @@ def evaluate_plant(
         out["calib_holding_err_pct"] = 100.0 * (
             cal.holding_torque_nm[1] / truth["holding_torque_model_frame_nm"][1] - 1.0
         )
+        # the holding torque over the range, its largest error as a share of the arm's gravity torque: the
+        # mid-range holding torque alone can be near zero (gravity balanced by tissue or co-contraction)
+        # and then its relative error says nothing
+        miss = max(
+            abs(c - t)
+            for c, t in zip(cal.holding_torque_nm, truth["holding_torque_model_frame_nm"], strict=True)
+        )
+        out["calib_gravity_err_pct"] = 100.0 * miss / truth["gravity_amplitude_model_frame_nm"]
         out["calib_valve_err_pct"] = (
             100.0 * (cal.valve_tau_mean_s / truth["valve_tau_s"] - 1.0) if truth["valve_tau_s"] else None
         )
@@ -202,13 +218,11 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     s["diverging_plants"] = sum(1 for r in rows if r.get("diverging"))
     s["guard_trips"] = sum(1 for r in rows if r.get("guard_tripped"))
     s["guard_softened"] = sum(1 for r in rows if r.get("guard_softened"))
-    for key in ("calib_inertia_err_pct", "calib_valve_err_pct", "calib_holding_err_pct"):
+    for key, within in CALIBRATION_WITHIN_PCT.items():
         v = [abs(r[key]) for r in rows if r.get(key) is not None]
         s[f"{key}_p95"] = _pct(v, 95)
         s[f"{key}_worst"] = float(max(v)) if v else math.nan
-        s[f"{key}_within"] = (
-            sum(1 for x in v if x <= (10.0 if "holding" in key else 15.0)) / len(v) if v else math.nan
-        )
+        s[f"{key}_within"] = sum(1 for x in v if x <= within) / len(v) if v else math.nan
     # the bench's JSON keys (what a dashboard or a CI job reads)
     s["sse_p95_deg"], s["sse_worst_deg"] = s["sse_deg_p95"], s["sse_deg_worst"]
     s["rmse_1hz_p95_deg"], s["rmse_1hz_worst_deg"] = s["rmse_1hz_deg_p95"], s["rmse_1hz_deg_worst"]
@@ -217,6 +231,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     s["calib_inertia_err_p95_pct"] = s["calib_inertia_err_pct_p95"]
     s["calib_valve_err_p95_pct"] = s["calib_valve_err_pct_p95"]
     s["calib_holding_err_p95_pct"] = s["calib_holding_err_pct_p95"]
+    s["calib_gravity_err_p95_pct"] = s["calib_gravity_err_pct_p95"]
     return s
 
 

@@ -103,6 +103,9 @@ def test_CTL_2_calibration_estimates_match_the_plant(k: int) -> None:
     assert not run.guard_tripped
     assert c.inertia_kgm2 == pytest.approx(t["inertia_model_frame_kgm2"], rel=0.15)
     assert c.holding_torque_nm[1] == pytest.approx(t["holding_torque_model_frame_nm"][1], rel=0.10, abs=0.03)
+    # the holding torque over the range, within 10 % of the arm's gravity torque at every angle
+    miss = np.abs(np.subtract(c.holding_torque_nm, t["holding_torque_model_frame_nm"]))
+    assert miss.max() <= 0.10 * t["gravity_amplitude_model_frame_nm"]
     if t["valve_tau_s"] is not None:
         assert c.valve_tau_mean_s == pytest.approx(t["valve_tau_s"], rel=0.15)
     assert Calibration.from_dict(c.to_dict()) == c
@@ -226,3 +229,4 @@ def test_the_calibration_measures_the_length_noise_and_narrows_the_differentiato
     assert older.controller().filter_hz == ControllerParams().filter_hz  # stored before: the shipped one
     assert json.loads(json.dumps(older.to_dict(), allow_nan=False))["length_noise_m"] is None
     assert math.isnan(Calibration.from_dict(older.to_dict()).length_noise_m)  # None read back as not measured
+
