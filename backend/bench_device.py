@@ -41,7 +41,12 @@ def sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, before)
 
 
-class EmulatorError(RuntimeError):
+class BenchError(RuntimeError):
+    """A benchmark could not do its work (a child process that did not start, a server that refused a
+    step): the CLI prints its text as one line (``backend.cli.failures.describe``), no traceback."""
+
+
+class EmulatorError(BenchError):
     """The emulator did not start (its own message is in the text)."""
 
 

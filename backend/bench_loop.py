@@ -93,15 +93,26 @@ def check_arm(arm: str) -> None:
 
 class Served:
     """A ``rehab serve`` child process (engine endpoints, the 3D view, no access log) on free ports, on
-    the simulated arm or on a ``rehab device-emulator`` child process (``arm="udp"``)."""
+    the simulated arm or on a ``rehab device-emulator`` child process (``arm="udp"``).
 
-    def __init__(self, arm: str) -> None:
+    ``clinical``: the whole station as a clinic runs it (the clinical API, its database in a temporary
+    data directory, station :data:`backend.bench_clinic.STATION`), its first administrator created with
+    ``rehab admin create`` before it starts (``admin_password``: a new random one each time); otherwise
+    the engine's own endpoints only (``--no-clinical``). ``emulator_args``: the emulator's options (its
+    faults, e.g. ``--rx-loss``). ``emulator_stopped``: the emulator's last event (``stopped``, with its
+    frame counters) once it was stopped."""
+
+    def __init__(self, arm: str, clinical: bool = False, emulator_args: tuple[str, ...] = ()) -> None:
         self.arm = arm
+        self.clinical = clinical
+        self.emulator_args = emulator_args
         self.port, self.vport = _free_port(), _free_port()
         self.tmp = tempfile.mkdtemp(prefix="rehab-bench-")
         self.log_path = os.path.join(self.tmp, "server.log")
         self.emulator: Any = None
+        self.emulator_stopped: dict[str, Any] | None = None
         self.server: subprocess.Popen | None = None
+        self.admin_password: str | None = None
         self._log: Any = None
 
     def start(self) -> None:
@@ -112,9 +123,16 @@ class Served:
         if self.arm == "udp":
             from backend.bench_device import EmulatorProcess
 
-            self.emulator = EmulatorProcess()
+            self.emulator = EmulatorProcess(*self.emulator_args)
             arm_spec = f"udp://127.0.0.1:{self.emulator.port}"
         env = dict(os.environ, REHAB_DATA_DIR=self.tmp, REHAB_HEARTBEAT_TIMEOUT_S="2.0")
+        if self.clinical:
+            from backend import bench_clinic
+
+            for name in ("REHAB_DATABASE_URL", "REHAB_CONFIG"):  # the station's own database, nobody else's
+                env.pop(name, None)
+            env["REHAB_STATION"] = bench_clinic.STATION
+            self.admin_password = bench_clinic.create_admin(env, self.tmp)
         self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in stop()
         self.server = subprocess.Popen(
             [
@@ -129,7 +147,8 @@ class Served:
                 "--arm",
                 arm_spec,
                 "--no-access-log",
-                "--no-clinical",  # the engine's own endpoints, which an engine-only app serves without logins
+                # the engine's own endpoints, which an engine-only app serves without logins
+                *(() if self.clinical else ("--no-clinical",)),
             ],
             stdout=self._log,
             stderr=subprocess.STDOUT,
@@ -151,6 +170,9 @@ class Served:
                 self._log.close()
             if self.emulator is not None:
                 self.emulator.close()
+                stopped = [e for e in self.emulator.drain() if e.get("event") == "stopped"]
+                if stopped:
+                    self.emulator_stopped = stopped[-1]
 
     def describe(self) -> dict[str, Any]:
         out: dict[str, Any] = {"arm": self.arm, "server_log": self.log_path}
@@ -169,13 +191,13 @@ def _event_counts(events: list[dict[str, Any]]) -> dict[str, int]:
 
 
 @contextlib.contextmanager
-def served(arm: str) -> Any:
+def served(arm: str, clinical: bool = False, emulator_args: tuple[str, ...] = ()) -> Any:
     """:class:`Served`, started, and stopped on the way out (an error, Ctrl-C or SIGTERM included: in
     the main thread SIGTERM is turned into the KeyboardInterrupt of Ctrl-C while the children run)."""
     from backend.bench_device import sigterm_as_interrupt
 
     with sigterm_as_interrupt():
-        srv = Served(arm)
+        srv = Served(arm, clinical, emulator_args)
         try:
             srv.start()
             yield srv
@@ -276,7 +298,9 @@ async def wait_up(c: Any, timeout_s: float = 180.0) -> None:
         except httpx.HTTPError:
             pass
         if time.monotonic() > deadline:
-            raise RuntimeError("the server did not come up (see its log)")
+            from backend.bench_device import BenchError
+
+            raise BenchError(f"the server did not come up within {timeout_s:g} s (see its log)")
         await asyncio.sleep(0.2)
 
 
@@ -287,8 +311,11 @@ class Load:
 
     WORKERS = 12
 
-    def __init__(self, port: int, vport: int, rps: float, ws_clients: int = 5) -> None:
+    def __init__(
+        self, port: int, vport: int, rps: float, ws_clients: int = 5, headers: dict[str, str] | None = None
+    ) -> None:
         self.port, self.vport, self.rps, self.ws_clients = port, vport, rps, ws_clients
+        self.headers = dict(headers or {})  # a clinician's login on a clinical server
         self.counts = {"requests": 0, "errors": 0, "ws_samples": 0}
         self._stop = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
@@ -296,7 +323,7 @@ class Load:
 
     async def _load(self, worker_rate: float) -> None:
         # bench_http's client, not httpx: httpx's own CPU per request capped the rate offered
-        (engine_get,) = get_requests(f"127.0.0.1:{self.port}", {}, ["/api/engine"])
+        (engine_get,) = get_requests(f"127.0.0.1:{self.port}", self.headers, ["/api/engine"])
         counts, port = self.counts, self.port
         period = 1.0 / worker_rate
         nxt = time.monotonic()
@@ -328,7 +355,9 @@ class Load:
     async def _ws_client(self) -> None:
         import websockets
 
-        async with websockets.connect(f"ws://127.0.0.1:{self.port}/api/live") as ws:
+        async with websockets.connect(
+            f"ws://127.0.0.1:{self.port}/api/live", additional_headers=self.headers
+        ) as ws:
             last_hb = 0.0
             while not self._stop.is_set():
                 with contextlib.suppress(TimeoutError):

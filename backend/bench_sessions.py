@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from backend.bench_device import BenchError
 from backend.bench_http import measuring_switch_interval
 from backend.bench_loop import LIMITS, Load, _recover, _wait_state, check_arm, served, wait_up
 
@@ -151,9 +152,11 @@ class Probe:
     """A thread polling ``GET /api/engine`` on a keep-alive connection of its own (stdlib http.client)
     and feeding :class:`GapCounter` from the loop's own figures (its clock and its period count)."""
 
-    def __init__(self, port: int, period_s: float) -> None:
+    def __init__(self, port: int, period_s: float, headers: dict[str, str] | None = None) -> None:
         self.port = port
+        self.headers = dict(headers or {})  # a clinician's login on a clinical server
         self.gaps = GapCounter(period_s)
+        self.link_ages_ms: list[float] = []  # the device's data age at each poll in a session (udp)
         self.polls = 0
         self.errors = 0
         self.intervals: list[float] = []
@@ -167,7 +170,7 @@ class Probe:
         prev = None
         while not self._stop.is_set():
             try:
-                conn.request("GET", "/api/engine")
+                conn.request("GET", "/api/engine", headers=self.headers)
                 snap = json.loads(conn.getresponse().read())
             except (OSError, http.client.HTTPException, ValueError):
                 self.errors += 1
@@ -180,9 +183,13 @@ class Probe:
             prev = now
             t_s = (snap.get("last_sample") or {}).get("t_s")
             periods = (snap.get("timing") or {}).get("periods")
+            in_session = snap.get("state") in ("running", "paused")
             if isinstance(t_s, int | float) and isinstance(periods, int):
-                self.gaps.add(float(t_s), periods, snap.get("state") in ("running", "paused"))
+                self.gaps.add(float(t_s), periods, in_session)
                 self.polls += 1
+            age = (snap.get("device_link") or {}).get("data_age_ms")
+            if in_session and isinstance(age, int | float):
+                self.link_ages_ms.append(float(age))
             self._stop.wait(0.002)
         conn.close()
 
@@ -219,17 +226,22 @@ def run(
     arm: str = "sim",
     rps: float = 600.0,
     progress: bool = True,
+    emulator_args: tuple[str, ...] = (),
 ) -> dict[str, Any]:
+    """``runs`` sessions of ``minutes`` on ``arm``: on ``sim`` through the engine-only server's demo
+    runs, on ``udp`` through the clinical API of a whole station on a device emulator
+    (:mod:`backend.bench_clinic`; ``emulator_args``: the emulator's options). The figures (module doc)."""
     check_options(runs, minutes)
     check_arm(arm)
-    if arm != "sim":
-        raise ValueError(
-            "--arm udp: 'bench sessions' runs demo plans, which the engine starts on the simulated arm only; "
-            "use 'bench faults --arm udp' for the device link"
-        )
-    with served(arm) as srv, measuring_switch_interval():
-        figures = asyncio.run(_sessions(srv.port, srv.vport, runs, minutes, rps, progress))
+    clinical = arm == "udp"
+    with served(arm, clinical=clinical, emulator_args=emulator_args) as srv, measuring_switch_interval():
+        figures = asyncio.run(_sessions(srv, runs, minutes, rps, progress))
         figures.update(srv.describe())
+    if srv.emulator_stopped is not None:  # the device's own count, once it stopped
+        ev = srv.emulator_stopped
+        figures["device_frames"] = {
+            k: ev.get(k) for k in ("rx_ok", "rx_stale", "rx_lost", "tx", "watchdog_vents")
+        }
     print_table(figures)
     if json_path:
         with open(json_path, "w") as f:
@@ -237,23 +249,33 @@ def run(
     return figures
 
 
-async def _sessions(
-    port: int, vport: int, runs: int, minutes: float, rps: float, progress: bool
-) -> dict[str, Any]:
+async def _sessions(srv: Any, runs: int, minutes: float, rps: float, progress: bool) -> dict[str, Any]:
     import httpx
     from tqdm import tqdm
 
     from control_core.trajectories import sequence_from_dict
 
+    port, vport = srv.port, srv.vport
     plan = session_plan(minutes * 60.0)
     seconds = float(sequence_from_dict(plan).duration_s)  # at least one cycle of each block: a bit longer
     async with httpx.AsyncClient(
         base_url=f"http://127.0.0.1:{port}", timeout=10.0, limits=httpx.Limits(max_connections=16)
     ) as c:
-        await wait_up(c)
+        clinic = None
+        if srv.clinical:
+            from backend.bench_clinic import Clinic
+
+            clinic = Clinic(c, srv.server, srv.log_path)
+            await clinic.wait_up()
+            await clinic.set_up(srv.admin_password)
+            await clinic.wait_for_device()
+            await clinic.add_patient_and_plan(plan, LIMITS)
+        else:
+            await wait_up(c)
+        headers = clinic.headers if clinic is not None else {}
         first = (await c.get("/api/engine")).json()
         period_s = 1.0 / float(first.get("rate_hz") or 1000.0)
-        load = Load(port, vport, rps)
+        load = Load(port, vport, rps, headers=headers)
         load.start()
         probe: Probe | None = None
         results: list[dict[str, Any]] = []
@@ -269,18 +291,22 @@ async def _sessions(
             await asyncio.sleep(1.0)
             await c.post("/api/engine/reset-stats")
             await asyncio.sleep(0.05)
-            probe = Probe(port, period_s)  # the budget is the plan's, known once it is loaded
+            counters0 = (await c.get("/api/engine")).json().get("counters") or {}
+            probe = Probe(port, period_s, headers)  # the budget is the plan's, known once it is loaded
             probe.start()
             req0, t0 = load.counts["requests"], time.monotonic()
             budget_s = None
             for i in range(runs):
-                run_id = f"bench-session-{i}"
-                r = await c.post(
-                    "/api/engine/demo-run", json={"plan": plan, "limits": LIMITS, "run_id": run_id}
-                )
-                if r.status_code != 202:
-                    raise RuntimeError(f"the engine refused the session's plan: {r.text}")
-                duration = float(r.json().get("duration_s") or seconds)
+                if clinic is not None:
+                    run_id, duration = await clinic.start()
+                else:
+                    run_id = f"bench-session-{i}"
+                    r = await c.post(
+                        "/api/engine/demo-run", json={"plan": plan, "limits": LIMITS, "run_id": run_id}
+                    )
+                    if r.status_code != 202:
+                        raise BenchError(f"the engine refused the session's plan: {r.text}")
+                    duration = float(r.json().get("duration_s") or seconds)
                 await _wait_state(c, "running", 10.0, raise_=False)
                 if budget_s is None:
                     s = (await c.get("/api/engine")).json()
@@ -321,6 +347,19 @@ async def _sessions(
                 )
                 if end is None:  # it never ended in time: stop it, and say so
                     await c.post("/api/engine/stop")
+                if clinic is not None:  # the run as the station recorded it, and its alarms
+                    rec = await clinic.record(run_id)
+                    results[-1].update(
+                        {
+                            "run_status": rec.get("status"),
+                            "samples": rec.get("samples"),
+                            "samples_lost": rec.get("samples_lost"),
+                            "telemetry_complete": rec.get("telemetry_complete"),
+                            "rmse_deg": rec.get("rmse_deg"),
+                            "stop_cause": (rec.get("fault_record") or {}).get("cause"),
+                            "alarms": await clinic.alarms(run_id),
+                        }
+                    )
                 await _recover(c)
             final = (await c.get("/api/engine")).json()
             t1 = time.monotonic()
@@ -331,7 +370,7 @@ async def _sessions(
             await load.stop()
     window = final.get("timing") or {}
     counts = tally([r["outcome"] for r in results])
-    return {
+    figures: dict[str, Any] = {
         "runs_asked": runs,
         "minutes": minutes,
         "runs": results,
@@ -351,7 +390,15 @@ async def _sessions(
         "api_errors": load.counts["errors"],
         "loop_mode": (final.get("loop") or {}).get("loop_mode"),
         "realtime_policy": (final.get("loop") or {}).get("policy"),
+        "driven_through": "clinical API" if clinic is not None else "engine demo runs",
     }
+    if clinic is not None and probe is not None:
+        from backend.bench_clinic import link_figures
+
+        figures["alarms"] = sum(len(r.get("alarms") or []) for r in results)
+        figures.update(link_figures(counters0, final.get("counters") or {}, probe.link_ages_ms))
+        figures["device"] = (final.get("device_link") or {}).get("device")
+    return figures
 
 
 def print_table(fig: dict[str, Any]) -> None:
@@ -359,18 +406,33 @@ def print_table(fig: dict[str, Any]) -> None:
     from rich.table import Table
 
     console = Console(width=110, markup=False, highlight=False)
-    runs = Table(title=f"{len(fig['runs'])} sessions of {fig['minutes']:g} min on {fig.get('arm')}")
-    for col in ("run", "ended", "lasted [s]", "lateness p99 [us]", "outages", "longest [ms]"):
+    clinical = fig.get("driven_through") == "clinical API"
+    runs = Table(
+        title=f"{len(fig['runs'])} sessions of {fig['minutes']:g} min on {fig.get('arm')}"
+        + (" (through the clinical API)" if clinical else "")
+    )
+    cols = ["run", "ended", "lasted [s]", "lateness p99 [us]", "outages", "longest [ms]"]
+    if clinical:
+        cols += ["stored as", "samples", "alarms"]
+    for col in cols:
         runs.add_column(col)
     for r in fig["runs"]:
-        runs.add_row(
+        row = [
             r["run_id"],
             r["outcome"],
             f"{r['duration_s']:g}",
             _fmt(r["lateness_p99_us"]),
             _fmt(r["outages"]),
             _fmt(r["longest_outage_ms"]),
-        )
+        ]
+        if clinical:
+            alarms = r.get("alarms") or []
+            row += [
+                _fmt(r.get("run_status")),
+                _fmt(r.get("samples")),
+                ", ".join(str(a.get("cause_code")) for a in alarms) if alarms else "none",
+            ]
+        runs.add_row(*row)
     console.print(runs)
     summary = Table(title="summary", show_header=False)
     summary.add_column("figure")
@@ -392,6 +454,16 @@ def print_table(fig: dict[str, Any]) -> None:
         ("API load served [requests/s]", fig.get("api_rps")),
         ("loop", f"{fig.get('loop_mode')}, {fig.get('realtime_policy')}"),
     ]  # fmt: skip
+    if clinical:
+        rows += [
+            ("device link: frames sent / received / missing / stale",
+             f"{_fmt(fig.get('link_frames_sent'))} / {_fmt(fig.get('link_frames_received'))} / "
+             f"{_fmt(fig.get('link_frames_missing'))} / {_fmt(fig.get('link_frames_stale'))}"),
+            ("device link: measurements lost [%]", _fmt(fig.get("link_loss_pct"))),
+            ("device link: data age p50 / p99 / max [ms]",
+             f"{_fmt(fig.get('link_age_p50_ms'))} / {_fmt(fig.get('link_age_p99_ms'))} / {_fmt(fig.get('link_age_max_ms'))}"),
+            ("alarms in the sessions", fig.get("alarms")),
+        ]  # fmt: skip
     for name, value in rows:
         summary.add_row(name, str(value))
     console.print(summary)

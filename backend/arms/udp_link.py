@@ -122,6 +122,7 @@ C_BASE = LS_RETIRED + RETIRED
 COUNTERS = (
     "rx_ok",
     "rx_stale",
+    "rx_missing",
     *(f"rx_{k}" for k in KINDS),
     "rx_unexpected",
     "rx_not_ours",
@@ -134,6 +135,7 @@ COUNTERS = (
 (
     C_RX_OK,
     C_RX_STALE,
+    C_RX_MISSING,
     C_SHORT,
     C_MAGIC,
     C_VERSION,
@@ -343,6 +345,8 @@ def _accept(LS, F):
         return True
     if LS[LS_HAVE_SEQ] != 0 and not _seq_newer(F[F_SEQ], LS[LS_PEER_SEQ]):
         return False
+    if LS[LS_HAVE_SEQ] != 0:  # the frames this one skipped in the device's sequence never arrived (yet)
+        LS[C_RX_MISSING] += ((F[F_SEQ] - LS[LS_PEER_SEQ]) & 0xFFFFFFFF) - 1
     LS[LS_PEER_SEQ] = F[F_SEQ]
     LS[LS_HAVE_SEQ] = 1
     return True

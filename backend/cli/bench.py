@@ -41,8 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
         "--arm",
         default="sim",
         choices=["sim", "udp"],
-        help="faults: the simulated arm, or a device emulator the bench starts on loopback and stops (udp); "
-        "loop and sessions run on the simulated arm",
+        help="sessions, faults: the simulated arm, or a device emulator the bench starts on loopback and "
+        "stops (udp; sessions then run through the clinical API, as a clinic starts them); loop runs on "
+        "the simulated arm",
     )
     p.add_argument(
         "--runs",
@@ -77,12 +78,13 @@ def run(args: argparse.Namespace) -> int:
         check_writable_file(args.json_path, "--json file")  # before the benchmark, not after it
     if args.rps is not None and not 10.0 <= args.rps <= 5000.0:
         raise ValueError(f"--rps={args.rps} is outside [10, 5000] requests/s")
-    if args.arm == "udp" and args.which in ("loop", "sessions"):
-        # the engine-only server starts plans on the simulated arm only (POST /api/engine/demo-run); runs on a
-        # networked device go through the clinical API (a patient, an accepted plan), which these do not drive
+    if args.arm == "udp" and args.which == "loop":
+        # its stop trials start hundreds of demo plans (POST /api/engine/demo-run), which the engine starts
+        # on the simulated arm only; sessions on a networked device go through the clinical API
         raise ValueError(
-            f"--arm udp: 'bench {args.which}' runs demo plans, which the engine starts on the simulated arm "
-            "only; use 'bench faults --arm udp' for the device link"
+            "--arm udp: 'bench loop' runs demo plans, which the engine starts on the simulated arm only; "
+            "use 'bench sessions --arm udp' (whole sessions through the clinical API) or "
+            "'bench faults --arm udp' for the device link"
         )
     if args.which == "sessions":
         from backend.bench_sessions import check_options

@@ -60,6 +60,8 @@ def describe(exc: BaseException) -> str | None:
         return _database_error(exc)
     if module.startswith("alembic"):
         return f"database migrations: {_first_line(str(exc))}"
+    if any(c.__name__ == "BenchError" and c.__module__ == "backend.bench_device" for c in type(exc).__mro__):
+        return _first_line(str(exc)) or name  # a benchmark that could not do its work says why
     if isinstance(exc, RecursionError | MemoryError):
         return f"the input is too large ({name})"
     return None
