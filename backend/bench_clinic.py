@@ -148,10 +148,11 @@ class Clinic:
         self.headers = await self.log_in(CLINICIAN, password)
         self.c.headers.update(self.headers)
 
-    async def wait_for_device(self, timeout_s: float = DEVICE_TIMEOUT_S) -> dict[str, Any]:
-        """The engine holds the device and its data is fresh (younger than the link's allowance); the
-        device link as ``GET /api/engine`` shows it. Otherwise a BenchError naming the device and the
-        link's state."""
+    async def wait_for_device(self, timeout_s: float | None = None) -> dict[str, Any]:
+        """The engine holds the device and its data is fresh (younger than the link's allowance) within
+        ``timeout_s`` (default :data:`DEVICE_TIMEOUT_S`); the device link as ``GET /api/engine`` shows it.
+        Otherwise a BenchError naming the device and the link's state."""
+        timeout_s = DEVICE_TIMEOUT_S if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout_s
         link: dict[str, Any] = {}
         while True:

@@ -1,10 +1,12 @@
 """``rehab bench sessions --runs N --minutes M [--json FILE]``: whole therapy sessions on the live engine
 under the target load, and how each one ended.
 
-The server (``rehab serve``, engine endpoints, the 3D view on) runs as a child process on the simulated
-arm and stops with the bench, also on an error, Ctrl-C or SIGTERM. (The engine-only server starts plans
-on the simulated arm only; sessions on a networked device go through the clinical API. The device link's
-faults and recovery are ``rehab bench faults --arm udp``.) Beside it the load of ``rehab bench loop`` (``--rps`` requests/s over
+The server (``rehab serve``, the 3D view on) runs as a child process and stops with the bench, also on
+an error, Ctrl-C or SIGTERM. On the simulated arm (``--arm sim``) it serves the engine's endpoints only and
+the sessions are its demo runs. On a networked device (``--arm udp``: a ``rehab device-emulator`` child
+process on loopback) it is a whole station with the clinical API, and each session is booked and started
+as a clinic does (:mod:`backend.bench_clinic`): the engine-only server starts plans on the simulated arm
+only. (The device link's faults and recovery are ``rehab bench faults --arm udp``.) Beside it the load of ``rehab bench loop`` (``--rps`` requests/s over
 keep-alive connections, 5 WebSocket clients on ``/api/live`` sending the dashboard heartbeat, the 3D
 view open). Each of the ``N`` sessions plays :func:`session_plan` (``M`` minutes: a gentle sinusoid, a
 convex plan, then a wider and faster sinusoid, all inside the benchmark patient's 0-40 deg at 60 deg/s)
@@ -23,7 +25,13 @@ Figures (JSON keys): ``runs`` (each: ``run_id``, ``outcome``, ``cause``, ``safet
 ``lateness_p99_us``, ``outages``, ``longest_outage_ms``), ``outcomes`` (counts by outcome),
 ``completed``, ``engine_outages``, ``engine_longest_outage_ms``, ``probe_outages``,
 ``probe_outages_over_budget``, ``probe_longest_gap_ms``, ``probe_polls``, ``probe_poll_p50_ms``,
-``outage_budget_ms``, ``lateness_p50_us``, ``lateness_p99_us``, ``lateness_max_us``, ``api_rps``, ``arm``.
+``outage_budget_ms``, ``lateness_p50_us``, ``lateness_p99_us``, ``lateness_max_us``, ``api_rps``, ``arm``, ``driven_through``.
+On ``--arm udp`` also, per run, ``run_status`` (as stored), ``samples``, ``samples_lost``,
+``telemetry_complete``, ``rmse_deg``, ``stop_cause``, ``alarms``, and the device link's
+``link_frames_sent``, ``link_frames_received``, ``link_frames_missing``, ``link_frames_stale``,
+``link_frames_malformed``, ``link_loss_pct``, ``link_age_p50_ms``, ``link_age_p99_ms``, ``link_age_max_ms``
+(the data's age at the probe's polls in sessions), ``alarms`` (their count), ``device`` and
+``device_frames`` (the emulator's own counters at its stop).
 """
 
 from __future__ import annotations

@@ -5,12 +5,13 @@ asserted here."""
 
 from __future__ import annotations
 
+import functools
 import json
 import socket
 
 import pytest
 
-from backend import bench_faults, bench_sessions
+from backend import bench_clinic, bench_faults, bench_sessions
 from backend.arms.emulator import DeviceEmulator
 from backend.bench_device import EmulatorProcess
 from backend.bench_loop import served
@@ -96,7 +97,6 @@ def test_a_reset_of_the_statistics_starts_the_probe_afresh():
         (["bench", "faults", "--runs", "-3"], "--runs=-3 is outside [1, 1000]"),
         (["bench", "loop", "--arm", "can"], "invalid choice: 'can'"),
         (["bench", "loop", "--arm", "udp"], "the engine starts on the simulated arm only"),
-        (["bench", "sessions", "--arm", "udp"], "use 'bench faults --arm udp'"),
     ],
 )
 def test_bench_sessions_and_faults_refuse_bad_options(argv, needle, capsys):
@@ -136,6 +136,49 @@ def test_bench_sessions_plays_a_short_session_and_reports_how_it_ended(tmp_path,
     table = capsys.readouterr().out
     assert "bench-session-0" in table and run["outcome"] in table and "outside probe" in table
     assert not [c for c in children() if " serve " in c]  # the server it started is gone
+
+
+@pytest.mark.flaky(reruns=2)  # a real-time loop on a shared machine: a stall there trips the session
+def test_bench_sessions_on_the_device_emulator_runs_a_clinics_session_and_reports_the_link(tmp_path, capsys):
+    """The whole station on the udp arm: an administrator, a clinician, a patient, a plan, a booking and
+    a run through the clinical API; the run completes, is stored as completed with all its samples, and
+    the engine's and the device link's figures are there and plausible."""
+    out = tmp_path / "sessions-udp.json"
+    fig = bench_sessions.run(1, 0.05, str(out), arm="udp", rps=100.0, progress=False)
+    saved = json.loads(out.read_text())
+    assert saved["arm"] == fig["arm"] == "udp" and saved["driven_through"] == "clinical API"
+    (run,) = saved["runs"]
+    assert run["outcome"] == COMPLETED and run["run_status"] == COMPLETED, run
+    assert saved["outcomes"] == {COMPLETED: 1} and saved["completed"] == 1
+    assert run["alarms"] == [] and saved["alarms"] == 0 and run["stop_cause"] is None
+    assert run["telemetry_complete"] is True and run["samples"] >= 0.95 * run["plan_s"] * 1000, run
+    assert run["duration_s"] >= run["plan_s"] - 1.0 and run["lateness_p99_us"] is not None
+    assert run["outages"] == 0 or run["longest_outage_ms"] < saved["outage_budget_ms"]
+    assert saved["probe_polls"] > 10 and saved["outage_budget_ms"] > 0
+    assert saved["lateness_p99_us"] is not None and saved["api_rps"] > 10
+    # one measurement a period both ways on loopback: frames flow, none lost, the data under a ms or two
+    assert saved["link_frames_received"] >= 0.9 * run["plan_s"] * 1000 and saved["link_frames_sent"] > 0
+    assert saved["link_frames_missing"] is not None and saved["link_loss_pct"] < 1.0
+    assert saved["link_age_polls"] > 10 and 0 < saved["link_age_p50_ms"] <= saved["link_age_max_ms"] < 10.0
+    assert saved["device"].startswith("udp://127.0.0.1:") and saved["device_frames"]["tx"] > 0
+    table = capsys.readouterr().out
+    assert "through the clinical API" in table and "device link" in table and run["run_id"] in table
+    assert not [c for c in children() if " serve " in c or "device-emulator" in c]
+
+
+def test_bench_sessions_on_a_device_that_does_not_answer_stops_with_one_line(monkeypatch, capsys):
+    """An emulator that drops every frame it receives never answers: the bench names the device and
+    stops (exit 2, one line, no traceback), and stops the server and the emulator it started."""
+    monkeypatch.setattr(bench_clinic, "DEVICE_TIMEOUT_S", 2.0)
+    mute = functools.partial(bench_sessions.run, emulator_args=("--rx-loss", "1"))
+    monkeypatch.setattr(bench_sessions, "run", mute)
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "sessions", "--arm", "udp", "--runs", "1", "--minutes", "0.05", "--no-progress"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert "no fresh data from the device udp://127.0.0.1:" in err and "claim waiting" in err, err
+    assert not [c for c in children() if " serve " in c or "device-emulator" in c]
 
 
 def test_bench_faults_injects_each_sim_fault_and_reports_its_trip(tmp_path):
