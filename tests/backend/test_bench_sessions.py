@@ -229,11 +229,14 @@ def test_the_benchs_device_emulator_is_stopped_and_its_port_freed():
     assert emu.close() == emu.proc.returncode  # a second close is harmless
 
 
-def test_a_bench_on_the_udp_arm_stops_the_server_and_the_emulator_when_interrupted():
-    """Ctrl-C (or an error) inside the benchmark: the server and the emulator it started are gone."""
-    with pytest.raises(KeyboardInterrupt), served("udp") as srv:
+@pytest.mark.parametrize("clinical", [False, True], ids=["engine-only", "clinical"])
+def test_a_bench_on_the_udp_arm_stops_the_server_and_the_emulator_when_interrupted(clinical):
+    """Ctrl-C (or an error) inside the benchmark: the server and the emulator it started are gone (the
+    clinical station too, whose administrator was created before it started)."""
+    with pytest.raises(KeyboardInterrupt), served("udp", clinical=clinical) as srv:
         emu, server = srv.emulator, srv.server
         assert emu.proc.poll() is None and server.poll() is None
+        assert (srv.admin_password is not None) == clinical
         raise KeyboardInterrupt
     assert server.poll() is not None and emu.proc.poll() is not None
     assert udp_port_free(emu.port)
