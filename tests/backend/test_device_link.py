@@ -93,6 +93,23 @@ def test_WDG_3_a_new_peer_epoch_resets_the_sequence_tracking_at_once():
     assert not t.accept(P.decode(frame(P.VENT, 1001, A))) and t.epoch == B
 
 
+def test_the_host_counts_the_measurements_missing_in_the_devices_sequence():
+    """``arm_rx_missing``: the frames a measurement skipped in its epoch's sequence (lost, or arriving
+    later as stale); a duplicate, a reordered frame or a new epoch adds none; the count wraps with seq."""
+    LS, F = np.zeros(U.NLS, dtype=np.int64), np.zeros(U.NF, dtype=np.int64)
+
+    def accept(seq: int, epoch: int = B & 0x7FFFFFFFFFFFFFFF) -> bool:
+        F[U.F_SEQ], F[U.F_EPOCH] = seq, epoch
+        return bool(U._accept(LS, F))
+
+    assert accept(10) and accept(11) and LS[U.C_RX_MISSING] == 0  # the first frame, then the next one
+    assert accept(15) and LS[U.C_RX_MISSING] == 3  # 12, 13, 14 never came
+    assert not accept(13) and not accept(15) and LS[U.C_RX_MISSING] == 3  # late and duplicate: stale
+    assert accept(7, epoch=A & 0x7FFFFFFFFFFFFFFF) and LS[U.C_RX_MISSING] == 3  # the device restarted
+    assert accept(0xFFFFFFFE, epoch=0x1234) and accept(1, epoch=0x1234)  # across the wrap: 0xFFFFFFFF, 0
+    assert LS[U.C_RX_MISSING] == 5
+
+
 # -- the emulator's claim and echo, explicit times ---------------------------------------------------------
 
 
