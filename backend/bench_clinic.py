@@ -115,20 +115,10 @@ class Clinic:
             raise BenchError(f"the server exited ({self.server.returncode}): {last or 'no output'}")
 
     async def wait_up(self, timeout_s: float = 180.0) -> None:
-        """Until the server answers ``GET /api/health`` (it compiles and starts its loop first)."""
-        import httpx
+        """Until the server answers ``GET /api/health`` (before a login: the station's health is public)."""
+        from backend.bench_loop import wait_up
 
-        deadline = time.monotonic() + timeout_s
-        while True:
-            self._check_server()
-            try:
-                await self.c.get("/api/health")
-                return
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise BenchError(f"the server did not come up within {timeout_s:g} s (log: {self.log_path})")
-            await asyncio.sleep(0.2)
+        await wait_up(self.c, timeout_s, "/api/health", self._check_server)
 
     async def log_in(self, username: str, password: str) -> dict[str, str]:
         r = await self.c.post("/api/auth/token", json={"username": username, "password": password})

@@ -286,14 +286,17 @@ def _print(fig: dict) -> None:
         print(f"{k:30s} {fig.get(k)}")
 
 
-async def wait_up(c: Any, timeout_s: float = 180.0) -> None:
-    """Until ``GET /api/engine`` answers 200 (the server compiles and starts its loop first)."""
+async def wait_up(c: Any, timeout_s: float = 180.0, path: str = "/api/engine", check: Any = None) -> None:
+    """Until ``GET path`` answers 200 (the server compiles and starts its loop first); ``check``, called
+    before each try, raises when the server is gone."""
     import httpx
 
     deadline = time.monotonic() + timeout_s
     while True:
+        if check is not None:
+            check()
         try:
-            if (await c.get("/api/engine")).status_code == 200:
+            if (await c.get(path)).status_code == 200:
                 return
         except httpx.HTTPError:
             pass
