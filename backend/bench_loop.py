@@ -371,10 +371,15 @@ class Load:
                     last_hb = time.monotonic()
 
     async def _viser_client(self) -> None:
+        import viser
         import websockets
 
+        # viser accepts a client only with its own version as the websocket's subprotocol
+        proto = websockets.Subprotocol(f"viser-v{viser.__version__}")
         with contextlib.suppress(Exception):
-            async with websockets.connect(f"ws://127.0.0.1:{self.vport}", max_size=None) as ws:
+            async with websockets.connect(
+                f"ws://127.0.0.1:{self.vport}", max_size=None, subprotocols=[proto]
+            ) as ws:
                 while not self._stop.is_set():
                     with contextlib.suppress(TimeoutError):
                         await asyncio.wait_for(ws.recv(), 0.5)
