@@ -6,8 +6,9 @@
   ``exc`` for an exception), for a log shipper or journald's ``--output=cat``.
 
 The ``rehab.*`` loggers and uvicorn's (``uvicorn.error``, ``uvicorn.access``) reach one handler on the
-root logger, so a station's log has one format. The engine's lines carry the run id of the session running when they
-were written (:func:`attach_engine`). Nothing here logs a password, a token or a patient identifier (LOG-3).
+root logger, so a station's log has one format. The engine's lines carry the run id of the session
+running when they were written (:func:`attach_engine`); a patient screen's token is taken out of every
+line. Nothing here logs a password, a token or a patient identifier (LOG-3).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import logging
+import re
 import sys
 from typing import Any
 
@@ -53,6 +55,26 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(out, ensure_ascii=False, default=str)
 
 
+#: A patient screen's token in a request path (``/api/patient-view/<token>``): never written to a log (LOG-3).
+_PATIENT_TOKEN = re.compile(r"(/api/patient-view/)[^/?#\s\"']+")
+
+
+def redact(text: str) -> str:
+    """``text`` with any patient screen token replaced by ``<token>``."""
+    return _PATIENT_TOKEN.sub(r"\1<token>", text) if "/api/patient-view/" in text else text
+
+
+class RedactTokens(logging.Filter):
+    """Takes patient screen tokens out of a record (uvicorn's access lines carry the request path)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.msg, str):
+            record.msg = redact(record.msg)
+        if isinstance(record.args, tuple):
+            record.args = tuple(redact(a) if isinstance(a, str) else a for a in record.args)
+        return True
+
+
 class StderrHandler(logging.StreamHandler):  # type: ignore[type-arg,unused-ignore]
     """Writes to the ``sys.stderr`` of the moment (a replaced stream is followed, never kept closed)."""
 
@@ -73,6 +95,7 @@ def configure(level: str = "INFO", fmt: str = "text", stream: Any = None) -> log
     loggers at ``level``; other libraries' loggers stay at the root's level (WARNING)."""
     handler: logging.Handler = logging.StreamHandler(stream) if stream is not None else StderrHandler()
     handler.set_name(HANDLER_NAME)
+    handler.addFilter(RedactTokens())
     handler.setFormatter(JsonFormatter() if fmt == "json" else TextFormatter())
     root = logging.getLogger()
     for old in [h for h in root.handlers if h.get_name() == HANDLER_NAME]:

@@ -75,6 +75,26 @@ def content_security_policy(request: Request) -> str:
     )
 
 
+def patient_security_policy(request: Request) -> str:
+    """The patient's screen: this origin only (its live WebSocket to this host), no frames at all."""
+    host = request.headers.get("host", "127.0.0.1")
+    ws = "wss" if request.url.scheme == "https" else "ws"
+    return "; ".join(
+        (
+            "default-src 'self'",
+            "script-src 'self'",
+            "style-src 'self'",
+            "img-src 'self' data:",
+            f"connect-src 'self' {ws}://{host}",
+            "frame-src 'none'",
+            "frame-ancestors 'none'",
+            "base-uri 'none'",
+            "form-action 'none'",
+            "object-src 'none'",
+        )
+    )
+
+
 class _WebFiles(StaticFiles):
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         path = scope.get("path", "")
@@ -102,6 +122,22 @@ def mount(app: FastAPI, web_dir: Path = WEB_DIR) -> None:
                 "Cache-Control": "no-cache",
                 "X-Content-Type-Options": "nosniff",
                 "Referrer-Policy": "same-origin",
+            },
+        )
+
+    patient_page = web_dir / "patient.html"
+
+    @app.get("/patient", include_in_schema=False, response_class=HTMLResponse)
+    def patient_screen(request: Request) -> HTMLResponse:
+        """The patient's screen (``/patient#<token>``): its own page, not the dashboard's, and a policy
+        without frames or other ports (it reaches nothing but its own API routes)."""
+        return HTMLResponse(
+            patient_page.read_text(encoding="utf-8"),
+            headers={
+                "Content-Security-Policy": patient_security_policy(request),
+                "Cache-Control": "no-cache",
+                "X-Content-Type-Options": "nosniff",
+                "Referrer-Policy": "no-referrer",
             },
         )
 

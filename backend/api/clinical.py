@@ -30,6 +30,7 @@ from backend.api import (
     login,
     middleware,
     notes,
+    patient_view,
     patients,
     plans,
     progress,
@@ -40,6 +41,7 @@ from backend.api.deps import ClinicalState, Clock, system_clock
 from backend.api.read_cache import ReadCache
 from backend.api.routing import add_routes
 from backend.auth import HashGate, LoginCache, LoginThrottle
+from backend.patient_screen import PatientLinks
 from sessions_db.db import Database
 from sessions_db.outcomes import recover_interrupted
 from sessions_db.writer import TelemetryWriter
@@ -49,7 +51,20 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("rehab.clinical")
 # Most-read first: routes match in the order they were added.
-ROUTERS = (health, runs, patients, progress, schedule, plans, events, login, clinicians, notes, calibrations)
+ROUTERS = (
+    health,
+    runs,
+    patients,
+    progress,
+    schedule,
+    plans,
+    events,
+    login,
+    clinicians,
+    notes,
+    calibrations,
+    patient_view,
+)
 
 
 def install(app: FastAPI) -> None:
@@ -77,6 +92,7 @@ def start_database(app: FastAPI, settings: Any, *, clock: Clock | None = None) -
         login_cache=LoginCache(),
         read_cache=ReadCache(db.data_version, db.read_session),
         inactivity_s=float(settings.inactivity_logout_min) * 60.0,
+        patient_links=PatientLinks(),
     )
     state.extras["recovered_runs"] = recovered
     app.state.clinical = state

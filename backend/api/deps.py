@@ -44,6 +44,7 @@ class ClinicalState:
     login_cache: Any = None
     read_cache: Any = None  # backend.api.read_cache.ReadCache
     writer: Any = None
+    patient_links: Any = None  # backend.patient_screen.PatientLinks
     inactivity_s: float = 900.0
     extras: dict[str, Any] = field(default_factory=dict)
 
