@@ -346,7 +346,7 @@ async def pause_request(token: str, request: Request) -> Any:
     link.pause_requests += 1
     link.last_pause_request_at = now
     link.pause_pending = True
-    link.seen_paused = False
+    link.seen_paused = state == "paused"  # a resume from now on answers the request
 
     def record() -> None:
         with clinical.db.transaction() as s:
