@@ -16,7 +16,7 @@ import contextlib
 import json
 import math
 import time
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
@@ -25,6 +25,7 @@ from pydantic import BaseModel, Field
 
 from backend.api.deps import ClinicalDep, EngineDep, NowDep, SessionDep, id_path
 from backend.api.errors import PROBLEM, Problem
+from backend.api.schemas import Strict
 from backend.auth import CurrentUser, client_address
 from backend.patient_screen import LinkRefused, PatientLink, PatientLinks, first_name, refresh
 from sessions_db import audit
@@ -44,6 +45,12 @@ SAMPLE_HZ = 30.0  # the live stream's samples at most (the page draws a ball, no
 
 
 # -- schemas ---------------------------------------------------------------------------------------------
+
+
+class PatientLinkCreate(Strict):
+    lang: Literal["en", "de"] | None = Field(
+        None, description="the patient's page language (the clinic's); else the tablet browser's"
+    )
 
 
 class PatientLinkCreated(BaseModel):
@@ -230,6 +237,7 @@ def create_patient_link(
     clinical: ClinicalDep,
     engine: EngineDep,
     now: NowDep,
+    body: PatientLinkCreate | None = None,
 ) -> PatientLinkCreated:
     """A link for the patient's screen of this running session (the clinician who may reach the run).
 
@@ -271,7 +279,8 @@ def create_patient_link(
         at=now,
     )
     db.commit()
-    url = f"{str(request.base_url).rstrip('/')}{PAGE_PATH}#{token}"
+    lang = f"?lang={body.lang}" if body is not None and body.lang else ""
+    url = f"{str(request.base_url).rstrip('/')}{PAGE_PATH}{lang}#{token}"
     return PatientLinkCreated(url=url, qr_svg=_qr_svg(url), created_at=_iso(now) or "")
 
 

@@ -1,7 +1,8 @@
 // Live session: start / pause / resume / stop a scheduled session on this station, the E-STOP (button and
 // Esc), the live plot of desired and actual angle and both pressures (uPlot, redrawn on every animation
 // frame that has new samples), block and repetition, error and assistance readouts, loop health, the
-// engine's alarms and re-arm, and the viser 3D view of the arm.
+// engine's alarms and re-arm, the viser 3D view of the arm, and the patient's screen (a link for the tablet
+// facing the patient, and the pause requests it sends).
 import { call } from '../api.js';
 import { h, field, fmt, pct, toast, badge, clock, dayKey } from '../dom.js';
 import { plot, axis, series, COLORS } from '../charts.js';
@@ -9,7 +10,7 @@ import { link, MOVING, HEARTBEAT_MS, viewerUrl } from '../live.js';
 import { patientsById, scheduleOfDay, patientLabel } from './common.js';
 import { refreshAlarms } from '../main.js';
 import { timingProblems, timingCounts } from '../health.js';
-import { t } from '../i18n.js';
+import { t, currentLang } from '../i18n.js';
 
 const WINDOW_S = 10;
 const MAX_STREAM_HZ = 120; // the live stream carries ~50-70 samples/s (docs/engine.md); the windows take up to this
@@ -47,6 +48,9 @@ export async function render(main, _params, ctx) {
   const resumeBtn = h('button', { type: 'button', id: 'btn-resume' }, t('live.resume'));
   const stopBtn = h('button', { type: 'button', id: 'btn-stop' }, t('live.stop'));
   const rearmBtn = h('button', { type: 'button', id: 'btn-rearm' }, t('live.rearm'));
+  const screenBtn = h('button', { type: 'button', id: 'btn-patient-screen', title: t('live.patient_screen_title') }, t('live.patient_screen'));
+  const screenBox = h('div', { class: 'patient-screen', id: 'patient-screen', hidden: true });
+  const pauseAsk = h('p', { class: 'pause-ask', id: 'patient-pause-request', role: 'alert', hidden: true });
   const estopBtn = h('button', { type: 'button', class: 'estop', id: 'btn-estop', 'aria-keyshortcuts': 'Escape',
     title: 'Emergency stop: vents both muscles and latches (Esc)' }, 'E-STOP');
   const msg = h('p', { class: 'formerr', role: 'alert', id: 'live-msg' });
@@ -72,6 +76,38 @@ export async function render(main, _params, ctx) {
     return call('POST /api/runs/{run_id}/stop', { path: { run_id: run.id }, body: { reason: 'clinician' } });
   }, t('live.stopping_both_muscles_vent')));
   rearmBtn.addEventListener('click', () => act(() => call('POST /api/engine/rearm', { body: { user: ctx.user.username } }), t('live.re_armed_still_vented_start_a_new_session_to_move')));
+  // -- the patient's screen: a link for the tablet facing the patient, and the pause requests it sends ------
+  screenBtn.addEventListener('click', () => act(async () => {
+    if (!(run && run.status === 'running')) throw new Error(t('live.patient_screen_needs_a_running_session'));
+    const made = await call('POST /api/runs/{run_id}/patient-link', { path: { run_id: run.id }, body: { lang: currentLang() } });
+    const url = h('input', { type: 'text', readonly: true, id: 'patient-screen-url', value: made.url, 'aria-label': t('live.patient_screen_link') });
+    const copy = h('button', { type: 'button', id: 'patient-screen-copy' }, t('live.copy_link'));
+    copy.addEventListener('click', async () => {
+      url.select();
+      try { await navigator.clipboard.writeText(made.url); toast(t('live.link_copied')); } catch { document.execCommand('copy'); }
+    });
+    const qr = h('img', { class: 'qr', id: 'patient-screen-qr', alt: t('live.patient_screen_link'), src: `data:image/svg+xml;charset=utf-8,${encodeURIComponent(made.qr_svg)}` });
+    screenBox.replaceChildren(h('h2', {}, t('live.patient_screen')), qr, h('div', { class: 'row' }, url, copy),
+      h('p', { class: 'hint' }, t('live.patient_screen_expires')));
+    screenBox.hidden = false;
+    linkFor = run.id;
+  }));
+  let linkFor = null; // the run whose patient screen link this page opened (or found)
+  const pollScreen = async () => {
+    if (!(run && run.status === 'running')) { pauseAsk.hidden = true; return; }
+    let st;
+    try { st = await call('GET /api/runs/{run_id}/patient-link', { path: { run_id: run.id } }); } catch { return; }
+    if (!st.exists) return;
+    linkFor = run.id;
+    const ask = st.pause_requests; // shown until the clinician answers it by resuming (or the run ends)
+    if (ask && ask.pending) {
+      const text = t(link.state === 'paused' ? 'live.patient_pause_request' : 'live.patient_pause_request_not_paused', { time: clock(ask.last_at) });
+      if (pauseAsk.textContent !== text) pauseAsk.textContent = text;
+      pauseAsk.hidden = false;
+    } else pauseAsk.hidden = true;
+  };
+  const screenTimer = setInterval(() => { if (run && run.status === 'running') pollScreen(); }, 1000);
+  disposers.push(() => clearInterval(screenTimer));
   estopBtn.addEventListener('click', () => act(() => link.estop('dashboard'), t('live.e_stop_sent_both_muscles_vent')));
 
   // -- plots ----------------------------------------------------------------------------------------------
@@ -173,6 +209,8 @@ export async function render(main, _params, ctx) {
     resumeBtn.disabled = st !== 'paused';
     stopBtn.disabled = !['running', 'paused'].includes(st);
     rearmBtn.disabled = st !== 'fault';
+    screenBtn.disabled = !(run && run.status === 'running' && ['running', 'paused'].includes(st));
+    if (!(run && run.status === 'running') || (linkFor !== null && run.id !== linkFor)) { screenBox.hidden = true; pauseAsk.hidden = true; }
     rearmBtn.hidden = st !== 'fault';
     runInfo.textContent = run
       ? `${run.kind === 'calibration' ? t('live.calibration_run', { id: run.id }) : `Session run ${run.id}`} · ${patientLabel(patient)}`
@@ -327,8 +365,8 @@ export async function render(main, _params, ctx) {
       h('div', {},
         h('section', { class: 'panel', 'aria-label': 'Session controls' },
           h('div', { class: 'controls' }, field(t('live.session_to_start'), schedSel, { cls: 'field inline' }), startBtn),
-          h('div', { class: 'controls' }, pauseBtn, resumeBtn, stopBtn, rearmBtn),
-          msg, ended),
+          h('div', { class: 'controls' }, pauseBtn, resumeBtn, stopBtn, rearmBtn, screenBtn),
+          pauseAsk, msg, ended, screenBox),
         h('section', { class: 'panel', 'aria-label': 'Live plots' },
           h('div', { class: 'row' }, h('h2', {}, t('live.angle')), h('span', { class: 'legend-note' }, `last ${WINDOW_S} s · green desired, blue actual`)), angleBox,
           h('div', { class: 'row' }, h('h2', {}, t('live.pressures')), h('span', { class: 'legend-note' }, 'red biceps p1, purple triceps p2')), pressBox),
