@@ -109,10 +109,22 @@ function showOver(kind, session) {
   else if (session && session.how === 'replaced') text = t('patient.replacedText');
   else if (estop) text = t('patient.estopText');
   else if (session && session.how === 'completed') text = view && view.repetitions_total ? t('patient.completedStars', { n: view.stars, total: view.repetitions_total }) : t('patient.completedText');
+  else if (session && session.how === 'ending') text = t('patient.endedText');
   else text = t('patient.stoppedText');
   el.endedText.textContent = text;
   el.ended.hidden = false;
   el.hint.textContent = '';
+  if (session && session.how === 'ending') settle(session, 20);
+}
+
+// Just after the run ends its outcome is being stored ("ending"): ask again to say how it ended.
+async function settle(session, tries) {
+  for (let i = 0; i < tries; i++) {
+    await new Promise((res) => setTimeout(res, 300));
+    let body;
+    try { const r = await fetch(base, { cache: 'no-store' }); if (r.status !== 410) return; body = await r.json(); } catch { continue; }
+    if (body.session && body.session.how !== 'ending') { showOver('ended', { ...body.session, estop: session.estop || body.session.estop }); return; }
+  }
 }
 
 async function load() {
