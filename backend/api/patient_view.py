@@ -120,10 +120,15 @@ class PauseRequestAccepted(BaseModel):
     state: str
 
 
+def _problem_doc(model: type[BaseModel], description: str) -> dict[str, Any]:
+    ref = {"$ref": f"#/components/schemas/{model.__name__}"}
+    return {"model": model, "description": description, "content": {PROBLEM: {"schema": ref}}}
+
+
 _TOKEN_ERRORS: dict[int | str, dict[str, Any]] = {
-    401: {"model": Problem, "description": "not a valid patient screen link"},
-    410: {"model": PatientLinkGone, "description": "the session has ended: the link expired"},
-    429: {"model": Problem, "description": "too many invalid links from this address"},
+    401: _problem_doc(Problem, "not a valid patient screen link"),
+    410: _problem_doc(PatientLinkGone, "the session has ended (or the link was replaced): it expired"),
+    429: _problem_doc(Problem, "too many invalid links from this address, or pause requests from this link"),
 }
 
 
