@@ -56,7 +56,9 @@ class PatientLinkCreate(Strict):
 class PatientLinkCreated(BaseModel):
     url: str = Field(description="the patient's page with its token (after #: never sent to a server)")
     expires: str = Field(EXPIRES, description="the link works while the session runs, and never after")
-    qr_svg: str = Field(description="the URL as a QR code (SVG), for a tablet's camera")
+    qr_svg_data_uri: str = Field(
+        description="the URL as a QR code, an SVG image as a data: URI (for an img), for a tablet's camera"
+    )
     created_at: str = Field(description="UTC, ISO 8601")
 
 
@@ -227,10 +229,10 @@ def view_of(link: PatientLink, snapshot: Any) -> dict[str, Any]:
 # -- the clinician's routes ------------------------------------------------------------------------------
 
 
-def _qr_svg(url: str) -> str:
+def _qr_svg_data_uri(url: str) -> str:
     import segno
 
-    return str(segno.make(url, error="m").svg_inline(scale=4, border=2, dark="#000", light="#fff"))
+    return str(segno.make(url, error="m").svg_data_uri(scale=4, border=4, dark="#000", light="#fff"))
 
 
 @router.post("/api/runs/{run_id}/patient-link", response_model=PatientLinkCreated, status_code=201)
@@ -286,7 +288,7 @@ def create_patient_link(
     db.commit()
     lang = f"?lang={body.lang}" if body is not None and body.lang else ""
     url = f"{str(request.base_url).rstrip('/')}{PAGE_PATH}{lang}#{token}"
-    return PatientLinkCreated(url=url, qr_svg=_qr_svg(url), created_at=_iso(now) or "")
+    return PatientLinkCreated(url=url, qr_svg_data_uri=_qr_svg_data_uri(url), created_at=_iso(now) or "")
 
 
 @router.get("/api/runs/{run_id}/patient-link", response_model=PatientLinkStatus)

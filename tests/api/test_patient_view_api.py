@@ -65,7 +65,9 @@ def _link(eapi: Api, run_id: int, user: str = "alice") -> str:
     r = eapi.as_(user, "POST", f"/api/runs/{run_id}/patient-link")
     assert r.status_code == 201, r.text
     body = r.json()
-    assert body["expires"] == "when the session ends" and body["qr_svg"].startswith("<svg")
+    assert body["expires"] == "when the session ends" and body["qr_svg_data_uri"].startswith(
+        "data:image/svg+xml"
+    )
     url = body["url"]
     assert "/patient#" in url
     return str(url.split("#", 1)[1])

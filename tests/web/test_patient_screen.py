@@ -111,7 +111,7 @@ def open_patient_screen(b) -> str:  # noqa: ANN001
     url = page.locator("#patient-screen-url")
     expect(url).to_have_value(re.compile(r"/patient\?lang=en#[A-Za-z0-9_-]{43}$"))
     expect(page.locator("#patient-screen-qr")).to_be_visible()
-    assert page.locator("#patient-screen-qr").evaluate("img => img.naturalWidth") > 0  # the QR code drew
+    webkit.wait_js(page, "() => document.getElementById('patient-screen-qr').naturalWidth > 100")  # it drew
     return str(url.input_value())
 
 
@@ -166,7 +166,7 @@ def test_patient_screen_shows_the_arm_moving_takes_a_pause_request_and_the_estop
     expect(tablet.get_by_role("button", name="I need a pause")).to_be_enabled()
 
     # the E-STOP on the clinician's page: the patient's screen says so, and that the session ended
-    page.get_by_role("button", name="E-STOP").click()
+    page.locator("#btn-estop").click()
     expect(tablet.locator("#ps-estop")).to_be_visible(timeout=5000)
     expect(tablet.locator("#ps-estop")).to_contain_text("E-STOP")
     expect(tablet.locator("#ps-ended")).to_contain_text("Session ended")

@@ -86,7 +86,7 @@ export async function render(main, _params, ctx) {
       url.select();
       try { await navigator.clipboard.writeText(made.url); toast(t('live.link_copied')); } catch { document.execCommand('copy'); }
     });
-    const qr = h('img', { class: 'qr', id: 'patient-screen-qr', alt: t('live.patient_screen_link'), src: `data:image/svg+xml;charset=utf-8,${encodeURIComponent(made.qr_svg)}` });
+    const qr = h('img', { class: 'qr', id: 'patient-screen-qr', alt: t('live.patient_screen_link'), src: made.qr_svg_data_uri });
     screenBox.replaceChildren(h('h2', {}, t('live.patient_screen')), qr, h('div', { class: 'row' }, url, copy),
       h('p', { class: 'hint' }, t('live.patient_screen_expires')));
     screenBox.hidden = false;
