@@ -127,7 +127,16 @@ def test_patient_screen_shows_the_arm_moving_takes_a_pause_request_and_the_estop
         b,
         live_server,
         "SCREEN-01",
-        [{"kind": "convex", "low_deg": 2.5, "high_deg": 20.0, "period_s": 6.0, "cycles": 6}],
+        [
+            {
+                "kind": "convex",
+                "low_deg": 2.5,
+                "high_deg": 20.0,
+                "period_s": 6.0,
+                "cycles": 1,
+                "repetitions": 6,
+            }
+        ],
         minutes_ahead=320,
     )
     url = open_patient_screen(b)
@@ -135,7 +144,8 @@ def test_patient_screen_shows_the_arm_moving_takes_a_pause_request_and_the_estop
     tablet.goto(url)
     expect(tablet.locator("#ps-state")).to_have_text("Moving", timeout=10000)
     expect(tablet.locator("#ps-hello")).to_have_text("Hello Greta")
-    expect(tablet.locator("#ps-goal")).to_contain_text("20", timeout=10000)
+    expect(tablet.locator("#ps-flag")).to_have_attribute("data-deg", "20.0", timeout=10000)  # the goal
+    expect(tablet.locator("#ps-goal")).to_contain_text(re.compile("reach the star at 20°|Star reached"))
     expect(tablet.locator("#ps-zone")).to_have_attribute("data-deg", re.compile(r"^-?\d"))
     seen = {round(ball_deg(tablet))}
     deadline = time.monotonic() + 10
@@ -143,6 +153,8 @@ def test_patient_screen_shows_the_arm_moving_takes_a_pause_request_and_the_estop
         tablet.wait_for_timeout(200)
         seen.add(round(ball_deg(tablet)))
     assert len(seen) >= 4, seen
+    expect(tablet.locator("#ps-rep")).to_have_text(re.compile(r"^[1-6] of 6$"))
+    expect(tablet.locator("#ps-stars")).to_have_text(re.compile(r"^★ [1-6] / 6$"), timeout=15000)  # earned
     # no control but the pause request; no navigation, no form
     assert tablet.locator("button").count() == 1
     assert tablet.locator("a, input, select, textarea, iframe").count() == 0

@@ -70,7 +70,11 @@ function drawGauge() {
   el.main.dataset.inzone = inZone ? 'yes' : 'no';
   const goal = view && view.goal_deg;
   el.flag.toggleAttribute('hidden', !known(goal));
-  if (known(goal)) { const [gx, gy] = at(goal, R + 34); el.flag.setAttribute('transform', `translate(${gx.toFixed(1)} ${gy.toFixed(1)})`); }
+  if (known(goal)) {
+    const [gx, gy] = at(goal, R + 34);
+    el.flag.setAttribute('transform', `translate(${gx.toFixed(1)} ${gy.toFixed(1)})`);
+    el.flag.dataset.deg = goal.toFixed(1);
+  }
   if (!over && view) el.hint.textContent = view.state === 'running' ? t(inZone ? 'patient.inZone' : 'patient.followZone') : '';
 }
 
