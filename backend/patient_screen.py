@@ -60,6 +60,13 @@ def first_name(display_name: str) -> str:
     return words[0][:32] if words else ""
 
 
+def _number(v: Any) -> float | None:
+    """``v`` as a finite float, or None (a missing channel, NaN sent as null, a non-number)."""
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        return None
+    return float(v)
+
+
 @dataclass
 class _Rep:
     block: int
@@ -116,10 +123,10 @@ class RepetitionTracker:
     def feed(self, samples: Iterable[dict[str, Any]]) -> None:
         with self._lock:
             for s in samples:
-                t, pt = s.get("t_s"), s.get("plan_t_s")
-                th, thd = s.get("theta_deg"), s.get("theta_d_deg")
-                if not all(isinstance(v, int | float) and math.isfinite(v) for v in (t, pt, th, thd)):
+                values = [_number(s.get(k)) for k in ("t_s", "plan_t_s", "theta_deg", "theta_d_deg")]
+                if None in values:
                     continue
+                t, pt, th, thd = (float(v) for v in values if v is not None)
                 if t <= self.last_t:
                     continue
                 self.last_t = t

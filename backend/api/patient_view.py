@@ -288,7 +288,9 @@ def create_patient_link(
     db.commit()
     lang = f"?lang={body.lang}" if body is not None and body.lang else ""
     url = f"{str(request.base_url).rstrip('/')}{PAGE_PATH}{lang}#{token}"
-    return PatientLinkCreated(url=url, qr_svg_data_uri=_qr_svg_data_uri(url), created_at=_iso(now) or "")
+    return PatientLinkCreated(
+        url=url, expires=EXPIRES, qr_svg_data_uri=_qr_svg_data_uri(url), created_at=_iso(now) or ""
+    )
 
 
 @router.get("/api/runs/{run_id}/patient-link", response_model=PatientLinkStatus)
@@ -299,7 +301,7 @@ def patient_link_status(
     run = data.get_run(db, user, run_id)
     link = clinical.patient_links.for_run(run.id)
     if link is None:
-        return PatientLinkStatus(exists=False)
+        return PatientLinkStatus(exists=False, active=False)
     if not link.expired:
         refresh(link, _snapshot(engine))
     return PatientLinkStatus(

@@ -305,7 +305,7 @@ def test_live_stream_sends_samples_and_the_view_then_ends_with_the_run(
 
 def test_tracker_counts_a_star_per_repetition_that_reaches_its_goal() -> None:
     # two repetitions of 0 -> 20 deg; the arm reaches 19.5 in the first and only 12 in the second
-    seq = Sequence([Convex(low_deg=0.0, high_deg=20.0, period_s=10.0, repetitions=2)])
+    seq = Sequence((Convex(low_deg=0.0, high_deg=20.0, period_s=10.0, repetitions=2),))
     tr = RepetitionTracker(seq)
     assert tr.repetitions_total == 2 and tr.summary()["goal_deg"] is None
     t = [i * 0.1 for i in range(200)]
