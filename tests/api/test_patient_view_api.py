@@ -326,6 +326,14 @@ def test_tracker_counts_a_star_per_repetition_that_reaches_its_goal() -> None:
     assert tr.summary()["repetitions_done"] == 1
 
 
+def test_patient_link_language_is_checked_and_carried_in_the_url(eapi: Api, engine: ScreenEngine) -> None:
+    _, run_id = _start(eapi)
+    r = eapi.as_("alice", "POST", f"/api/runs/{run_id}/patient-link", json={"lang": "fr"})
+    assert r.status_code == 422 and r.json()["errors"][0]["loc"] == ["body", "lang"]
+    r = eapi.as_("alice", "POST", f"/api/runs/{run_id}/patient-link", json={"lang": "de"})
+    assert r.status_code == 201 and "/patient?lang=de#" in r.json()["url"]
+
+
 def test_LOG_3_patient_token_is_taken_out_of_access_log_lines() -> None:
     record = logging.LogRecord(
         "uvicorn.access",
@@ -340,3 +348,8 @@ def test_LOG_3_patient_token_is_taken_out_of_access_log_lines() -> None:
     line = record.getMessage()
     assert "SECRETtoken" not in line and "/api/patient-view/<token>/live?x=1" in line
     assert logs.redact("/api/runs/3") == "/api/runs/3"
+    handler = logs.configure("INFO")  # the server's one handler carries the filter
+    try:
+        assert any(isinstance(f, logs.RedactTokens) for f in handler.filters)
+    finally:
+        logs.reset()

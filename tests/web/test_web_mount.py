@@ -72,3 +72,14 @@ def test_files_and_json_are_gzip_compressed_small_answers_are_not(client: TestCl
     assert r.status_code == 200 and "content-encoding" not in r.headers  # under 1 KiB: sent as it is
     r = client.get("/vendor/uplot/uPlot.esm.js", headers={"accept-encoding": "identity"})
     assert "content-encoding" not in r.headers and len(r.content) > 140_000
+
+
+def test_patient_screen_page_has_its_own_policy_without_frames_or_other_ports(client: TestClient) -> None:
+    r = client.get("/patient", headers={"host": "127.0.0.1:8000"})
+    assert r.status_code == 200 and 'src="js/patient-screen.js"' in r.text
+    assert "js/main.js" not in r.text  # not the dashboard: no login, no navigation
+    csp = r.headers["content-security-policy"]
+    assert "connect-src 'self' ws://127.0.0.1:8000" in csp and "frame-src 'none'" in csp
+    assert "8765" not in csp and "8766" not in csp  # neither the 3D view nor the e-stop port
+    assert "form-action 'none'" in csp and "unsafe-inline" not in csp and "unsafe-eval" not in csp
+    assert r.headers["referrer-policy"] == "no-referrer" and r.headers["cache-control"] == "no-cache"
