@@ -152,7 +152,11 @@ def test_patient_screen_shows_the_arm_moving_takes_a_pause_request_and_the_estop
     while len(seen) < 4 and time.monotonic() < deadline:  # the ball follows the arm over its range
         tablet.wait_for_timeout(200)
         seen.add(round(ball_deg(tablet)))
-    assert len(seen) >= 4, seen
+    assert len(seen) >= 4, (
+        seen,
+        live_server.engine()["state"],
+        tablet.evaluate("() => window.__patientScreen.view"),
+    )
     expect(tablet.locator("#ps-rep")).to_have_text(re.compile(r"^[1-6] of 6$"))
     expect(tablet.locator("#ps-stars")).to_have_text(re.compile(r"^★ [1-6] / 6$"), timeout=15000)  # earned
     # no control but the pause request; no navigation, no form
@@ -161,6 +165,15 @@ def test_patient_screen_shows_the_arm_moving_takes_a_pause_request_and_the_estop
     assert "Example" not in tablet.locator("body").inner_text()  # the first name only
     b.shot("live-patient-screen", full_page=False)
     tablet.screenshot(path=str(b.shots / f"{b.test}--patient-screen-tablet.png"))
+    # portrait and landscape: the arc, the score and the button on screen without scrolling
+    for size in (TABLET, {"width": TABLET["height"], "height": TABLET["width"]}):
+        tablet.set_viewport_size(size)
+        for sel in ("#ps-gauge", "#ps-stars", "#ps-pause"):
+            box = tablet.locator(sel).bounding_box()
+            assert box and box["y"] >= 0 and box["y"] + box["height"] <= size["height"], (size, sel, box)
+            assert box["x"] >= 0 and box["x"] + box["width"] <= size["width"], (size, sel, box)
+    tablet.screenshot(path=str(b.shots / f"{b.test}--patient-screen-landscape.png"))
+    tablet.set_viewport_size(TABLET)
 
     # the pause request: the run pauses, the clinician sees the request and resumes
     tablet.get_by_role("button", name="I need a pause").tap()

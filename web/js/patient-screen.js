@@ -19,6 +19,7 @@ const el = {
 const CX = 200; const CY = 210; const R = 160;
 let view = null; // the last PatientView
 let sample = null; // the newest live sample
+let sampleAt = 0; // when it arrived (performance.now())
 let over = false; // the link no longer works (ended, replaced or not valid)
 let ws = null;
 let backoff = 500;
@@ -51,8 +52,10 @@ const zoneHalf = () => { const [lo, hi] = range(); return Math.max(3, 0.06 * (hi
 function drawGauge() {
   const [lo, hi] = range();
   el.track.setAttribute('d', arc(lo, hi));
-  const angle = sample ? sample.theta_deg : view && view.angle_deg;
-  const target = sample ? sample.theta_d_deg : view && view.target_deg;
+  // the stream's newest sample; the view's (the engine's last sample, every 0.5 s) when samples stall
+  const fresh = sample && performance.now() - sampleAt < 1000;
+  const angle = fresh ? sample.theta_deg : view && view.angle_deg;
+  const target = fresh ? sample.theta_d_deg : view && view.target_deg;
   const known = (x) => typeof x === 'number' && Number.isFinite(x);
   if (known(target)) {
     el.zone.setAttribute('d', arc(target - zoneHalf(), target + zoneHalf()));
@@ -148,7 +151,7 @@ function connect() {
   ws.onopen = () => { backoff = 500; };
   ws.onmessage = (ev) => {
     let msg; try { msg = JSON.parse(ev.data); } catch { return; }
-    if (msg.type === 'samples' && msg.samples.length) sample = msg.samples[msg.samples.length - 1];
+    if (msg.type === 'samples' && msg.samples.length) { sample = msg.samples[msg.samples.length - 1]; sampleAt = performance.now(); }
     else if (msg.type === 'view') { view = msg; paint(); }
     else if (msg.type === 'ended') showOver('ended', msg);
   };
