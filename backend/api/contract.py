@@ -120,10 +120,6 @@ def build(app: FastAPI) -> dict[str, Any]:
                 del responses["422"]
             for status in sorted(statuses):
                 responses.setdefault(str(status), _problem_response(status))
-            for status, resp in responses.items():  # a route's own error models are problems too
-                content = resp.get("content", {})
-                if not status.startswith("2") and PROBLEM in content:
-                    content.pop("application/json", None)
             link = LINKS.get((m, route.path_format))
             if link is not None:
                 name, _method, target, param = link

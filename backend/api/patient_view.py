@@ -24,7 +24,7 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 
 from backend.api.deps import ClinicalDep, EngineDep, NowDep, SessionDep, id_path
-from backend.api.errors import PROBLEM, Problem
+from backend.api.errors import PROBLEM
 from backend.api.schemas import Strict
 from backend.auth import CurrentUser, client_address
 from backend.patient_screen import LinkRefused, PatientLink, PatientLinks, first_name, refresh
@@ -101,36 +101,29 @@ class PatientView(BaseModel):
     pause_requested: bool = Field(False, description="the patient asked for a pause, not answered yet")
 
 
-class SessionEnded(BaseModel):
-    ended: bool = True
-    how: str = Field(
-        description="completed | stopped | stopped_by_safety | aborted | interrupted; ending (not stored "
-        "yet); replaced (a newer link of the same run)"
-    )
-    estop: bool = Field(description="the session was ended by an e-stop")
-
-
-class PatientLinkGone(Problem):
-    """410: the session has ended; ``session`` says how (RFC 9457 extension member)."""
-
-    session: SessionEnded
-
-
 class PauseRequestAccepted(BaseModel):
     accepted: bool = True
     paused: bool = Field(description="the run is paused now")
     state: str
 
 
-def _problem_doc(model: type[BaseModel], description: str) -> dict[str, Any]:
-    ref = {"$ref": f"#/components/schemas/{model.__name__}"}
-    return {"model": model, "description": description, "content": {PROBLEM: {"schema": ref}}}
+def _problem_doc(description: str) -> dict[str, Any]:
+    """An error answer documented as the API's problem (``Problem``, ``application/problem+json``)."""
+    return {
+        "description": description,
+        "content": {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}},
+    }
 
 
 _TOKEN_ERRORS: dict[int | str, dict[str, Any]] = {
-    401: _problem_doc(Problem, "not a valid patient screen link"),
-    410: _problem_doc(PatientLinkGone, "the session has ended (or the link was replaced): it expired"),
-    429: _problem_doc(Problem, "too many invalid links from this address, or pause requests from this link"),
+    401: _problem_doc("not a valid patient screen link"),
+    410: _problem_doc(
+        "the session has ended (or the link was replaced): the link expired. The problem carries the "
+        "extension member session: {ended: true, how, estop}; how is completed | stopped | "
+        "stopped_by_safety | aborted | interrupted, ending (not stored yet) or replaced (a newer link of "
+        "the same run); estop: the session was ended by an e-stop",
+    ),
+    429: _problem_doc("too many invalid links from this address, or pause requests from this link"),
 }
 
 
@@ -388,7 +381,7 @@ async def pause_request(token: str, request: Request) -> Any:
 async def patient_live(ws: WebSocket, token: str) -> None:
     """The patient's page live: ``{"type": "samples", "samples": [{t_s, theta_deg, theta_d_deg, state}]}``
     at most 30 a second, ``{"type": "view", ...PatientView}`` every 0.5 s, and when the run ends
-    ``{"type": "ended", ...SessionEnded}`` before the stream closes (code 4410). Nothing sent to it is
+    ``{"type": "ended", "ended": true, "how", "estop"}`` before the stream closes (code 4410). Nothing sent to it is
     read as a command: the page's only request, the pause, is ``POST .../pause-request``."""
     from backend.api.engine import origin_allowed
 
