@@ -106,7 +106,12 @@ export async function render(main, _params, ctx) {
       pauseAsk.hidden = false;
     } else pauseAsk.hidden = true;
   };
-  const screenTimer = setInterval(() => { if (run && run.status === 'running') pollScreen(); }, 1000);
+  // every second once this run has a link, every 5 s otherwise (a link opened from another tab or before a reload)
+  let screenTick = 0;
+  const screenTimer = setInterval(() => {
+    screenTick += 1;
+    if (run && run.status === 'running' && (linkFor === run.id || screenTick % 5 === 0)) pollScreen();
+  }, 1000);
   disposers.push(() => clearInterval(screenTimer));
   estopBtn.addEventListener('click', () => act(() => link.estop('dashboard'), t('live.e_stop_sent_both_muscles_vent')));
 
