@@ -353,3 +353,21 @@ def test_LOG_3_patient_token_is_taken_out_of_access_log_lines() -> None:
         assert any(isinstance(f, logs.RedactTokens) for f in handler.filters)
     finally:
         logs.reset()
+
+
+def test_live_stream_checks_origin_and_token(eapi: Api, engine: ScreenEngine) -> None:
+    _, run_id = _start(eapi)
+    token = _link(eapi, run_id)
+    evil = {"origin": "http://evil.example"}
+    with (
+        pytest.raises(WebSocketDisconnect) as refused,
+        eapi.client.websocket_connect(f"/api/patient-view/{token}/live", headers=evil) as ws,
+    ):
+        ws.receive_json()
+    assert refused.value.code == 1008
+    with (
+        pytest.raises(WebSocketDisconnect) as bad,
+        eapi.client.websocket_connect("/api/patient-view/" + "z" * 43 + "/live") as ws,
+    ):
+        ws.receive_json()
+    assert bad.value.code == 4401
