@@ -10,7 +10,6 @@ prints the table of docs/results.md ("Robustness") and writes the figures as JSO
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -100,9 +99,9 @@ def run(
         ("calibration: gravity torque error, % of the arm's", "calib_gravity_err_pct"),
         ("calibration: mid-range holding torque error |%|", "calib_holding_err_pct"),
     ):
-        share = s[key + "_within"]
         lim = CALIBRATION_WITHIN_PCT[key]
-        within = "–" if math.isnan(share) else f"{100 * share:.0f} % within {lim:g} %"
+        n = s[key + "_n"]
+        within = f"{s[key + '_within_n']} of {n} within {lim:g} %" if n else "–"
         print(f"{label:52s} {s[key + '_p95']:>17.1f} {s[key + '_worst']:8.1f}  {within}")
     s["per_plant"] = rows
     if json_path:

@@ -43,6 +43,11 @@ MAX_MOTION_S = 30.0
 # the nominal arm's loop lag as its calibration measures it (12 ms valve, 1 ms hold, 4 ms sensing with the
 # 500 Hz camera's sample-and-hold, 1 ms period), against which gains are scheduled [s]
 NOMINAL_LAG_S = 0.018
+# the nominal arm's loop: valves' time constant and dead time (device link, motion capture, one period)
+NOMINAL_VALVE_TAU_S = 0.012
+NOMINAL_DEAD_S = NOMINAL_LAG_S - NOMINAL_VALVE_TAU_S
+# the shipped loop's phase crossover: the frequency of the limit cycle its gains reach on a lighter arm
+PHASE_MATCH_HZ = 15.0
 SWITCHING_VALVE_LAG_S = 0.04
 NOMINAL_INERTIA_KGM2 = 0.0201  # ElbowParams' link plus the muscles' reflected masses at mid-range
 STILL_S = 0.8  # the closing hold's share where the length sensors' noise is measured [s]
@@ -206,15 +211,39 @@ class Calibration:
 
     @property
     def loop_lag_s(self) -> float:
-        """The loop's lag the controller is scheduled on: valve time constant + dead time + sensing
-        (switching valves count as at least :data:`SWITCHING_VALVE_LAG_S`: their PWM period and rate limit)."""
-        dead = 0.5 * (self.valve_dead_s[0] + self.valve_dead_s[1])
-        tau = (
-            max(self.valve_tau_mean_s, SWITCHING_VALVE_LAG_S)
-            if self.switching_valves
-            else self.valve_tau_mean_s
-        )
-        return tau + dead + self.sensor_latency_s + 0.001
+        """The loop's lag: valve time constant + dead time + sensing (switching valves count as at least
+        :data:`SWITCHING_VALVE_LAG_S`: their PWM period and rate limit)."""
+        return self.loop_tau_s + self.loop_dead_s
+
+    @property
+    def loop_tau_s(self) -> float:
+        """The loop's first-order lag: the valves' time constant (switching valves: at least
+        :data:`SWITCHING_VALVE_LAG_S`)."""
+        tau = self.valve_tau_mean_s
+        return max(tau, SWITCHING_VALVE_LAG_S) if self.switching_valves else tau
+
+    @property
+    def loop_dead_s(self) -> float:
+        """The loop's dead time: the valves' (device link and hold included), the motion capture's
+        latency and the one period the controller adds."""
+        return 0.5 * (self.valve_dead_s[0] + self.valve_dead_s[1]) + self.sensor_latency_s + 0.001
+
+    def time_scale(self) -> float:
+        """λ in (0, 1]: how much slower than the nominal design this arm's loop must be. The loop's lag
+        elements, the valves' first-order lag τ and the dead time T, cost phase differently (atan ωτ
+        against ωT); λ is where this arm's phase lag at λ·ω_x equals the nominal arm's at ω_x, the
+        nominal loop's phase crossover (:data:`PHASE_MATCH_HZ`), so the time-scaled loop keeps the
+        nominal margins whatever the mix of lag and delay."""
+        w = 2.0 * math.pi * PHASE_MATCH_HZ
+        tau, dead = self.loop_tau_s, self.loop_dead_s
+
+        def phase(lam: float) -> float:
+            return math.atan(lam * w * tau) + lam * w * dead
+
+        target = math.atan(w * NOMINAL_VALVE_TAU_S) + w * NOMINAL_DEAD_S
+        if phase(1.0) <= target:
+            return 1.0
+        return float(optimize.brentq(lambda lam: phase(lam) - target, 1e-4, 1.0, xtol=1e-6))
 
     def to_dict(self) -> dict[str, Any]:
         d = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
@@ -563,7 +592,7 @@ def check_session(
 class ScheduleLaw:
     """How a calibration sets the controller (docs/model.md, "Scheduled CMAC + PID").
 
-    The loop is scaled in time by λ = min(1, NOMINAL_LAG_S / lag) and in torque by ρ = J/J_nominal:
+    The loop is scaled in time by λ (:meth:`Calibration.time_scale`) and in torque by ρ = J/J_nominal:
     kp ∝ ρλ², ki ∝ ρλ³, kd ∝ ρλ (the loop's shape, and so its margins, are then the nominal design's,
     λ times slower); ``margin`` scales the nominal design's gains. The CMAC's ε gains scale as the loop
     (k_p ∝ λ², k_d ∝ λ), its learning rate as ρλ·``eta_scale``, its preview is the loop's lag."""
@@ -584,7 +613,7 @@ def scheduled_controller(
 ) -> ControllerParams:
     base = base or ControllerParams()
     law = law or ScheduleLaw()
-    lam = min(1.0, NOMINAL_LAG_S / max(cal.loop_lag_s, 1e-3))
+    lam = cal.time_scale()
     rho = max(cal.inertia_kgm2, 0.3 * NOMINAL_INERTIA_KGM2) / NOMINAL_INERTIA_KGM2
     m = law.margin
     pid = replace(

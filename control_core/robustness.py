@@ -222,7 +222,9 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         v = [abs(r[key]) for r in rows if r.get(key) is not None]
         s[f"{key}_p95"] = _pct(v, 95)
         s[f"{key}_worst"] = float(max(v)) if v else math.nan
-        s[f"{key}_within"] = sum(1 for x in v if x <= within) / len(v) if v else math.nan
+        s[f"{key}_within_n"] = sum(1 for x in v if x <= within)
+        s[f"{key}_n"] = len(v)
+        s[f"{key}_within"] = s[f"{key}_within_n"] / len(v) if v else math.nan
     # the bench's JSON keys (what a dashboard or a CI job reads)
     s["sse_p95_deg"], s["sse_worst_deg"] = s["sse_deg_p95"], s["sse_deg_worst"]
     s["rmse_1hz_p95_deg"], s["rmse_1hz_worst_deg"] = s["rmse_1hz_deg_p95"], s["rmse_1hz_deg_worst"]

@@ -230,3 +230,56 @@ def test_the_calibration_measures_the_length_noise_and_narrows_the_differentiato
     assert json.loads(json.dumps(older.to_dict(), allow_nan=False))["length_noise_m"] is None
     assert math.isnan(Calibration.from_dict(older.to_dict()).length_noise_m)  # None read back as not measured
 
+
+_NOMINAL_CAL = Calibration(
+    inertia_kgm2=0.02,
+    inertia_se=0.0005,
+    damping_nms_per_rad=0.2,
+    coulomb_nm=0.1,
+    g_sin_nm=0.9,
+    g_cos_nm=0.0,
+    k_lin_nm_per_rad=0.0,
+    c0_nm=0.0,
+    holding_angles_deg=(8.0, 20.0, 32.0),
+    holding_torque_nm=(0.1, 0.3, 0.5),
+    holding_se_nm=0.002,
+    gravity_nm=0.9,
+    gravity_beta_deg=0.0,
+    valve_tau_s=(0.012, 0.012),
+    valve_dead_s=(0.001, 0.001),
+    valve_fit_r2=(0.999, 0.999),
+    sensor_latency_s=0.004,
+    fit_r2=0.97,
+    theta_min_deg=0.0,
+    theta_max_deg=40.0,
+)
+
+
+def _timed(tau_s: float, dead_s: float) -> Calibration:
+    """A calibration whose loop has the valves' lag ``tau_s`` and the dead time ``dead_s`` in all."""
+    base = _NOMINAL_CAL
+    return replace(
+        base, valve_tau_s=(tau_s, tau_s), valve_dead_s=(dead_s - base.sensor_latency_s - 0.001,) * 2
+    )
+
+
+def test_CTL_2_time_scale_keeps_the_nominal_phase_lag_whatever_the_mix_of_lag_and_delay() -> None:
+    """λ slows the loop so that its lag elements cost the nominal loop's phase at the scaled crossover: a
+    dead time costs more phase than a lag of the same length, so of two arms with the same total lag
+    the delay-heavy one is scheduled slower than the total alone says, the lag-heavy one faster."""
+    from control_core.calibration import NOMINAL_DEAD_S, NOMINAL_VALVE_TAU_S, PHASE_MATCH_HZ
+
+    w = 2 * math.pi * PHASE_MATCH_HZ
+    nominal_phase = math.atan(w * NOMINAL_VALVE_TAU_S) + w * NOMINAL_DEAD_S
+    assert _timed(NOMINAL_VALVE_TAU_S, NOMINAL_DEAD_S).time_scale() == pytest.approx(1.0, abs=1e-4)
+    assert _timed(0.006, NOMINAL_DEAD_S).time_scale() == 1.0  # faster valves than the nominal: never faster
+    total = 0.036  # twice the nominal lag: λ = 0.5 by the total alone
+    delay_heavy, lag_heavy = _timed(0.010, total - 0.010), _timed(0.030, total - 0.030)
+    assert delay_heavy.time_scale() < 0.5 < lag_heavy.time_scale()
+    for cal in (delay_heavy, lag_heavy, _timed(0.045, 0.02)):
+        lam = cal.time_scale()
+        phase = math.atan(lam * w * cal.loop_tau_s) + lam * w * cal.loop_dead_s
+        assert phase == pytest.approx(nominal_phase, rel=1e-4)
+    # slower valves or more delay: a slower loop
+    assert _timed(0.030, 0.010).time_scale() > _timed(0.040, 0.010).time_scale()
+    assert _timed(0.030, 0.010).time_scale() > _timed(0.030, 0.020).time_scale()
