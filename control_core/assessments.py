@@ -354,6 +354,25 @@ def _crossing_angle(th_deg: np.ndarray, r: np.ndarray, thr: float) -> float | No
     return float(th_deg[k - 1] + w * (th_deg[k] - th_deg[k - 1]))
 
 
+def prom_truth(
+    plant: PlantParams, lo_deg: float, hi_deg: float, stop_torque_nm: float, speed_deg_s: float
+) -> dict[str, float]:
+    """The simulated patient's passive range [deg]: where their elastic and spastic torque at
+    ``speed_deg_s`` reaches ``stop_torque_nm`` in flexion and in extension, inside ``lo_deg..hi_deg``
+    (``flexion``, ``extension``, ``range``)."""
+    pt = pack_patient(plant.patient)
+    spastic = pt[PT_B] * max(0.0, math.radians(speed_deg_s) - pt[PT_WTH])
+    out = {}
+    for name, d in (("flexion", 1), ("extension", -1)):
+        if pt[PT_K] > 0.0:
+            truth = math.degrees(pt[PT_REST]) + d * math.degrees((stop_torque_nm - spastic) / pt[PT_K])
+        else:
+            truth = d * math.inf
+        out[name] = min(max(truth, lo_deg), hi_deg)
+    out["range"] = out["flexion"] - out["extension"]
+    return out
+
+
 def passive_rom(
     plant: PlantParams,
     limits: AssessmentLimits | None = None,
@@ -398,7 +417,6 @@ def passive_rom(
     _check_plan(ref, lim, int(round(abs(start - r0) / v / DT_S)) + 200, "passive range of motion")
     r = run(plant, ref, model=model, controller=controller)
     pt = pack_patient(plant.patient)
-    spastic = pt[PT_B] * max(0.0, math.radians(v) - pt[PT_WTH])
     findings = []
     notes = []
     th_f = np.degrees(r.estimate.theta_rad)
@@ -413,11 +431,7 @@ def passive_rom(
                 notes.append(
                     f"{name}: the offline estimate stays below the stop torque; the angle reached is given"
                 )
-        if pt[PT_K] > 0.0:
-            truth = math.degrees(pt[PT_REST]) + d * math.degrees((st.stop_torque_nm - spastic) / pt[PT_K])
-        else:
-            truth = d * math.inf
-        truth = min(max(truth, lo), hi)
+        truth = prom_truth(plant, lo, hi, st.stop_torque_nm, v)[name]
         sd = float(np.median(r.estimate.sd_nm[a:b])) / max(pt[PT_K], 1e-3) * 180 / math.pi
         findings.append(Finding(f"prom_{name}_deg", "deg", est, truth, 2.0, min(sd, 90.0)))
         if stop is not None:
