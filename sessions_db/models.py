@@ -35,7 +35,7 @@ RUN_STATUSES = ("scheduled", "running", "completed", "aborted", "stopped", "stop
 FINAL_RUN_STATUSES = ("completed", "aborted", "stopped", "stopped_by_safety", "interrupted")
 SCHEDULE_STATUSES = ("scheduled", "cancelled", "started")
 VERSION_STATUSES = ("active", "proposed", "superseded", "rejected")
-RUN_KINDS = ("therapy", "calibration")
+RUN_KINDS = ("therapy", "calibration", "assessment")
 
 
 def utcnow() -> dt.datetime:
@@ -178,12 +178,14 @@ class SessionRun(Base):
     patient_id: Mapped[int] = mapped_column(ForeignKey("patients.id"), nullable=False, index=True)
     # None: a calibration run, which plays no plan
     plan_version_id: Mapped[int | None] = mapped_column(ForeignKey("plan_versions.id"), nullable=True)
-    # "therapy" (a scheduled session) or "calibration" (the arm calibrated for the patient; not therapy:
-    # reports, progress and progression leave it out)
+    # "therapy" (a scheduled session), "calibration" (the arm calibrated for the patient) or "assessment"
+    # (a robot assessment of the patient); neither of the last two is therapy: reports, progress and
+    # progression leave them out
     kind: Mapped[str] = mapped_column(String(16), nullable=False, default="therapy", server_default="therapy")
     # a calibration run: {"stored": bool, "version": n | "reason": text}; a therapy session: the calibration
     # its controller came from and how the session compared with it ({"calibration_id", "version",
-    # "check": {...}, "warning": text | None}); None: neither
+    # "check": {...}, "warning": text | None}); an assessment run: its plan ({"assessment", "limits",
+    # "settings"}), then what it gave ("stored": bool, "assessment_id", "version" | "reason"); None: neither
     calibration_note: Mapped[dict[str, Any] | None] = mapped_column(nullable=True)
     station: Mapped[str] = mapped_column(String(32), nullable=False)
     status: Mapped[str] = mapped_column(String(24), nullable=False)
@@ -247,6 +249,32 @@ class Calibration(Base):
     created_by: Mapped[int | None] = mapped_column(ForeignKey("clinicians.id"), nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(nullable=False)
     estimates: Mapped[dict[str, Any]] = mapped_column(nullable=False)
+    usable: Mapped[bool] = mapped_column(Boolean, nullable=False)
+    reason: Mapped[str] = mapped_column(String(300), nullable=False, default="")
+
+
+class AssessmentRow(Base):
+    """One robot assessment of a patient: an immutable version (1, 2, ... per patient, all kinds
+    together), from the completed assessment run it came from. ``kind``: ``prom`` (passive range of
+    motion) or ``stretch`` (resistance to stretch); ``settings``: what the plan and the analysis used
+    (``control_core.station_assessments.StationSettings`` and the patient's limits); ``findings``: a list
+    of ``{quantity, value, unit, uncertainty}``; ``usable`` False (with ``reason``): the progress report
+    leaves it out of the trend. Never updated, never deleted: a new assessment is a new version."""
+
+    __tablename__ = "assessments"
+    __table_args__ = (UniqueConstraint("patient_id", "version", name="uq_assessments_patient_version"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    patient_id: Mapped[int] = mapped_column(ForeignKey("patients.id"), nullable=False, index=True)
+    version: Mapped[int] = mapped_column(Integer, nullable=False)
+    kind: Mapped[str] = mapped_column(String(16), nullable=False)
+    station: Mapped[str] = mapped_column(String(32), nullable=False)
+    run_id: Mapped[int] = mapped_column(ForeignKey("session_runs.id"), nullable=False, unique=True)
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("clinicians.id"), nullable=True)
+    created_at: Mapped[dt.datetime] = mapped_column(nullable=False)
+    settings: Mapped[dict[str, Any]] = mapped_column(nullable=False)
+    findings: Mapped[list[Any]] = mapped_column(JSON, nullable=False)
+    notes: Mapped[list[Any]] = mapped_column(JSON, nullable=False)
     usable: Mapped[bool] = mapped_column(Boolean, nullable=False)
     reason: Mapped[str] = mapped_column(String(300), nullable=False, default="")
 
