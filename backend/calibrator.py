@@ -1,4 +1,5 @@
-"""The calibrator: one worker thread that turns ended runs into calibrations and checks later sessions.
+"""The calibrator: one worker thread that turns ended runs into calibrations and assessments, and checks
+later sessions.
 
 Neither the control loop nor the telemetry writer waits on it. The writer tells it when a run's outcome is
 stored (``notify``); the calibrator then, on its own thread:
@@ -7,11 +8,16 @@ stored (``notify``); the calibrator then, on its own thread:
   (``control_core.calibration.estimate``) and stores the patient's next calibration version, usable or not
   (``Calibration.unusable_reason``); a run that did not complete, or whose telemetry has a gap, stores no
   calibration and its run says why;
+- an assessment run: analyses the run's stored telemetry
+  (``control_core.station_assessments.analyse``) with the plan the run noted at its start, and stores the
+  patient's next assessment version, usable or not; a run that did not complete, or whose telemetry has
+  a gap, stores no assessment and its run says why;
 - a therapy session run with a calibration's controller: compares the session with that calibration
   (``check_session``) and, when the arm no longer behaves as calibrated, records the warning the dashboard
   shows.
 
-At start-up it picks up what a restart left undone (runs that ended but were not estimated or checked).
+At start-up it picks up what a restart left undone (runs that ended but were not estimated, analysed or
+checked).
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import threading
 import time
 from typing import Any
 
+from sessions_db import assessments as asm
 from sessions_db import calibrations as cals
 from sessions_db import runs
 from sessions_db.db import Database
@@ -36,6 +43,20 @@ WHY_NOT = {
     "aborted": "the calibration was aborted before the arm moved",
     "interrupted": "the server stopped during the calibration",
 }
+WHY_NO_ASSESSMENT = {
+    "stopped": "the assessment was stopped before it ended",
+    "stopped_by_safety": "a safety stop ended the assessment",
+    "aborted": "the assessment was aborted before the arm moved",
+    "interrupted": "the server stopped during the assessment",
+}
+
+
+def _why_not(status: str, fault: dict[str, Any], table: dict[str, str], what: str) -> str:
+    cause = fault.get("cause")
+    reason = table.get(status, f"the {what} ended {status}")
+    if cause and status in ("stopped_by_safety", "aborted"):
+        reason += f" ({fault.get('safety_id') or ''} {cause})".replace("( ", "(")
+    return reason + f": no {what} was stored"
 
 
 def mismatch_message(row: CalibrationRow, check: dict[str, Any]) -> str:
@@ -65,7 +86,11 @@ class Calibrator:
         self._thread = threading.Thread(target=self._run, name="calibrator", daemon=True)
         self._thread.start()
         with self.db.read_session() as s:
-            left = cals.runs_to_estimate(s, self.station) + cals.runs_to_check(s, self.station)
+            left = sorted(
+                cals.runs_to_estimate(s, self.station)
+                + asm.runs_to_analyse(s, self.station)
+                + cals.runs_to_check(s, self.station)
+            )
         for run_id in left:
             self._q.put(run_id)
 
@@ -120,6 +145,8 @@ class Calibrator:
             kind, note, status = run.kind, run.calibration_note, run.status
         if kind == "calibration" and note is None:
             self._estimate(run_id)
+        elif kind == "assessment" and not (isinstance(note, dict) and "stored" in note):
+            self._assess(run_id)
         elif (
             kind == "therapy"
             and status == "completed"  # a stopped session may have moved too little to tell
@@ -142,11 +169,7 @@ class Calibrator:
         reason = ""
         usable = False
         if status != "completed":
-            cause = fault.get("cause")
-            reason = WHY_NOT.get(status, f"the calibration ended {status}")
-            if cause and status in ("stopped_by_safety", "aborted"):
-                reason += f" ({fault.get('safety_id') or ''} {cause})".replace("( ", "(")
-            reason += ": no calibration was stored"
+            reason = _why_not(status, fault, WHY_NOT, "calibration")
         elif complete is False:
             reason = "part of the calibration's telemetry was not stored: no calibration was stored"
         else:
@@ -167,6 +190,48 @@ class Calibrator:
                 cals.no_calibration(s, run, reason, now=self.clock())
             else:
                 cals.store_calibration(s, run, estimates, usable=usable, reason=reason, now=self.clock())
+
+    def _assess(self, run_id: int) -> None:
+        from control_core.controllers.joint import ControllerParams
+        from control_core.station_assessments import analyse, plan_from_note
+
+        with self.db.read_session() as s:
+            run = s.get(SessionRun, run_id)
+            assert run is not None
+            status, complete, fault = run.status, run.telemetry_complete, run.fault_record or {}
+            note = dict(run.calibration_note or {})
+            cal = cals.latest(s, run.patient_id, usable_only=True)
+            latency = float((cal.estimates or {}).get("sensor_latency_s") or 0.0) if cal is not None else 0.0
+            tel = runs.load_telemetry(s, run_id) if status == "completed" and complete is not False else None
+        result = None
+        if status != "completed":
+            reason = _why_not(status, fault, WHY_NO_ASSESSMENT, "assessment")
+        elif complete is False:
+            reason = "part of the assessment's telemetry was not stored: no assessment was stored"
+        else:
+            try:
+                plan = plan_from_note(note)
+                model = plan.settings.torque_model(ControllerParams().elbow, latency)
+                result = analyse(plan, tel or {}, model)
+            except ValueError as exc:
+                reason = f"the assessment's record could not be analysed ({exc}): no assessment was stored"
+        with self.db.transaction() as s:
+            run = s.get(SessionRun, run_id)
+            assert run is not None
+            if "stored" in (run.calibration_note or {}):  # another station's calibrator was first
+                return
+            if result is None:
+                asm.no_assessment(s, run, reason, now=self.clock())
+            else:
+                asm.store_assessment(
+                    s,
+                    run,
+                    list(result.findings),
+                    usable=result.usable,
+                    reason=result.reason,
+                    notes=list(result.notes),
+                    now=self.clock(),
+                )
 
     def _check(self, run_id: int) -> None:
         from control_core.calibration import Calibration, check_session

@@ -1,7 +1,7 @@
 """Progress reports of one patient: JSON, CSV and a printable HTML page.
 
-Everything comes from two queries (the runs with their denormalised summary, and the safety events), so
-a patient with hundreds of sessions reports in a few milliseconds. Trends are least-squares slopes per
+Everything comes from three queries (the runs with their denormalised summary, the safety events and the
+usable robot assessments), so a patient with hundreds of sessions reports in a few milliseconds. Trends are least-squares slopes per
 session over the completed (and interrupted) runs, in the unit of the quantity per session.
 """
 
@@ -18,6 +18,7 @@ import numpy as np
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from sessions_db import assessments as assessment_data
 from sessions_db.models import Patient, PlanVersion, SafetyEvent, ScheduledSession, SessionRun
 
 COLUMNS = (
@@ -51,6 +52,52 @@ def _slope(values: list[float | None]) -> float | None:
 
 def _r(x: float | None, nd: int = 3) -> float | None:
     return None if x is None else round(float(x), nd)
+
+
+def _fmt(x: Any, unit: str = "°") -> str:
+    return "?" if x is None else f"{float(x):.0f}{unit}"
+
+
+def assessment_summary(kind: str, findings: list[dict[str, Any]]) -> str:
+    """A robot assessment's result in a therapist's words."""
+    by = {f.get("quantity"): f for f in findings if isinstance(f, dict)}
+    if kind == "prom":
+        fl, ex, rg = (by.get(f"prom_{q}_deg", {}) for q in ("flexion", "extension", "range"))
+        if not fl or not ex:
+            return "no passive range found"
+        out = f"passive range {_fmt(ex.get('value'))}-{_fmt(fl.get('value'))} ({_fmt(rg.get('value'))})"
+        ends = [n for n, f in (("extension", ex), ("flexion", fl)) if f.get("limited_by") == "limit"]
+        if ends:
+            out += f"; {' and '.join(ends)} stopped at the allowed limit"
+        return out
+    slope = by.get("stretch_slope_nms_per_rad", {}).get("value")
+    if slope is None:
+        return "no resistance to stretch found"
+    out = f"velocity-dependent resistance {float(slope):.2f} N·m·s/rad"
+    thr = by.get("stretch_threshold_deg_s", {}).get("value")
+    if thr is not None:
+        out += f" above {_fmt(thr, '°/s')}"
+    catch = by.get("stretch_catch_deg", {}).get("value")
+    out += f"; catch at {_fmt(catch)}" if catch is not None else "; no catch"
+    return out
+
+
+def assessment_trend(session: Session, patient_id: int) -> dict[str, list[dict[str, Any]]]:
+    """Each assessment kind's usable results over time, oldest first: version, when, the values and
+    their uncertainties by quantity, the result in words."""
+    out: dict[str, list[dict[str, Any]]] = {k: [] for k in assessment_data.KINDS}
+    for row in assessment_data.trend(session, patient_id):
+        findings = [f for f in (row.findings or []) if isinstance(f, dict)]
+        out.setdefault(row.kind, []).append(
+            {
+                "version": row.version,
+                "at": row.created_at.isoformat(),
+                "values": {str(f.get("quantity")): f.get("value") for f in findings},
+                "uncertainty": {str(f.get("quantity")): f.get("uncertainty") for f in findings},
+                "summary": assessment_summary(row.kind, findings),
+            }
+        )
+    return out
 
 
 def progress(session: Session, patient: Patient, now: dt.datetime) -> dict[str, Any]:
@@ -151,6 +198,7 @@ def progress(session: Session, patient: Patient, now: dt.datetime) -> dict[str, 
             "rate": _r(completed / scheduled_past if scheduled_past else None),
         },
         "safety_events": {"total": len(ev_rows), "unacknowledged": int(unack), "by_kind": by_kind},
+        "assessments": assessment_trend(session, patient.id),
     }
 
 
@@ -196,6 +244,34 @@ def _outside(s: dict[str, Any], lim: dict[str, float]) -> str:
     if hi is not None and hi > lim["theta_max_deg"] + OUTSIDE_DEG:
         out.append(f"went to {hi:.1f} deg, above the allowed maximum {lim['theta_max_deg']:g} deg")
     return "; ".join(out)
+
+
+ASSESSMENT_CHARTS = (
+    ("prom", "prom_range_deg", "Passive range of motion per assessment [deg]"),
+    ("stretch", "stretch_slope_nms_per_rad", "Velocity-dependent resistance per assessment [N·m·s/rad]"),
+)
+
+
+def _assessments_html(trend: dict[str, list[dict[str, Any]]]) -> str:
+    e = html.escape
+    points = [(k, p) for k, pts in trend.items() for p in pts]
+    if not points:
+        return "<h2>Robot assessments</h2>\n<p>None.</p>"
+    points.sort(key=lambda kp: kp[1]["version"])
+    rows = "".join(
+        f"<tr><td>{p['version']}</td><td>{e(p['at'][:16].replace('T', ' '))}</td><td>{e(k)}</td>"
+        f'<td style="text-align:left">{e(p["summary"])}</td></tr>'
+        for k, p in points
+    )
+    charts = "".join(
+        f"<h3>{e(title)}</h3>\n{_svg_series([p['values'].get(q) for p in trend.get(kind, [])])}"
+        for kind, q, title in ASSESSMENT_CHARTS
+        if trend.get(kind)
+    )
+    return (
+        "<h2>Robot assessments</h2>\n<table><thead><tr><th>version</th><th>at</th><th>kind</th>"
+        f"<th>result</th></tr></thead><tbody>{rows}</tbody></table>\n{charts}"
+    )
 
 
 def to_html(report: dict[str, Any], patient_name: str) -> str:
@@ -274,6 +350,7 @@ pressure ≤ {lim["p_max_bar"]:g} bar. Generated {e(report["generated_at"])}.</p
 {_svg_series([s["rmse_deg"] for s in measured], color="#a81f1f")}
 <h2>Assistance share per session</h2>
 {_svg_series([s["assistance_share"] for s in measured], color="#1fa85a")}
+{_assessments_html(report.get("assessments") or {})}
 <h2>Sessions</h2>
 <table><thead><tr>{"".join(f"<th>{e(c.replace('_', ' '))}</th>" for c in COLUMNS)}</tr></thead>
 <tbody>{rows}</tbody></table>

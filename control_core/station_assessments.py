@@ -38,7 +38,7 @@ from control_core.assessments import (
     SLOW_DEG_S,
     STRETCH_SPEEDS_DEG_S,
     _crossing_angle,
-    _hinge_fit,
+    _first_above,
 )
 from control_core.elbow import ElbowParams
 from control_core.errors import check_range
@@ -53,6 +53,7 @@ MIN_PROM_SPEED_DEG_S = 2.0
 REACH_TOLERANCE_DEG = 3.0
 # a fast stretch counts when the arm reached this share of its planned speed
 STRETCH_REACHED_SHARE = 0.7
+CATCH_CONFIRM_S = 0.02
 RUNNING = 2.0  # the engine's "running" state in the telemetry
 
 
@@ -340,6 +341,25 @@ def _estimate(rec: dict[str, np.ndarray], model: TorqueModel) -> TorqueEstimate:
     )
 
 
+def _hinge_fit_offset(speed: np.ndarray, excess: np.ndarray, w_max: float) -> tuple[float, float, float]:
+    """(B, ω_th, c) minimising Σ (excess - c - B max(0, speed - ω_th))² with B ≥ 0 (ω_th on a 0.5 deg/s
+    grid). The offset c takes up what differs between the slow returns (flexion) the elastic torque is
+    fitted on and the stretches (extension) at every speed: the friction's and the muscles' direction."""
+    best = (math.inf, 0.0, 0.0, float(np.mean(excess)))
+    for w in np.arange(0.0, w_max, math.radians(0.5)):
+        h = np.maximum(0.0, speed - w)
+        if float(h @ h) <= 0.0:
+            continue
+        a = np.stack([np.ones_like(h), h], axis=1)
+        (c, b), *_ = np.linalg.lstsq(a, excess, rcond=None)
+        if b < 0.0:
+            b, c = 0.0, float(np.mean(excess))
+        sse = float(np.sum((excess - c - b * h) ** 2))
+        if sse < best[0]:
+            best = (sse, float(b), float(w), float(c))
+    return best[1], best[2], best[3]
+
+
 def _rows(plan_t: np.ndarray, a: float, b: float) -> np.ndarray:
     return np.flatnonzero((plan_t >= a) & (plan_t < b))
 
@@ -411,7 +431,9 @@ def _analyse_stretch(plan: StationPlan, rec: dict[str, np.ndarray], e: TorqueEst
         raise ValueError("the record has no slow returns to fit the elastic torque on")
     coef = np.polyfit(e.theta_rad[idx_slow], e.patient_nm[idx_slow], 1)
     excess = e.patient_nm - np.polyval(coef, e.theta_rad)  # resisting extension: positive
-    fast_idx, problems, per_speed = [], [], {}
+    fast_idx: list[np.ndarray] = []
+    problems: list[str] = []
+    per_speed: dict[float, np.ndarray] = {}
     for a, b, v in plan.windows["fast"]:
         idx = _rows(pt, a, b + 0.2)
         fast_idx.append(idx)
@@ -420,12 +442,14 @@ def _analyse_stretch(plan: StationPlan, rec: dict[str, np.ndarray], e: TorqueEst
             problems.append(f"the {abs(v):g} deg/s stretch reached {peak:.0f} deg/s")
         d = b - a
         mid = _rows(pt, a + 0.4 * d, b - 0.4 * d)
-        per_speed[abs(v)] = float(np.mean(excess[mid])) if mid.size else math.nan
+        per_speed[abs(v)] = mid
     idx_fast = np.concatenate(fast_idx)
     sel = idx_fast[om[idx_fast] < 0.0]
     speeds = [abs(v) for _a, _b, v in plan.windows["fast"]]
     speed = -om[sel]
-    b_est, w_est = _hinge_fit(speed, excess[sel], math.radians(0.9 * max(speeds)))
+    b_est, w_est, offset = _hinge_fit_offset(speed, excess[sel], math.radians(0.9 * max(speeds)))
+    excess = excess - offset
+    mean_excess = {v: float(np.mean(excess[m])) if m.size else math.nan for v, m in per_speed.items()}
     h = np.maximum(0.0, speed - w_est)
     hh = float(h @ h)
     resid = excess[sel] - b_est * h
@@ -433,7 +457,12 @@ def _analyse_stretch(plan: StationPlan, rec: dict[str, np.ndarray], e: TorqueEst
     b_sd = math.sqrt(float(resid @ resid) / max(1, sel.size - 2) * sel.size / n_eff / hh) if hh > 0 else None
     a, b, _v = plan.windows["fast"][-1]
     last = _rows(pt, a, b + 0.2)
-    catch = _crossing_angle(np.degrees(e.theta_rad[last]), excess[last], st.catch_torque_nm)
+    # the catch: where, above the threshold speed, the resistance first stays above the catch torque
+    # for CATCH_CONFIRM_S (the start of a move's transient is not a catch)
+    last = last[-om[last] > max(w_est, math.radians(5.0))]
+    n_confirm = int(round(CATCH_CONFIRM_S / DT_S))
+    i = _first_above(excess[last], st.catch_torque_nm, n_confirm) if b_est >= SLOPE_FLOOR else None
+    catch = float(np.degrees(e.theta_rad[last[i - n_confirm]])) if i is not None else None
     findings = (
         _finding("stretch_slope_nms_per_rad", b_est, "N·m·s/rad", b_sd),
         _finding(
@@ -443,7 +472,7 @@ def _analyse_stretch(plan: StationPlan, rec: dict[str, np.ndarray], e: TorqueEst
     )
     notes = (
         f"speeds {', '.join(f'{s:g}' for s in speeds)} deg/s; resistance above the elastic torque at each "
-        "speed (mid-stretch mean): " + ", ".join(f"{s:g}: {x:.3f} N·m" for s, x in per_speed.items()),
+        "speed (mid-stretch mean): " + ", ".join(f"{s:g}: {x:.3f} N·m" for s, x in mean_excess.items()),
     )
     reason = ""
     if problems:

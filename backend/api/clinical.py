@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 from fastapi import FastAPI
 
 from backend.api import (
+    assessments,
     calibrations,
     clinicians,
     events,
@@ -49,7 +50,20 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("rehab.clinical")
 # Most-read first: routes match in the order they were added.
-ROUTERS = (health, runs, patients, progress, schedule, plans, events, login, clinicians, notes, calibrations)
+ROUTERS = (
+    health,
+    runs,
+    patients,
+    progress,
+    schedule,
+    plans,
+    events,
+    login,
+    clinicians,
+    notes,
+    calibrations,
+    assessments,
+)
 
 
 def install(app: FastAPI) -> None:

@@ -445,14 +445,19 @@ class RunPublic(Public):
     id: int
     scheduled_session_id: int | None
     patient_id: int
-    plan_version_id: int | None = Field(description="the plan version played; null: a calibration run")
-    kind: Literal["therapy", "calibration"] = Field(
-        "therapy", description="a therapy session, or a calibration of the arm for the patient (no plan)"
+    plan_version_id: int | None = Field(
+        description="the plan version played; null: a calibration or assessment run"
+    )
+    kind: Literal["therapy", "calibration", "assessment"] = Field(
+        "therapy",
+        description="a therapy session, a calibration of the arm for the patient or a robot assessment "
+        "of the patient (neither of the last two plays a plan)",
     )
     calibration_note: dict[str, Any] | None = Field(
         None,
         description="a calibration run: {stored, version | reason}; a therapy session run with a "
-        "calibration's controller: {calibration_id, version, check, warning}",
+        "calibration's controller: {calibration_id, version, check, warning}; an assessment run: "
+        "{assessment, limits, settings} and, once answered, {stored, assessment_id, version | reason}",
     )
     station: str
     status: str
@@ -537,6 +542,16 @@ class ProgressSession(BaseModel):
     telemetry_complete: bool | None = Field(description="false: samples were lost, whatever the status")
 
 
+class ProgressAssessment(BaseModel):
+    """One usable robot assessment in the progress report's trend."""
+
+    version: int
+    at: str
+    values: dict[str, float | None] = Field(description="the value of each quantity")
+    uncertainty: dict[str, float | None] = Field(description="each value's standard deviation")
+    summary: str = Field(description="the result in a therapist's words")
+
+
 class ProgressReport(BaseModel):
     """A patient's progress over their sessions (``GET /api/patients/{id}/progress``; .csv and .html too)."""
 
@@ -548,6 +563,9 @@ class ProgressReport(BaseModel):
     assistance: dict[str, float | None]
     adherence: dict[str, float | int | None]
     safety_events: dict[str, Any]
+    assessments: dict[str, list[ProgressAssessment]] = Field(
+        description="each robot assessment kind's usable results, oldest first (the trend)"
+    )
 
 
 class StorageHealth(BaseModel):
@@ -622,3 +640,68 @@ class CalibrationStatus(BaseModel):
     warning: CalibrationWarning | None = Field(
         description="a session after the calibration in use no longer matched it: calibrate again"
     )
+
+
+# -- assessments -------------------------------------------------------------------------------------------
+
+
+class AssessmentStart(Strict):
+    """Start a robot assessment of the patient on this station."""
+
+    kind: Literal["prom", "stretch"] = Field(
+        description="prom: passive range of motion; stretch: resistance to stretch"
+    )
+    settings: dict[str, Any] | None = Field(
+        None,
+        description="optional: speed_deg_s, stop_torque_nm, speeds_deg_s, catch_torque_nm, limb_mass_kg, "
+        "limb_com_m, limb_inertia_kgm2 (control_core.station_assessments.StationSettings)",
+    )
+
+
+class AssessmentFinding(BaseModel):
+    quantity: str
+    value: float | None = Field(description="null: not found (e.g. no catch)")
+    unit: str
+    uncertainty: float | None = Field(description="the value's standard deviation; null: not known")
+    limited_by: str | None = Field(None, description="a range end: 'resistance' or 'limit'")
+
+
+class AssessmentPublic(Public):
+    """One robot assessment of a patient (an immutable version)."""
+
+    id: int
+    patient_id: int
+    version: int = Field(description="1, 2, ... per patient (every kind together)")
+    kind: Literal["prom", "stretch"]
+    station: str
+    run_id: int = Field(description="the assessment run it came from")
+    created_by: int | None = Field(description="the clinician who started the assessment")
+    created_at: dt.datetime
+    settings: dict[str, Any] = Field(description="the patient's limits and the settings the plan used")
+    findings: list[AssessmentFinding]
+    notes: list[str]
+    usable: bool = Field(description="false: the progress report's trend leaves it out (see reason)")
+    reason: str = Field(description="why it is not usable (empty when it is)")
+    summary: str = Field(description="the result in a therapist's words")
+
+
+class AssessmentRunPublic(BaseModel):
+    """The patient's last assessment run of a kind and what it gave."""
+
+    id: int
+    kind: Literal["prom", "stretch"]
+    status: str
+    started_at: dt.datetime | None
+    ended_at: dt.datetime | None
+    analysing: bool = Field(description="the run ended and its record is being analysed")
+    stored: bool | None = Field(description="it gave an assessment; null: not known yet")
+    version: int | None = Field(None, description="the assessment version it gave")
+    reason: str | None = Field(None, description="why it gave no assessment")
+
+
+class AssessmentStatus(BaseModel):
+    """A patient's assessments at a glance (the dashboard's Assessments section)."""
+
+    patient_id: int
+    latest: dict[str, AssessmentPublic] = Field(description="the newest assessment of each kind done")
+    last_runs: dict[str, AssessmentRunPublic] = Field(description="the last assessment run of each kind")
