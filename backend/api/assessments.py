@@ -91,7 +91,8 @@ def start_assessment(
 
     patient = get_patient(db, user, patient_id)
     try:
-        settings = StationSettings.from_dict(body.settings)
+        given = body.settings.model_dump(exclude_none=True) if body.settings else {}
+        settings = StationSettings.from_dict(given)
     except (TypeError, ValueError) as exc:
         raise Invalid("settings", str(exc)) from None
     try:

@@ -645,17 +645,40 @@ class CalibrationStatus(BaseModel):
 # -- assessments -------------------------------------------------------------------------------------------
 
 
+class AssessmentSettings(Strict):
+    """What a clinician may set for an assessment (each optional; the allowed ranges are checked with the
+    plan, control_core.station_assessments.StationSettings)."""
+
+    speed_deg_s: float | None = Field(
+        None, description="the slow moves' peak speed [deg/s], 1-30, default 10"
+    )
+    stop_torque_nm: float | None = Field(
+        None, description="passive range: the resistance that marks an end [N·m], 0.1-5, default 1"
+    )
+    speeds_deg_s: list[float] | None = Field(
+        None, description="stretch: the stretch speeds [deg/s] (those above 90 % of the speed cap left out)"
+    )
+    catch_torque_nm: float | None = Field(
+        None, description="stretch: the resistance above the elastic torque that marks the catch [N·m]"
+    )
+    limb_mass_kg: float | None = Field(
+        None, description="the patient's forearm and hand [kg], 0-10 (0: not modelled, its weight counts)"
+    )
+    limb_com_m: float | None = Field(
+        None, description="their centre of mass from the elbow [m], default 0.15"
+    )
+    limb_inertia_kgm2: float | None = Field(
+        None, description="their inertia about the elbow [kg·m²] (default: mass × centre²)"
+    )
+
+
 class AssessmentStart(Strict):
     """Start a robot assessment of the patient on this station."""
 
     kind: Literal["prom", "stretch"] = Field(
         description="prom: passive range of motion; stretch: resistance to stretch"
     )
-    settings: dict[str, Any] | None = Field(
-        None,
-        description="optional: speed_deg_s, stop_torque_nm, speeds_deg_s, catch_torque_nm, limb_mass_kg, "
-        "limb_com_m, limb_inertia_kgm2 (control_core.station_assessments.StationSettings)",
-    )
+    settings: AssessmentSettings | None = None
 
 
 class AssessmentFinding(BaseModel):

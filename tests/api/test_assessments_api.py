@@ -161,8 +161,9 @@ def test_assessment_refuses_bad_input_wrong_state_narrow_range_and_another_clini
         ({"kind": "grip"}, "kind"),
         ({"kind": "prom", "extra": 1}, "extra"),
         ({"kind": "prom", "settings": {"stop_torque_nm": 99}}, "stop_torque_nm=99"),
-        ({"kind": "prom", "settings": {"stop_torque_nm": "1"}}, "stop_torque_nm='1' must be a number"),
-        ({"kind": "prom", "settings": {"speed": 5}}, "unknown setting(s) speed"),
+        ({"kind": "prom", "settings": {"stop_torque_nm": "1"}}, "stop_torque_nm"),
+        ({"kind": "prom", "settings": {"speed": 5}}, "speed"),
+        ({"kind": "prom", "settings": []}, "settings"),
         ({"kind": "stretch", "settings": {"speeds_deg_s": [30, 40, 900]}}, "speeds_deg_s[2]=900"),
     ):
         r = eapi.as_("alice", "POST", url, json=body)

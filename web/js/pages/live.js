@@ -175,7 +175,7 @@ export async function render(main, _params, ctx) {
     rearmBtn.disabled = st !== 'fault';
     rearmBtn.hidden = st !== 'fault';
     runInfo.textContent = run
-      ? `${run.kind === 'calibration' ? t('live.calibration_run', { id: run.id }) : `Session run ${run.id}`} · ${patientLabel(patient)}`
+      ? `${run.kind === 'calibration' ? t('live.calibration_run', { id: run.id }) : run.kind === 'assessment' ? t('live.assessment_run', { id: run.id }) : `Session run ${run.id}`} · ${patientLabel(patient)}`
       : (e && e.run_id ? `Engine run ${e.run_id}` : t('live.no_session_on_the_engine'));
   };
   schedSel.addEventListener('change', paintState);
@@ -190,6 +190,8 @@ export async function render(main, _params, ctx) {
     if (run.status !== 'running') lastRun = run;
     ended.replaceChildren(run.kind === 'calibration'
       ? h('p', {}, t('live.calibration_ended'), badge(run.status), ' ', h('a', { href: `#/patient/${run.patient_id}`, id: 'live-calibration-link' }, t('live.open_the_calibration')))
+      : run.kind === 'assessment'
+      ? h('p', {}, t('live.assessment_ended'), badge(run.status), ' ', h('a', { href: `#/patient/${run.patient_id}`, id: 'live-assessment-link' }, t('live.open_the_assessment')))
       : h('p', {}, t('live.session_ended'), badge(run.status), ' ', h('a', { href: `#/run/${run.id}`, id: 'live-summary-link' }, t('live.open_the_session_summary'))));
     refreshAlarms();
   };

@@ -159,7 +159,7 @@ function eventsSection(events) {
 // and the warning of a later session that no longer matched it.
 const SUMMARY_KEYS = ['arm', 'holding', 'valves', 'quality'];
 function calibrationSection(patient, status, runs, ctx, rerender) {
-  const therapyRuns = runs.filter((r) => r.kind !== 'calibration');
+  const therapyRuns = runs.filter((r) => r.kind === 'therapy');
   const out = h('p', { class: 'formerr', role: 'alert', id: 'cal-msg' });
   const latest = status.latest;
   const start = h('button', { type: 'button', class: latest ? '' : 'primary', id: 'btn-calibrate', onclick: async () => {
@@ -198,6 +198,90 @@ function calibrationSection(patient, status, runs, ctx, rerender) {
   return sec;
 }
 
+// Assessments: the robot assesses the relaxed arm (passive range of motion, resistance to stretch) inside
+// the patient's allowed range and speed cap; started here and followed on the live page like a session.
+// The latest result of each kind in a therapist's words, and its trend over the usable results.
+const ASSESSMENT_KINDS = ['prom', 'stretch'];
+const TREND_QUANTITY = { prom: ['prom_range_deg', '°'], stretch: ['stretch_slope_nms_per_rad', ' N·m·s/rad'] };
+const TREND_ROWS = 8;
+function findingValue(a, quantity) {
+  const f = (a.findings || []).find((x) => x.quantity === quantity);
+  return f ? f.value : null;
+}
+export function assessmentResult(a) {
+  const v = (q) => findingValue(a, q);
+  if (a.kind === 'prom') {
+    const lo = v('prom_extension_deg');
+    const hi = v('prom_flexion_deg');
+    if (lo === null || hi === null) return t('asm.prom.none');
+    let out = t('asm.prom.result', { lo: fmt(lo, 0), hi: fmt(hi, 0), range: fmt(hi - lo, 0) });
+    const atLimit = (a.findings || []).filter((f) => f.limited_by === 'limit').map((f) => t(`asm.end.${f.quantity.split('_')[1]}`));
+    if (atLimit.length) out += ` · ${t('asm.prom.atLimit', { ends: atLimit.join(', ') })}`;
+    return out;
+  }
+  const slope = v('stretch_slope_nms_per_rad');
+  if (slope === null) return t('asm.stretch.none');
+  let out = t('asm.stretch.result', { slope: fmt(slope, 2) });
+  const thr = v('stretch_threshold_deg_s');
+  if (thr !== null) out += ` ${t('asm.stretch.above', { speed: fmt(thr, 0) })}`;
+  const c = v('stretch_catch_deg');
+  out += ` · ${c !== null ? t('asm.stretch.catch', { angle: fmt(c, 0) }) : t('asm.stretch.noCatch')}`;
+  return out;
+}
+function assessmentSection(patient, status, list, ctx, rerender) {
+  const out = h('p', { class: 'formerr', role: 'alert', id: 'asm-msg' });
+  const mass = h('input', { id: 'asm-limb-mass', name: 'limb_mass_kg', type: 'number', min: 0, max: 10, step: 'any', inputmode: 'decimal', placeholder: '0' });
+  const sec = h('section', { class: 'panel', 'aria-labelledby': 'pt-asm', id: 'assessments' },
+    h('h2', { id: 'pt-asm' }, t('asm.title')), h('p', { class: 'muted' }, t('asm.intro')));
+  const buttons = ASSESSMENT_KINDS.map((kind) => {
+    const b = h('button', { type: 'button', id: `btn-assess-${kind}`, onclick: async () => {
+      out.textContent = '';
+      const settings = {};
+      if (mass.value !== '') {
+        const m = Number(mass.value);
+        if (!Number.isFinite(m) || m < 0 || m > 10) { out.textContent = t('asm.badMass'); return; }
+        settings.limb_mass_kg = m;
+      }
+      buttons.forEach((x) => { x.disabled = true; });
+      try {
+        const run = await call('POST /api/patients/{patient_id}/assessments', { path: { patient_id: patient.id }, body: { kind, settings } });
+        sessionStorage.setItem('rehab.run', String(run.id)); // the live page follows it (stop, E-STOP, heartbeats)
+        toast(t('asm.started'));
+        ctx.navigate('#/live');
+      } catch (e) { out.textContent = e.message; } finally { buttons.forEach((x) => { x.disabled = false; }); }
+    } }, t(`asm.start.${kind}`));
+    return b;
+  });
+  for (const kind of ASSESSMENT_KINDS) {
+    const last = status.last_runs[kind];
+    const latest = status.latest[kind];
+    const art = h('article', { class: 'block', 'data-assessment-kind': kind }, h('header', {}, h('h3', {}, t(`asm.kind.${kind}`))));
+    if (last && last.status === 'running') art.append(h('p', { class: 'muted', role: 'status' }, t('asm.running'), ' ', h('a', { href: '#/live' }, t('cal.follow'))));
+    else if (last && last.analysing) {
+      art.append(h('p', { class: 'muted', role: 'status', id: `asm-analysing-${kind}` }, t('asm.analysing')));
+      setTimeout(() => { if (document.getElementById(`asm-analysing-${kind}`)) rerender(); }, 2000);
+    } else if (last && last.stored === false) art.append(h('p', { class: 'muted', id: `asm-none-${kind}` }, t('asm.notStored', { reason: last.reason || '' })));
+    if (latest) {
+      art.append(h('p', { 'data-assessment': latest.version },
+        h('b', {}, assessmentResult(latest)), ' ',
+        latest.usable ? h('span', { class: 'badge completed' }, t('cal.usable')) : h('span', { class: 'badge stopped' }, t('asm.notUsable')),
+        h('br'), h('span', { class: 'muted' }, t('cal.version', { v: latest.version, date: when(latest.created_at) }))));
+      if (!latest.usable) art.append(h('p', { class: 'formerr' }, latest.reason));
+      const [q, unit] = TREND_QUANTITY[kind];
+      const usable = list.filter((a) => a.kind === kind && a.usable);
+      if (usable.length > 1) {
+        art.append(h('table', { class: 'trend', 'data-trend': kind },
+          h('caption', {}, t('asm.trend')),
+          h('thead', {}, h('tr', {}, h('th', {}, t('pt.thWhen')), h('th', {}, t(`asm.quantity.${kind}`)))),
+          h('tbody', {}, usable.slice(0, TREND_ROWS).map((a) => h('tr', {}, h('td', {}, when(a.created_at)), h('td', {}, fmt(findingValue(a, q), kind === 'prom' ? 0 : 2, unit)))))));
+      }
+    } else if (!last || last.status !== 'running') art.append(h('p', { class: 'muted' }, t('asm.noneYet')));
+    sec.append(art);
+  }
+  sec.append(h('div', { class: 'row' }, h('label', { for: 'asm-limb-mass' }, t('asm.limbMass')), mass), h('div', { class: 'row' }, ...buttons), out);
+  return sec;
+}
+
 export async function render(main, params, ctx) {
   if (ctx.page === 'patient-new') {
     main.append(h('div', { class: 'pagehead' }, h('h1', {}, t('patients.new')), h('a', { href: '#/today' }, t('pt.backToday'))), patientForm(null, ctx));
@@ -207,19 +291,21 @@ export async function render(main, params, ctx) {
   const view = h('div');
   let goals = null; // built once the patient is known to be this clinician's
   const load = async () => {
-    const [patient, plans, runs, events, calibration] = await Promise.all([
+    const [patient, plans, runs, events, calibration, assessment, assessments] = await Promise.all([
       call('GET /api/patients/{patient_id}', { path: { patient_id: id } }),
       call('GET /api/plans', { query: { patient_id: id } }),
       call('GET /api/runs', { query: { patient_id: id, limit: 200 } }),
       call('GET /api/patients/{patient_id}/events', { path: { patient_id: id }, query: { limit: 100 } }),
-      call('GET /api/patients/{patient_id}/calibrations/status', { path: { patient_id: id } })]);
+      call('GET /api/patients/{patient_id}/calibrations/status', { path: { patient_id: id } }),
+      call('GET /api/patients/{patient_id}/assessments/status', { path: { patient_id: id } }),
+      call('GET /api/patients/{patient_id}/assessments', { path: { patient_id: id } })]);
     goals = goals || goalsPanel(id);
     view.replaceChildren(
       h('div', { class: 'pagehead' }, h('h1', {}, `${patient.display_name}`), h('span', { class: 'muted' }, t('pt.codeSide', { code: patient.code, side: t(`patients.side.${patient.affected_side}`) })),
         h('span', { class: 'spacer' }), h('a', { class: 'button', href: `#/report/${id}` }, t('pt.report'))),
       h('div', { class: 'grid2' }, h('div', {}, patientForm(patient, ctx), eventsSection(events)),
-        h('div', {}, calibrationSection(patient, calibration, runs, ctx, load), plansSection(patient, plans, ctx, load), goals,
-          historySection(runs.filter((r) => r.kind !== 'calibration')))));
+        h('div', {}, calibrationSection(patient, calibration, runs, ctx, load), assessmentSection(patient, assessment, assessments, ctx, load), plansSection(patient, plans, ctx, load), goals,
+          historySection(runs.filter((r) => r.kind === 'therapy')))));
   };
   await load();
   main.append(view);

@@ -35,8 +35,8 @@ export async function render(main, params) {
   const lim = rep.patient.limits;
   const outside = measured.map((s) => ({ s, flags: rangeFlags(s, lim) })).filter((x) => x.flags.length);
   const outsideIds = new Set(outside.map((x) => x.s.run_id));
-  // therapy sessions only: a calibration run is not a session of the report
-  const flagged = runs.filter((r) => r.kind !== 'calibration').map((r) => ({ r, flags: loopFlags(r) }))
+  // therapy sessions only: a calibration or assessment run is not a session of the report
+  const flagged = runs.filter((r) => r.kind === 'therapy').map((r) => ({ r, flags: loopFlags(r) }))
     .filter((x) => x.flags.length).sort((a, b) => a.r.id - b.r.id);
   const { range, error, assistance, adherence } = rep;
   const ev = rep.safety_events;

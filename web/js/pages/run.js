@@ -35,7 +35,7 @@ export async function render(main, params) {
   const pressBox = h('div', { class: 'plot-box', id: 'run-pressure', role: 'img', 'aria-label': t('run.recorded_pressures') });
   const plotNote = h('p', { class: 'muted', role: 'status' });
   main.append(
-    h('div', { class: 'pagehead' }, h('h1', {}, run.kind === 'calibration' ? t('live.calibration_run', { id: run.id }) : `Session summary: run ${run.id}`), badge(run.status),
+    h('div', { class: 'pagehead' }, h('h1', {}, run.kind === 'calibration' ? t('live.calibration_run', { id: run.id }) : run.kind === 'assessment' ? t('live.assessment_run', { id: run.id }) : `Session summary: run ${run.id}`), badge(run.status),
       h('span', { class: 'muted' }, `${patient.display_name} (${patient.code}) · ${when(run.started_at)}`),
       h('span', { class: 'spacer' }), h('a', { class: 'button noprint', href: csvUrl, download: `run-${id}-telemetry.csv`, id: 'run-csv' }, t('run.export_telemetry_csv')),
       h('a', { class: 'button noprint', href: `#/report/${patient.id}` }, t('run.progress_report')), h('a', { class: 'noprint', href: `#/patient/${patient.id}` }, t('run.patient'))),
