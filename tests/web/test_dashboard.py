@@ -552,3 +552,38 @@ def test_calibrate_the_arm_from_the_patient_page_and_see_the_result(browser, liv
     expect(page.locator("#cal-step")).to_have_count(0)
     expect(page.locator("#btn-calibrate")).to_have_text("Calibrate again")
     b.shot("patient-calibrated")
+
+
+def test_assess_the_passive_range_from_the_patient_page_and_see_the_result(browser, live_server) -> None:
+    """The patient page's Assessments section starts a passive range assessment that the live page follows
+    (stop, E-STOP, heartbeats); once analysed, the page shows the range in a therapist's words."""
+    b, page = browser, browser.page
+    api = live_server.api("alice")
+    p = new_patient(api, "ASM-01", speed_limit_deg_s=60.0)
+    b.login()
+    b.wait_page("today")
+    b.goto(f"#/patient/{p['id']}", "patient")
+    prom = page.locator("[data-assessment-kind='prom']")
+    expect(prom).to_contain_text("Not assessed yet.")
+    page.get_by_role("button", name="Assess the passive range").click()
+    b.wait_page("live")
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=10000)
+    expect(page.locator("#live-run")).to_contain_text(re.compile(r"Assessment run \d+"))
+    expect(page.locator("#live-assessment-link")).to_be_visible(timeout=90000)
+    run = api.get("/api/runs", params={"patient_id": p["id"]}).json()[0]
+    assert run["kind"] == "assessment" and run["status"] == "completed", run  # a WDG-1 stop is retried
+    page.locator("#live-assessment-link").click()
+    b.wait_page("patient")
+    result = prom.locator("[data-assessment='1']")
+    expect(result).to_contain_text(re.compile(r"Passive range -?\d+°–\d+° \(\d+°\)"), timeout=30000)
+    stored = api.get(f"/api/patients/{p['id']}/assessments/latest", params={"kind": "prom"}).json()
+    got = {f["quantity"]: f["value"] for f in stored["findings"]}
+    # the simulated arm has no patient: nothing resists, the arm goes to the allowed limits
+    assert abs(got["prom_extension_deg"] - 0.0) <= 3.0 and abs(got["prom_flexion_deg"] - 40.0) <= 3.0
+    lo, hi = round(got["prom_extension_deg"]), round(got["prom_flexion_deg"])  # as the page rounds: no "-0"
+    span = round(got["prom_flexion_deg"] - got["prom_extension_deg"])
+    expect(result).to_contain_text(f"{lo}°–{hi}° ({span}°)")
+    expect(result).to_contain_text("flexion, extension at the allowed limit")
+    expect(result).to_contain_text("usable")
+    expect(page.locator("[data-assessment-kind='stretch']")).to_contain_text("Not assessed yet.")
+    b.shot("patient-assessed")
