@@ -54,6 +54,8 @@ REACH_TOLERANCE_DEG = 3.0
 # a fast stretch counts when the arm reached this share of its planned speed
 STRETCH_REACHED_SHARE = 0.7
 CATCH_CONFIRM_S = 0.02
+# a PROM end found this close to where its move began is not an end the move found [deg]
+START_BAND_DEG = 1.0
 RUNNING = 2.0  # the engine's "running" state in the telemetry
 
 
@@ -388,6 +390,13 @@ def _analyse_prom(plan: StationPlan, rec: dict[str, np.ndarray], e: TorqueEstima
         # the resistance to the move: at least this whatever the friction while the joint sticks
         res = -d * e.patient_nm[idx] - e.friction_band_nm[idx]
         angle = _crossing_angle(th[idx], res, st.stop_torque_nm)
+        start = float(th[idx[0]])
+        if angle is not None and abs(angle - start) < START_BAND_DEG:
+            problems.append(
+                f"the resistance already reached {st.stop_torque_nm:g} N·m where the {name} move began "
+                f"({start:.1f} deg): the {name} end is not inside the move, or the arm's muscle model does not "
+                "fit this arm"
+            )
         if angle is not None:
             # its uncertainty: the torque's σ over the resistance's slope with angle near the crossing
             near = idx[np.abs(th[idx] - angle) <= 5.0]

@@ -37,8 +37,11 @@ def run_plan_offline(
     rate_hz: int = 1000,
     theta0_deg: float | None = None,
     compiled: bool = True,
+    voluntary: bool = True,
 ) -> OfflineRun:
-    """Run ``sequence`` to its end (or a safety stop) and return the outcome and every telemetry chunk."""
+    """Run ``sequence`` to its end (or a safety stop) and return the outcome and every telemetry chunk.
+    ``voluntary`` False: the simulated patient stays relaxed (no voluntary effort towards the reference),
+    as a patient asked to relax during an assessment."""
     from dataclasses import replace
 
     from backend.arms.simulated import SimulatedArm
@@ -47,7 +50,7 @@ def run_plan_offline(
     params = plant_params or PlantParams()
     if seed != params.seed:
         params = replace(params, seed=int(seed))
-    arm = SimulatedArm(params, control_dt_s=1.0 / rate_hz, theta0_deg=theta0_deg)
+    arm = SimulatedArm(params, control_dt_s=1.0 / rate_hz, theta0_deg=theta0_deg, voluntary=voluntary)
     outcomes: list[SessionOutcome] = []
     host = LoopHost(
         arm,

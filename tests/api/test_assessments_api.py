@@ -33,9 +33,28 @@ FOREARM = {
 }
 
 
+class RelaxedSimEngine(SimEngine):
+    """The simulated engine with the patient relaxed, as asked before an assessment (no voluntary effort
+    towards the reference: a patient who helps the motion makes their range look larger)."""
+
+    def play(self, seconds: float | None = None, lag_deg: float = 0.3, gain: float = 1.0) -> None:
+        from backend.engine.offline import run_plan_offline
+
+        assert self.load is not None and self.state == "running"
+        load = self.load
+        r = run_plan_offline(
+            load.run_id, load.sequence, load.limits, self.plant, load.controller_params, voluntary=False
+        )
+        for chunk in r.chunks:
+            self.telemetry.put(chunk)
+        self.state, self.load = "idle", None
+        for fn in self.listeners:
+            fn(r.outcome)
+
+
 @pytest.fixture
 def sim() -> SimEngine:
-    s = SimEngine()
+    s = RelaxedSimEngine()
     s.plant = PlantParams(patient=SEVERE)
     return s
 
@@ -76,7 +95,7 @@ def test_a_passive_range_assessment_completes_and_stores_the_simulated_patients_
     got = {f["quantity"]: f for f in a["findings"]}
     for end in ("flexion", "extension"):
         f = got[f"prom_{end}_deg"]
-        assert f["value"] == pytest.approx(truth[end], abs=2.0) and f["limited_by"] == "resistance"
+        assert f["value"] == pytest.approx(truth[end], abs=1.5) and f["limited_by"] == "resistance"
         assert f["unit"] == "deg" and 0.0 < f["uncertainty"] < 3.0
     assert got["prom_range_deg"]["value"] == pytest.approx(truth["range"], abs=3.0)
     ex, fl = got["prom_extension_deg"]["value"], got["prom_flexion_deg"]["value"]
