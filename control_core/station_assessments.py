@@ -118,7 +118,8 @@ class StationSettings:
                 what = "a number"
             if not ok:
                 raise ValueError(f"{k}={v!r} must be {what}")
-        return cls(**{k: (tuple(v) if k == "speeds_deg_s" else v) for k, v in d.items()})
+        kwargs: dict[str, Any] = {k: (tuple(v) if k == "speeds_deg_s" else v) for k, v in d.items()}
+        return cls(**kwargs)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
