@@ -587,3 +587,8 @@ def test_assess_the_passive_range_from_the_patient_page_and_see_the_result(brows
     expect(result).to_contain_text("usable")
     expect(page.locator("[data-assessment-kind='stretch']")).to_contain_text("Not assessed yet.")
     b.shot("patient-assessed")
+    # the progress report lists it among the robot assessments, in the same words
+    b.goto(f"#/report/{p['id']}", "report")
+    row = page.locator("#report-assessments [data-assessment='1']")
+    expect(row).to_contain_text("Passive range of motion")
+    expect(row).to_contain_text(f"{lo}°–{hi}° ({span}°)")

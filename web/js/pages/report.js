@@ -5,6 +5,7 @@ import { h, fmt, pct, when, badge } from '../dom.js';
 import { plot, axis, series, COLORS } from '../charts.js';
 import { timingProblems, LATE_US } from '../health.js';
 import { reportSection } from './notes.js';
+import { assessmentResult } from './patient.js';
 import { t } from '../i18n.js';
 
 const OUTSIDE_DEG = 0.05; // a range end beyond the allowed limit by more than this (the report's 0.1° resolution)
@@ -18,6 +19,17 @@ export function rangeFlags(s, lim) {
 }
 
 export function loopFlags(run) { return timingProblems(run.timing_summary || {}, { status: run.status }); }
+
+// The robot assessments' usable results over time (the report's trend), newest first, in words.
+function assessmentsSection(trend) {
+  const rows = Object.entries(trend).flatMap(([kind, points]) => points.map((p) => ({ kind, p })))
+    .sort((a, b) => b.p.version - a.p.version);
+  const words = ({ kind, p }) => assessmentResult({ kind, findings: Object.entries(p.values).map(([quantity, value]) => ({ quantity, value })) });
+  return h('section', { class: 'panel', 'aria-labelledby': 'r-asm', id: 'report-assessments' }, h('h2', { id: 'r-asm' }, t('report.assessments')),
+    rows.length ? h('table', {}, h('thead', {}, h('tr', {}, h('th', {}, t('pt.thWhen')), h('th', {}, t('report.assessment_kind')), h('th', {}, t('report.assessment_result')))),
+      h('tbody', {}, rows.map((r) => h('tr', { 'data-assessment': r.p.version }, h('td', {}, when(r.p.at)), h('td', {}, t(`asm.kind.${r.kind}`)), h('td', {}, words(r))))))
+      : h('p', { class: 'muted' }, t('report.none')));
+}
 
 export async function render(main, params) {
   const id = Number(params[0]);
@@ -88,6 +100,7 @@ export async function render(main, params) {
         flagged.length ? h('ul', { class: 'flags' }, flagged.slice(0, 100).map(({ r, flags }) => h('li', {}, h('a', { href: `#/run/${r.id}` }, `run ${r.id}`), ` (${when(r.started_at)}): ${flags.join('; ')}`)))
           : h('p', { class: 'muted' }, `No session missed a control period or ran late (p99 > ${LATE_US} µs).`))),
     reportSection(notes, goals),
+    assessmentsSection(rep.assessments || {}),
     h('section', { class: 'panel', 'aria-labelledby': 'r-sess' }, h('h2', { id: 'r-sess' }, t('report.sessions')),
       h('table', { id: 'report-sessions' }, h('thead', {}, h('tr', {}, [t('report.started'), t('report.status'), t('report.plan'), t('report.range'), t('report.rmse'), t('report.steady_state'), t('report.assistance'), t('report.peak_p_bar')].map((c, i) => h('th', { class: i > 2 ? 'num' : '' }, c)))),
         h('tbody', {}, [...rep.sessions].reverse().map((s) => h('tr', { class: outsideIds.has(s.run_id) ? 'outside' : '' }, h('td', {}, h('a', { href: `#/run/${s.run_id}` }, when(s.started_at))), h('td', {}, badge(s.status)),
