@@ -227,3 +227,30 @@ def test_an_assessment_refused_by_the_engine_is_409_and_the_run_says_why(
     assert r.status_code == 409 and "refused the assessment" in r.json()["detail"]
     last = eapi.as_("alice", "GET", f"/api/patients/{q['id']}/assessments/status").json()["last_runs"]["prom"]
     assert last["status"] == "aborted" and last["stored"] is False and "refused" in last["reason"]
+
+
+def test_a_calibrated_patient_is_assessed_under_the_calibrations_controller(
+    sapi: Api, sim: SimEngine
+) -> None:
+    from test_calibrations_api import calibrate
+
+    from control_core.calibration import Calibration
+
+    p = new_patient(sapi, theta_min_deg=-10.0, theta_max_deg=50.0, suffix="cal")
+    calibrate(sapi, sim, p["id"])
+    cal = sapi.as_("alice", "GET", f"/api/patients/{p['id']}/calibrations/latest").json()
+    assert cal["usable"] is True, cal
+    run = assess(sapi, sim, p["id"], {"kind": "prom", "settings": {"stop_torque_nm": 0.5, **FOREARM}})
+    load = [c for c in sim.commands if isinstance(c, LoadPlan)][-1]
+    expected = Calibration.from_dict(cal["estimates"]).controller()
+    assert (
+        load.controller_params.feedforward == expected.feedforward and load.controller_params.mode == "ff-fb"
+    )
+    note = sapi.as_("alice", "GET", f"/api/runs/{run['id']}").json()["calibration_note"]
+    assert note["calibration_version"] == 1 and note["stored"] is True
+    a = sapi.as_("alice", "GET", f"/api/patients/{p['id']}/assessments/latest").json()
+    truth = prom_truth(sim.plant, -10.0, 50.0, 0.5, 10.0)
+    got = {f["quantity"]: f["value"] for f in a["findings"]}
+    assert a["usable"] is True and got["prom_flexion_deg"] == pytest.approx(truth["flexion"], abs=1.5)
+    # the calibration's run is not an assessment: the assessment is version 1
+    assert a["version"] == 1
