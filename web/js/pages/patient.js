@@ -304,7 +304,8 @@ export async function render(main, params, ctx) {
       h('div', { class: 'pagehead' }, h('h1', {}, `${patient.display_name}`), h('span', { class: 'muted' }, t('pt.codeSide', { code: patient.code, side: t(`patients.side.${patient.affected_side}`) })),
         h('span', { class: 'spacer' }), h('a', { class: 'button', href: `#/report/${id}` }, t('pt.report'))),
       h('div', { class: 'grid2' }, h('div', {}, patientForm(patient, ctx), eventsSection(events)),
-        h('div', {}, calibrationSection(patient, calibration, runs, ctx, load), assessmentSection(patient, assessment, assessments, ctx, load), plansSection(patient, plans, ctx, load), goals,
+        h('div', {}, calibrationSection(patient, calibration, runs, ctx, load), plansSection(patient, plans, ctx, load), goals,
+          assessmentSection(patient, assessment, assessments, ctx, load),
           historySection(runs.filter((r) => r.kind === 'therapy')))));
   };
   await load();
