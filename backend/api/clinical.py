@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 from fastapi import FastAPI
 
 from backend.api import (
+    assessments,
     calibrations,
     clinicians,
     events,
@@ -64,6 +65,7 @@ ROUTERS = (
     notes,
     calibrations,
     patient_view,
+    assessments,
 )
 
 
