@@ -24,6 +24,9 @@ KEYS = (
 )
 
 
+# a local dask cluster's workers may not start in time on a loaded machine ("Cluster closed without
+# starting up"): once more before failing
+@pytest.mark.flaky(reruns=1)
 def test_bench_robust_prints_the_population_table_and_writes_its_figures(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
