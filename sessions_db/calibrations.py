@@ -13,14 +13,13 @@ import datetime as dt
 from typing import Any
 
 from sqlalchemy import func, select
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from sessions_db import audit
 from sessions_db.errors import Conflict, NotFound
 from sessions_db.models import Calibration, Clinician, Patient, SessionRun, utcnow
 from sessions_db.patients import get_patient
-from sessions_db.runs import running_on
+from sessions_db.runs import start_unplanned_run
 
 REASON_MAX = 300
 
@@ -29,37 +28,7 @@ def start_calibration_run(
     session: Session, actor: Clinician, patient: Patient, station: str, *, now: dt.datetime | None = None
 ) -> SessionRun:
     """Record that a calibration of ``patient`` starts now on ``station`` (status ``running``)."""
-    busy = running_on(session, station)
-    if busy is not None:
-        raise Conflict("station", f"station {station!r} is running session run {busy.id}")
-    now = now or utcnow()
-    run = SessionRun(
-        scheduled_session_id=None,
-        patient_id=patient.id,
-        plan_version_id=None,
-        kind="calibration",
-        station=station,
-        status="running",
-        started_at=now,
-        started_by=actor.id,
-        samples=0,
-    )
-    try:
-        with session.begin_nested():
-            session.add(run)
-            session.flush()
-    except IntegrityError:  # another server on this database started a run on the station meanwhile
-        raise Conflict("station", f"station {station!r} is running another session run") from None
-    audit.record(
-        session,
-        actor_id=actor.id,
-        action="run.start",
-        entity="session_run",
-        entity_id=run.id,
-        new={"kind": "calibration", "patient_id": patient.id, "status": "running"},
-        at=now,
-    )
-    return run
+    return start_unplanned_run(session, actor, patient, station, "calibration", now=now)
 
 
 def next_version(session: Session, patient_id: int) -> int:

@@ -68,6 +68,54 @@ def running_on(session: Session, station: str) -> SessionRun | None:
     )
 
 
+def start_unplanned_run(
+    session: Session,
+    actor: Clinician,
+    patient: Patient,
+    station: str,
+    kind: str,
+    *,
+    note: dict[str, Any] | None = None,
+    audited: dict[str, Any] | None = None,
+    now: dt.datetime | None = None,
+) -> SessionRun:
+    """Record that a run of ``kind`` without a plan or booking (a calibration, an assessment) of
+    ``patient`` starts now on ``station`` (status ``running``); ``note``: its ``calibration_note`` from the
+    start; ``audited``: what the audit row adds to the kind, the patient and the status."""
+    busy = running_on(session, station)
+    if busy is not None:
+        raise Conflict("station", f"station {station!r} is running session run {busy.id}")
+    now = now or utcnow()
+    run = SessionRun(
+        scheduled_session_id=None,
+        patient_id=patient.id,
+        plan_version_id=None,
+        kind=kind,
+        calibration_note=None if note is None else dict(note),
+        station=station,
+        status="running",
+        started_at=now,
+        started_by=actor.id,
+        samples=0,
+    )
+    try:
+        with session.begin_nested():
+            session.add(run)
+            session.flush()
+    except IntegrityError:  # another server on this database started a run on the station meanwhile
+        raise Conflict("station", f"station {station!r} is running another session run") from None
+    audit.record(
+        session,
+        actor_id=actor.id,
+        action="run.start",
+        entity="session_run",
+        entity_id=run.id,
+        new={"kind": kind, **(audited or {}), "patient_id": patient.id, "status": "running"},
+        at=now,
+    )
+    return run
+
+
 def start_run(
     session: Session, actor: Clinician | None, scheduled: ScheduledSession, *, now: dt.datetime | None = None
 ) -> SessionRun:
