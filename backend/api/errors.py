@@ -100,10 +100,17 @@ async def _limit_refused(_request: Request, exc: Exception) -> JSONResponse:
     return field_error(422, ["body", exc.field], exc.message, "above_engineering_cap")
 
 
+# FastAPI's answer to a body it cannot decode at all (JSON that is not UTF-8): the same error as a body
+# that is not JSON, a 422 naming the body, so every route keeps to its documented answers
+UNREADABLE_BODY = "There was an error parsing the body"
+
+
 async def _http(_request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     headers = dict(exc.headers) if exc.headers else None
     detail: Any = exc.detail
+    if exc.status_code == 400 and detail == UNREADABLE_BODY:
+        return field_error(422, ["body"], "body: the request body is not valid UTF-8 JSON", "json_invalid")
     if isinstance(detail, list) and detail and all(isinstance(d, dict) for d in detail):
         errors = [
             {"loc": list(d.get("loc", [])), "msg": str(d.get("msg", "")), "type": str(d.get("type", ""))}

@@ -501,6 +501,17 @@ def test_openapi_declares_security_error_problems_links_and_paging() -> None:
     assert range_deg["type"] == "array" and "prefixItems" not in range_deg
 
 
+def test_a_json_body_that_is_not_utf8_answers_422_naming_the_body(api: Api) -> None:
+    """Bytes that are not UTF-8 under a JSON content type: the same 422 as a body that is not JSON, on a
+    login route and a data route alike (FastAPI's own answer is an undocumented 400)."""
+    for path, headers in (("/api/auth/token", {}), ("/api/patients", api.h("alice"))):
+        r = api.client.post(path, headers={**headers, "content-type": "application/json"}, content=b"\xb3-")
+        assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json", path
+        assert r.json()["detail"] == "body: the request body is not valid UTF-8 JSON"
+        assert r.json()["errors"][0]["loc"] == ["body"]
+    new_patient(api)  # nothing stored, the server goes on
+
+
 def test_every_error_is_a_problem(api: Api) -> None:
     r = api.client.get("/api/patients")
     assert r.status_code == 401 and r.headers["content-type"] == "application/problem+json"

@@ -85,6 +85,17 @@ def new_plan(api: httpx.Client, patient_id: int, blocks: list[dict], name: str =
     return r.json()
 
 
+def wait_run_status(api: httpx.Client, patient_id: int, status: str, timeout_s: float = 15.0) -> dict:
+    """The patient's newest run once its stored status is ``status`` (or as it is at the timeout): the
+    telemetry writer stores a trip's alarm first and the run's outcome after it."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        run = api.get("/api/runs", params={"patient_id": patient_id}).json()[0]
+        if run["status"] == status or time.monotonic() > deadline:
+            return run
+        time.sleep(0.1)
+
+
 def wait_engine(srv: webkit.LiveServer, states: tuple[str, ...], timeout_s: float = 20.0) -> dict:
     deadline = time.monotonic() + timeout_s
     while True:
@@ -336,7 +347,7 @@ def test_estop_during_a_session_latches_vented_shows_the_alarm_then_rearm(browse
     alarm = page.locator("#alarms [data-event]")
     expect(alarm.first).to_be_visible(timeout=15000)
     b.shot("live-estop")
-    run = api.get("/api/runs", params={"patient_id": p["id"]}).json()[0]
+    run = wait_run_status(api, p["id"], "stopped_by_safety")
     assert run["status"] == "stopped_by_safety"
     n = alarm.count()
     alarm.first.get_by_role("button", name="Acknowledge").click()
