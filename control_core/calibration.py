@@ -709,7 +709,8 @@ def force_map_scale(plant: Any, elbow: ElbowParams | None = None) -> float:
 def calibration_truth(plant: Any, angles_deg: tuple[float, ...]) -> dict[str, Any]:
     """What a calibration of ``plant`` should find, physically and in the controller's model frame
     (divided by :func:`force_map_scale`): effective inertia at the middle angle, holding torque at each
-    angle, the amplitude of the arm's gravity torque (link and forearm), valve time constant (None for switching valves, which have none), dead time, sensor latency."""
+    angle, the amplitude of the arm's gravity torque (link and forearm), valve time constant (None for
+    switching valves, which have none), dead time, sensor latency."""
     from control_core.patient import pack_patient
     from control_core.plant import gravity_torque_nm
 

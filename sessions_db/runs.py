@@ -91,13 +91,14 @@ def start_unplanned_run(
         patient_id=patient.id,
         plan_version_id=None,
         kind=kind,
-        calibration_note=None if note is None else dict(note),
         station=station,
         status="running",
         started_at=now,
         started_by=actor.id,
         samples=0,
     )
+    if note is not None:  # no note stays SQL NULL (None given to a JSON column would store JSON null)
+        run.calibration_note = dict(note)
     try:
         with session.begin_nested():
             session.add(run)
