@@ -235,10 +235,20 @@ class _Session:
         _wait(lambda: self.eng.snapshot().state == "idle", timeout_s)
 
 
+#: the cause counted when a session did not reach running within its start's wait: no fault was injected
+NOT_STARTED = "session not started: nothing injected"
+
+
 def _record(
-    out: dict[str, Any], trip: dict[str, Any] | None, detection_ms: float | None, bound: float
+    out: dict[str, Any],
+    trip: dict[str, Any] | None,
+    detection_ms: float | None,
+    bound: float,
+    none: str = "no trip",
 ) -> None:
-    cause = f"{trip['cause']} ({trip['safety_id']})" if trip else "no trip"
+    """Count one injection: its trip's cause (``none`` when there was no trip) and whether it came within
+    ``bound``."""
+    cause = f"{trip['cause']} ({trip['safety_id']})" if trip else none
     out["causes"][cause] = out["causes"].get(cause, 0) + 1
     out["runs"] += 1
     if detection_ms is not None:
@@ -279,7 +289,7 @@ def _inject_sim(fault: str, k: int, tick: Callable[[], None]) -> dict[str, Any]:
         ses = _Session(eng)
         for _ in range(k):
             if not ses.start():
-                _record(out, None, None, math.inf)
+                _record(out, None, None, math.inf, NOT_STARTED)
                 ses.recover()
                 tick()
                 continue
@@ -376,7 +386,7 @@ def _inject_udp(fault: str, k: int, tick: Callable[[], None]) -> dict[str, Any]:
                     tick()
                     continue
                 if not ses.start():
-                    _record(out, None, None, math.inf)
+                    _record(out, None, None, math.inf, NOT_STARTED)
                     ses.recover()
                     tick()
                     continue

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import socket
 
 import pytest
@@ -270,3 +271,13 @@ def test_WDG_2_bench_faults_on_the_device_emulator_reports_each_fault_and_the_li
     for name, r in saved["restarts"].items():
         assert r["runs"] == 1 and len(r["ms"]) <= 1 and r["target_ms"] > 0, (name, r)
     assert not [c for c in children() if "device-emulator" in c]  # every emulator it started is gone
+
+
+def test_bench_faults_counts_a_session_that_did_not_start_apart_from_a_missed_trip() -> None:
+    """A session that never ran had nothing injected: it is not a fault the engine missed."""
+    out = bench_faults._new("sensor_freeze")
+    bench_faults._record(out, None, None, math.inf, bench_faults.NOT_STARTED)
+    bench_faults._record(out, None, None, 4.0)
+    bench_faults._record(out, {"cause": "sensor_stale", "safety_id": "WDG-3"}, 3.0, 4.0)
+    assert out["causes"] == {bench_faults.NOT_STARTED: 1, "no trip": 1, "sensor_stale (WDG-3)": 1}
+    assert out["runs"] == 3 and out["tripped_within_bound"] == 1 and out["detection_ms"] == [3.0]
