@@ -17,12 +17,11 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from sessions_db import audit
-from sessions_db.errors import Conflict, Invalid, NotFound
+from sessions_db.errors import Invalid, NotFound
 from sessions_db.models import AssessmentRow, Clinician, Patient, SessionRun, utcnow
 from sessions_db.patients import get_patient
-from sessions_db.runs import start_unplanned_run
+from sessions_db.runs import RESULT_REASON_MAX, check_storable, record_not_stored, start_unplanned_run
 
-REASON_MAX = 300
 KINDS = ("prom", "stretch")
 
 
@@ -63,12 +62,7 @@ def store_assessment(
     now: dt.datetime | None = None,
 ) -> AssessmentRow:
     """The patient's next assessment version from ``run`` (a completed assessment run)."""
-    if run.kind != "assessment":
-        raise Conflict("run_id", f"run {run.id} is a {run.kind} run, not an assessment")
-    if run.status != "completed":
-        raise Conflict("run_id", f"assessment run {run.id} is {run.status}, not completed")
-    if session.scalar(select(AssessmentRow.id).where(AssessmentRow.run_id == run.id)) is not None:
-        raise Conflict("run_id", f"assessment run {run.id} has already been stored")
+    check_storable(session, run, "assessment", AssessmentRow)
     plan = dict(run.calibration_note or {})
     row = AssessmentRow(
         patient_id=run.patient_id,
@@ -82,7 +76,7 @@ def store_assessment(
         findings=list(findings),
         notes=[str(n) for n in (notes or [])],
         usable=bool(usable),
-        reason=reason[:REASON_MAX],
+        reason=reason[:RESULT_REASON_MAX],
     )
     session.add(row)
     session.flush()
@@ -108,16 +102,7 @@ def store_assessment(
 
 def no_assessment(session: Session, run: SessionRun, reason: str, *, now: dt.datetime | None = None) -> None:
     """Record on ``run`` (an assessment run) that it gave no assessment, and why."""
-    run.calibration_note = {**(run.calibration_note or {}), "stored": False, "reason": reason[:REASON_MAX]}
-    audit.record(
-        session,
-        actor_id=run.started_by,
-        action="assessment.not_stored",
-        entity="session_run",
-        entity_id=run.id,
-        new={"reason": reason[:REASON_MAX]},
-        at=now or utcnow(),
-    )
+    record_not_stored(session, run, "assessment", reason, now=now)
 
 
 def _check_kind(kind: str | None) -> None:

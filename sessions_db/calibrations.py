@@ -16,12 +16,10 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from sessions_db import audit
-from sessions_db.errors import Conflict, NotFound
+from sessions_db.errors import NotFound
 from sessions_db.models import Calibration, Clinician, Patient, SessionRun, utcnow
 from sessions_db.patients import get_patient
-from sessions_db.runs import start_unplanned_run
-
-REASON_MAX = 300
+from sessions_db.runs import RESULT_REASON_MAX, check_storable, record_not_stored, start_unplanned_run
 
 
 def start_calibration_run(
@@ -46,12 +44,7 @@ def store_calibration(
     now: dt.datetime | None = None,
 ) -> Calibration:
     """The patient's next calibration version from ``run`` (a completed calibration run)."""
-    if run.kind != "calibration":
-        raise Conflict("run_id", f"session run {run.id} is not a calibration run")
-    if run.status != "completed":
-        raise Conflict("run_id", f"calibration run {run.id} is {run.status}, not completed")
-    if session.scalar(select(Calibration.id).where(Calibration.run_id == run.id)) is not None:
-        raise Conflict("run_id", f"calibration run {run.id} has already been stored")
+    check_storable(session, run, "calibration", Calibration)
     cal = Calibration(
         patient_id=run.patient_id,
         version=next_version(session, run.patient_id),
@@ -61,7 +54,7 @@ def store_calibration(
         created_at=now or utcnow(),
         estimates=estimates,
         usable=bool(usable),
-        reason=reason[:REASON_MAX],
+        reason=reason[:RESULT_REASON_MAX],
     )
     session.add(cal)
     session.flush()
@@ -86,16 +79,7 @@ def store_calibration(
 
 def no_calibration(session: Session, run: SessionRun, reason: str, *, now: dt.datetime | None = None) -> None:
     """Record on ``run`` (a calibration run) that it gave no calibration, and why."""
-    run.calibration_note = {"stored": False, "reason": reason[:REASON_MAX]}
-    audit.record(
-        session,
-        actor_id=run.started_by,
-        action="calibration.not_stored",
-        entity="session_run",
-        entity_id=run.id,
-        new={"reason": reason[:REASON_MAX]},
-        at=now or utcnow(),
-    )
+    record_not_stored(session, run, "calibration", reason, now=now)
 
 
 def list_calibrations(session: Session, actor: Clinician, patient_id: int) -> list[Calibration]:

@@ -117,6 +117,39 @@ def start_unplanned_run(
     return run
 
 
+#: the longest reason stored with a calibration or an assessment, or with a run that gave none [characters]
+RESULT_REASON_MAX = 300
+
+
+def check_storable(session: Session, run: SessionRun, kind: str, result: Any) -> None:
+    """Refuse to store a result (a row of the model ``result``) of ``run`` unless ``run`` is a completed
+    run of ``kind`` that has none stored yet."""
+    article = "an" if kind[0] in "aeiou" else "a"
+    if run.kind != kind:
+        raise Conflict("run_id", f"run {run.id} is a {run.kind} run, not {article} {kind} run")
+    if run.status != "completed":
+        raise Conflict("run_id", f"{kind} run {run.id} is {run.status}, not completed")
+    if session.scalar(select(result.id).where(result.run_id == run.id)) is not None:
+        raise Conflict("run_id", f"{kind} run {run.id} has already been stored")
+
+
+def record_not_stored(
+    session: Session, run: SessionRun, kind: str, reason: str, *, now: dt.datetime | None = None
+) -> None:
+    """Record on ``run`` (a run of ``kind``) that it gave no result, and why: in its note and the audit."""
+    why = reason[:RESULT_REASON_MAX]
+    run.calibration_note = {**(run.calibration_note or {}), "stored": False, "reason": why}
+    audit.record(
+        session,
+        actor_id=run.started_by,
+        action=f"{kind}.not_stored",
+        entity="session_run",
+        entity_id=run.id,
+        new={"reason": why},
+        at=now or utcnow(),
+    )
+
+
 def start_run(
     session: Session, actor: Clinician | None, scheduled: ScheduledSession, *, now: dt.datetime | None = None
 ) -> SessionRun:
