@@ -13,11 +13,16 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, HTTPException, Query
+from fastapi import APIRouter, Query
 
 from backend.api.deps import ClinicalDep, EngineDep, NowDep, SessionDep, id_path
-from backend.api.health import storage_health
-from backend.api.runs import patient_limits, refused_by_engine, run_public
+from backend.api.runs import (
+    patient_limits,
+    refused_by_engine,
+    require_engine_free,
+    require_recording,
+    run_public,
+)
 from backend.api.schemas import (
     AssessmentPublic,
     AssessmentRunPublic,
@@ -103,12 +108,8 @@ def start_assessment(
         raise Invalid("patient_id", f"this patient's limits do not allow the assessment: {exc}") from None
     if engine is None:
         raise Conflict("station", "no engine runs in this server")
-    storage = storage_health(clinical)
-    if not storage.ok:
-        raise HTTPException(503, detail=f"the station cannot record an assessment now: {storage.error}")
-    state = engine.progress().state
-    if state not in ("idle", "armed"):
-        raise Conflict("station", f"the engine is {state}: stop or re-arm it first")
+    require_recording(clinical, "an assessment")
+    require_engine_free(engine)
     from backend.engine.commands import LoadPlan, Start
 
     controller, cal_version = _controller(db, patient.id)

@@ -11,11 +11,16 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter
 
 from backend.api.deps import ClinicalDep, EngineDep, NowDep, SessionDep, id_path
-from backend.api.health import storage_health
-from backend.api.runs import patient_limits, refused_by_engine, run_public
+from backend.api.runs import (
+    patient_limits,
+    refused_by_engine,
+    require_engine_free,
+    require_recording,
+    run_public,
+)
 from backend.api.schemas import (
     CalibrationPublic,
     CalibrationRunPublic,
@@ -72,12 +77,8 @@ def start_calibration(
     patient = get_patient(db, user, patient_id)
     if engine is None:
         raise Conflict("station", "no engine runs in this server")
-    storage = storage_health(clinical)
-    if not storage.ok:
-        raise HTTPException(503, detail=f"the station cannot record a calibration now: {storage.error}")
-    state = engine.progress().state
-    if state not in ("idle", "armed"):
-        raise Conflict("station", f"the engine is {state}: stop or re-arm it first")
+    require_recording(clinical, "a calibration")
+    require_engine_free(engine)
     from control_core.calibration import station_calibration
 
     try:

@@ -89,9 +89,7 @@ def start_run(
             f"the session is scheduled on station {scheduled.station!r}; "
             f"this server is station {clinical.station!r}",
         )
-    storage = storage_health(clinical)
-    if not storage.ok:  # a session now would not be recorded
-        raise HTTPException(503, detail=f"the station cannot record a session now: {storage.error}")
+    require_recording(clinical, "a session")
     early_min = float(getattr(clinical.settings, "early_start_min", EARLY_START_MIN))
     earliest = scheduled.starts_at - dt.timedelta(minutes=early_min)
     if now < earliest:
@@ -100,9 +98,7 @@ def start_run(
             f"this session is booked for {scheduled.starts_at:%Y-%m-%d %H:%M} UTC and may start from "
             f"{earliest:%H:%M} UTC (at most {early_min:g} min early)",
         )
-    state = engine.progress().state
-    if state not in ("idle", "armed"):
-        raise Conflict("station", f"the engine is {state}: stop or re-arm it first")
+    require_engine_free(engine)
     version = db.get(PlanVersion, scheduled.plan_version_id)
     patient = db.get(Patient, scheduled.patient_id)
     assert version is not None and patient is not None
@@ -136,6 +132,20 @@ def start_run(
         db.commit()
         raise refused from None
     return run_public(run, engine)
+
+
+def require_recording(clinical: Any, what: str) -> None:
+    """503 while the station cannot record (storage trouble): ``what`` would not be recorded."""
+    storage = storage_health(clinical)
+    if not storage.ok:
+        raise HTTPException(503, detail=f"the station cannot record {what} now: {storage.error}")
+
+
+def require_engine_free(engine: Any) -> None:
+    """409 unless the engine is idle or armed: a run starts only on a free engine."""
+    state = engine.progress().state
+    if state not in ("idle", "armed"):
+        raise Conflict("station", f"the engine is {state}: stop or re-arm it first")
 
 
 def patient_limits(patient: Patient) -> Any:
