@@ -601,9 +601,14 @@ class ScheduleLaw:
     eta_scale: float = 1.0
     preview_scale: float = 1.0
     feedforward: bool = True
+    inertia_exponent: float = 0.5
+    inertia_knee: float = 1.0
+    sensing_delay: bool = True
 
     def __post_init__(self) -> None:
         check_range("margin", self.margin, 0.05, 2.0)
+        check_range("inertia_exponent", self.inertia_exponent, 0.0, 1.0)
+        check_range("inertia_knee", self.inertia_knee, 1.0, 100.0)
         check_range("eta_scale", self.eta_scale, 0.0, 10.0)
         check_range("preview_scale", self.preview_scale, 0.0, 3.0)
 
@@ -615,11 +620,14 @@ def scheduled_controller(
     law = law or ScheduleLaw()
     lam = cal.time_scale()
     rho = max(cal.inertia_kgm2, 0.3 * NOMINAL_INERTIA_KGM2) / NOMINAL_INERTIA_KGM2
+    knee = law.inertia_knee
+    if rho > knee:
+        rho = knee * (rho / knee) ** law.inertia_exponent
     m = law.margin
     pid = replace(
         base.pid1,
         kp=ARM_PID["kp"] * m * rho * lam**2,
-        ki=ARM_PID["ki"] * m * rho * lam**3,
+        ki=ARM_PID["ki"] * m * rho * lam**2,
         kd=ARM_PID["kd"] * m * rho * lam,
     )
     from control_core.controllers.joint import ARM_CMAC
@@ -639,7 +647,17 @@ def scheduled_controller(
         filter_hz = min(
             base.filter_hz, differentiator_hz(pid.kp, pid.kd, cal.length_noise_m, cal.length_rate_hz)
         )
-    return replace(base, pid1=pid, pid2=pid, cmac1=c1, cmac2=c2, feedforward=ff, filter_hz=filter_hz)
+    sensing = min(max(cal.sensor_latency_s, 0.0), 0.1) if law.sensing_delay else 0.0
+    return replace(
+        base,
+        pid1=pid,
+        pid2=pid,
+        cmac1=c1,
+        cmac2=c2,
+        feedforward=ff,
+        filter_hz=filter_hz,
+        sensing_delay_s=sensing,
+    )
 
 
 # -- on the simulated arm --------------------------------------------------------------------------------

@@ -182,7 +182,10 @@ class ControllerParams:
     feedforward: the arm's inverse model from a calibration (None: none; docs/model.md).
     dither_bar, dither_bit_s: a calibration run's pseudo-random pressure dither, common to both muscles
     with half of it antagonistic, one bit every ``dither_bit_s`` (0 bar: none) [bar, s]. guard: the
-    instability guard's settings (control_core.controllers.guard; CTL-1)."""
+    instability guard's settings (control_core.controllers.guard; CTL-1). sensing_delay_s: how old a
+    measurement is when the controller reads it (a calibration measures it) [s]: the feedback and the
+    CMAC's learning compare it with the reference of that long ago, so the arm itself, not its late
+    image, follows the plan."""
 
     mode: str = "ff-fb"
     cmac_inputs: str = "reference"
@@ -203,6 +206,7 @@ class ControllerParams:
     dither_bar: float = 0.0
     dither_bit_s: float = 0.04
     guard: GuardParams = field(default_factory=GuardParams)
+    sensing_delay_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -229,6 +233,9 @@ class ControllerParams:
         if self.cmac_inputs not in CMAC_INPUTS:
             raise ValueError(f"cmac_inputs={self.cmac_inputs!r} is not one of {list(CMAC_INPUTS)}")
         object.__setattr__(self, "dither_bar", check_range("dither_bar", self.dither_bar, 0.0, 1.0, "bar"))
+        object.__setattr__(
+            self, "sensing_delay_s", check_range("sensing_delay_s", self.sensing_delay_s, 0.0, 0.1, "s")
+        )
         object.__setattr__(
             self, "dither_bit_s", check_range("dither_bit_s", self.dither_bit_s, 0.002, 1.0, "s")
         )
@@ -258,7 +265,9 @@ CP_DITHER = CP_FF + FF_PACKED_LEN
 CP_DITHER_BIT = CP_DITHER + 1
 # the instability guard's settings (GuardParams.packed)
 CP_GUARD = CP_DITHER_BIT + 1
-CP_LEN = CP_GUARD + GUARD_PACKED_LEN
+# how old a measurement is when read [s]
+CP_SENSE = CP_GUARD + GUARD_PACKED_LEN
+CP_LEN = CP_SENSE + 1
 
 # controller state: reference governor, then 12 per muscle (6 PID + 4 differentiator + filtered ε + spare),
 # then what the instability guard sets: the feedback gains' reduction (0: none) and learning frozen (1),
@@ -304,6 +313,7 @@ def pack_controller(c: ControllerParams) -> np.ndarray:
         v[CP_FF : CP_FF + FF_PACKED_LEN] = c.feedforward.packed()
     v[CP_DITHER], v[CP_DITHER_BIT] = c.dither_bar, c.dither_bit_s
     v[CP_GUARD : CP_GUARD + GUARD_PACKED_LEN] = c.guard.packed()
+    v[CP_SENSE] = c.sensing_delay_s
     return v
 
 
@@ -462,6 +472,13 @@ def controller_step_kernel(
         th_r, om_r, al_r = cs[CS_THR], om, al
     else:
         th_r, om_r, al_r = th_d, om_d, al_d
+    # the measurement is `ls` old: the loop compares it with the reference of then (second-order
+    # extrapolation back), the CMAC learns at that input, and the previews read ahead from there
+    th_gov = th_r
+    ls = cp[CP_SENSE]
+    if ls > 0.0:
+        th_r = th_r - ls * om_r + 0.5 * ls * ls * al_r
+        om_r = om_r - ls * al_r
     x1d, x2d, m1, m2, dm1 = kinematics_rate_o(th_r, cp, CP_ELBOW)
     x1d_dot = m1 * om_r
     x1d_ddot = m1 * al_r + dm1 * om_r * om_r
@@ -546,7 +563,7 @@ def controller_step_kernel(
     out[O_P1] = min(max(p1, 0.0), pmax) if p1 == p1 else 0.0
     out[O_P2] = min(max(p2, 0.0), pmax) if p2 == p2 else 0.0
     out[O_UC1], out[O_UC2], out[O_UP1], out[O_UP2] = uc1, uc2, up1, up2
-    out[O_X1D], out[O_X2D], out[O_THR] = x1d, x2d, th_r
+    out[O_X1D], out[O_X2D], out[O_THR] = x1d, x2d, th_gov
     out[O_E1] = x1d - meas[1]
     out[O_E2] = x2d - meas[2]
     out[O_FF1] = ff1

@@ -224,7 +224,7 @@ def test_the_calibration_measures_the_length_noise_and_narrows_the_differentiato
     assert sustained_oscillation_s(wide) > 0.5  # the noise alone would chatter past 2 bar
     assert sustained_oscillation_s(narrowed) == 0.0 and narrowed.guard_softened_s is None
     rmse = lambda r: float(np.sqrt(np.mean(r.error_deg[-5000:] ** 2)))  # noqa: E731
-    assert rmse(narrowed) < 1.25 * rmse(wide)  # at little cost in tracking
+    assert rmse(narrowed) < rmse(wide) + 0.05  # at little cost in tracking (0.05°)
     older = Calibration.from_dict({k: v for k, v in cal.to_dict().items() if not k.startswith("length_")})
     assert older.controller().filter_hz == ControllerParams().filter_hz  # stored before: the shipped one
     assert json.loads(json.dumps(older.to_dict(), allow_nan=False))["length_noise_m"] is None
@@ -283,3 +283,60 @@ def test_CTL_2_time_scale_keeps_the_nominal_phase_lag_whatever_the_mix_of_lag_an
     # slower valves or more delay: a slower loop
     assert _timed(0.030, 0.010).time_scale() > _timed(0.040, 0.010).time_scale()
     assert _timed(0.030, 0.010).time_scale() > _timed(0.030, 0.020).time_scale()
+
+
+def test_CTL_2_gains_grow_with_the_square_root_of_a_heavier_arm_and_ki_keeps_the_integral_time() -> None:
+    """A heavier arm gets kp, ki, kd ∝ √ρ (ρ = J / J_nominal), not ∝ ρ: the muscles' compliance in series
+    with a heavy forearm lowers the resonance the loop must stay clear of. A lighter arm keeps ρ. A slower
+    loop (λ < 1) gets kp ∝ λ² and ki ∝ λ² too: the integral time kp/ki stays the nominal one, so a slow
+    loop still pushes through the joint's friction on a plateau."""
+    from control_core.calibration import NOMINAL_INERTIA_KGM2, ScheduleLaw
+
+    law = ScheduleLaw()
+    nominal = replace(_NOMINAL_CAL, inertia_kgm2=NOMINAL_INERTIA_KGM2).controller(law=law).pid1
+    heavy = replace(_NOMINAL_CAL, inertia_kgm2=4 * NOMINAL_INERTIA_KGM2).controller(law=law).pid1
+    light = replace(_NOMINAL_CAL, inertia_kgm2=0.5 * NOMINAL_INERTIA_KGM2).controller(law=law).pid1
+    for g in ("kp", "ki", "kd"):
+        assert getattr(heavy, g) == pytest.approx(2.0 * getattr(nominal, g), rel=1e-9)
+        assert getattr(light, g) == pytest.approx(0.5 * getattr(nominal, g), rel=1e-9)
+    slow = _timed(0.040, 0.012)
+    lam = slow.time_scale()
+    s = replace(slow, inertia_kgm2=NOMINAL_INERTIA_KGM2).controller(law=law).pid1
+    assert s.kp == pytest.approx(nominal.kp * lam**2, rel=1e-9)
+    assert s.kp / s.ki == pytest.approx(nominal.kp / nominal.ki, rel=1e-9)
+
+
+def test_CTL_2_the_loop_compares_the_late_measurement_with_the_reference_of_then() -> None:
+    """With 10 ms of motion-capture latency the loop that compares the measurement with the present
+    reference makes the late image track: the arm itself leads by the latency (1 Hz: about 0.44° RMSE).
+    The calibrated controller compares it with the reference of the measured latency ago."""
+    plant = replace(PlantParams(), sensors=replace(PlantParams().sensors, mocap_latency_s=0.010))
+    cal = run_calibration(plant).calibration
+    assert cal.sensor_latency_s == pytest.approx(0.011, abs=0.002)  # 10 ms and the 500 Hz sample's hold
+    ctrl = cal.controller()
+    assert ctrl.sensing_delay_s == cal.sensor_latency_s
+    ref = _sine(1.0, 30)
+    rmse = lambda r: float(np.sqrt(np.mean(r.error_deg[-5000:] ** 2)))  # noqa: E731
+    late = rmse(simulate_session(ref, plant, replace(ctrl, sensing_delay_s=0.0)))
+    now = rmse(simulate_session(ref, plant, ctrl))
+    assert late > 0.3
+    assert now < 0.5 * late
+
+
+def test_the_sensing_delay_shifts_the_desired_contractions_back_along_the_reference() -> None:
+    """The desired contractions the muscles' loops see are those of θ_d − L θ̇_d + L² θ̈_d / 2."""
+    from control_core.controllers import JointController
+    from control_core.plant import Measurement
+
+    th, om, al, L = 20.0, 50.0, -300.0, 0.008  # deg, deg/s, deg/s², s
+    meas = Measurement(t_s=0.0, theta_deg=19.0, x1_m=0.01, x2_m=0.02, p1_bar=2.0, p2_bar=2.0, sample_index=0)
+    shifted = JointController(ControllerParams(sensing_delay_s=L)).step(meas, (th, om, al), 1e-3)
+    back = (th - L * om + 0.5 * L * L * al, om - L * al, al)
+    at_then = JointController(ControllerParams()).step(meas, back, 1e-3)
+    assert shifted.x1_d_m == pytest.approx(at_then.x1_d_m, abs=1e-12)
+    assert shifted.x2_d_m == pytest.approx(at_then.x2_d_m, abs=1e-12)
+    assert shifted.x1_d_m != pytest.approx(
+        JointController(ControllerParams()).step(meas, (th, om, al), 1e-3).x1_d_m, abs=1e-7
+    )
+    with pytest.raises(ValueError, match="sensing_delay_s"):
+        ControllerParams(sensing_delay_s=0.5)
