@@ -48,7 +48,9 @@ NOMINAL_VALVE_TAU_S = 0.012
 NOMINAL_DEAD_S = NOMINAL_LAG_S - NOMINAL_VALVE_TAU_S
 # the shipped loop's phase crossover: the frequency of the limit cycle its gains reach on a lighter arm
 PHASE_MATCH_HZ = 15.0
-SWITCHING_VALVE_LAG_S = 0.04
+# switching valves' first-order lag counts as at least this: one and a half periods of the paper's 100 Hz
+# PWM (their fitted small-signal lag is 2-9 ms; with a 10 ms floor no switching-valve plant oscillated)
+SWITCHING_VALVE_LAG_S = 0.015
 NOMINAL_INERTIA_KGM2 = 0.0201  # ElbowParams' link plus the muscles' reflected masses at mid-range
 STILL_S = 0.8  # the closing hold's share where the length sensors' noise is measured [s]
 # a calibration is not used when its fit is this poor or this uncertain (Calibration.unusable_reason)
@@ -604,6 +606,8 @@ class ScheduleLaw:
     inertia_exponent: float = 0.5
     inertia_knee: float = 1.0
     sensing_delay: bool = True
+    integral_exponent: float = 2.0
+    hold_integral_exponent: float = 1.0
 
     def __post_init__(self) -> None:
         check_range("margin", self.margin, 0.05, 2.0)
@@ -627,7 +631,7 @@ def scheduled_controller(
     pid = replace(
         base.pid1,
         kp=ARM_PID["kp"] * m * rho * lam**2,
-        ki=ARM_PID["ki"] * m * rho * lam**2,
+        ki=ARM_PID["ki"] * m * rho * lam**law.integral_exponent,
         kd=ARM_PID["kd"] * m * rho * lam,
     )
     from control_core.controllers.joint import ARM_CMAC
@@ -657,6 +661,7 @@ def scheduled_controller(
         feedforward=ff,
         filter_hz=filter_hz,
         sensing_delay_s=sensing,
+        hold_ki_factor=min(10.0, lam ** (law.hold_integral_exponent - law.integral_exponent)),
     )
 
 

@@ -368,6 +368,7 @@ def pam_closed_loop_k(
             0.0,
             p_max,
             1.0,
+            1.0,
         )
         p = min(max(uc + up, 0.0), p_max)
         out[i, 0] = i * dt

@@ -185,7 +185,9 @@ class ControllerParams:
     instability guard's settings (control_core.controllers.guard; CTL-1). sensing_delay_s: how old a
     measurement is when the controller reads it (a calibration measures it) [s]: the feedback and the
     CMAC's learning compare it with the reference of that long ago, so the arm itself, not its late
-    image, follows the plan."""
+    image, follows the plan. hold_ki_factor: the PID's integral gain while the reference holds still
+    (a plateau), as a multiple of ki: a slow loop then pushes through the joint's static friction on a
+    plateau without the integral's phase lag while the arm moves."""
 
     mode: str = "ff-fb"
     cmac_inputs: str = "reference"
@@ -207,6 +209,7 @@ class ControllerParams:
     dither_bit_s: float = 0.04
     guard: GuardParams = field(default_factory=GuardParams)
     sensing_delay_s: float = 0.0
+    hold_ki_factor: float = 1.0
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -235,6 +238,9 @@ class ControllerParams:
         object.__setattr__(self, "dither_bar", check_range("dither_bar", self.dither_bar, 0.0, 1.0, "bar"))
         object.__setattr__(
             self, "sensing_delay_s", check_range("sensing_delay_s", self.sensing_delay_s, 0.0, 0.1, "s")
+        )
+        object.__setattr__(
+            self, "hold_ki_factor", check_range("hold_ki_factor", self.hold_ki_factor, 1.0, 10.0)
         )
         object.__setattr__(
             self, "dither_bit_s", check_range("dither_bit_s", self.dither_bit_s, 0.002, 1.0, "s")
@@ -267,7 +273,11 @@ CP_DITHER_BIT = CP_DITHER + 1
 CP_GUARD = CP_DITHER_BIT + 1
 # how old a measurement is when read [s]
 CP_SENSE = CP_GUARD + GUARD_PACKED_LEN
-CP_LEN = CP_SENSE + 1
+# the integral gain's factor while the reference holds still
+CP_HOLD_KI = CP_SENSE + 1
+CP_LEN = CP_HOLD_KI + 1
+# below this reference speed [rad/s] (2 °/s) the reference counts as holding, blended linearly above 0
+HOLD_RATE_RAD_S = math.radians(2.0)
 
 # controller state: reference governor, then 12 per muscle (6 PID + 4 differentiator + filtered ε + spare),
 # then what the instability guard sets: the feedback gains' reduction (0: none) and learning frozen (1),
@@ -314,6 +324,7 @@ def pack_controller(c: ControllerParams) -> np.ndarray:
     v[CP_DITHER], v[CP_DITHER_BIT] = c.dither_bar, c.dither_bit_s
     v[CP_GUARD : CP_GUARD + GUARD_PACKED_LEN] = c.guard.packed()
     v[CP_SENSE] = c.sensing_delay_s
+    v[CP_HOLD_KI] = c.hold_ki_factor
     return v
 
 
@@ -340,6 +351,7 @@ def muscle_step_o(
     base: float,
     pmax: float,
     gain_scale: float,
+    ki_scale: float,
 ) -> tuple[float, float]:
     """One muscle's CMAC + PID step (eq. 41); returns (u_cmac, u_pid) [bar]. ``q[qo:]`` holds the PID
     state (6) and a critically damped second-order differentiator of x (x_f, ẋ_f, ẍ_f, init); the PID
@@ -348,7 +360,8 @@ def muscle_step_o(
 
     The CMAC does not learn further into a saturated valve (its anti-windup, like the PID's clamp).
     ``gain_scale`` < 1 lowers the PID's proportional and derivative parts (the instability guard; the
-    integral, which holds the load, is kept); ``base`` is the pressure the CMAC and PID add to."""
+    integral, which holds the load, is kept); ``ki_scale`` multiplies the integral's gain (a plateau's
+    boost); ``base`` is the pressure the CMAC and PID add to."""
     if q[qo + M_FINIT] == 0.0:
         q[qo + M_XF] = x
         q[qo + M_VF] = xd_dot
@@ -363,7 +376,7 @@ def muscle_step_o(
     e_ddot = xd_ddot - q[qo + M_AF]
     u_pid = 0.0
     if mode != 1:
-        u_pid = pid_step_o(q, qo, gp, go, xd, x, dt, xd_dot, q[qo + M_VF])  # the PID's state: q[qo:qo+6]
+        u_pid = pid_step_o(q, qo, gp, go, xd, x, dt, xd_dot, q[qo + M_VF], ki_scale)  # state: q[qo:qo+6]
         if gain_scale < 1.0:
             u_pid = q[qo + Q_P] * gain_scale + q[qo + Q_I] + q[qo + Q_D] * gain_scale
             u_pid = min(max(u_pid, gp[go + G_LO]), gp[go + G_HI])
@@ -487,6 +500,8 @@ def controller_step_kernel(
     mode = int(cp[CP_MODE])
     learn = cp[CP_LEARN] > 0.0 and cs[CS_FREEZE] == 0.0
     gain_scale = 1.0 - cs[CS_GRED]
+    # the integral's boost while the reference holds still (blended out by HOLD_RATE_RAD_S)
+    ki_scale = 1.0 + (cp[CP_HOLD_KI] - 1.0) * max(0.0, 1.0 - abs(om_r) / HOLD_RATE_RAD_S)
     paper = cp[CP_CIN] == 1.0
     fw = cp[CP_FW]
     fa1 = fa_o(meas[1], cp, CP_BIC)
@@ -529,6 +544,7 @@ def controller_step_kernel(
         pb1 + ff1,
         pmax,
         gain_scale,
+        ki_scale,
     )
     uc2, up2 = muscle_step_o(
         cs,
@@ -552,6 +568,7 @@ def controller_step_kernel(
         pb2 + ff2,
         pmax,
         gain_scale,
+        ki_scale,
     )
     p1 = pb1 + ff1 + uc1 + up1
     p2 = pb2 + ff2 + uc2 + up2

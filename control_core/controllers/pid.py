@@ -29,7 +29,7 @@ def pid_step_k(
     ``sp_rate``: the set-point's rate (NaN: none, pure derivative on measurement); ``meas_rate``: an
     already filtered measurement rate (NaN: differentiate ``meas`` here through the first-order filter).
     """
-    return pid_step_o(q, 0, g, 0, setpoint, meas, dt, sp_rate, meas_rate)
+    return pid_step_o(q, 0, g, 0, setpoint, meas, dt, sp_rate, meas_rate, 1.0)
 
 
 @inline_kernel
@@ -43,8 +43,10 @@ def pid_step_o(
     dt: float,
     sp_rate: float,
     meas_rate: float,
+    ki_scale: float,
 ) -> float:
-    """:func:`pid_step_k` with the state at ``q[qo:]`` and the gains at ``g[go:]`` (no views)."""
+    """:func:`pid_step_k` with the state at ``q[qo:]`` and the gains at ``g[go:]`` (no views); the
+    integral's gain times ``ki_scale`` this period (the integral holds ∫ki e dt, so a change is bumpless)."""
     e = setpoint - meas
     if q[qo + Q_INIT] == 0.0:
         q[qo + Q_LAST] = meas
@@ -59,7 +61,7 @@ def pid_step_o(
     de = -q[qo + Q_DF] if math.isnan(sp_rate) else sp_rate - q[qo + Q_DF]
     p = g[go + G_KP] * e
     d = g[go + G_KD] * de
-    i = q[qo + Q_I] + g[go + G_KI] * e * dt
+    i = q[qo + Q_I] + g[go + G_KI] * ki_scale * e * dt
     i = min(max(i, g[go + G_LO]), g[go + G_HI])
     q[qo + Q_I] = i
     q[qo + Q_P] = p

@@ -340,3 +340,50 @@ def test_the_sensing_delay_shifts_the_desired_contractions_back_along_the_refere
     )
     with pytest.raises(ValueError, match="sensing_delay_s"):
         ControllerParams(sensing_delay_s=0.5)
+
+
+def _integral_after(params: ControllerParams, rate_deg_s: float, steps: int = 50) -> float:
+    from control_core.controllers import JointController
+    from control_core.controllers.joint import CS_M1
+    from control_core.controllers.pid import Q_I
+    from control_core.plant import Measurement
+
+    c = JointController(params)
+    meas = Measurement(t_s=0.0, theta_deg=19.0, x1_m=0.012, x2_m=0.02, p1_bar=2.0, p2_bar=2.0, sample_index=0)
+    for _ in range(steps):
+        c.step(meas, (20.0, rate_deg_s, 0.0), 1e-3)
+    return float(c.state[CS_M1 + Q_I])
+
+
+def test_the_integral_is_boosted_only_while_the_reference_holds_still() -> None:
+    plain, boosted = ControllerParams(), ControllerParams(hold_ki_factor=3.0)
+    assert _integral_after(plain, 0.0) != 0.0
+    assert _integral_after(boosted, 0.0) == pytest.approx(3.0 * _integral_after(plain, 0.0), rel=1e-9)
+    assert _integral_after(boosted, 1.0) == pytest.approx(2.0 * _integral_after(plain, 1.0), rel=1e-9)
+    assert _integral_after(boosted, 10.0) == pytest.approx(_integral_after(plain, 10.0), rel=1e-9)
+    with pytest.raises(ValueError, match="hold_ki_factor"):
+        ControllerParams(hold_ki_factor=0.5)
+
+
+def test_CTL_2_a_slow_loop_pushes_through_plateau_friction() -> None:
+    """An arm with 45 ms valves and 6 ms of link delay gets a loop about 2.5 times slower than the
+    nominal. Its integral, boosted while the plan holds (ki ∝ λ there, λ² while it moves), brings the arm
+    onto the fast convex plan's plateaus (fig. 17d) where friction held it short."""
+    plant = replace(_with(PlantParams(), valve_tau=0.045), link_delay_s=0.006)
+    cal = run_calibration(plant).calibration
+    ctrl = replace(cal.controller(), speed_limit_deg_s=30.0)
+    assert (
+        ctrl.hold_ki_factor == pytest.approx(1.0 / cal.time_scale(), rel=1e-9) and ctrl.hold_ki_factor > 2.0
+    )
+    ref = T.paper_trajectories()["fig17d_convex_high"].sample(1e-3)
+    ref = np.stack([ref.theta_deg, ref.dtheta_deg_s, ref.ddtheta_deg_s2], axis=1)
+
+    def plateau_error(c: ControllerParams) -> float:
+        from control_core.metrics import steady_state_errors
+
+        r = simulate_session(ref, plant, c)
+        w = slice(1200, None)
+        return float(steady_state_errors(r["t_s"][w], r["theta_d_deg"][w], r["theta_deg"][w]).max())
+
+    boosted, plain = plateau_error(ctrl), plateau_error(replace(ctrl, hold_ki_factor=1.0))
+    assert boosted < 0.7 * plain
