@@ -592,12 +592,15 @@ def check_session(
 
 @dataclass(frozen=True)
 class ScheduleLaw:
-    """How a calibration sets the controller (docs/model.md, "Scheduled CMAC + PID").
+    """How a calibration sets the controller (docs/model.md, "The session controller after a calibration").
 
-    The loop is scaled in time by λ (:meth:`Calibration.time_scale`) and in torque by ρ = J/J_nominal:
-    kp ∝ ρλ², ki ∝ ρλ³, kd ∝ ρλ (the loop's shape, and so its margins, are then the nominal design's,
-    λ times slower); ``margin`` scales the nominal design's gains. The CMAC's ε gains scale as the loop
-    (k_p ∝ λ², k_d ∝ λ), its learning rate as ρλ·``eta_scale``, its preview is the loop's lag."""
+    The loop is scaled in time by λ (:meth:`Calibration.time_scale`) and in torque by ρ' (ρ = J/J_nominal
+    for a lighter arm; above ``inertia_knee`` it grows as ρ^``inertia_exponent``: the muscles' series
+    compliance with a heavy forearm): kp ∝ ρ'λ², kd ∝ ρ'λ, ki ∝ ρ'λ^``integral_exponent`` while the arm
+    moves and ρ'λ^``hold_integral_exponent`` while the plan holds still; ``margin`` scales the nominal
+    design's gains. The CMAC's ε gains scale as the loop (k_p ∝ λ², k_d ∝ λ), its learning rate as
+    ρ'λ·``eta_scale``, its preview is the loop's lag. ``sensing_delay``: compare the measurement with the
+    reference of the calibrated latency ago."""
 
     margin: float = 0.8
     eta_scale: float = 1.0
@@ -615,6 +618,9 @@ class ScheduleLaw:
         check_range("inertia_knee", self.inertia_knee, 1.0, 100.0)
         check_range("eta_scale", self.eta_scale, 0.0, 10.0)
         check_range("preview_scale", self.preview_scale, 0.0, 3.0)
+        check_range("integral_exponent", self.integral_exponent, 0.0, 4.0)
+        # the holding integral is never slower than the moving one (λ ≤ 1)
+        check_range("hold_integral_exponent", self.hold_integral_exponent, 0.0, self.integral_exponent)
 
 
 def scheduled_controller(
