@@ -15,6 +15,8 @@ SPACE: dict[str, tuple[float, float, bool]] = {
     "margin": (0.3, 1.3, True),
     "eta_scale": (0.2, 3.0, True),
     "preview_scale": (0.5, 1.5, False),
+    "inertia_exponent": (0.0, 1.0, False),
+    "hold_integral_exponent": (0.0, 2.0, False),
 }
 
 
