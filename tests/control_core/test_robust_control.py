@@ -387,3 +387,22 @@ def test_CTL_2_a_slow_loop_pushes_through_plateau_friction() -> None:
 
     boosted, plain = plateau_error(ctrl), plateau_error(replace(ctrl, hold_ki_factor=1.0))
     assert boosted < 0.7 * plain
+
+
+def test_CTL_2_a_heavy_forearm_after_its_calibration_tracks_without_the_guard() -> None:
+    """The moderate preset's forearm triples the arm's inertia. Gains ∝ ρ put its loop into the guard's
+    band within 0.2 s of a sinusoid (softened: learning frozen for the session); ∝ √ρ track 2 Hz within
+    0.3° with the guard quiet."""
+    from control_core.calibration import ScheduleLaw
+    from control_core.patient import PATIENT_PRESETS
+
+    plant = replace(PlantParams(), patient=PATIENT_PRESETS["moderate"])
+    cal = run_calibration(plant).calibration
+    assert cal.inertia_kgm2 > 2.5 * PlantParams().elbow.inertia_kgm2
+    rmse = lambda r: float(np.sqrt(np.mean(r.error_deg[-5000:] ** 2)))  # noqa: E731
+    for f_hz, within in ((1.0, 0.15), (2.0, 0.3)):
+        r = simulate_session(_sine(f_hz, 20), plant, cal.controller())
+        assert r.guard_softened_s is None and sustained_oscillation_s(r) == 0.0
+        assert rmse(r) < within
+    linear = simulate_session(_sine(1.0, 20), plant, cal.controller(law=ScheduleLaw(inertia_exponent=1.0)))
+    assert linear.guard_softened_s is not None
