@@ -276,7 +276,8 @@ CP_SENSE = CP_GUARD + GUARD_PACKED_LEN
 # the integral gain's factor while the reference holds still
 CP_HOLD_KI = CP_SENSE + 1
 CP_LEN = CP_HOLD_KI + 1
-# below this reference speed [rad/s] (2 °/s) the reference counts as holding, blended linearly above 0
+# the reference holds still below this speed [rad/s] (2 °/s): the integral's boost is full at 0 and falls
+# linearly to none here
 HOLD_RATE_RAD_S = math.radians(2.0)
 
 # controller state: reference governor, then 12 per muscle (6 PID + 4 differentiator + filtered ε + spare),
